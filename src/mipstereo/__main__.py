@@ -1,0 +1,5 @@
+import sys
+
+from mipstereo.cli import main
+
+sys.exit(main())

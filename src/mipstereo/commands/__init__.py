@@ -1,0 +1,1 @@
+"""Sub-commands of the ``mipstereo`` command line, one module each (see ``mipstereo.cli``)."""
