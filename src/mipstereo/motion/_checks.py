@@ -17,15 +17,15 @@ def times(name: str, t: np.ndarray, *, strict: bool) -> np.ndarray:
     bad = ~np.isfinite(t)
     if bad.any():
         k = int(np.argmax(bad))
-        raise ValueError(f"{name} contains a non-finite timestamp at index {k}: {t[k]}")
+        raise ValueError(f"{name} contains a non-finite timestamp at index {k}: {float(t[k])}")
     if t.shape[0] > 1:
         step = np.diff(t)
         wrong = step <= 0 if strict else step < 0
         if wrong.any():
             k = int(np.argmax(wrong)) + 1
             need = "strictly increasing" if strict else "non-decreasing"
-            raise ValueError(f"{name} must be {need}: index {k} at {t[k]!r} s follows "
-                             f"index {k - 1} at {t[k - 1]!r} s")
+            raise ValueError(f"{name} must be {need}: index {k} at {float(t[k])!r} s follows "
+                             f"index {k - 1} at {float(t[k - 1])!r} s")
     return t
 
 

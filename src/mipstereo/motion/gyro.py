@@ -151,10 +151,10 @@ def _relative_quaternions(t_imu: np.ndarray, omega: np.ndarray, t_frames: np.nda
     if n == 0:
         return np.zeros((0, 4))
     if len(t_imu) == 0 or t_frames[0] < t_imu[0] or t_frames[-1] > t_imu[-1]:
-        span = f"[{t_imu[0]!r}, {t_imu[-1]!r}] s" if len(t_imu) else "nothing (no samples)"
+        span = f"[{float(t_imu[0])!r}, {float(t_imu[-1])!r}] s" if len(t_imu) else "nothing (no samples)"
         raise ValueError(f"the gyro stream covers {span} but the frames span "
-                         f"[{t_frames[0]!r}, {t_frames[-1]!r}] s; it must start at or before the "
-                         f"first frame and end at or after the last")
+                         f"[{float(t_frames[0])!r}, {float(t_frames[-1])!r}] s; it must start at or "
+                         f"before the first frame and end at or after the last")
     # Every boundary where either the rate or the frame changes: each piece has one constant rate
     # and belongs to exactly one frame pair.
     inside = t_imu[(t_imu > t_frames[0]) & (t_imu < t_frames[-1])]
