@@ -1,0 +1,48 @@
+"""Stereo networks with an encoder--decoder split, ready for latent-space fusion.
+
+``build(name, **config)`` makes a randomly initialised network, ``load(name_or_path,
+checkpoint=None)`` a trained one; every network follows the protocol of
+:mod:`mipstereo.models.protocol` (RGB in [0, 1] [B, 3, H, W] -> disparity in px [B, H, W], plus
+``encode``/``decode``). This package does not import :mod:`mipstereo.gp`: priors travel as plain
+dicts.
+"""
+
+from mipstereo.models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from mipstereo.models.dispnetc import DISPNETC_MULTISCALE_WEIGHTS, DispNetC, correlation1d
+from mipstereo.models.protocol import (
+    FusableStereoNetwork,
+    check_fusable,
+    check_stereo_pair,
+    crop_padding,
+    pad_to_multiple,
+)
+from mipstereo.models.psmnet import (
+    PSMNET_MULTISCALE_WEIGHTS,
+    PSMNet,
+    concat_cost_volume,
+    disparity_regression,
+)
+from mipstereo.models.registry import BUNDLED_WEIGHTS, BundledWeights, available_models, build, load
+
+__all__ = [
+    "BUNDLED_WEIGHTS",
+    "DISPNETC_MULTISCALE_WEIGHTS",
+    "PSMNET_MULTISCALE_WEIGHTS",
+    "BundledWeights",
+    "CheckpointError",
+    "DispNetC",
+    "FusableStereoNetwork",
+    "PSMNet",
+    "available_models",
+    "build",
+    "check_fusable",
+    "check_stereo_pair",
+    "concat_cost_volume",
+    "correlation1d",
+    "crop_padding",
+    "disparity_regression",
+    "load",
+    "load_checkpoint",
+    "pad_to_multiple",
+    "save_checkpoint",
+]
