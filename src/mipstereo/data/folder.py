@@ -273,8 +273,8 @@ def _read_imu(file: Path) -> GyroStream:
     steps = np.diff(t)
     if np.any(steps <= 0):
         k = int(np.argmax(steps <= 0)) + 1
-        raise ValueError(f"{file} line {line_of(k)}: timestamp {t[k]!r} s is not after {t[k - 1]!r} s "
-                         f"on line {line_of(k - 1)}; timestamps must increase strictly")
+        raise ValueError(f"{file} line {line_of(k)}: timestamp {float(t[k])!r} s is not after "
+                         f"{float(t[k - 1])!r} s on line {line_of(k - 1)}; timestamps must increase strictly")
     # Accelerometer columns, when present, are validated above but not kept: the priors use rates only.
     return GyroStream(t.copy(), data[:, 1:4].copy())
 
@@ -287,9 +287,9 @@ def _read_poses(file: Path, table: _FrameTable) -> tuple[Poses, np.ndarray]:
     mismatch = np.abs(data[:, 0] - table.times) > POSE_TIME_TOLERANCE_S
     if mismatch.any():
         k = int(np.argmax(mismatch))
-        raise ValueError(f"{file} line {line_of(k)}: timestamp {data[k, 0]!r} s does not match frame {k} at "
-                         f"{table.times[k]!r} s ({FRAMES_FILE} line {table.lines[k]}); poses.csv needs one "
-                         f"row per frame, in frame order")
+        raise ValueError(f"{file} line {line_of(k)}: timestamp {float(data[k, 0])!r} s does not match "
+                         f"frame {k} at {float(table.times[k])!r} s ({FRAMES_FILE} line {table.lines[k]}); "
+                         f"poses.csv needs one row per frame, in frame order")
     q = data[:, 4:8]
     bad = np.abs(np.linalg.norm(q, axis=1) - 1.0) > NORM_TOLERANCE
     if bad.any():
@@ -308,8 +308,9 @@ def _gyro_from_poses(file: Path, times: np.ndarray, q: np.ndarray) -> GyroStream
                            axis=1) * 2
     if np.any(angle > DUPLICATE_POSE_TOLERANCE_RAD):
         k = int(np.argmax(angle > DUPLICATE_POSE_TOLERANCE_RAD))
-        raise ValueError(f"{file}: frames {first[same_time[k]]} and {k} share timestamp {times[k]!r} s but "
-                         f"have different orientations, so no angular rate can be derived")
+        raise ValueError(f"{file}: frames {first[same_time[k]]} and {k} share timestamp "
+                         f"{float(times[k])!r} s but have different orientations, so no angular rate can "
+                         f"be derived")
     return GyroStream(unique, angular_velocity_from_quaternions(unique, q[first]))
 
 
