@@ -145,12 +145,14 @@ def read_weights_file(path: str | os.PathLike[str], map_location: str | torch.de
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as error:
-        # weights_only refuses any global that is not a tensor or plain type: code in the file (a
-        # malicious pickle), whole pickled Python objects, or a legacy pickle cut off mid-name
+        detail = _unpickling_detail(error)
+        if "GLOBAL" not in detail:
+            raise CheckpointError(f"{path}: truncated or corrupt checkpoint file ({detail})") from error
+        # weights_only refuses every global but tensors and plain types: code in the file (a malicious
+        # pickle), whole pickled Python objects, or a legacy pickle cut off in the middle of a name
         raise CheckpointError(
             f"{path}: refused to load: the file holds something other than tensors and plain Python "
-            f"types, which could run code, or it is corrupt (torch.load weights_only=True: "
-            f"{_unpickling_detail(error)})"
+            f"types, which could run code, or it is corrupt (torch.load weights_only=True: {detail})"
         ) from error
     except (RuntimeError, EOFError, OSError, ValueError, KeyError, IndexError) as error:
         detail = str(error).strip().splitlines()[0] if str(error).strip() else "no detail"

@@ -1,0 +1,108 @@
+"""build/load: architectures by name, official PSMNet files, our checkpoints, bundled weights."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from models_testing import PSMNET_SIZE, PSMNET_TINY, randomise, stereo_pair, tiny_dispnetc, tiny_psmnet
+
+import mipstereo.models as models
+from mipstereo.models import CheckpointError, DispNetC, PSMNet, build, load, registry, save_checkpoint
+
+
+def official_file(model: PSMNet, path, drop_num_batches: bool = True, **extra):
+    """Write ``model`` as the official release does: nn.DataParallel keys, PyTorch 0.4 era layout."""
+    state = {
+        f"module.{k}": v
+        for k, v in model.state_dict().items()
+        if not (drop_num_batches and k.endswith("num_batches_tracked"))
+    }
+    torch.save({"state_dict": state, **extra}, path, _use_new_zipfile_serialization=False)
+    return path
+
+
+def test_build_by_name_with_config():
+    model = build("dispnetc", width=0.25)
+    assert isinstance(model, DispNetC) and model.config == {"width": 0.25, "max_displacement": 40}
+    assert isinstance(build("psmnet", **PSMNET_TINY), PSMNet)
+    with pytest.raises(ValueError, match="available: dispnetc, psmnet"):
+        build("gcnet")
+    assert models.available_models() == {"architectures": ["dispnetc", "psmnet"], "bundled": []}
+
+
+def test_official_psmnet_checkpoint_loads_and_reproduces_outputs(tmp_path):
+    model = randomise(tiny_psmnet()).eval()
+    path = official_file(model, tmp_path / "pretrained_model_KITTI2015.tar", epoch=300, train_loss=0.25)
+    loaded = load("psmnet", checkpoint=path, **PSMNET_TINY)
+    assert isinstance(loaded, PSMNet) and not loaded.training
+    assert loaded.priors == {} and loaded.metadata == {"source": str(path), "epoch": 300, "train_loss": 0.25}
+    left, right = stereo_pair(PSMNET_SIZE, batch=1)
+    with torch.no_grad():
+        assert torch.equal(loaded(left, right), model(left, right))
+    # a fresh model differs, so the equality above means the weights were loaded
+    with torch.no_grad():
+        assert not torch.equal(tiny_psmnet().eval()(left, right), model(left, right))
+
+
+def test_official_checkpoint_with_a_missing_weight_is_refused(tmp_path):
+    model = tiny_psmnet()
+    path = official_file(model, tmp_path / "broken.tar")
+    raw = torch.load(path, weights_only=True)
+    del raw["state_dict"]["module.classif3.2.weight"]
+    torch.save(raw, path)
+    with pytest.raises(CheckpointError, match=r"broken\.tar.*1 missing keys: classif3\.2\.weight"):
+        load("psmnet", checkpoint=path, **PSMNET_TINY)
+
+
+def test_official_checkpoint_of_the_wrong_width_lists_shape_mismatches(tmp_path):
+    path = official_file(tiny_psmnet(), tmp_path / "small.tar")
+    with pytest.raises(CheckpointError, match="shape mismatches: feature_extraction.firstconv.0.0.weight"):
+        load("psmnet", checkpoint=path)  # full width expected
+
+
+def test_our_checkpoint_loads_by_path_and_with_its_architecture_name(tmp_path):
+    model = randomise(tiny_dispnetc()).eval()
+    path = save_checkpoint(
+        tmp_path / "dispnetc.pt", model, priors={"time": {"lengthscale": 2.0}}, metadata={"note": "test"}
+    )
+    left, right = stereo_pair((64, 128), batch=1)
+    for loaded in (load(path), load(str(path)), load("dispnetc", checkpoint=path)):
+        assert loaded.priors == {"time": {"lengthscale": 2.0}} and loaded.metadata == {"note": "test"}
+        with torch.no_grad():
+            assert torch.equal(loaded(left, right), model(left, right))
+    with pytest.raises(CheckpointError, match="holds a 'dispnetc' model, not 'psmnet'"):
+        load("psmnet", checkpoint=path)
+    with pytest.raises(ValueError, match="its own config"):
+        load("dispnetc", checkpoint=path, width=0.5)
+
+
+def test_unknown_names_and_missing_files_get_helpful_errors(tmp_path):
+    with pytest.raises(ValueError, match=r"needs weights: pass checkpoint=.*build\('dispnetc'\)"):
+        load("dispnetc")
+    with pytest.raises(
+        ValueError, match="unknown model 'dispnetc-huge'.*none installed yet.*dispnetc, psmnet"
+    ):
+        load("dispnetc-huge")
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        load(tmp_path / "missing.pt")
+    with pytest.raises(FileNotFoundError, match="official.tar"):
+        load("psmnet", checkpoint=tmp_path / "official.tar")
+    with pytest.raises(ValueError, match="needs an architecture name"):
+        load("gcnet", checkpoint=tmp_path / "official.tar")
+
+
+def test_bundled_weights_load_by_name(tmp_path, monkeypatch):
+    model = randomise(tiny_dispnetc()).eval()
+    save_checkpoint(tmp_path / "tiny.pt", model, metadata={"epochs": 1})
+    monkeypatch.setattr(registry, "WEIGHTS_DIR", tmp_path)
+    monkeypatch.setitem(
+        registry.BUNDLED_WEIGHTS,
+        "dispnetc-tiny",
+        registry.BundledWeights(file="tiny.pt", description="a test model"),
+    )
+    loaded = load("dispnetc-tiny")
+    assert loaded.metadata == {"bundled": "dispnetc-tiny", "description": "a test model", "epochs": 1}
+    assert models.available_models()["bundled"] == ["dispnetc-tiny"]
+    left, right = stereo_pair((64, 128), batch=1)
+    with torch.no_grad():
+        assert torch.equal(loaded(left, right), model(left, right))
