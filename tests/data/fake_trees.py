@@ -16,6 +16,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 # ---------------------------------------------------------------------------------------------------
 # KITTI raw + depth annotations
@@ -372,8 +373,6 @@ def euroc_body_motion(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Constant velocity and a constant-rate rotation about a fixed world axis, so that linear and
     spherical-linear interpolation between samples reproduce it exactly.
     """
-    from scipy.spatial.transform import Rotation
-
     p = np.array([4.688319, -1.786938, 0.783338]) + np.outer(t, [0.3, -0.2, 0.05])
     axis = np.array([0.2, -0.3, 0.93]) / np.linalg.norm([0.2, -0.3, 0.93])
     R = Rotation.from_rotvec(np.outer(t, 0.8 * axis)) * Rotation.from_quat([-0.153029, -0.827383, -0.082152,
