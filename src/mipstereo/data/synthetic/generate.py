@@ -1,0 +1,192 @@
+"""``render``: a synthetic stereo + gyro sequence with exact ground truth, from a preset."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from mipstereo.data.sequence import Calibration, Poses, Sequence
+from mipstereo.data.synthetic.camera_path import CameraPath
+from mipstereo.data.synthetic.corruptions import Corruptions, apply_corruptions, plan_corruptions
+from mipstereo.data.synthetic.imu import GyroNoise, simulate_gyro
+from mipstereo.data.synthetic.presets import PRESETS, Preset
+from mipstereo.data.synthetic.render import RenderedView, Surfaces, cast_shifted_rows, render_view
+from mipstereo.data.synthetic.scene import Scene
+from mipstereo.data.synthetic.textures import texture_atlas
+
+__all__ = ["render", "resolve_preset", "stereo_calibration", "occlusion_mask", "StereoFrame", "render_frame"]
+
+# Relative inverse-depth margin of the occlusion test: float32 rounding is ~1e-7, while a poster
+# 2 cm in front of a wall 10 m away still differs by 2e-3.
+OCCLUSION_TOLERANCE = 1e-4
+# Seeds of the independent random streams of a sequence: changing one part (e.g. the noise) does
+# not change the others (e.g. the scene).
+_STREAM_WORLD, _STREAM_IMU, _STREAM_CORRUPTIONS = 0, 1, 2
+
+
+def resolve_preset(preset: str | Preset, clean: bool = False, **overrides: Any) -> Preset:
+    """The preset (by name or as given) with fields replaced by ``overrides``.
+
+    Nested options may be given as dicts of their fields, e.g.
+    ``corruptions={"bad_frame_prob": 0.2}`` or ``gyro_noise={"bias_std": 0.0}``. ``clean`` turns
+    every image corruption and all gyro noise off (after the overrides).
+    """
+    if isinstance(preset, str):
+        if preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+        preset = PRESETS[preset]
+    fields = {f.name for f in dataclasses.fields(Preset)} - {"name"}
+    unknown = set(overrides) - fields
+    if unknown:
+        raise ValueError(f"unknown option(s) {', '.join(sorted(unknown))} for preset {preset.name!r}; "
+                         f"valid: {', '.join(sorted(fields))}")
+    for name, cls in (("gyro_noise", GyroNoise), ("corruptions", Corruptions)):
+        if isinstance(overrides.get(name), dict):
+            overrides[name] = dataclasses.replace(getattr(preset, name), **overrides[name])
+        elif name in overrides and not isinstance(overrides[name], cls):
+            raise ValueError(f"{name} must be a {cls.__name__} or a dict of its fields, got {overrides[name]!r}")
+    preset = dataclasses.replace(preset, **overrides)
+    if clean:
+        preset = dataclasses.replace(preset, gyro_noise=GyroNoise.off(), corruptions=Corruptions.off())
+    return preset
+
+
+def stereo_calibration(preset: Preset, size: tuple[int, int]) -> Calibration:
+    """Rectified pinhole intrinsics for an image of ``size`` = (H, W) px, principal point at the centre."""
+    h, w = _check_size(size)
+    fx = preset.focal_ratio * w
+    return Calibration(fx=fx, fy=fx, cx=(w - 1) / 2.0, cy=(h - 1) / 2.0, baseline_m=preset.baseline_m,
+                       width=w, height=h)
+
+
+def _check_size(size: tuple[int, int]) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in size)
+    except (TypeError, ValueError):
+        raise ValueError(f"size must be (height, width) in pixels, got {size!r}") from None
+    if h < 8 or w < 8 or h > 8192 or w > 8192:
+        raise ValueError(f"size must be between 8 and 8192 pixels per side, got {h}x{w}")
+    return h, w
+
+
+def occlusion_mask(left: RenderedView, right: RenderedView, disparity: np.ndarray) -> np.ndarray:
+    """Left pixels whose surface point is hidden in the right view or outside it [H, W] bool.
+
+    Exact: the point of each left pixel lies on the right camera's ray through (x - d, y); the
+    right view is ray-cast there, and the point is hidden when a nearer surface is hit.
+    """
+    h, w = disparity.shape
+    x_right = np.arange(w, dtype=np.float32)[None, :] - disparity
+    nearest = cast_shifted_rows(right.geometry, x_right, float(disparity.max(initial=0.0)))
+    hidden = nearest.w > left.inverse_depth * (1.0 + OCCLUSION_TOLERANCE)
+    return hidden | (x_right < -0.5)
+
+
+def _flows(calib: Calibration, view: RenderedView, path: CameraPath, t: float, exposure_s: float,
+           baseline_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Image motion [H, W, 2] px of each pixel's scene point to the opening and closing of the shutter.
+
+    A point seen at pixel x with inverse depth w is, in homogeneous camera coordinates,
+    [K^-1 x; w]; at another pose (R', c') it projects through R'^T R K^-1 x + w R'^T (c - c'),
+    which also holds for the sky (w = 0, pure rotation).
+    """
+    h, w = calib.height, calib.width
+    xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    rays = np.stack([(xs - calib.cx) / calib.fx, (ys - calib.cy) / calib.fy, np.ones_like(xs)], axis=-1)
+    p, R = path.pose(np.array([t - exposure_s / 2, t + exposure_s / 2]))
+    centres = p + R[:, :, 0] * baseline_m  # the right camera sits a baseline along the x axis
+    out = []
+    for k in range(2):
+        rotation = (R[k].T @ view.geometry.R).astype(np.float32)
+        shift = (R[k].T @ (view.geometry.c - centres[k])).astype(np.float32)
+        moved = rays @ rotation.T + view.inverse_depth[..., None] * shift
+        z = np.maximum(moved[..., 2], 1e-6)
+        flow = np.stack([calib.fx * moved[..., 0] / z + calib.cx - xs,
+                         calib.fy * moved[..., 1] / z + calib.cy - ys], axis=-1)
+        out.append(flow)
+    return out[0], out[1]
+
+
+@dataclasses.dataclass(frozen=True)
+class StereoFrame:
+    """One clean rendered stereo frame with its ground truth (see :func:`render_frame`)."""
+
+    left: RenderedView
+    right: RenderedView
+    disparity: np.ndarray  # [H, W] float32 px, 0 where no surface (sky)
+    occlusion: np.ndarray  # [H, W] bool
+
+
+def render_frame(scene: Scene, calib: Calibration, R: np.ndarray, p: np.ndarray,
+                 surfaces: Surfaces | None = None) -> StereoFrame:
+    """Render the left camera at (R [3, 3] camera to world, p [3] m) and the right one a baseline to
+    its right, with exact disparity (fx * baseline / depth) and occlusion."""
+    atlas = texture_atlas()
+    surfaces = surfaces or Surfaces.of(scene, atlas)
+    left = render_view(scene, atlas, calib, R, p, surfaces)
+    right = render_view(scene, atlas, calib, R, p + R[:, 0] * calib.baseline_m, surfaces)
+    disparity = (calib.fx * calib.baseline_m) * left.inverse_depth
+    return StereoFrame(left, right, disparity, occlusion_mask(left, right, disparity))
+
+
+def render(preset: str | Preset, n_frames: int, size: tuple[int, int] = (256, 512), seed: int = 0,
+           clean: bool = False, progress: bool = False, **overrides: Any) -> Sequence:
+    """Render a synthetic rectified stereo sequence with exact ground truth and a gyro stream.
+
+    Args:
+        preset: "handheld", "driving", "orbit" (see :data:`PRESETS`) or a :class:`Preset`.
+        n_frames: number of frames N (frame i at i / fps s).
+        size: (H, W) px.
+        seed: the scene, path, gyro noise and corruptions are deterministic functions of it.
+        clean: no image corruptions and a noise-free gyro.
+        progress: show a progress bar over frames.
+        **overrides: fields of :class:`Preset` (fps, imu_rate_hz, focal_ratio, baseline_m,
+            gyro_noise, corruptions, world), see :func:`resolve_preset`.
+
+    Returns:
+        A :class:`Sequence` named "<preset>-s<seed>" with left/right uint8 [N, H, W, 3], times [N] s,
+        disparity [N, H, W] float32 px (exact; 0 = no surface, i.e. sky at infinity), gyro at
+        ``imu_rate_hz`` in the left-camera frame from 0 s to the last frame, exact poses (left
+        camera to world; world y points down), and extras: "occlusion" [N, H, W] bool (left pixels
+        hidden in or outside the right view), "bad_frames" [N] bool (glare or dropout),
+        "bad_kind" [N] str ("", "glare", "dropout"), "exposure_gain" [N, 2] (left, right).
+    """
+    if int(n_frames) != n_frames or n_frames < 1:
+        raise ValueError(f"n_frames must be a positive integer, got {n_frames!r}")
+    n_frames = int(n_frames)
+    config = resolve_preset(preset, clean, **overrides)
+    calib = stereo_calibration(config, size)
+    streams = [np.random.default_rng([int(seed), stream])
+               for stream in (_STREAM_WORLD, _STREAM_IMU, _STREAM_CORRUPTIONS)]
+    times = np.arange(n_frames) / float(config.fps)
+    scene, path = config.world(streams[_STREAM_WORLD], float(times[-1]))
+    positions, rotations = path.pose(times)
+    gyro = simulate_gyro(path, float(times[-1]), config.imu_rate_hz, config.gyro_noise, streams[_STREAM_IMU])
+    plan = plan_corruptions(config.corruptions, n_frames, streams[_STREAM_CORRUPTIONS])
+
+    h, w = calib.height, calib.width
+    left = np.empty((n_frames, h, w, 3), np.uint8)
+    right = np.empty_like(left)
+    disparity = np.empty((n_frames, h, w), np.float32)
+    occlusion = np.empty((n_frames, h, w), bool)
+    surfaces = Surfaces.of(scene, texture_atlas())
+    for i in tqdm(range(n_frames), desc=f"rendering {config.name}", unit="frame", disable=not progress):
+        frame = render_frame(scene, calib, rotations[i], positions[i], surfaces)
+        views = (frame.left, frame.right)
+
+        def flows(view: int, exposure_s: float, t: float = float(times[i]), views=views):
+            return _flows(calib, views[view], path, t, exposure_s, calib.baseline_m if view else 0.0)
+
+        left[i], right[i] = apply_corruptions((frame.left.image, frame.right.image), plan[i], flows)
+        disparity[i], occlusion[i] = frame.disparity, frame.occlusion
+    extras = {
+        "occlusion": occlusion,
+        "bad_frames": np.array([f.bad for f in plan], bool),
+        "bad_kind": np.array([f.kind for f in plan], dtype="<U7"),
+        "exposure_gain": np.array([f.gains for f in plan], np.float64).reshape(n_frames, 2),
+    }
+    return Sequence(left=left, right=right, times=times, calib=calib, disparity=disparity, gyro=gyro,
+                    poses=Poses(positions, rotations), name=f"{config.name}-s{int(seed)}", extras=extras)

@@ -1,0 +1,206 @@
+"""The presets: a scene, a camera path, a camera and its sensors for each kind of sequence.
+
+* ``handheld``: a furnished room scanned by a hand-held stereo camera with a phone-grade gyro,
+  rotation dominant, 10 fps, a ZED-like rig (as the paper's own ZED sequences).
+* ``driving``: a street with facades, parked cars and poles seen from a car, forward motion with
+  gentle turns, 10 fps, a KITTI-like rig (0.54 m baseline).
+* ``orbit``: a camera circling a stack of crates in a courtyard and looking at it: rotation and
+  translation tied together, as in an object scan.
+
+Every room, street and courtyard holds texture-less surfaces (plain paint, car bodies) and
+repetitive ones (tiles, window grids, stripes) on purpose, beside photographic textures.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mipstereo.data.synthetic.camera_path import CameraPath, driving_path, handheld_path, orbit_path
+from mipstereo.data.synthetic.corruptions import Corruptions
+from mipstereo.data.synthetic.imu import GyroNoise
+from mipstereo.data.synthetic.scene import Plane, Scene, box, rectangle, room
+from mipstereo.data.synthetic.textures import POSTERS, TEXTURE_SIZE
+
+__all__ = ["Preset", "PRESETS", "handheld_world", "driving_world", "orbit_world"]
+
+# A world builder: (generator, duration in s) -> the scene and the camera path through it.
+WorldBuilder = Callable[[np.random.Generator, float], tuple[Scene, CameraPath]]
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Everything but the size, length and seed of a synthetic sequence.
+
+    Attributes:
+        name: the preset's name; sequences are named "<name>-s<seed>".
+        world: builds the scene and the camera path from a generator and the duration (s).
+        fps: frame rate; 10 as the paper's ZED and KITTI sequences.
+        imu_rate_hz: gyro rate; 200 Hz is a phone's default fast rate. A multiple of ``fps`` puts
+            every frame on a gyro sample, which makes integration exact.
+        focal_ratio: fx / width (fy = fx): 0.55 is a ZED at its default lens (fx ~ 350 px at
+            672 px wide), 0.58 is KITTI's (721 px at 1242).
+        baseline_m: stereo baseline; 0.12 m is a ZED, 0.54 m KITTI.
+        gyro_noise: the gyro's error model.
+        corruptions: the image corruptions.
+    """
+
+    name: str
+    world: WorldBuilder
+    fps: float = 10.0
+    imu_rate_hz: float = 200.0
+    focal_ratio: float = 0.55
+    baseline_m: float = 0.12
+    gyro_noise: GyroNoise = field(default_factory=GyroNoise)
+    corruptions: Corruptions = field(default_factory=Corruptions)
+
+    def __post_init__(self) -> None:
+        for name in ("fps", "imu_rate_hz", "focal_ratio", "baseline_m"):
+            value = getattr(self, name)
+            if not np.isfinite(value) or value <= 0:
+                raise ValueError(f"preset {self.name!r}: {name} must be a positive number, got {value!r}")
+
+
+def _tint(rng: np.random.Generator, spread: float = 0.15) -> tuple[float, float, float]:
+    """A random colour tint around grey (RGB gains)."""
+    return tuple(float(v) for v in np.clip(1.0 + rng.uniform(-spread, spread, 3), 0.5, 1.4))
+
+
+def _offsets(rng: np.random.Generator) -> tuple[float, float]:
+    return (float(rng.uniform(0, TEXTURE_SIZE)), float(rng.uniform(0, TEXTURE_SIZE)))
+
+
+def _poster(rng: np.random.Generator, wall: Plane, name: str) -> Plane:
+    """A photograph hung on a wall, 2 cm in front of it, shown once (no tiling)."""
+    side = float(rng.uniform(0.6, 1.1))
+    a = float(rng.uniform(0.3, wall.size_m[0] - side - 0.3))
+    b = float(rng.uniform(0.3, min(1.0, wall.size_m[1] - side - 0.3)))
+    inward = wall.normal * (0.02 if wall.normal @ (-wall.origin) > 0 else -0.02)
+    origin = wall.origin + a * wall.u + b * wall.v + inward
+    return rectangle(origin, wall.u, wall.v, (side, side), name, TEXTURE_SIZE / side)
+
+
+def handheld_world(rng: np.random.Generator, duration_s: float) -> tuple[Scene, CameraPath]:
+    """A room 4.5-6.5 m by 5-7 m with furniture, posters, a texture-less wall and a repetitive one."""
+    del duration_s  # the camera stays near the room's centre whatever the length
+    size = (float(rng.uniform(4.5, 6.5)), float(rng.uniform(2.5, 3.0)), float(rng.uniform(5.0, 7.0)))
+    walls = ["front", "back", "left", "right"]
+    rng.shuffle(walls)
+    textures = {"floor": str(rng.choice(["tiles", "noise", "grass"])), "ceiling": "plain",
+                walls[0]: "plain", walls[1]: "brick", walls[2]: str(rng.choice(["stripes", "tiles"])),
+                walls[3]: str(rng.choice(["noise", "moon", "plain"]))}
+    scales = {"floor": 180.0, "ceiling": 100.0, **{w: float(rng.uniform(150, 300)) for w in walls}}
+    tints = {name: _tint(rng) for name in textures}
+    tints["ceiling"] = (1.1, 1.1, 1.1)
+    planes = room(size, textures, scales, tints, rng)
+    by_name = dict(zip(["floor", "ceiling", "front", "back", "left", "right"], planes, strict=True))
+    for wall, poster in zip(walls[1:], rng.permutation(POSTERS)[: int(rng.integers(1, 4))], strict=False):
+        planes.append(_poster(rng, by_name[wall], str(poster)))
+    half_x, half_z = size[0] / 2, size[2] / 2
+    # A cabinet against a wall guarantees occlusions; more furniture stands anywhere that keeps
+    # 1.3 m from the camera's start at the centre (the camera sways by at most 0.25 m).
+    pieces = [(float(rng.uniform(-half_x + 1.0, half_x - 1.0)), half_z - 0.6)]
+    for _ in range(int(rng.integers(3, 6))):
+        for _attempt in range(20):
+            x, z = rng.uniform(-half_x + 0.6, half_x - 0.6), rng.uniform(-half_z + 0.6, half_z - 0.6)
+            if np.hypot(x, z) > 1.6 and all(np.hypot(x - px, z - pz) > 1.2 for px, pz in pieces):
+                pieces.append((float(x), float(z)))
+                break
+    for k, (x, z) in enumerate(pieces):
+        dims = (float(rng.uniform(0.5, 1.2)), float(rng.uniform(0.4, 1.2 if k else 1.6)),
+                float(rng.uniform(0.4, 0.8)))
+        sides = str(rng.choice(["noise", "plain", "stripes", "gravel", "moon"]))
+        top = str(rng.choice(["plain", "tiles", "noise"]))
+        yaw = 0.0 if k == 0 else float(rng.uniform(-0.6, 0.6))
+        planes += box((x, 0.0, z), dims, yaw, (sides, top), float(rng.uniform(250, 450)), _tint(rng), rng)
+    start = np.array([rng.uniform(-0.3, 0.3), -rng.uniform(1.4, 1.6), rng.uniform(-0.3, 0.3)])
+    path = handheld_path(rng, start, yaw0=float(rng.uniform(-np.pi, np.pi)))
+    return Scene(tuple(planes)), path
+
+
+def driving_world(rng: np.random.Generator, duration_s: float) -> tuple[Scene, CameraPath]:
+    """A straight street: road with lane marks, kerbs, sidewalks, building blocks of varying setback
+    (their side walls make occlusions), parked cars, poles, and a building closing the view."""
+    speed = float(rng.uniform(6.0, 9.0))
+    path = driving_path(rng, speed, height_m=1.65, lane_x_m=1.5)
+    length = 1.6 * speed * duration_s + 120.0  # the path's speed stays below 1.6 x nominal
+    z0, z1 = -30.0, length
+    ex, ey, ez = np.eye(3)
+    planes: list[Plane] = []
+    road_half, walk = 6.5, 3.5
+    planes.append(rectangle((-road_half, 0.0, z0), ex, ez, (2 * road_half, z1 - z0), "gravel", 220.0,
+                            (0.45, 0.45, 0.48), _offsets(rng)))
+    for z in np.arange(z0, z1, 9.0):  # dashed centre line, 1 cm above the asphalt
+        planes.append(rectangle((-0.08, -0.01, z), ex, ez, (0.16, 3.0), "plain", 100.0, (1.2, 1.2, 1.1)))
+    for side in (-1.0, 1.0):
+        kerb_x = side * road_half
+        planes.append(rectangle((kerb_x, -0.15, z0), ez, ey, (z1 - z0, 0.15), "noise", 300.0,
+                                (0.7, 0.7, 0.7), _offsets(rng)))
+        walk_x0 = kerb_x if side > 0 else kerb_x - walk
+        planes.append(rectangle((walk_x0, -0.15, z0), ex, ez, (walk, z1 - z0), "tiles", 256.0,
+                                _tint(rng, 0.1), _offsets(rng)))
+        z = z0
+        while z < z1:  # building blocks
+            width = float(rng.uniform(8.0, 20.0))
+            setback = road_half + walk + float(rng.uniform(0.0, 3.0))
+            height = float(rng.uniform(6.0, 18.0))
+            texture = str(rng.choice(["windows", "brick", "plain", "noise", "stripes", "windows"]))
+            scale = 512.0 / rng.uniform(4.0, 8.0) if texture == "windows" else float(rng.uniform(60, 150))
+            planes += box((side * (setback + 6.0), 0.0, z + width / 2), (12.0, height, width), 0.0,
+                          (texture, "plain"), scale, _tint(rng), rng)[:4]  # roofs are never seen
+            z += width + float(rng.choice([0.0, 0.0, rng.uniform(2.0, 5.0)]))
+        z = z0 + float(rng.uniform(0, 10))
+        while z < z1 - 20:  # parked cars and poles
+            if rng.random() < 0.6:
+                planes += box((side * (road_half - 1.1), 0.0, z), (1.8, 1.45, 4.2), 0.0, ("plain", "plain"),
+                              200.0, _tint(rng, 0.4), rng)
+            else:
+                planes += box((side * (road_half + 0.6), -0.15, z), (0.25, 4.0, 0.25), 0.0, ("noise", "plain"),
+                              400.0, _tint(rng, 0.1), rng)[:4]
+            z += float(rng.uniform(8.0, 20.0))
+    planes.append(rectangle((-40.0, -25.0, z1), ex, ey, (80.0, 25.0), "windows", 512.0 / 6.0, _tint(rng)))
+    return Scene(tuple(planes)), path
+
+
+def orbit_world(rng: np.random.Generator, duration_s: float) -> tuple[Scene, CameraPath]:
+    """A courtyard (gravel, four facades) with a stack of crates in the middle; the camera circles it."""
+    del duration_s
+    ex, ey, ez = np.eye(3)
+    half = float(rng.uniform(10.0, 14.0))
+    planes = [rectangle((-half, 0.0, -half), ex, ez, (2 * half, 2 * half), "gravel", 200.0, _tint(rng, 0.1),
+                        _offsets(rng))]
+    for k in range(4):
+        angle = k * np.pi / 2
+        u = np.array([np.cos(angle), 0.0, -np.sin(angle)])
+        inward = np.array([np.sin(angle), 0.0, np.cos(angle)])
+        height = float(rng.uniform(6.0, 10.0))
+        corner = -half * inward - half * u - np.array([0.0, height, 0.0])
+        texture = str(rng.choice(["windows", "brick", "plain", "stripes"]))
+        planes.append(rectangle(corner, u, ey, (2 * half, height), texture,
+                                512.0 / 5.0 if texture == "windows" else 120.0, _tint(rng), _offsets(rng)))
+    crates = []
+    for _ in range(int(rng.integers(3, 6))):
+        x, z = rng.uniform(-0.8, 0.8, 2)
+        dims = tuple(float(v) for v in rng.uniform(0.5, 1.1, 3))
+        crates.append((float(x), float(z), dims))
+    for k, (x, z, dims) in enumerate(crates):
+        sides = str(rng.choice(["brick", "noise", "plain", "tiles", "moon"]))
+        planes += box((x, 0.0, z), dims, float(rng.uniform(-0.8, 0.8)), (sides, "plain"),
+                      float(rng.uniform(250, 450)), _tint(rng), rng)
+        if k == 0:  # one crate on top of another
+            planes += box((x, -dims[1], z), (0.4, 0.4, 0.4), float(rng.uniform(-0.8, 0.8)), ("grass", "plain"),
+                          300.0, _tint(rng), rng)
+    path = orbit_path(rng, target=np.array([0.0, -0.5, 0.0]), radius_m=float(rng.uniform(2.6, 3.4)),
+                      height_m=float(rng.uniform(1.3, 1.8)), rate_rad_s=float(rng.uniform(0.25, 0.45)))
+    return Scene(tuple(planes)), path
+
+
+PRESETS: dict[str, Preset] = {
+    "handheld": Preset("handheld", handheld_world, focal_ratio=0.55, baseline_m=0.12),
+    "driving": Preset("driving", driving_world, focal_ratio=0.58, baseline_m=0.54,
+                      gyro_noise=GyroNoise(noise_density=1.0e-3, bias_std=3.0e-3, bias_random_walk=5.0e-5),
+                      corruptions=Corruptions(exposure_s=0.003, flicker_std=0.02)),
+    "orbit": Preset("orbit", orbit_world, focal_ratio=0.55, baseline_m=0.12),
+}

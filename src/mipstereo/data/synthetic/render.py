@@ -1,0 +1,391 @@
+"""Ray casting of planar scenes: nearest surface per pixel, exact inverse depth, filtered texturing.
+
+For a plane with unit normal n through o, seen by a camera at c with rotation R (camera to world)
+and intrinsics K, the ray of pixel (x, y) is z * R K^-1 [x, y, 1]. With h = n.(o - c) and
+n_c = R^T n, its inverse depth is
+
+    w(x, y) = n_c . K^-1 [x, y, 1] / h,
+
+affine in (x, y); so are w times the in-plane coordinates (a texture coordinate s is
+((c - o).u) w + (R^T u) . K^-1 [x, y, 1], scaled to texels). A view is therefore three affine
+functions per plane (``ViewGeometry.coef``) and ray casting is a depth test over them: the
+surface with the largest w > 0 whose (s, t) lie inside the rectangle wins. Disparity is
+fx * baseline * w, exactly.
+
+Texturing samples a mip-mapped atlas (``textures.texture_atlas``) trilinearly, the level chosen
+from the exact Jacobian of the pixel-to-texel map so that both views are filtered to the same
+band limit and warping one into the other with the true disparity reproduces it (the photometric
+check of the tests). Pixels where the visible surface changes are supersampled (box filter), so
+creases and silhouettes are anti-aliased too.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from mipstereo.data.sequence import Calibration
+from mipstereo.data.synthetic.scene import Scene
+from mipstereo.data.synthetic.textures import TextureAtlas
+
+__all__ = ["Z_NEAR_M", "ViewGeometry", "view_geometry", "cast_grid", "cast_points", "cast_shifted_rows",
+           "shade", "render_view", "RenderedView",
+           "SurfaceBuffer", "Surfaces"]
+
+Z_NEAR_M = 0.05  # near clipping distance: nothing closer than 5 cm is drawn
+LOD_BIAS = 0.5  # extra blur (in mip levels): keeps texture content below ~0.35 cycles/px
+AA_SUBSAMPLES = 3  # n x n samples per pixel where the visible surface changes
+_REMAP_ROW = 1024  # cv2.remap needs sides below 32767: point lists are wrapped into rows of this length
+
+
+@dataclass(frozen=True)
+class ViewGeometry:
+    """The scene's planes as affine functions of the pixel coordinates of one view.
+
+    Attributes:
+        coef: float32 [P + 1, 3, 3]; row 0 of plane p gives inverse depth w (1/m), rows 1 and 2 give
+            w * s and w * t (s, t texels from the rectangle's corner), each as coefficients of
+            (x, y, 1) in pixels. The extra last entry is all zero: "no surface", for index -1.
+        footprint: float32 [P + 1, 2, 4] coefficients of the texel footprint (``_footprint_coefficients``).
+        extent: float32 [P, 2] rectangle size in texels along u and v.
+        candidates: int [Q] planes that may be visible (in front of the camera, inside the frustum).
+        boxes: int [Q, 4] (y0, y1, x0, x1) pixel bounding box (exclusive ends) of each candidate.
+        R, c: the camera's rotation (camera to world) [3, 3] and centre [3] m.
+        calib: the intrinsics and image size.
+    """
+
+    coef: np.ndarray
+    footprint: np.ndarray
+    extent: np.ndarray
+    candidates: np.ndarray
+    boxes: np.ndarray
+    R: np.ndarray
+    c: np.ndarray
+    calib: Calibration
+
+
+def _clip_near(points: np.ndarray) -> np.ndarray:
+    """Sutherland-Hodgman clip of a convex polygon [k, 3] (camera frame) to z >= Z_NEAR_M."""
+    out = []
+    for i in range(len(points)):
+        a, b = points[i], points[(i + 1) % len(points)]
+        a_in, b_in = a[2] >= Z_NEAR_M, b[2] >= Z_NEAR_M
+        if a_in:
+            out.append(a)
+        if a_in != b_in:
+            out.append(a + (Z_NEAR_M - a[2]) / (b[2] - a[2]) * (b - a))
+    return np.array(out).reshape(-1, 3)
+
+
+def _frustum_box(corners_cam: np.ndarray, calib: Calibration) -> tuple[int, int, int, int] | None:
+    """Pixel bounding box (y0, y1, x0, x1) of a rectangle [4, 3] (camera frame), None if unseen."""
+    clipped = _clip_near(corners_cam)
+    if len(clipped) == 0:
+        return None
+    x = calib.fx * clipped[:, 0] / clipped[:, 2] + calib.cx
+    y = calib.fy * clipped[:, 1] / clipped[:, 2] + calib.cy
+    x0, x1 = max(int(np.floor(x.min())) - 1, 0), min(int(np.ceil(x.max())) + 2, calib.width)
+    y0, y1 = max(int(np.floor(y.min())) - 1, 0), min(int(np.ceil(y.max())) + 2, calib.height)
+    if x0 >= x1 or y0 >= y1:
+        return None
+    return y0, y1, x0, x1
+
+
+def _in_frustum(corners_cam: np.ndarray, calib: Calibration) -> np.ndarray:
+    """[P] bool: False for rectangles [P, 4, 3] (camera frame) wholly outside one side of the view
+    cone (behind the near plane, or beyond the left, right, top or bottom image edge)."""
+    x, y, z = corners_cam[..., 0], corners_cam[..., 1], corners_cam[..., 2]
+    left = (-0.5 - calib.cx) / calib.fx
+    right = (calib.width - 0.5 - calib.cx) / calib.fx
+    top = (-0.5 - calib.cy) / calib.fy
+    bottom = (calib.height - 0.5 - calib.cy) / calib.fy
+    outside = ((z < Z_NEAR_M).all(1) | (x < left * z).all(1) | (x > right * z).all(1)
+               | (y < top * z).all(1) | (y > bottom * z).all(1))
+    return ~outside
+
+
+def view_geometry(scene: Scene, calib: Calibration, R: np.ndarray, c: np.ndarray) -> ViewGeometry:
+    """Per-plane affine coefficients and bounding boxes for a camera (R camera to world [3, 3], c [3] m)."""
+    arr = scene.arrays
+    R = np.asarray(R, np.float64)
+    c = np.asarray(c, np.float64)
+    k_inv = np.linalg.inv(calib.K)
+    h = np.einsum("pi,pi->p", arr["normal"], arr["origin"] - c)
+    seen = np.abs(h) > 1e-9  # a plane through the camera centre is seen edge-on: invisible
+    h_safe = np.where(seen, h, 1.0)
+    w_d = (arr["normal"] @ R) / h_safe[:, None]
+    rel = c - arr["origin"]
+    dens = arr["texels_per_m"][:, None]
+    s_d = dens * (np.einsum("pi,pi->p", rel, arr["u"])[:, None] * w_d + arr["u"] @ R)
+    t_d = dens * (np.einsum("pi,pi->p", rel, arr["v"])[:, None] * w_d + arr["v"] @ R)
+    coef = np.zeros((len(scene) + 1, 3, 3), np.float64)
+    coef[:-1] = np.stack([w_d, s_d, t_d], axis=1) @ k_inv
+    corners_cam = (arr["corners"] - c) @ R  # [P, 4, 3]
+    candidates, boxes = [], []
+    for p in np.flatnonzero(seen & _in_frustum(corners_cam, calib)):
+        box = _frustum_box(corners_cam[p], calib)
+        if box is not None:
+            candidates.append(p)
+            boxes.append(box)
+    extent = (arr["size_m"] * arr["texels_per_m"][:, None]).astype(np.float32)
+    return ViewGeometry(coef.astype(np.float32), _footprint_coefficients(coef), extent, np.array(candidates, np.int64),
+                        np.array(boxes, np.int64).reshape(-1, 4), R, c, calib)
+
+
+@dataclass
+class SurfaceBuffer:
+    """What the depth test keeps of the nearest surface at each sample (deferred shading).
+
+    Attributes:
+        w: inverse depth (1/m), 0 where nothing is hit.
+        plane: plane index, -1 where nothing is hit.
+        s, t: w times the texture coordinates (texels); divide by w to get them.
+        footprint: w**4 times the squared texel footprint of a pixel step (the larger of the
+            Jacobian's two columns), so log2 of the footprint is 0.5 * log2(footprint) - 2 log2(w).
+    """
+
+    w: np.ndarray
+    plane: np.ndarray
+    s: np.ndarray
+    t: np.ndarray
+    footprint: np.ndarray
+
+    @classmethod
+    def empty(cls, shape: tuple[int, ...]) -> SurfaceBuffer:
+        zeros = [np.zeros(shape, np.float32) for _ in range(3)]
+        return cls(np.zeros(shape, np.float32), np.full(shape, -1, np.int32), *zeros)
+
+    def region(self, index: tuple[slice, ...]) -> SurfaceBuffer:
+        return SurfaceBuffer(self.w[index], self.plane[index], self.s[index], self.t[index],
+                             self.footprint[index])
+
+
+def _footprint_coefficients(coef: np.ndarray) -> np.ndarray:
+    """[P + 1, 2, 4]: for plane p and texture axis a, (alpha, beta, delta) such that w**2 times the
+    Jacobian of the texture coordinate is (alpha y + beta) along x and (delta - alpha x) along y.
+
+    For s = S/w with S, w affine in (x, y), ds/dx * w**2 = S_x w - S w_x is affine in y alone and
+    ds/dy * w**2 is affine in x alone; the last column is unused padding.
+    """
+    c = coef.astype(np.float64)
+    wx, wy, w0 = c[:, 0, 0:1], c[:, 0, 1:2], c[:, 0, 2:3]
+    sx, sy, s0 = c[:, 1:, 0], c[:, 1:, 1], c[:, 1:, 2]
+    alpha = sx * wy - wx * sy
+    beta = sx * w0 - wx * s0
+    delta = sy * w0 - wy * s0
+    return np.stack([alpha, beta, delta, np.zeros_like(alpha)], axis=-1).astype(np.float32)
+
+
+def _depth_test(coef: np.ndarray, foot: np.ndarray, extent: np.ndarray, x: np.ndarray, y: np.ndarray,
+                best: SurfaceBuffer, index: int) -> None:
+    """Write plane ``index`` into ``best`` where it is hit and nearer; x, y [px] broadcast to its shape."""
+    w = (coef[0, 0] * x + coef[0, 2]) + coef[0, 1] * y
+    hit = w > best.w  # best.w starts at 0 (nothing hit), so this also requires the plane in front
+    hit &= w < 1.0 / Z_NEAR_M
+    st = []
+    for row in (1, 2):
+        wt = (coef[row, 0] * x + coef[row, 2]) + coef[row, 1] * y
+        hit &= wt >= 0.0
+        hit &= wt <= extent[row - 1] * w
+        st.append(wt)
+    along_x = (foot[0, 0] * y + foot[0, 1]) ** 2 + (foot[1, 0] * y + foot[1, 1]) ** 2
+    along_y = (foot[0, 2] - foot[0, 0] * x) ** 2 + (foot[1, 2] - foot[1, 0] * x) ** 2
+    np.copyto(best.w, w, where=hit)
+    np.copyto(best.plane, index, where=hit)
+    np.copyto(best.s, st[0], where=hit)
+    np.copyto(best.t, st[1], where=hit)
+    np.copyto(best.footprint, np.maximum(along_x, along_y), where=hit)
+
+
+def cast_grid(geom: ViewGeometry) -> SurfaceBuffer:
+    """Nearest surface at every pixel centre [H, W] (see :class:`SurfaceBuffer`)."""
+    h, w = geom.calib.height, geom.calib.width
+    xs = np.arange(w, dtype=np.float32)[None, :]
+    ys = np.arange(h, dtype=np.float32)[:, None]
+    best = SurfaceBuffer.empty((h, w))
+    for p, (y0, y1, x0, x1) in zip(geom.candidates, geom.boxes, strict=True):
+        _depth_test(geom.coef[p], geom.footprint[p], geom.extent[p], xs[:, x0:x1], ys[y0:y1],
+                    best.region((slice(y0, y1), slice(x0, x1))), int(p))
+    return best
+
+
+def cast_points(geom: ViewGeometry, x: np.ndarray, y: np.ndarray, planes: np.ndarray | None = None
+                ) -> SurfaceBuffer:
+    """Nearest surface at arbitrary pixel positions x, y [K, S] px.
+
+    ``planes`` [K, C] (optional) limits the planes tested at the samples of row k to ``planes[k]``
+    (-1 = none); by default every candidate plane of the view is tested.
+    """
+    best = SurfaceBuffer.empty(x.shape)
+    if planes is None:
+        for p in geom.candidates:
+            _depth_test(geom.coef[p], geom.footprint[p], geom.extent[p], x, y, best, int(p))
+        return best
+    for column in planes.T:
+        # Per-row coefficients [3, 3, K, 1] broadcast against the [K, S] samples.
+        coef = np.moveaxis(geom.coef[column], 0, -1)[..., None]
+        foot = np.moveaxis(geom.footprint[column], 0, -1)[..., None]
+        extent = np.moveaxis(geom.extent[column], 0, -1)[..., None]
+        _depth_test(coef, foot, extent, x, y, best, column[:, None])
+    return best
+
+
+def cast_shifted_rows(geom: ViewGeometry, x: np.ndarray, max_shift: float) -> SurfaceBuffer:
+    """Nearest surface at positions (x[r, k], r) with ``k - max_shift <= x[r, k] <= k`` [H, W] px.
+
+    The left-to-right correspondences of a rectified pair have this form (x - disparity), which
+    lets each plane's bounding box limit the work as in :func:`cast_grid`.
+    """
+    h, w = x.shape
+    ys = np.arange(h, dtype=np.float32)[:, None]
+    best = SurfaceBuffer.empty((h, w))
+    shift = int(np.ceil(max_shift)) + 1
+    for p, (y0, y1, x0, x1) in zip(geom.candidates, geom.boxes, strict=True):
+        region = (slice(y0, y1), slice(x0, min(x1 + shift, w)))
+        _depth_test(geom.coef[p], geom.footprint[p], geom.extent[p], x[region], ys[y0:y1],
+                    best.region(region), int(p))
+    return best
+
+
+def _remap(image: np.ndarray, map_x: np.ndarray, map_y: np.ndarray) -> np.ndarray:
+    """Bilinear lookup at maps of any shape (OpenCV limits each side to 32767)."""
+    shape = map_x.shape
+    if len(shape) == 2 and max(shape) < 32767:
+        return cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    n = map_x.size
+    rows = -(-n // _REMAP_ROW)
+    flat_x = np.zeros(rows * _REMAP_ROW, np.float32)
+    flat_y = np.zeros(rows * _REMAP_ROW, np.float32)
+    flat_x[:n], flat_y[:n] = map_x.ravel(), map_y.ravel()
+    out = cv2.remap(image, flat_x.reshape(rows, _REMAP_ROW), flat_y.reshape(rows, _REMAP_ROW),
+                    cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(rows * _REMAP_ROW, -1)[:n].reshape(*shape, -1)
+
+
+@dataclass(frozen=True)
+class Surfaces:
+    """Per-plane shading attributes, with a last row for "no surface" (the sky).
+
+    Attributes:
+        offset: float32 [2, P + 1] texture offsets (texels) along u and v.
+        gain: float32 [P + 1, 3] RGB gains.
+        origin: float32 [2, (P + 1) * n_levels] atlas x and y of texel (0, 0) of the plane's texture at
+            each level, minus half a texel (remap addresses texel centres), at ``plane * n_levels + level``.
+    """
+
+    offset: np.ndarray
+    gain: np.ndarray
+    origin: np.ndarray
+
+    @classmethod
+    def of(cls, scene: Scene, atlas: TextureAtlas) -> Surfaces:
+        arr = scene.arrays
+        texture = np.array([atlas.index(p.texture) for p in scene.planes] + [0], np.int64)
+        offset = np.concatenate([arr["offset_texels"], np.zeros((1, 2))]).T.astype(np.float32)
+        gain = np.concatenate([arr["gain"], np.zeros((1, 3), np.float32)])
+        origin = (atlas.origin[texture] - 0.5).reshape(-1, 2).T.astype(np.float32)
+        return cls(np.ascontiguousarray(offset), gain, np.ascontiguousarray(origin))
+
+
+def _sky(geom: ViewGeometry, scene: Scene, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Sky colour [..., 3] float32 by the elevation of the world ray through (x, y)."""
+    calib = geom.calib
+    d = np.stack([(x - calib.cx) / calib.fx, (y - calib.cy) / calib.fy, np.ones_like(x)], axis=-1)
+    d_world = d @ geom.R.T.astype(np.float32)
+    elevation = -d_world[..., 1] / np.linalg.norm(d_world, axis=-1)  # y is down
+    mix = np.sqrt(np.clip(elevation, 0.0, 1.0))[..., None]
+    zenith = np.asarray(scene.sky_zenith, np.float32)
+    horizon = np.asarray(scene.sky_horizon, np.float32)
+    return horizon + mix * (zenith - horizon)
+
+
+def shade(geom: ViewGeometry, scene: Scene, atlas: TextureAtlas, surfaces: Surfaces, x: np.ndarray,
+          y: np.ndarray, buf: SurfaceBuffer) -> np.ndarray:
+    """Colour of the surfaces in ``buf`` seen at pixel positions x, y (its shape, px) [..., 3] float32.
+
+    Trilinear mip-mapping: the level is log2 of the larger texel footprint of a pixel step (the
+    Jacobian of the pixel-to-texel homography) plus ``LOD_BIAS``; values are 0..255.
+    """
+    hit = buf.plane >= 0
+    index = np.where(hit, buf.plane, len(scene))
+    inv_w = 1.0 / np.where(hit, buf.w, np.float32(1.0))
+    period = np.float32(atlas.size)
+    coords = []
+    for axis, numerator in enumerate((buf.s, buf.t)):
+        coord = numerator * inv_w
+        coord += np.take(surfaces.offset[axis], index)
+        coord -= np.floor(coord * (1.0 / period)) * period  # wrap into [0, size): textures tile
+        coords.append(coord)
+    top = atlas.n_levels - 1
+    level = 0.5 * np.log2(np.maximum(buf.footprint, np.float32(1e-30)))
+    level += 2.0 * np.log2(inv_w) + LOD_BIAS
+    np.clip(level, 0.0, float(top), out=level)
+    base = np.minimum(level.astype(np.int32), top - 1)  # level >= 0, so truncation is floor
+    frac = (level - base)[..., None]
+    scales = np.ldexp(np.float32(1.0), -np.arange(atlas.n_levels)).astype(np.float32)
+    flat = index * atlas.n_levels + base
+    samples = []
+    for k in (0, 1):
+        scale = np.take(scales, base + k)
+        map_x = coords[0] * scale + np.take(surfaces.origin[0], flat + k)
+        map_y = coords[1] * scale + np.take(surfaces.origin[1], flat + k)
+        samples.append(_remap(atlas.image, map_x, map_y).astype(np.float32))
+    colour = samples[0]
+    colour += (samples[1] - colour) * frac
+    colour *= np.take(surfaces.gain, index, axis=0)
+    if not hit.all():
+        colour[~hit] = _sky(geom, scene, x[~hit], y[~hit])
+    return colour
+
+
+def _boundary(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixels with a 4-neighbour that sees a different surface: rows [K], columns [K] and the
+    surfaces seen at the pixel and its 4 neighbours [K, 5] (-1 = none or outside)."""
+    edge = np.zeros(ids.shape, bool)
+    horizontal = ids[:, 1:] != ids[:, :-1]
+    edge[:, 1:] |= horizontal
+    edge[:, :-1] |= horizontal
+    vertical = ids[1:, :] != ids[:-1, :]
+    edge[1:, :] |= vertical
+    edge[:-1, :] |= vertical
+    rows, cols = np.nonzero(edge)
+    padded = np.pad(ids, 1, constant_values=-1)
+    r, c = rows + 1, cols + 1
+    seen = np.stack([padded[r, c], padded[r - 1, c], padded[r + 1, c], padded[r, c - 1], padded[r, c + 1]],
+                    axis=1)
+    return rows, cols, seen
+
+
+@dataclass(frozen=True)
+class RenderedView:
+    """One rendered view: image [H, W, 3] float32 (0..255), inverse depth [H, W] float32 (1/m, 0 = no
+    surface) and visible plane [H, W] int32 (-1 = sky), all at pixel centres."""
+
+    image: np.ndarray
+    inverse_depth: np.ndarray
+    plane: np.ndarray
+    geometry: ViewGeometry
+
+
+def render_view(scene: Scene, atlas: TextureAtlas, calib: Calibration, R: np.ndarray, c: np.ndarray,
+                surfaces: Surfaces | None = None) -> RenderedView:
+    """Ray-cast and texture one pinhole view (R camera to world [3, 3], centre c [3] m)."""
+    geom = view_geometry(scene, calib, R, c)
+    surfaces = surfaces or Surfaces.of(scene, atlas)
+    buf = cast_grid(geom)
+    xs = np.broadcast_to(np.arange(calib.width, dtype=np.float32)[None, :], buf.w.shape)
+    ys = np.broadcast_to(np.arange(calib.height, dtype=np.float32)[:, None], buf.w.shape)
+    image = shade(geom, scene, atlas, surfaces, xs, ys, buf)
+    edge_y, edge_x, seen = _boundary(buf.plane)
+    if len(edge_y):
+        # Box-filter the pixels where the visible surface changes (creases, silhouettes), testing
+        # only the surfaces seen around them: slivers thinner than a pixel may be missed.
+        n = AA_SUBSAMPLES
+        offsets = (np.arange(n, dtype=np.float32) + 0.5) / n - 0.5
+        sub_x = edge_x[:, None].astype(np.float32) + np.tile(offsets, n)[None, :]
+        sub_y = edge_y[:, None].astype(np.float32) + np.repeat(offsets, n)[None, :]
+        sub = cast_points(geom, sub_x, sub_y, seen)
+        image[edge_y, edge_x] = shade(geom, scene, atlas, surfaces, sub_x, sub_y, sub).mean(axis=1)
+    return RenderedView(image, buf.w, buf.plane, geom)
