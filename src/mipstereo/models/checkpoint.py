@@ -127,8 +127,8 @@ def load_checkpoint(
         model = build(checkpoint["model"], **checkpoint["config"])
     except (TypeError, ValueError) as error:
         raise CheckpointError(
-            f"{path}: cannot rebuild model {checkpoint['model']!r} from its config "
-            f"{checkpoint['config']}: {error}"
+            f"{path}: cannot rebuild model {checkpoint['model']!r} "
+            f"from its config {checkpoint['config']}: {error}"
         ) from error
     load_state_dict_checked(model, checkpoint["state_dict"], source=str(path))
     model.to(map_location).eval()

@@ -144,7 +144,7 @@ def check_fusable(
     default ``(2 * size_multiple, 4 * size_multiple)``, on the device and dtype of its parameters,
     and checks attributes, output shapes, ``forward == decode(encode(.))``, the multiscale list,
     that batch elements do not interact and that a mismatched pair raises ValueError. ``atol``
-    bounds the float round-off allowed between a batched and a per-sample run.
+    bounds the round-off allowed between two runs (relative to the largest disparity when > 1 px).
     """
     _check_attributes(model)
     multiple = int(model.size_multiple)
@@ -206,10 +206,10 @@ def _check_outputs(model: nn.Module, left: Tensor, right: Tensor, atol: float) -
         raise ValueError(
             f"{name}.decode must return disparity [{batch}, {height}, {width}], got {_describe(disparity)}"
         )
-    if not torch.equal(model(left, right), disparity):
+    if not _close(model(left, right), disparity, atol):
         raise ValueError(f"{name}: forward(left, right) differs from decode(*encode(left, right))")
     outputs = model.decode(latent, skips, multiscale=True)
-    if not isinstance(outputs, list | tuple) or not outputs or not torch.equal(outputs[0], disparity):
+    if not isinstance(outputs, list | tuple) or not outputs or not _close(outputs[0], disparity, atol):
         raise ValueError(
             f"{name}.decode(..., multiscale=True) must return a list whose element 0 is the disparity"
         )
@@ -244,6 +244,13 @@ def _check_rejects_mismatched_pair(model: nn.Module, left: Tensor, right: Tensor
     raise ValueError(
         f"{model.name}.encode accepted left and right images of different sizes; raise ValueError"
     )
+
+
+def _close(a: object, b: Tensor, atol: float) -> bool:
+    # not torch.equal: GPU kernels (cuDNN autotuning) need not be bit-reproducible between calls
+    if not isinstance(a, Tensor) or a.shape != b.shape:
+        return False
+    return (a - b).abs().max().item() <= atol * max(1.0, b.abs().max().item())
 
 
 def _describe(value: object) -> str:

@@ -343,8 +343,8 @@ class PSMNet(nn.Module):
         batch, _, depth, height, width = latent.shape
         if depth * 16 != self.maxdisp:
             raise ValueError(
-                f"psmnet.decode: latent has {depth} disparity levels, expected maxdisp/16 = "
-                f"{self.maxdisp // 16}"
+                f"psmnet.decode: latent has {depth} disparity levels, "
+                f"expected maxdisp/16 = {self.maxdisp // 16}"
             )
         expected = {
             "cost0": (batch, c // 2, 4 * depth, 4 * height, 4 * width),
