@@ -16,8 +16,9 @@ and returns plain Python floats (or a numpy array per frame). Definitions (full 
 
 Work runs on the device of the prediction, a few frames at a time, so a sequence of any length (lazily
 loaded or not) costs memory for a handful of frames only. Arithmetic is float64 when a disparity input
-(prediction or ground truth) is float64 and float32 otherwise; sums over pixels are accumulated in
-float64 either way.
+(prediction or ground truth) is float64 and float32 otherwise (SSIM then agrees with the float64 value
+to ~1e-6); per-frame sums are combined across frames in float64. All metrics of a 256 x 512 frame cost
+about 5 ms on two CPU cores (benchmarks/metrics_overhead.py).
 """
 
 from __future__ import annotations
@@ -153,14 +154,20 @@ def _chunks(n: int, height: int, width: int) -> Iterator[tuple[int, int]]:
 
 
 def _frame_sums(x: torch.Tensor) -> np.ndarray:
-    """Sum over all but the leading axis, accumulated in float64: [n, ...] -> numpy [n]."""
-    return x.flatten(1).sum(1, dtype=torch.float64).cpu().numpy()
+    """Sum over all but the leading axis: [n, ...] -> float64 numpy [n].
+
+    Summed in the compute dtype (torch's cascade summation keeps float32 sums of a frame accurate to
+    ~1e-7 and 0/1 counts exact below 2**24 px); frames are combined in float64 afterwards.
+    """
+    return x.flatten(1).sum(1).double().cpu().numpy()
 
 
 def _check_finite(disparity: torch.Tensor, start: int) -> None:
-    finite = torch.isfinite(disparity)
-    if not bool(finite.all()):
-        bad = (~finite).flatten(1).sum(1)
+    # one cheap reduction first: any NaN/inf makes the sum non-finite (the exact test runs only then)
+    if bool(torch.isfinite(disparity.sum())):
+        return
+    bad = (~torch.isfinite(disparity)).flatten(1).sum(1)
+    if bool(bad.any()):
         k = int(torch.nonzero(bad)[0, 0])
         raise ValueError(f"predicted disparity of frame {start + k} has {int(bad[k])} NaN/inf pixels; "
                          "a prediction must be finite everywhere")
@@ -205,32 +212,37 @@ def valid_mask(gt: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
 
 
 def _warp(right: torch.Tensor, disparity: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """right [n, C, H, W], disparity [n, H, W] px -> warped [n, C, H, W] (0 if invalid), valid [n, H, W]."""
+    """right [n, C, H, W], finite disparity [n, H, W] px -> warped [n, C, H, W] (0 where invalid) and
+    the valid mask [n, H, W] as 0/1 in the disparity's dtype."""
     n, _, h, w = right.shape
     x = torch.arange(w, dtype=disparity.dtype, device=disparity.device)
     y = torch.arange(h, dtype=disparity.dtype, device=disparity.device)
-    x_src = x.view(1, 1, w) - disparity  # left pixel x shows the scene point the right camera has at x - d
-    valid = torch.isfinite(x_src) & (x_src >= 0) & (x_src <= w - 1)
-    x_src = torch.where(valid, x_src, torch.zeros((), dtype=x_src.dtype, device=x_src.device))
+    x_src = x - disparity  # left pixel x shows the scene point that the right camera has at x - d
+    valid = ((x_src >= 0) & (x_src <= w - 1)).to(disparity.dtype)
     # align_corners=True: -1 and +1 are the centres of the first and last pixel
-    grid_x = 2.0 * x_src / max(w - 1, 1) - 1.0
-    grid_y = (2.0 * y / max(h - 1, 1) - 1.0).view(1, h, 1).expand(n, h, w)
-    grid = torch.stack((grid_x, grid_y), dim=-1).to(right.dtype)
+    grid = torch.empty((n, h, w, 2), dtype=right.dtype, device=right.device)
+    grid[..., 0] = x_src * (2.0 / max(w - 1, 1)) - 1.0
+    grid[..., 1] = (y * (2.0 / max(h - 1, 1)) - 1.0).view(1, h, 1)
     warped = F.grid_sample(right, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-    return warped * valid.unsqueeze(1), valid
+    return warped.mul_(valid.unsqueeze(1)), valid
 
 
 def _box3(x: torch.Tensor) -> torch.Tensor:
-    """Mean over each full 3x3 window: [..., H, W] -> [..., H - 2, W - 2] (separable sums of views,
-    several times faster on CPU than avg_pool2d)."""
-    rows = x[..., :-2, :] + x[..., 1:-1, :] + x[..., 2:, :]
-    return (rows[..., :-2] + rows[..., 1:-1] + rows[..., 2:]) / 9.0
+    """Mean over each full 3x3 window: [..., H, W] -> [..., H - 2, W - 2].
+
+    Separable sums of shifted views: several times faster on CPU than avg_pool2d.
+    """
+    rows = x[..., :-2, :] + x[..., 1:-1, :]
+    rows += x[..., 2:, :]
+    out = rows[..., :-2] + rows[..., 1:-1]
+    out += rows[..., 2:]
+    return out.div_(9.0)
 
 
 def _all3(mask: torch.Tensor) -> torch.Tensor:
-    """Whether each full 3x3 window is all True: bool [..., H, W] -> [..., H - 2, W - 2]."""
-    rows = mask[..., :-2, :] & mask[..., 1:-1, :] & mask[..., 2:, :]
-    return rows[..., :-2] & rows[..., 1:-1] & rows[..., 2:]
+    """1 where all of a full 3x3 window is 1: 0/1 mask [..., H, W] -> [..., H - 2, W - 2]."""
+    rows = mask[..., :-2, :] * mask[..., 1:-1, :] * mask[..., 2:, :]
+    return rows[..., :-2] * rows[..., 1:-1] * rows[..., 2:]
 
 
 def _ssim_map(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -239,14 +251,16 @@ def _ssim_map(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     Output (i, j) belongs to input pixel (i + 1, j + 1), the centre of its window.
     """
     xc, yc = x - _GREY_MID, y - _GREY_MID  # (co)variances are shift-invariant; centring keeps them precise
-    mx, my = _box3(xc), _box3(yc)
-    var_x = _box3(xc * xc) - mx * mx
-    var_y = _box3(yc * yc) - my * my
-    cov = _box3(xc * yc) - mx * my
-    mx, my = mx + _GREY_MID, my + _GREY_MID
-    num = (2.0 * mx * my + SSIM_C1) * (2.0 * cov + SSIM_C2)
-    den = (mx * mx + my * my + SSIM_C1) * (var_x + var_y + SSIM_C2)
-    return num / den
+    mx, my = _box3(xc), _box3(yc)  # centred means
+    # var_x + var_y (only their sum is used) and cov; addcmul fuses a product into each subtraction
+    var_sum = _box3(torch.addcmul(xc * xc, yc, yc)).addcmul_(mx, mx, value=-1).addcmul_(my, my, value=-1)
+    cov = _box3(xc * yc).addcmul_(mx, my, value=-1)
+    mx += _GREY_MID
+    my += _GREY_MID
+    c1 = torch.tensor(SSIM_C1, dtype=x.dtype, device=x.device)
+    num = torch.addcmul(c1, mx, my, value=2.0).mul_(cov.mul_(2.0).add_(SSIM_C2))
+    den = torch.addcmul(c1, mx, mx).addcmul_(my, my).mul_(var_sum.add_(SSIM_C2))
+    return num.div_(den)
 
 
 def _luma(image: torch.Tensor) -> torch.Tensor:
@@ -324,9 +338,10 @@ def _sequence_counts(
             right_luma = _luma(_image_tensor(right[a:b], device, dtype, "right", a))
             _photometric_frame_stats(cur["luma"], right_luma, cur["p"], ssim, out, a)
         if pairs:
-            first = a - 1 if carry else a
-            both = {k: torch.cat((carry[k], v)) if carry else v for k, v in cur.items()}
-            _pair_stats(both, intensity_threshold, out, first)
+            if carry:  # the pair (a - 1, a) straddles two chunks
+                straddle = {k: torch.cat((carry[k], v[:1])) for k, v in cur.items()}
+                _pair_stats(straddle, intensity_threshold, out, a - 1)
+            _pair_stats(cur, intensity_threshold, out, a)
             carry = {k: v[-1:] for k, v in cur.items()}
     return out
 
@@ -334,19 +349,23 @@ def _sequence_counts(
 def _gt_frame_stats(
     p: torch.Tensor, gt: Any, valid: Any | None, out: dict[str, np.ndarray], a: int, keep: bool
 ) -> dict[str, torch.Tensor]:
-    """D1/EPE sums of frames a.. into ``out``; with ``keep``, returns the GT (0 where invalid) and mask."""
+    """D1/EPE sums of frames a.. into ``out``; with ``keep``, returns the GT (0 where invalid) and its
+    0/1 mask for the pair statistics."""
     g = _to_tensor(gt, p.device, p.dtype)
-    mask = valid_mask(g)
+    # missing GT (0, NaN, inf, negative) becomes 0, so that the mask is sign(g) and no NaN leaks
+    g = torch.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0).clamp_(min=0.0)
     if valid is not None:
-        mask &= _to_tensor(valid, p.device, None).bool()
-    err = torch.where(mask, (p - g).abs(), 0.0)  # where, not a product: NaN GT must not leak
-    # KITTI devkit: E > tau(1) & E ./ |D_gt| > tau(2), both strict; err = 0 where GT is invalid
-    outlier = (err > D1_ABS_THRESHOLD_PX) & (err > D1_REL_THRESHOLD * g)
+        g *= _to_tensor(valid, p.device, None).bool().to(p.dtype)
+    mask = torch.sign(g)  # 0/1 floats: cheaper than bool masks on CPU
+    err = (p - g).abs_().mul_(mask)
+    # KITTI devkit: E > tau(1) & E ./ |D_gt| > tau(2), both strict, i.e. E > max(3, 0.05 gt);
+    # err = 0 where GT is missing, never above 3
+    outlier = err > (g * D1_REL_THRESHOLD).clamp_(min=D1_ABS_THRESHOLD_PX)
     b = a + p.shape[0]
     out["count"][a:b] = _frame_sums(mask)
     out["outliers"][a:b] = _frame_sums(outlier)
     out["abs_err"][a:b] = _frame_sums(err)
-    return {"g": torch.where(mask, g, 0.0), "mask": mask} if keep else {}
+    return {"g": g, "mask": mask} if keep else {}
 
 
 def _photometric_frame_stats(
@@ -356,11 +375,12 @@ def _photometric_frame_stats(
     warped, valid = _warp(right.unsqueeze(1), p)
     warped = warped[:, 0]
     b = a + p.shape[0]
-    out["sq_err"][a:b] = _frame_sums((warped - left) ** 2 * valid)
+    diff = warped - left
+    out["sq_err"][a:b] = _frame_sums(diff.mul_(diff).mul_(valid))
     out["photo_count"][a:b] = _frame_sums(valid)
     if ssim:
         window_ok = _all3(valid)  # all 9 pixels of the window were filled by the warp
-        out["ssim_sum"][a:b] = _frame_sums(_ssim_map(warped, left) * window_ok)
+        out["ssim_sum"][a:b] = _frame_sums(_ssim_map(warped, left).mul_(window_ok))
         out["ssim_count"][a:b] = _frame_sums(window_ok)
 
 
@@ -374,17 +394,18 @@ def _pair_stats(frames: dict[str, torch.Tensor], intensity_threshold: float, out
     dp = p[:-1] - p[1:]
     if "g" in frames:
         g, mask = frames["g"], frames["mask"]
-        both = mask[:-1] & mask[1:]
-        out["tepe_sum"][first:end] = _frame_sums((dp - (g[:-1] - g[1:])).abs() * both)
+        both = mask[:-1] * mask[1:]
+        out["tepe_sum"][first:end] = _frame_sums((dp - (g[:-1] - g[1:])).abs_().mul_(both))
         out["tepe_count"][first:end] = _frame_sums(both)
+    change = dp.abs_()
     if "luma" in frames:
         lum = frames["luma"]
-        static = (lum[1:] - lum[:-1]).abs() <= intensity_threshold
-        out["flicker_sum"][first:end] = _frame_sums(dp.abs() * static)
+        static = (lum[1:] - lum[:-1]).abs_() <= intensity_threshold
+        out["flicker_sum"][first:end] = _frame_sums(change.mul_(static))
         out["flicker_count"][first:end] = _frame_sums(static)
     else:
-        out["flicker_sum"][first:end] = _frame_sums(dp.abs())
-        out["flicker_count"][first:end] = float(dp[0].numel())
+        out["flicker_sum"][first:end] = _frame_sums(change)
+        out["flicker_count"][first:end] = float(change[0].numel())
 
 
 def _psnr(counts: dict[str, np.ndarray]) -> np.ndarray:
@@ -444,8 +465,11 @@ def warp_right_to_left(right: Any, disparity: Any) -> tuple[Any, Any]:
     device, dtype = _device_of(disparity_b), _compute_dtype(disparity_b, right_b)
     r = _to_tensor(right_b, device, dtype)
     r = (r.unsqueeze(-1) if r.ndim == 3 else r).permute(0, 3, 1, 2)  # grid_sample wants [n, C, H, W]
-    warped, valid = _warp(r, _to_tensor(disparity_b, device, dtype))
-    warped = warped.permute(0, 2, 3, 1)
+    d = _to_tensor(disparity_b, device, dtype)
+    finite = torch.isfinite(d)
+    warped, valid = _warp(r, torch.where(finite, d, 0.0))
+    valid = (valid > 0) & finite
+    warped = warped.permute(0, 2, 3, 1).mul_(valid.unsqueeze(-1))
     if len(right_b.shape) == 3:
         warped = warped[..., 0]
     if single:
