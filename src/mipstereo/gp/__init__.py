@@ -1,0 +1,26 @@
+"""The temporal GP of the paper (eqs. ``gp``, ``gp-regression``, ``timekernel``, ``gyrokernel``), pure torch.
+
+Kernels with closed and state-space forms (:mod:`.kernels`), exact linear-time inference
+(:mod:`.statespace`), the dense O(N³) reference (:mod:`.dense`) and hyperparameter fitting (:mod:`.fit`).
+Imports nothing from the vision code.
+"""
+
+from .dense import dense_posterior, pairwise_distance
+from .fit import fit_prior
+from .kernels import PUBLISHED_HYPERPARAMETERS, GPPrior, Kernel, Matern32, Product
+from .statespace import METHODS, StreamingFilter, log_marginal_likelihood, posterior
+
+__all__ = [
+    "Matern32",
+    "Product",
+    "Kernel",
+    "GPPrior",
+    "PUBLISHED_HYPERPARAMETERS",
+    "posterior",
+    "dense_posterior",
+    "pairwise_distance",
+    "StreamingFilter",
+    "log_marginal_likelihood",
+    "fit_prior",
+    "METHODS",
+]
