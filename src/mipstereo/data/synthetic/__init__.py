@@ -6,7 +6,7 @@
 stream consistent with the motion. See :data:`PRESETS` for the kinds of sequences.
 
 Modules: ``textures`` (photographs shipped with scikit-image and procedural textures, mip-mapped),
-``scene`` (planar primitives), ``camera_path`` (trajectories), ``render`` (the ray caster),
+``scene`` (planar primitives), ``camera_path`` (trajectories), ``raycast`` (the ray caster),
 ``imu`` (gyro and its noise), ``corruptions`` (what a real camera adds), ``presets`` and
 ``generate`` (``render``).
 """

@@ -13,7 +13,7 @@ from mipstereo.data.synthetic.camera_path import CameraPath
 from mipstereo.data.synthetic.corruptions import Corruptions, apply_corruptions, plan_corruptions
 from mipstereo.data.synthetic.imu import GyroNoise, simulate_gyro
 from mipstereo.data.synthetic.presets import PRESETS, Preset
-from mipstereo.data.synthetic.render import RenderedView, Surfaces, cast_shifted_rows, render_view
+from mipstereo.data.synthetic.raycast import RenderedView, Surfaces, cast_shifted_rows, render_view
 from mipstereo.data.synthetic.scene import Scene
 from mipstereo.data.synthetic.textures import texture_atlas
 

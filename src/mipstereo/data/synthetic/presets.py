@@ -132,8 +132,8 @@ def driving_world(rng: np.random.Generator, duration_s: float) -> tuple[Scene, C
     road_half, walk = 6.5, 3.5
     planes.append(rectangle((-road_half, 0.0, z0), ex, ez, (2 * road_half, z1 - z0), "gravel", 220.0,
                             (0.45, 0.45, 0.48), _offsets(rng)))
-    for z in np.arange(z0, z1, 9.0):  # dashed centre line, 1 cm above the asphalt
-        planes.append(rectangle((-0.08, -0.01, z), ex, ez, (0.16, 3.0), "plain", 100.0, (1.2, 1.2, 1.1)))
+    # The dashed centre line, 1 cm above the asphalt: one strip, its texture a 3 m dash every 9 m.
+    planes.append(rectangle((-0.08, -0.01, z0), ex, ez, (0.16, z1 - z0), "dashes", TEXTURE_SIZE / 9.0))
     for side in (-1.0, 1.0):
         kerb_x = side * road_half
         planes.append(rectangle((kerb_x, -0.15, z0), ez, ey, (z1 - z0, 0.15), "noise", 300.0,

@@ -37,6 +37,7 @@ __all__ = ["Z_NEAR_M", "ViewGeometry", "view_geometry", "cast_grid", "cast_point
 Z_NEAR_M = 0.05  # near clipping distance: nothing closer than 5 cm is drawn
 LOD_BIAS = 0.5  # extra blur (in mip levels): keeps texture content below ~0.35 cycles/px
 AA_SUBSAMPLES = 3  # n x n samples per pixel where the visible surface changes
+AA_CONTRAST = 4.0  # grey levels: surface changes with less contrast than this are not anti-aliased
 _REMAP_ROW = 1024  # cv2.remap needs sides below 32767: point lists are wrapped into rows of this length
 
 
@@ -50,8 +51,10 @@ class ViewGeometry:
             (x, y, 1) in pixels. The extra last entry is all zero: "no surface", for index -1.
         footprint: float32 [P + 1, 2, 4] coefficients of the texel footprint (``_footprint_coefficients``).
         extent: float32 [P, 2] rectangle size in texels along u and v.
-        candidates: int [Q] planes that may be visible (in front of the camera, inside the frustum).
+        candidates: int [Q] planes that may be visible (in front of the camera, inside the frustum,
+            facing it), nearest first.
         boxes: int [Q, 4] (y0, y1, x0, x1) pixel bounding box (exclusive ends) of each candidate.
+        w_max: float32 [Q] the largest inverse depth (1/m) of each candidate in view.
         R, c: the camera's rotation (camera to world) [3, 3] and centre [3] m.
         calib: the intrinsics and image size.
     """
@@ -61,36 +64,45 @@ class ViewGeometry:
     extent: np.ndarray
     candidates: np.ndarray
     boxes: np.ndarray
+    w_max: np.ndarray
     R: np.ndarray
     c: np.ndarray
     calib: Calibration
 
 
-def _clip_near(points: np.ndarray) -> np.ndarray:
-    """Sutherland-Hodgman clip of a convex polygon [k, 3] (camera frame) to z >= Z_NEAR_M."""
-    out = []
-    for i in range(len(points)):
-        a, b = points[i], points[(i + 1) % len(points)]
-        a_in, b_in = a[2] >= Z_NEAR_M, b[2] >= Z_NEAR_M
-        if a_in:
-            out.append(a)
-        if a_in != b_in:
-            out.append(a + (Z_NEAR_M - a[2]) / (b[2] - a[2]) * (b - a))
-    return np.array(out).reshape(-1, 3)
+def _screen_boxes(corners_cam: np.ndarray, calib: Calibration) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel bounding boxes of rectangles [P, 4, 3] (camera frame) clipped to z >= Z_NEAR_M.
 
-
-def _frustum_box(corners_cam: np.ndarray, calib: Calibration) -> tuple[int, int, int, int] | None:
-    """Pixel bounding box (y0, y1, x0, x1) of a rectangle [4, 3] (camera frame), None if unseen."""
-    clipped = _clip_near(corners_cam)
-    if len(clipped) == 0:
-        return None
-    x = calib.fx * clipped[:, 0] / clipped[:, 2] + calib.cx
-    y = calib.fy * clipped[:, 1] / clipped[:, 2] + calib.cy
-    x0, x1 = max(int(np.floor(x.min())) - 1, 0), min(int(np.ceil(x.max())) + 2, calib.width)
-    y0, y1 = max(int(np.floor(y.min())) - 1, 0), min(int(np.ceil(y.max())) + 2, calib.height)
-    if x0 >= x1 or y0 >= y1:
-        return None
-    return y0, y1, x0, x1
+    The clipped polygon's vertices are the corners in front of the near plane and the points where
+    edges cross it (Sutherland-Hodgman, vectorised over planes). Returns whether anything is left
+    in the image [P] bool, boxes (y0, y1, x0, x1) [P, 4] int (exclusive ends, a pixel of margin)
+    and the largest inverse depth of each clipped polygon [P] (1/m; w is affine, so its maximum
+    is at a vertex).
+    """
+    a = corners_cam
+    b = np.roll(corners_cam, -1, axis=1)  # edge k runs from corner k to corner k + 1
+    a_in, b_in = a[..., 2] >= Z_NEAR_M, b[..., 2] >= Z_NEAR_M
+    with np.errstate(divide="ignore", invalid="ignore"):
+        crossing = a + ((Z_NEAR_M - a[..., 2]) / (b[..., 2] - a[..., 2]))[..., None] * (b - a)
+    points = np.concatenate([a, crossing], axis=1)  # [P, 8, 3]
+    keep = np.concatenate([a_in, a_in != b_in], axis=1)
+    z = np.where(keep, points[..., 2], np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = calib.fx * points[..., 0] / points[..., 2] + calib.cx
+        y = calib.fy * points[..., 1] / points[..., 2] + calib.cy
+    big = np.inf
+    x0 = np.floor(np.where(keep, x, big).min(axis=1)) - 1
+    x1 = np.ceil(np.where(keep, x, -big).max(axis=1)) + 2
+    y0 = np.floor(np.where(keep, y, big).min(axis=1)) - 1
+    y1 = np.ceil(np.where(keep, y, -big).max(axis=1)) + 2
+    lo = np.stack([y0, y0, x0, x0], axis=1)
+    hi = np.stack([y1, y1, x1, x1], axis=1)
+    limits = np.array([calib.height, calib.height, calib.width, calib.width], np.float64)
+    boxes = np.clip(np.where(np.isfinite(lo), lo, 0), 0, limits).astype(np.int64)
+    boxes[:, [1, 3]] = np.clip(np.where(np.isfinite(hi[:, [1, 3]]), hi[:, [1, 3]], 0), 0, limits[[1, 3]])
+    boxes[:, [0, 2]] = np.clip(np.where(np.isfinite(lo[:, [0, 2]]), lo[:, [0, 2]], 0), 0, limits[[0, 2]])
+    valid = keep.any(axis=1) & (boxes[:, 0] < boxes[:, 1]) & (boxes[:, 2] < boxes[:, 3])
+    return valid, boxes, (1.0 / z.min(axis=1)).astype(np.float32)
 
 
 def _in_frustum(corners_cam: np.ndarray, calib: Calibration) -> np.ndarray:
@@ -113,7 +125,9 @@ def view_geometry(scene: Scene, calib: Calibration, R: np.ndarray, c: np.ndarray
     c = np.asarray(c, np.float64)
     k_inv = np.linalg.inv(calib.K)
     h = np.einsum("pi,pi->p", arr["normal"], arr["origin"] - c)
-    seen = np.abs(h) > 1e-9  # a plane through the camera centre is seen edge-on: invisible
+    # A plane through the camera centre is seen edge-on, a one-sided plane from behind not at all
+    # (h < 0: the camera is on the normal's side).
+    seen = (np.abs(h) > 1e-9) & (arr["side"] * h <= 0)
     h_safe = np.where(seen, h, 1.0)
     w_d = (arr["normal"] @ R) / h_safe[:, None]
     rel = c - arr["origin"]
@@ -123,15 +137,13 @@ def view_geometry(scene: Scene, calib: Calibration, R: np.ndarray, c: np.ndarray
     coef = np.zeros((len(scene) + 1, 3, 3), np.float64)
     coef[:-1] = np.stack([w_d, s_d, t_d], axis=1) @ k_inv
     corners_cam = (arr["corners"] - c) @ R  # [P, 4, 3]
-    candidates, boxes = [], []
-    for p in np.flatnonzero(seen & _in_frustum(corners_cam, calib)):
-        box = _frustum_box(corners_cam[p], calib)
-        if box is not None:
-            candidates.append(p)
-            boxes.append(box)
+    valid, boxes, w_max = _screen_boxes(corners_cam, calib)
+    candidates = np.flatnonzero(seen & _in_frustum(corners_cam, calib) & valid)
+    # Front to back, so that planes hidden behind nearer ones can be skipped (``cast_grid``).
+    candidates = candidates[np.argsort(-w_max[candidates], kind="stable")]
     extent = (arr["size_m"] * arr["texels_per_m"][:, None]).astype(np.float32)
-    return ViewGeometry(coef.astype(np.float32), _footprint_coefficients(coef), extent, np.array(candidates, np.int64),
-                        np.array(boxes, np.int64).reshape(-1, 4), R, c, calib)
+    return ViewGeometry(coef.astype(np.float32), _footprint_coefficients(coef), extent, candidates,
+                        boxes[candidates], w_max[candidates], R, c, calib)
 
 
 @dataclass
@@ -186,6 +198,8 @@ def _depth_test(coef: np.ndarray, foot: np.ndarray, extent: np.ndarray, x: np.nd
     hit &= w < 1.0 / Z_NEAR_M
     st = []
     for row in (1, 2):
+        if not hit.any():  # hidden, or missed: most far planes of a street end here
+            return
         wt = (coef[row, 0] * x + coef[row, 2]) + coef[row, 1] * y
         hit &= wt >= 0.0
         hit &= wt <= extent[row - 1] * w
@@ -205,9 +219,11 @@ def cast_grid(geom: ViewGeometry) -> SurfaceBuffer:
     xs = np.arange(w, dtype=np.float32)[None, :]
     ys = np.arange(h, dtype=np.float32)[:, None]
     best = SurfaceBuffer.empty((h, w))
-    for p, (y0, y1, x0, x1) in zip(geom.candidates, geom.boxes, strict=True):
-        _depth_test(geom.coef[p], geom.footprint[p], geom.extent[p], xs[:, x0:x1], ys[y0:y1],
-                    best.region((slice(y0, y1), slice(x0, x1))), int(p))
+    for p, (y0, y1, x0, x1), w_max in zip(geom.candidates, geom.boxes, geom.w_max, strict=True):
+        region = best.region((slice(y0, y1), slice(x0, x1)))
+        if w_max < region.w.min():  # wholly behind what is already drawn there
+            continue
+        _depth_test(geom.coef[p], geom.footprint[p], geom.extent[p], xs[:, x0:x1], ys[y0:y1], region, int(p))
     return best
 
 
@@ -242,51 +258,59 @@ def cast_shifted_rows(geom: ViewGeometry, x: np.ndarray, max_shift: float) -> Su
     ys = np.arange(h, dtype=np.float32)[:, None]
     best = SurfaceBuffer.empty((h, w))
     shift = int(np.ceil(max_shift)) + 1
-    for p, (y0, y1, x0, x1) in zip(geom.candidates, geom.boxes, strict=True):
+    for p, (y0, y1, x0, x1), w_max in zip(geom.candidates, geom.boxes, geom.w_max, strict=True):
         region = (slice(y0, y1), slice(x0, min(x1 + shift, w)))
-        _depth_test(geom.coef[p], geom.footprint[p], geom.extent[p], x[region], ys[y0:y1],
-                    best.region(region), int(p))
+        target = best.region(region)
+        if w_max < target.w.min():
+            continue
+        _depth_test(geom.coef[p], geom.footprint[p], geom.extent[p], x[region], ys[y0:y1], target, int(p))
     return best
 
 
 def _remap(image: np.ndarray, map_x: np.ndarray, map_y: np.ndarray) -> np.ndarray:
-    """Bilinear lookup at maps of any shape (OpenCV limits each side to 32767)."""
+    """Bilinear lookup of ``image`` at (map_x, map_y) px, maps of any one shape [...]: [..., C].
+
+    OpenCV limits each side of a map to 32767, so long point lists are wrapped into rows.
+    """
     shape = map_x.shape
     if len(shape) == 2 and max(shape) < 32767:
         return cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     n = map_x.size
     rows = -(-n // _REMAP_ROW)
-    flat_x = np.zeros(rows * _REMAP_ROW, np.float32)
-    flat_y = np.zeros(rows * _REMAP_ROW, np.float32)
-    flat_x[:n], flat_y[:n] = map_x.ravel(), map_y.ravel()
-    out = cv2.remap(image, flat_x.reshape(rows, _REMAP_ROW), flat_y.reshape(rows, _REMAP_ROW),
+    flat = np.zeros((2, rows * _REMAP_ROW), np.float32)
+    flat[0, :n], flat[1, :n] = map_x.ravel(), map_y.ravel()
+    out = cv2.remap(image, flat[0].reshape(rows, _REMAP_ROW), flat[1].reshape(rows, _REMAP_ROW),
                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return out.reshape(rows * _REMAP_ROW, -1)[:n].reshape(*shape, -1)
 
 
 @dataclass(frozen=True)
 class Surfaces:
-    """Per-plane shading attributes, with a last row for "no surface" (the sky).
+    """Per-plane shading attributes, with a last entry for "no surface" (the sky).
 
     Attributes:
-        offset: float32 [2, P + 1] texture offsets (texels) along u and v.
-        gain: float32 [P + 1, 3] RGB gains.
-        origin: float32 [2, (P + 1) * n_levels] atlas x and y of texel (0, 0) of the plane's texture at
-            each level, minus half a texel (remap addresses texel centres), at ``plane * n_levels + level``.
+        offset_s, offset_t: float32 [P + 1] texture offsets (texels) along u and v.
+        gain: float32 [3, P + 1] RGB gains.
+        atlas_y: float32 [P + 1] atlas y of texel (0, 0) of the plane's texture minus half a texel
+            (remap addresses texel centres); the same at every level.
+        level_x: float32 [n_levels] atlas x of texel (0, 0) of each level minus half a texel.
     """
 
-    offset: np.ndarray
+    offset_s: np.ndarray
+    offset_t: np.ndarray
     gain: np.ndarray
-    origin: np.ndarray
+    atlas_y: np.ndarray
+    level_x: np.ndarray
 
     @classmethod
     def of(cls, scene: Scene, atlas: TextureAtlas) -> Surfaces:
         arr = scene.arrays
         texture = np.array([atlas.index(p.texture) for p in scene.planes] + [0], np.int64)
-        offset = np.concatenate([arr["offset_texels"], np.zeros((1, 2))]).T.astype(np.float32)
-        gain = np.concatenate([arr["gain"], np.zeros((1, 3), np.float32)])
-        origin = (atlas.origin[texture] - 0.5).reshape(-1, 2).T.astype(np.float32)
-        return cls(np.ascontiguousarray(offset), gain, np.ascontiguousarray(origin))
+        offset = np.concatenate([arr["offset_texels"], np.zeros((1, 2))]).astype(np.float32)
+        gain = np.concatenate([arr["gain"], np.zeros((1, 3), np.float32)]).T
+        return cls(np.ascontiguousarray(offset[:, 0]), np.ascontiguousarray(offset[:, 1]),
+                   np.ascontiguousarray(gain), atlas.texture_y[texture] - np.float32(0.5),
+                   atlas.level_x - np.float32(0.5))
 
 
 def _sky(geom: ViewGeometry, scene: Scene, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -309,53 +333,72 @@ def shade(geom: ViewGeometry, scene: Scene, atlas: TextureAtlas, surfaces: Surfa
     Jacobian of the pixel-to-texel homography) plus ``LOD_BIAS``; values are 0..255.
     """
     hit = buf.plane >= 0
-    index = np.where(hit, buf.plane, len(scene))
+    index = np.where(hit, buf.plane, np.int32(len(scene)))
     inv_w = 1.0 / np.where(hit, buf.w, np.float32(1.0))
     period = np.float32(atlas.size)
     coords = []
-    for axis, numerator in enumerate((buf.s, buf.t)):
+    for numerator, offset in ((buf.s, surfaces.offset_s), (buf.t, surfaces.offset_t)):
         coord = numerator * inv_w
-        coord += np.take(surfaces.offset[axis], index)
+        coord += np.take(offset, index)
         coord -= np.floor(coord * (1.0 / period)) * period  # wrap into [0, size): textures tile
         coords.append(coord)
     top = atlas.n_levels - 1
-    level = 0.5 * np.log2(np.maximum(buf.footprint, np.float32(1e-30)))
-    level += 2.0 * np.log2(inv_w) + LOD_BIAS
-    np.clip(level, 0.0, float(top), out=level)
-    base = np.minimum(level.astype(np.int32), top - 1)  # level >= 0, so truncation is floor
-    frac = (level - base)[..., None]
-    scales = np.ldexp(np.float32(1.0), -np.arange(atlas.n_levels)).astype(np.float32)
-    flat = index * atlas.n_levels + base
-    samples = []
+    level = np.log2(np.maximum(buf.footprint, np.float32(1e-30)))
+    level += np.log2(inv_w) * np.float32(4.0)
+    level *= np.float32(0.5)
+    level += np.float32(LOD_BIAS)
+    np.clip(level, np.float32(0.0), np.float32(top), out=level)
+    base = np.minimum(level.astype(np.int32), np.int32(top - 1))  # level >= 0, so truncation is floor
+    frac = (level - base.astype(np.float32))[..., None]
+    scale = np.exp2(-base.astype(np.float32))
+    atlas_y = np.take(surfaces.atlas_y, index)
+    colour = None
     for k in (0, 1):
-        scale = np.take(scales, base + k)
-        map_x = coords[0] * scale + np.take(surfaces.origin[0], flat + k)
-        map_y = coords[1] * scale + np.take(surfaces.origin[1], flat + k)
-        samples.append(_remap(atlas.image, map_x, map_y).astype(np.float32))
-    colour = samples[0]
-    colour += (samples[1] - colour) * frac
-    colour *= np.take(surfaces.gain, index, axis=0)
+        map_x = coords[0] * scale + np.take(surfaces.level_x, base + np.int32(k))
+        map_y = coords[1] * scale + atlas_y
+        sample = _remap(atlas.image, map_x, map_y).astype(np.float32)
+        if colour is None:
+            colour = sample
+            scale *= np.float32(0.5)
+        else:
+            sample -= colour
+            sample *= frac
+            colour += sample
+    for channel in range(3):
+        colour[..., channel] *= np.take(surfaces.gain[channel], index)
     if not hit.all():
         colour[~hit] = _sky(geom, scene, x[~hit], y[~hit])
     return colour
 
 
-def _boundary(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Pixels with a 4-neighbour that sees a different surface: rows [K], columns [K] and the
-    surfaces seen at the pixel and its 4 neighbours [K, 5] (-1 = none or outside)."""
-    edge = np.zeros(ids.shape, bool)
-    horizontal = ids[:, 1:] != ids[:, :-1]
-    edge[:, 1:] |= horizontal
-    edge[:, :-1] |= horizontal
-    vertical = ids[1:, :] != ids[:-1, :]
-    edge[1:, :] |= vertical
-    edge[:-1, :] |= vertical
-    rows, cols = np.nonzero(edge)
+def _edges(ids: np.ndarray, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixels to anti-alias: those with a 4-neighbour that sees a different surface and differs from
+    it by more than ``AA_CONTRAST`` grey levels (a crease between similar surfaces needs nothing).
+
+    Returns rows [K], columns [K] and the distinct surfaces seen at each pixel and its 4
+    neighbours [K, C] (-1 = none), which are the surfaces its footprint can meet.
+    """
+    h, w = ids.shape
+    flat_image = image.reshape(-1, image.shape[-1])
+    marked = np.zeros(h * w, bool)
+    left_r, left_c = np.nonzero(ids[:, 1:] != ids[:, :-1])
+    above = np.flatnonzero(ids[1:, :] != ids[:-1, :])  # flat index of the upper pixel of each pair
+    for step, pairs in ((1, left_r * w + left_c), (w, above)):
+        contrast = np.abs(flat_image[pairs] - flat_image[pairs + step]).max(axis=1, initial=0.0)
+        strong = pairs[contrast > AA_CONTRAST]
+        marked[strong] = True
+        marked[strong + step] = True
+    index = np.flatnonzero(marked)
+    rows, cols = np.divmod(index, w)
     padded = np.pad(ids, 1, constant_values=-1)
     r, c = rows + 1, cols + 1
     seen = np.stack([padded[r, c], padded[r - 1, c], padded[r + 1, c], padded[r, c - 1], padded[r, c + 1]],
                     axis=1)
-    return rows, cols, seen
+    seen.sort(axis=1)
+    seen[:, 1:][seen[:, 1:] == seen[:, :-1]] = -1  # keep each surface once
+    seen.sort(axis=1)
+    distinct = int((seen >= 0).sum(axis=1).max(initial=0))
+    return rows, cols, seen[:, seen.shape[1] - distinct:]
 
 
 @dataclass(frozen=True)
@@ -378,7 +421,7 @@ def render_view(scene: Scene, atlas: TextureAtlas, calib: Calibration, R: np.nda
     xs = np.broadcast_to(np.arange(calib.width, dtype=np.float32)[None, :], buf.w.shape)
     ys = np.broadcast_to(np.arange(calib.height, dtype=np.float32)[:, None], buf.w.shape)
     image = shade(geom, scene, atlas, surfaces, xs, ys, buf)
-    edge_y, edge_x, seen = _boundary(buf.plane)
+    edge_y, edge_x, seen = _edges(buf.plane, image)
     if len(edge_y):
         # Box-filter the pixels where the visible surface changes (creases, silhouettes), testing
         # only the surfaces seen around them: slivers thinner than a pixel may be missed.

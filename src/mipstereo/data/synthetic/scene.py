@@ -37,6 +37,9 @@ class Plane:
         offset_texels: texture coordinates (x, y) at the corner, so tiled surfaces do not all start
             with the same texel.
         gain: RGB multiplier applied to the texture (tint times Lambertian shading).
+        side: the side it can be seen from: +1 the side the normal u x v points to, -1 the other,
+            0 both. The faces of closed solids are one-sided (a face seen from behind is always
+            hidden by the solid's other faces), which lets the ray caster skip them.
     """
 
     origin: np.ndarray
@@ -47,6 +50,7 @@ class Plane:
     texels_per_m: float = 256.0
     offset_texels: tuple[float, float] = (0.0, 0.0)
     gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    side: int = 0
 
     def __post_init__(self) -> None:
         u, v = _unit(self.u), _unit(self.v)
@@ -54,6 +58,8 @@ class Plane:
             raise ValueError(f"plane axes must be orthogonal, got u.v = {float(u @ v):.3g}")
         if min(self.size_m) <= 0 or self.texels_per_m <= 0:
             raise ValueError(f"plane size {self.size_m} and texels_per_m {self.texels_per_m} must be positive")
+        if self.side not in (-1, 0, 1):
+            raise ValueError(f"plane side must be -1, 0 or 1, got {self.side!r}")
         object.__setattr__(self, "origin", np.asarray(self.origin, np.float64).reshape(3))
         object.__setattr__(self, "u", u)
         object.__setattr__(self, "v", v)
@@ -76,7 +82,7 @@ class Scene:
     """The planes of a scene and the sky seen where no plane is hit.
 
     Attributes:
-        planes: the rectangles (double-sided).
+        planes: the rectangles.
         sky_zenith, sky_horizon: RGB (0..255) of the sky gradient, by ray elevation; closed scenes
             (rooms) never show it.
     """
@@ -99,6 +105,7 @@ class Scene:
             "texels_per_m": np.array([p.texels_per_m for p in self.planes], np.float64),
             "offset_texels": np.array([p.offset_texels for p in self.planes], np.float64),
             "gain": np.array([p.gain for p in self.planes], np.float32),
+            "side": np.array([p.side for p in self.planes], np.float64),
             "corners": np.stack([p.corners for p in self.planes]),
         })
 
@@ -115,12 +122,22 @@ def lambert(normal: np.ndarray, ambient: float = 0.55, light: tuple[float, float
 
 def rectangle(origin: Iterable[float], u: Iterable[float], v: Iterable[float], size_m: tuple[float, float],
               texture: str, texels_per_m: float, tint: tuple[float, float, float] = (1.0, 1.0, 1.0),
-              offset_texels: tuple[float, float] = (0.0, 0.0)) -> Plane:
-    """A :class:`Plane` whose gain is ``tint`` times its Lambertian shading."""
+              offset_texels: tuple[float, float] = (0.0, 0.0), seen_from: Iterable[float] | None = None
+              ) -> Plane:
+    """A :class:`Plane` whose gain is ``tint`` times its Lambertian shading.
+
+    ``seen_from``: a point on the side the rectangle can be seen from (e.g. inside a room, outside
+    a box); None = both sides.
+    """
     u_a, v_a = _unit(np.asarray(u, np.float64)), _unit(np.asarray(v, np.float64))
-    shade = lambert(np.cross(u_a, v_a))
+    normal = np.cross(u_a, v_a)
+    shade = lambert(normal)
     gain = tuple(float(shade * c) for c in tint)
-    return Plane(np.asarray(origin, np.float64), u_a, v_a, size_m, texture, texels_per_m, offset_texels, gain)
+    origin_a = np.asarray(origin, np.float64)
+    side = 0
+    if seen_from is not None:
+        side = int(np.sign(normal @ (np.asarray(seen_from, np.float64) - origin_a)))
+    return Plane(origin_a, u_a, v_a, size_m, texture, texels_per_m, offset_texels, gain, side)
 
 
 def box(centre_bottom: Iterable[float], size_m: tuple[float, float, float], yaw_rad: float,
@@ -143,14 +160,16 @@ def box(centre_bottom: Iterable[float], size_m: tuple[float, float, float], yaw_
         return (float(rng.uniform(0, 512)), float(rng.uniform(0, 512)))
 
     sides, top = textures
-    planes = [
-        rectangle(top_corner, ex, down, (wx, hy), sides, texels_per_m, tint, offset()),  # front (-z)
-        rectangle(top_corner + dz * ez, ex, down, (wx, hy), sides, texels_per_m, tint, offset()),  # back
-        rectangle(top_corner, ez, down, (dz, hy), sides, texels_per_m, tint, offset()),  # left (-x)
-        rectangle(top_corner + wx * ex, ez, down, (dz, hy), sides, texels_per_m, tint, offset()),  # right
-        rectangle(top_corner, ex, ez, (wx, dz), top, texels_per_m, tint, offset()),  # top
+    faces = [
+        (top_corner, ex, down, (wx, hy), sides, -ez),  # front (-z)
+        (top_corner + dz * ez, ex, down, (wx, hy), sides, ez),  # back
+        (top_corner, ez, down, (dz, hy), sides, -ex),  # left (-x)
+        (top_corner + wx * ex, ez, down, (dz, hy), sides, ex),  # right
+        (top_corner, ex, ez, (wx, dz), top, -down),  # top
     ]
-    return planes
+    # Each face is seen only from outside: from a point beyond it along its outward direction.
+    return [rectangle(o, u, v, extent, texture, texels_per_m, tint, offset(), seen_from=o + outward)
+            for o, u, v, extent, texture, outward in faces]
 
 
 def room(size_m: tuple[float, float, float], textures: dict[str, str], texels_per_m: dict[str, float],
@@ -175,5 +194,5 @@ def room(size_m: tuple[float, float, float], textures: dict[str, str], texels_pe
     for name, (origin, u, v, extent) in geometry.items():
         offset = (float(rng.uniform(0, 512)), float(rng.uniform(0, 512)))
         planes.append(rectangle(origin, u, v, extent, textures[name], texels_per_m[name],
-                                tints.get(name, (1.0, 1.0, 1.0)), offset))
+                                tints.get(name, (1.0, 1.0, 1.0)), offset, seen_from=(0.0, -hy / 2, 0.0)))
     return planes

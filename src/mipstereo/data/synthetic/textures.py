@@ -125,6 +125,14 @@ def _stripes(size: int, n: int) -> np.ndarray:
     return _colourise(value, (60, 60, 70), (200, 200, 210))
 
 
+def _dashes(size: int) -> np.ndarray:
+    """A road marking: a white dash over the first third of the rows, asphalt grey below."""
+    rows = (np.arange(size, dtype=np.float32) + 0.5) / size
+    dash = np.clip(np.minimum(rows * size - 0.5, (1 / 3 - rows) * size + 0.5), 0.0, 1.0)
+    value = np.broadcast_to(dash[:, None], (size, size)) * 0.85 + 0.1 * _fractal_noise(size, 1.5, seed=14)
+    return _colourise(value, (55, 55, 58), (245, 245, 235))
+
+
 def _plain(size: int) -> np.ndarray:
     """Plain paint: about one grey level of low-frequency variation (texture-less)."""
     value = _fractal_noise(size, 2.0, seed=13)
@@ -146,6 +154,7 @@ def texture_library(size: int = TEXTURE_SIZE) -> dict[str, np.ndarray]:
     textures["windows"] = _windows(size, 4)
     textures["stripes"] = _stripes(size, 16)
     textures["plain"] = _plain(size)
+    textures["dashes"] = _dashes(size)
     for image in textures.values():
         image.setflags(write=False)
     return textures
@@ -172,7 +181,8 @@ class TextureAtlas:
         image: uint8 [Ha, Wa, 3] atlas.
         names: texture names; a surface refers to a texture by its index in ``names``.
         origin: [n_textures, n_levels, 2] float32 atlas (x, y) of texel (0, 0) of each level
-            (the pad excluded).
+            (the pad excluded). Levels of a texture share a row, textures share each level's
+            column, so x depends on the level alone and y on the texture alone.
         size: texels per side of level 0.
         n_levels: levels per texture (level l has size / 2**l texels per side).
     """
@@ -182,6 +192,16 @@ class TextureAtlas:
     origin: np.ndarray
     size: int
     n_levels: int
+
+    @property
+    def level_x(self) -> np.ndarray:
+        """Atlas x of texel (0, 0) of each level [n_levels] float32 (the same for every texture)."""
+        return np.ascontiguousarray(self.origin[0, :, 0])
+
+    @property
+    def texture_y(self) -> np.ndarray:
+        """Atlas y of texel (0, 0) of each texture [n_textures] float32 (the same at every level)."""
+        return np.ascontiguousarray(self.origin[:, 0, 1])
 
     def index(self, name: str) -> int:
         try:
