@@ -230,7 +230,7 @@ def test_ssim_and_psnr_after_a_shift_match_skimage_on_the_valid_pixels(rng):
     assert ours == pytest.approx(psnr_ref, abs=1e-9)
 
 
-def test_ssim_and_psnr_per_frame_and_mean(rng):
+def test_ssim_and_psnr_per_frame_and_mean(rng, small_chunks):
     left = np.stack([_smooth_image(rng, (9, 13)) for _ in range(3)])
     right = np.clip(left + rng.normal(0, 1, (3, 1, 1)) * rng.normal(0, 12, left.shape), 0, 255)
     zero = np.zeros(left.shape)
@@ -332,6 +332,19 @@ def test_evaluate_sequence_reports_none_for_missing_data(rng):
     assert no_gt["flicker"] == pytest.approx(np.abs(np.diff(pred, axis=0)).mean())
     one_frame = metrics.evaluate_sequence(pred[0], gt=gt[0])
     assert one_frame["tepe"] is None and one_frame["flicker"] is None
+
+
+def test_evaluate_sequence_leaves_its_inputs_untouched(rng, small_chunks):
+    # the metrics work in place on their own temporaries; float32 numpy inputs are shared, not copied
+    gt = rng.uniform(1, 30, (3, 6, 7)).astype(np.float32)
+    gt[0, 0, 0] = np.nan
+    pred = (np.nan_to_num(gt, nan=5.0) + 1).astype(np.float32)
+    left = rng.uniform(0, 255, (3, 6, 7)).astype(np.float32)
+    right = rng.uniform(0, 255, (3, 6, 7)).astype(np.float32)
+    copies = [x.copy() for x in (pred, left, right, gt)]
+    metrics.evaluate_sequence(pred, left, right, gt)
+    for original, copy in zip((pred, left, right, gt), copies, strict=True):
+        np.testing.assert_array_equal(original, copy)
 
 
 # ----------------------------------------------------------------------------------------------------
