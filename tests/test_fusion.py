@@ -1,0 +1,215 @@
+"""SequenceEstimator and StreamingEstimator: encode once, fuse latents, decode.
+
+Oracles: the dense GP posterior (eq. gp-regression) evaluated in float64 directly from the latents
+the network produced, the network run frame by frame (prior ``none``), and the same estimator on a
+truncated sequence (causality of ``filter``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+from torch import nn
+from torch.nn import functional as F
+
+from mipstereo import gp
+from mipstereo.data import Calibration, GyroStream, Poses, Sequence
+from mipstereo.fusion import PRIORS, SequenceEstimator, StreamingEstimator, prior_inputs
+
+
+class ToyStereo(nn.Module):
+    """A fusable encoder-decoder in a few lines (the protocol of mipstereo.models.protocol)."""
+
+    size_multiple = 8
+    name = "toy"
+
+    def __init__(self, channels: int = 6):
+        super().__init__()
+        self.config = {"channels": channels}
+        self.enc = nn.Conv2d(6, channels, 3, stride=8, padding=1)
+        self.skip = nn.Conv2d(3, 4, 3, stride=2, padding=1)
+        self.dec = nn.Conv2d(channels + 4, 1, 3, padding=1)
+        self.encode_calls = 0  # frames encoded, counted
+
+    def encode(self, left, right):
+        self.encode_calls += left.shape[0]
+        return torch.tanh(self.enc(torch.cat([left, right], 1))), (self.skip(left),)
+
+    def decode(self, latent, skips, multiscale=False):
+        (skip,) = skips
+        up = F.interpolate(latent, size=skip.shape[-2:], mode="bilinear", align_corners=False)
+        half = F.softplus(self.dec(torch.cat([up, skip], 1)))[:, 0]
+        return 2 * F.interpolate(half[:, None], scale_factor=2, mode="bilinear", align_corners=False)[:, 0]
+
+    def forward(self, left, right):
+        return self.decode(*self.encode(left, right))
+
+
+def make_sequence(n: int = 7, size=(20, 28), seed: int = 0) -> Sequence:
+    """Random images with irregular times, a 200 Hz gyro with rates varying per sample, poses."""
+    rng = np.random.default_rng(seed)
+    h, w = size
+    times = np.cumsum(rng.uniform(0.05, 0.15, n))
+    times[3] = times[2]  # a duplicate frame time must work
+    t_gyro = np.arange(times[0] - 0.02, times[-1] + 0.02, 0.005)
+    omega = rng.normal(0, 0.8, (t_gyro.size, 3))
+    from mipstereo.motion import integrate_gyro
+
+    R = integrate_gyro(t_gyro, omega, times)
+    p = np.cumsum(rng.normal(0, 0.1, (n, 3)), axis=0)
+    calib = Calibration(fx=20.0, fy=20.0, cx=w / 2, cy=h / 2, baseline_m=0.1, width=w, height=h)
+    left = rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8)
+    right = rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8)
+    return Sequence(left, right, times, calib, gyro=GyroStream(t_gyro, omega), poses=Poses(p, R), name="toy")
+
+
+@pytest.fixture
+def model64() -> ToyStereo:
+    torch.manual_seed(0)
+    return ToyStereo().double()
+
+
+def dense_reference(y: np.ndarray, distance: np.ndarray, prior: gp.GPPrior) -> np.ndarray:
+    """E[Z | Y] = C (C + σ² I)⁻¹ Y in float64 with numpy (eq. gp-regression)."""
+    d = torch.as_tensor(distance, dtype=torch.float64)
+    C = prior.kernel.double().covariance(d).detach().numpy()  # a product takes [N, N, 2]
+    noise = float(prior.noise_var.detach())
+    return C @ np.linalg.solve(C + noise * np.eye(len(C)), y)
+
+
+def distance_matrix(seq: Sequence, prior: str) -> np.ndarray:
+    x = prior_inputs(seq, prior)
+    if prior == "pose-full":
+        return x
+    if x.ndim == 1:
+        return np.abs(x[:, None] - x[None, :])
+    return np.abs(x[:, None, :] - x[None, :, :])
+
+
+@pytest.mark.parametrize("prior", [p for p in PRIORS if p != "none"])
+def test_smoother_latents_equal_dense_gp_regression(model64, prior):
+    seq = make_sequence()
+    est = SequenceEstimator(model64, prior=prior, mode="smoother", batch_size=3, keep_latents=True)
+    result = est.run(seq)
+    expected = dense_reference(result.latents, distance_matrix(seq, prior), est.gp_prior)
+    np.testing.assert_allclose(result.fused_latents, expected, rtol=1e-7, atol=1e-9)
+
+
+@pytest.mark.parametrize("prior", [p for p in PRIORS if p != "none"])
+def test_smoother_output_equals_dense_output(model64, prior):
+    seq = make_sequence()
+    smooth = SequenceEstimator(model64, prior=prior, mode="smoother").run(seq)
+    dense = SequenceEstimator(model64, prior=prior, mode="dense").run(seq)
+    np.testing.assert_allclose(smooth.disparity, dense.disparity, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(smooth.variance, dense.variance, rtol=1e-8)
+
+
+@pytest.mark.parametrize("mode", ["smoother", "filter", "fixed-lag", "dense"])
+@pytest.mark.parametrize("prior", PRIORS)
+def test_encoder_runs_once_per_frame(model64, prior, mode):
+    seq = make_sequence()
+    model64.encode_calls = 0
+    result = SequenceEstimator(model64, prior=prior, mode=mode, lag=2, batch_size=3).run(seq)
+    assert model64.encode_calls == len(seq)
+    assert result.disparity.shape == (len(seq), *seq.size)
+    assert np.all(np.isfinite(result.disparity))
+    assert set(result.seconds) == {"encoder", "fusion", "decoder"}
+
+
+@pytest.mark.parametrize("prior", ["time", "gyro", "time*gyro", "pose", "pose-full"])
+def test_filter_is_causal(model64, prior):
+    seq = make_sequence(n=7)
+    full = SequenceEstimator(model64, prior=prior, mode="filter", batch_size=2).run(seq)
+    head = SequenceEstimator(model64, prior=prior, mode="filter", batch_size=2).run(seq[:4])
+    np.testing.assert_allclose(full.disparity[:4], head.disparity, rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize("prior", ["time", "gyro"])
+def test_filter_latents_equal_causal_dense_posterior(model64, prior):
+    seq = make_sequence()
+    est = SequenceEstimator(model64, prior=prior, mode="filter", keep_latents=True)
+    result = est.run(seq)
+    distance = distance_matrix(seq, prior)
+    for i in range(len(seq)):
+        expected = dense_reference(result.latents[: i + 1], distance[: i + 1, : i + 1], est.gp_prior)[-1]
+        np.testing.assert_allclose(result.fused_latents[i], expected, rtol=1e-7, atol=1e-9)
+
+
+def test_fixed_lag_spans_filter_and_smoother(model64):
+    seq = make_sequence()
+    filt = SequenceEstimator(model64, prior="gyro", mode="filter").run(seq)
+    lag0 = SequenceEstimator(model64, prior="gyro", mode="fixed-lag", lag=0).run(seq)
+    smooth = SequenceEstimator(model64, prior="gyro", mode="smoother").run(seq)
+    lag_all = SequenceEstimator(model64, prior="gyro", mode="fixed-lag", lag=len(seq)).run(seq)
+    np.testing.assert_allclose(lag0.disparity, filt.disparity, atol=1e-10)
+    np.testing.assert_allclose(lag_all.disparity, smooth.disparity, atol=1e-10)
+
+
+def test_prior_none_equals_network_per_frame(model64):
+    seq = make_sequence()
+    result = SequenceEstimator(model64, prior="none", batch_size=4).run(seq)
+    for i in range(len(seq)):
+        left = torch.from_numpy(seq.left[i]).permute(2, 0, 1)[None].double() / 255
+        right = torch.from_numpy(seq.right[i]).permute(2, 0, 1)[None].double() / 255
+        pad_h, pad_w = -seq.size[0] % 8, -seq.size[1] % 8
+        left = F.pad(left, (0, pad_w, 0, pad_h), mode="replicate")
+        right = F.pad(right, (0, pad_w, 0, pad_h), mode="replicate")
+        with torch.no_grad():
+            expected = model64(left, right)[0, : seq.size[0], : seq.size[1]].numpy()
+        np.testing.assert_allclose(result.disparity[i], expected, rtol=0, atol=1e-12)
+
+
+def test_spilling_to_disk_gives_the_same_result(model64, tmp_path):
+    seq = make_sequence()
+    ram = SequenceEstimator(model64, prior="gyro", mode="smoother").run(seq)
+    disk = SequenceEstimator(model64, prior="gyro", mode="smoother", spill_dir=str(tmp_path)).run(seq)
+    np.testing.assert_array_equal(ram.disparity, disk.disparity)
+    assert list(tmp_path.iterdir()) == []  # the spill folder is cleaned up
+
+
+@pytest.mark.parametrize("prior", ["none", "time", "gyro", "time*gyro"])
+def test_streaming_estimator_equals_filter_mode(model64, prior):
+    seq = make_sequence()
+    batch = SequenceEstimator(model64, prior=prior, mode="filter").run(seq)
+    stream = StreamingEstimator(model64, prior=prior)
+    t_g, w_g = seq.gyro.t, seq.gyro.omega
+    previous = -np.inf
+    for i in range(len(seq)):
+        new = (t_g > previous) & (t_g <= seq.times[i])
+        previous = seq.times[i]
+        out = stream.push(seq.left[i], seq.right[i], seq.times[i], (t_g[new], w_g[new]))
+        np.testing.assert_allclose(out, batch.disparity[i], rtol=0, atol=1e-8)
+
+
+def test_float32_run_on_available_device(device):
+    torch.manual_seed(0)
+    model = ToyStereo().to(device)
+    seq = make_sequence()
+    result = SequenceEstimator(model, prior="gyro", mode="smoother").run(seq)
+    assert result.disparity.dtype == np.float32 and np.all(np.isfinite(result.disparity))
+
+
+def test_gyro_prior_without_gyro_is_a_clear_error(model64):
+    seq = make_sequence()
+    seq.gyro = None
+    with pytest.raises(ValueError, match="gyroscope"):
+        SequenceEstimator(model64, prior="gyro").run(seq)
+
+
+@pytest.mark.parametrize("kwargs, match", [({"prior": "lidar"}, "unknown prior"),
+                                           ({"mode": "batch"}, "unknown mode"),
+                                           ({"mode": "fixed-lag"}, "lag")])
+def test_bad_arguments_are_clear_errors(model64, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        SequenceEstimator(model64, **kwargs)
+
+
+def test_rotation_distance_input_matches_scipy(model64):
+    """The gyro prior's input is the cumulative geodesic-chord distance of the true rotations."""
+    seq = make_sequence()
+    s = prior_inputs(seq, "gyro")
+    rel = Rotation.from_matrix(seq.poses.R[:-1]).inv() * Rotation.from_matrix(seq.poses.R[1:])
+    steps = np.sqrt(2 - 2 * np.cos(rel.magnitude()))  # tr(I - R) = 3 - (1 + 2 cos θ)
+    np.testing.assert_allclose(s, np.concatenate([[0], np.cumsum(steps)]), atol=1e-9)
