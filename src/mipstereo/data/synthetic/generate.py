@@ -13,7 +13,7 @@ from mipstereo.data.synthetic.camera_path import CameraPath
 from mipstereo.data.synthetic.corruptions import Corruptions, apply_corruptions, plan_corruptions
 from mipstereo.data.synthetic.imu import GyroNoise, simulate_gyro
 from mipstereo.data.synthetic.presets import PRESETS, Preset
-from mipstereo.data.synthetic.raycast import RenderedView, Surfaces, cast_shifted_rows, render_view
+from mipstereo.data.synthetic.raycast import RenderedView, Surfaces, cast_points, render_view
 from mipstereo.data.synthetic.scene import Scene
 from mipstereo.data.synthetic.textures import texture_atlas
 
@@ -75,14 +75,26 @@ def _check_size(size: tuple[int, int]) -> tuple[int, int]:
 def occlusion_mask(left: RenderedView, right: RenderedView, disparity: np.ndarray) -> np.ndarray:
     """Left pixels whose surface point is hidden in the right view or outside it [H, W] bool.
 
-    Exact: the point of each left pixel lies on the right camera's ray through (x - d, y); the
-    right view is ray-cast there, and the point is hidden when a nearer surface is hit.
+    The point of left pixel (x, y) lies on the right camera's ray through (x - d, y). Where the
+    right view shows the same surface at both pixel centres around x - d, the point is visible
+    (up to an occluder thinner than a pixel between them); elsewhere that ray is cast against the
+    surfaces seen there and at the left pixel, and the point is hidden when a nearer one is hit.
     """
     h, w = disparity.shape
     x_right = np.arange(w, dtype=np.float32)[None, :] - disparity
-    nearest = cast_shifted_rows(right.geometry, x_right, float(disparity.max(initial=0.0)))
-    hidden = nearest.w > left.inverse_depth * (1.0 + OCCLUSION_TOLERANCE)
-    return hidden | (x_right < -0.5)
+    outside = x_right < -0.5
+    lo = np.clip(np.floor(x_right).astype(np.int64), 0, w - 1)
+    hi = np.minimum(lo + 1, w - 1)
+    rows = np.arange(h)[:, None]
+    seen_lo, seen_hi = right.plane[rows, lo], right.plane[rows, hi]
+    check = ~outside & ((seen_lo != left.plane) | (seen_hi != left.plane))
+    hidden = np.zeros((h, w), bool)
+    if check.any():
+        planes = np.stack([left.plane[check], seen_lo[check], seen_hi[check]], axis=1)
+        y = np.broadcast_to(rows.astype(np.float32), (h, w))[check]
+        nearest = cast_points(right.geometry, x_right[check][None, :], y[None, :], planes)
+        hidden[check] = nearest.w[0] > left.inverse_depth[check] * (1.0 + OCCLUSION_TOLERANCE)
+    return hidden | outside
 
 
 def _flows(calib: Calibration, view: RenderedView, path: CameraPath, t: float, exposure_s: float,

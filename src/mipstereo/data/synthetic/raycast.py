@@ -30,13 +30,15 @@ from mipstereo.data.sequence import Calibration
 from mipstereo.data.synthetic.scene import Scene
 from mipstereo.data.synthetic.textures import TextureAtlas
 
-__all__ = ["Z_NEAR_M", "ViewGeometry", "view_geometry", "cast_grid", "cast_points", "cast_shifted_rows",
-           "shade", "render_view", "RenderedView",
-           "SurfaceBuffer", "Surfaces"]
+__all__ = ["Z_NEAR_M", "ViewGeometry", "view_geometry", "cast_grid", "cast_points", "surface_at", "shade",
+           "render_view", "RenderedView", "SurfaceBuffer", "Surfaces"]
 
 Z_NEAR_M = 0.05  # near clipping distance: nothing closer than 5 cm is drawn
 LOD_BIAS = 0.5  # extra blur (in mip levels): keeps texture content below ~0.35 cycles/px
-AA_SUBSAMPLES = 3  # n x n samples per pixel where the visible surface changes
+# Sub-pixel sample offsets (px) where the visible surface changes: "n-rooks" patterns have one
+# sample per row and column, which resolves near-horizontal and near-vertical edges as finely as
+# an n x n grid would with n instead of n**2 samples.
+AA_PATTERN = (np.array([[0, 3], [1, 6], [2, 1], [3, 4], [4, 7], [5, 2], [6, 5], [7, 0]], np.float32) + 0.5) / 8 - 0.5
 AA_CONTRAST = 4.0  # grey levels: surface changes with less contrast than this are not anti-aliased
 _REMAP_ROW = 1024  # cv2.remap needs sides below 32767: point lists are wrapped into rows of this length
 
@@ -90,17 +92,13 @@ def _screen_boxes(corners_cam: np.ndarray, calib: Calibration) -> tuple[np.ndarr
     with np.errstate(divide="ignore", invalid="ignore"):
         x = calib.fx * points[..., 0] / points[..., 2] + calib.cx
         y = calib.fy * points[..., 1] / points[..., 2] + calib.cy
-    big = np.inf
-    x0 = np.floor(np.where(keep, x, big).min(axis=1)) - 1
-    x1 = np.ceil(np.where(keep, x, -big).max(axis=1)) + 2
-    y0 = np.floor(np.where(keep, y, big).min(axis=1)) - 1
-    y1 = np.ceil(np.where(keep, y, -big).max(axis=1)) + 2
-    lo = np.stack([y0, y0, x0, x0], axis=1)
-    hi = np.stack([y1, y1, x1, x1], axis=1)
-    limits = np.array([calib.height, calib.height, calib.width, calib.width], np.float64)
-    boxes = np.clip(np.where(np.isfinite(lo), lo, 0), 0, limits).astype(np.int64)
-    boxes[:, [1, 3]] = np.clip(np.where(np.isfinite(hi[:, [1, 3]]), hi[:, [1, 3]], 0), 0, limits[[1, 3]])
-    boxes[:, [0, 2]] = np.clip(np.where(np.isfinite(lo[:, [0, 2]]), lo[:, [0, 2]], 0), 0, limits[[0, 2]])
+    x_lo = np.floor(np.where(keep, x, np.inf).min(axis=1)) - 1
+    x_hi = np.ceil(np.where(keep, x, -np.inf).max(axis=1)) + 2
+    y_lo = np.floor(np.where(keep, y, np.inf).min(axis=1)) - 1
+    y_hi = np.ceil(np.where(keep, y, -np.inf).max(axis=1)) + 2
+    boxes = np.stack([np.clip(y_lo, 0, calib.height), np.clip(y_hi, 0, calib.height),
+                      np.clip(x_lo, 0, calib.width), np.clip(x_hi, 0, calib.width)], axis=1)
+    boxes = np.nan_to_num(boxes, nan=0.0).astype(np.int64)  # NaN: nothing in front (invalid below)
     valid = keep.any(axis=1) & (boxes[:, 0] < boxes[:, 1]) & (boxes[:, 2] < boxes[:, 3])
     return valid, boxes, (1.0 / z.min(axis=1)).astype(np.float32)
 
@@ -227,44 +225,49 @@ def cast_grid(geom: ViewGeometry) -> SurfaceBuffer:
     return best
 
 
+def _columns(planes: np.ndarray) -> list[tuple[np.ndarray, int]]:
+    """Each column of ``planes`` [K, C] with the number of leading rows that hold all its valid
+    (>= 0) entries: with rows ordered by their number of surfaces, the others are skipped."""
+    out = []
+    for column in planes.T:
+        valid = np.flatnonzero(column >= 0)
+        if len(valid):
+            out.append((column, int(valid[-1]) + 1))
+    return out
+
+
 def cast_points(geom: ViewGeometry, x: np.ndarray, y: np.ndarray, planes: np.ndarray | None = None
                 ) -> SurfaceBuffer:
-    """Nearest surface at arbitrary pixel positions x, y [K, S] px.
+    """Nearest surface at arbitrary pixel positions x, y [S, K] px (S samples of K points each).
 
-    ``planes`` [K, C] (optional) limits the planes tested at the samples of row k to ``planes[k]``
-    (-1 = none); by default every candidate plane of the view is tested.
+    ``planes`` [K, C] (optional) limits the planes tested at the samples of point k to
+    ``planes[k]`` (-1 = none); by default every candidate plane of the view is tested.
     """
     best = SurfaceBuffer.empty(x.shape)
     if planes is None:
         for p in geom.candidates:
             _depth_test(geom.coef[p], geom.footprint[p], geom.extent[p], x, y, best, int(p))
         return best
-    for column in planes.T:
-        # Per-row coefficients [3, 3, K, 1] broadcast against the [K, S] samples.
-        coef = np.moveaxis(geom.coef[column], 0, -1)[..., None]
-        foot = np.moveaxis(geom.footprint[column], 0, -1)[..., None]
-        extent = np.moveaxis(geom.extent[column], 0, -1)[..., None]
-        _depth_test(coef, foot, extent, x, y, best, column[:, None])
+    for column, rows in _columns(planes):
+        # Per-point coefficients [3, 3, 1, K'] broadcast along the samples of each point.
+        column = column[:rows]
+        coef = np.moveaxis(geom.coef[column], 0, -1)[..., None, :]
+        foot = np.moveaxis(geom.footprint[column], 0, -1)[..., None, :]
+        extent = np.moveaxis(geom.extent[column], 0, -1)[..., None, :]
+        _depth_test(coef, foot, extent, x[:, :rows], y[:, :rows], best.region((slice(None), slice(0, rows))),
+                    column[None, :])
     return best
 
 
-def cast_shifted_rows(geom: ViewGeometry, x: np.ndarray, max_shift: float) -> SurfaceBuffer:
-    """Nearest surface at positions (x[r, k], r) with ``k - max_shift <= x[r, k] <= k`` [H, W] px.
-
-    The left-to-right correspondences of a rectified pair have this form (x - disparity), which
-    lets each plane's bounding box limit the work as in :func:`cast_grid`.
-    """
-    h, w = x.shape
-    ys = np.arange(h, dtype=np.float32)[:, None]
-    best = SurfaceBuffer.empty((h, w))
-    shift = int(np.ceil(max_shift)) + 1
-    for p, (y0, y1, x0, x1), w_max in zip(geom.candidates, geom.boxes, geom.w_max, strict=True):
-        region = (slice(y0, y1), slice(x0, min(x1 + shift, w)))
-        target = best.region(region)
-        if w_max < target.w.min():
-            continue
-        _depth_test(geom.coef[p], geom.footprint[p], geom.extent[p], x[region], ys[y0:y1], target, int(p))
-    return best
+def surface_at(geom: ViewGeometry, planes: np.ndarray, x: np.ndarray, y: np.ndarray) -> SurfaceBuffer:
+    """Plane ``planes[k]`` evaluated at pixel position (x[k], y[k]) [K], whether or not it is hit
+    there (the formulas of :func:`_depth_test`, without the test)."""
+    coef = np.moveaxis(geom.coef[planes], 0, -1)  # [3, 3, K]
+    foot = np.moveaxis(geom.footprint[planes], 0, -1)
+    w, s, t = ((c[0] * x + c[2]) + c[1] * y for c in coef)
+    along_x = (foot[0, 0] * y + foot[0, 1]) ** 2 + (foot[1, 0] * y + foot[1, 1]) ** 2
+    along_y = (foot[0, 2] - foot[0, 0] * x) ** 2 + (foot[1, 2] - foot[1, 0] * x) ** 2
+    return SurfaceBuffer(w, np.where(w > 0, planes, -1).astype(np.int32), s, t, np.maximum(along_x, along_y))
 
 
 def _remap(image: np.ndarray, map_x: np.ndarray, map_y: np.ndarray) -> np.ndarray:
@@ -396,9 +399,40 @@ def _edges(ids: np.ndarray, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
                     axis=1)
     seen.sort(axis=1)
     seen[:, 1:][seen[:, 1:] == seen[:, :-1]] = -1  # keep each surface once
-    seen.sort(axis=1)
-    distinct = int((seen >= 0).sum(axis=1).max(initial=0))
-    return rows, cols, seen[:, seen.shape[1] - distinct:]
+    seen = -np.sort(-seen, axis=1)  # surfaces first, -1 after
+    count = (seen >= 0).sum(axis=1)
+    order = np.argsort(-count, kind="stable")  # pixels meeting most surfaces first (see _columns)
+    return rows[order], cols[order], seen[order, :int(count.max(initial=0))]
+
+
+def _box_filtered(geom: ViewGeometry, scene: Scene, atlas: TextureAtlas, surfaces: Surfaces, x: np.ndarray,
+                  y: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """Box-filtered colour [K, 3] of pixels (x, y) [K] where the visible surface changes.
+
+    ``AA_PATTERN`` depth samples per pixel, testing only the surfaces ``seen`` [K, C] around
+    it (slivers thinner than a pixel may be missed), give each surface's coverage; each surface is
+    shaded once, at the centroid of its samples (its texture is already filtered to the pixel),
+    and the colours are weighted by coverage.
+    """
+    sub_x = x[None, :].astype(np.float32) + AA_PATTERN[:, :1]  # [S, K]
+    sub_y = y[None, :].astype(np.float32) + AA_PATTERN[:, 1:]
+    n_samples = len(AA_PATTERN)
+    hits = cast_points(geom, sub_x, sub_y, seen).plane
+    colour = np.zeros((len(x), 3), np.float32)
+    for column, rows in [*_columns(seen), (np.full(len(x), -1), len(x))]:  # the last one: sky
+        covered = hits[:, :rows] == column[None, :rows]
+        count = covered.sum(axis=0)
+        if not count.any():
+            continue
+        inv_count = 1.0 / np.maximum(count, 1).astype(np.float32)
+        cx = (sub_x[:, :rows] * covered).sum(axis=0) * inv_count
+        cy = (sub_y[:, :rows] * covered).sum(axis=0) * inv_count
+        if column[0] >= 0:
+            part = shade(geom, scene, atlas, surfaces, cx, cy, surface_at(geom, column[:rows], cx, cy))
+        else:
+            part = _sky(geom, scene, cx, cy)
+        colour[:rows] += part * (count.astype(np.float32) / n_samples)[:, None]
+    return colour
 
 
 @dataclass(frozen=True)
@@ -423,12 +457,5 @@ def render_view(scene: Scene, atlas: TextureAtlas, calib: Calibration, R: np.nda
     image = shade(geom, scene, atlas, surfaces, xs, ys, buf)
     edge_y, edge_x, seen = _edges(buf.plane, image)
     if len(edge_y):
-        # Box-filter the pixels where the visible surface changes (creases, silhouettes), testing
-        # only the surfaces seen around them: slivers thinner than a pixel may be missed.
-        n = AA_SUBSAMPLES
-        offsets = (np.arange(n, dtype=np.float32) + 0.5) / n - 0.5
-        sub_x = edge_x[:, None].astype(np.float32) + np.tile(offsets, n)[None, :]
-        sub_y = edge_y[:, None].astype(np.float32) + np.repeat(offsets, n)[None, :]
-        sub = cast_points(geom, sub_x, sub_y, seen)
-        image[edge_y, edge_x] = shade(geom, scene, atlas, surfaces, sub_x, sub_y, sub).mean(axis=1)
+        image[edge_y, edge_x] = _box_filtered(geom, scene, atlas, surfaces, edge_x, edge_y, seen)
     return RenderedView(image, buf.w, buf.plane, geom)
