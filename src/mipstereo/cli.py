@@ -14,6 +14,7 @@ import sys
 # name -> (module under mipstereo.commands, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("demo", "run the main job on the built-in synthetic default"),
+    "synth": ("synth", "render a synthetic stereo + IMU sequence in the folder format"),
 }
 
 
