@@ -15,22 +15,30 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("demo", "run the main job on the built-in synthetic default"),
     "synth": ("synth", "render a synthetic stereo + IMU sequence in the folder format"),
+    "evaluate": ("evaluate", "run every prior on sequences and print the paper's ablation table"),
+    "infer": ("infer", "write disparity/depth PNGs, previews and a video for one sequence"),
+    "train": ("train", "train a network and its GP priors (stage 1 per frame, stage 2 joint on mini-sequences)"),
+    "fit-prior": ("fit_prior", "fit GP hyperparameters to an unlabeled sequence by marginal likelihood"),
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser; only ``command``'s module is imported (the others just list their help line)."""
     parser = argparse.ArgumentParser(prog="mipstereo", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module_name, help_text) in COMMANDS.items():
-        module = importlib.import_module(f"mipstereo.commands.{module_name}")
         command_parser = sub.add_parser(name, help=help_text, description=help_text)
-        module.add_arguments(command_parser)
-        command_parser.set_defaults(_run=module.run)
+        if name == command:
+            module = importlib.import_module(f"mipstereo.commands.{module_name}")
+            module.add_arguments(command_parser)
+            command_parser.set_defaults(_run=module.run)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    args = build_parser(command).parse_args(argv)
     try:
         return int(args._run(args) or 0)
     except KeyboardInterrupt:

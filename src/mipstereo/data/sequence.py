@@ -8,7 +8,8 @@ is read. ``seq[a:b]`` is a sub-sequence whose gyro stream is cropped to the fram
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence as AbcSequence
+from collections.abc import Callable
+from collections.abc import Sequence as AbcSequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 

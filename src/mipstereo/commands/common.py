@@ -1,0 +1,50 @@
+"""Arguments and helpers that several sub-commands share."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+
+DEFAULT_MODEL = "dispnetc-small-synthetic"
+
+
+def add_model_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", default=DEFAULT_MODEL,
+                        help=f"a bundled model name, a mipstereo checkpoint, or 'psmnet' with --checkpoint "
+                             f"(default: {DEFAULT_MODEL})")
+    parser.add_argument("--checkpoint", default=None, help="an official checkpoint file for --model psmnet/dispnetc")
+    parser.add_argument("--prior-file", type=Path, default=None,
+                        help="hyperparameters from `mipstereo fit-prior` (override the model's)")
+    parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1, ... (default: cuda if available)")
+    parser.add_argument("--batch-size", type=int, default=4, help="frames per network batch")
+
+
+def parse_priors(text: str) -> list[str]:
+    names = [p.strip() for p in text.split(",") if p.strip()]
+    if not names:
+        raise ValueError("--priors is empty; give e.g. none,time,gyro")
+    return names
+
+
+def pick_device(name: str | None) -> torch.device:
+    if name is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {name}: CUDA is not available on this machine")
+    return device
+
+
+def load_model_and_priors(args: argparse.Namespace) -> tuple[torch.nn.Module, dict[str, dict]]:
+    """The network on the chosen device, and per-prior GP hyperparameters (model's, then prior file's)."""
+    from mipstereo import models
+
+    model = models.load(args.model, checkpoint=args.checkpoint)
+    priors = dict(model.priors)
+    if args.prior_file is not None:
+        from mipstereo.gp import load_prior_file
+
+        priors = {**priors, **load_prior_file(args.prior_file)}
+    return model.to(pick_device(args.device)).eval(), priors

@@ -1,0 +1,42 @@
+"""``mipstereo infer``: disparity, depth, previews and a video for a sequence."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from mipstereo.commands.common import add_model_arguments, load_model_and_priors
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("source", metavar="SEQ",
+                        help="a folder-format sequence, a KITTI drive, a EuRoC mav0, or synthetic:PRESET[:SEED...]")
+    add_model_arguments(parser)
+    parser.add_argument("--prior", default="gyro", help="none, time, gyro, time*gyro, pose, pose-full")
+    parser.add_argument("--mode", default="filter", choices=["filter", "smoother", "fixed-lag", "dense"])
+    parser.add_argument("--lag", type=int, default=None, help="look-ahead frames for --mode fixed-lag")
+    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--depth", choices=["png", "npy"], default=None,
+                        help="also write depth: png = uint16 millimetres, npy = float32 metres")
+    parser.add_argument("--no-previews", action="store_true", help="skip the colour PNGs")
+    parser.add_argument("--no-video", action="store_true", help="skip video.mp4")
+    parser.add_argument("--kitti-depth", default=None, metavar="DIR", help="root of data_depth_annotated")
+    parser.add_argument("--force", action="store_true", help="write into a non-empty --out")
+    parser.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
+
+
+def run(args: argparse.Namespace) -> int:
+    from mipstereo.infer import InferConfig, infer
+    from mipstereo.sources import resolve_sources
+
+    sources = resolve_sources([args.source], kitti_depth_root=args.kitti_depth)
+    if len(sources) != 1:
+        raise ValueError(f"{args.source} holds {len(sources)} sequences; infer takes one (pick a sub-folder)")
+    config = InferConfig(prior=args.prior, mode=args.mode, lag=args.lag, depth=args.depth,
+                         previews=not args.no_previews, video=not args.no_video, batch_size=args.batch_size,
+                         resume=args.resume, force=args.force)
+    model, gp_priors = load_model_and_priors(args)
+    _, load = sources[0]
+    record = infer(model, load(), args.out, config, gp_prior=gp_priors.get(args.prior), model_name=args.model)
+    print(f"wrote {record['frames_done']} frames to {args.out}")
+    return 0

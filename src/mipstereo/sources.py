@@ -1,0 +1,128 @@
+"""Turn what a user names on the command line into stereo sequences, lazily and one at a time.
+
+A *source* is one of:
+
+- ``synthetic:PRESET[:SEED[:FRAMES[:HxW]]]`` — a sequence rendered by :mod:`mipstereo.data.synthetic`;
+- a folder in the mipstereo folder format (it holds ``frames.csv``), or a folder of such folders;
+- a KITTI raw ``..._sync`` drive (it holds ``image_02``); ground truth is taken from
+  ``kitti_depth_root/{val,train}/DRIVE`` when that exists;
+- a EuRoC ``mav0`` folder, or a folder that holds one;
+- ``kitti-val:RAW_ROOT`` — the paper's KITTI validation split (13 drives, 15 segments), ground
+  truth from ``kitti_depth_root``.
+
+Each source yields ``(name, load)`` pairs where ``load()`` builds the :class:`Sequence`, so that a
+sequence that fails to load can be reported and skipped while the rest still run.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+from mipstereo.data.sequence import Sequence
+
+__all__ = ["SequenceSource", "resolve_sources", "parse_size"]
+
+SequenceSource = tuple[str, Callable[[], Sequence]]
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """'256x512' -> (256, 512) as (H, W)."""
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"size must look like HxW, e.g. 256x512; got {text!r}") from None
+    if h <= 0 or w <= 0:
+        raise ValueError(f"size must be positive, got {text!r}")
+    return h, w
+
+
+def _synthetic(spec: str) -> SequenceSource:
+    parts = spec.split(":")[1:]
+    if not parts or len(parts) > 4:
+        raise ValueError(f"synthetic source must look like synthetic:PRESET[:SEED[:FRAMES[:HxW]]], got {spec!r}")
+    preset = parts[0]
+    seed = int(parts[1]) if len(parts) > 1 else 0
+    frames = int(parts[2]) if len(parts) > 2 else 40
+    size = parse_size(parts[3]) if len(parts) > 3 else (128, 256)
+
+    def load() -> Sequence:
+        from mipstereo.data import synthetic
+
+        return synthetic.render(preset, frames, size=size, seed=seed)
+
+    return f"{preset}-s{seed}", load
+
+
+def resolve_sources(specs: list[str], kitti_depth_root: str | None = None) -> list[SequenceSource]:
+    """Expand each spec into named lazy loaders; a path that is none of the known kinds is an error."""
+    sources: list[SequenceSource] = []
+    for spec in specs:
+        if spec.startswith("synthetic:"):
+            sources.append(_synthetic(spec))
+            continue
+        if spec.startswith("kitti-val:"):
+            sources.extend(_kitti_val(spec[len("kitti-val:"):], kitti_depth_root))
+            continue
+        path = Path(spec)
+        if not path.exists():
+            raise FileNotFoundError(f"no such sequence or data set: {spec}")
+        sources.extend(_resolve_path(path, kitti_depth_root))
+    return sources
+
+
+def _resolve_path(path: Path, kitti_depth_root: str | None) -> list[SequenceSource]:
+    if (path / "frames.csv").is_file():
+        return [(path.name, lambda p=path: _load_folder(p))]
+    if (path / "image_02").is_dir():
+        return [(path.name, lambda p=path: _load_kitti(p, kitti_depth_root))]
+    for mav0 in (path, path / "mav0"):
+        if (mav0 / "cam0").is_dir() and (mav0 / "cam1").is_dir():
+            name = path.name if path.name != "mav0" else path.parent.name
+            return [(name, lambda p=mav0: _load_euroc(p))]
+    children = sorted(p for p in path.iterdir() if p.is_dir())
+    found = [src for child in children for src in _resolve_child(child, kitti_depth_root)]
+    if not found:
+        raise ValueError(f"{path} is not a sequence folder (no frames.csv), a KITTI drive (no image_02), "
+                         "a EuRoC mav0, or a folder of those")
+    return found
+
+
+def _resolve_child(child: Path, kitti_depth_root: str | None) -> list[SequenceSource]:
+    try:
+        return _resolve_path(child, kitti_depth_root)
+    except ValueError:
+        return []
+
+
+def _kitti_val(raw_root: str, depth_root: str | None) -> list[SequenceSource]:
+    from mipstereo.data import kitti
+
+    if depth_root is None:
+        raise ValueError("kitti-val:RAW_ROOT needs the depth annotations root too (--kitti-depth DIR)")
+    return [(segment.name, segment.load) for segment in kitti.paper_val_split(raw_root, depth_root)]
+
+
+def _load_folder(path: Path) -> Sequence:
+    from mipstereo.data import folder
+
+    return folder.load(path)
+
+
+def _load_kitti(drive: Path, depth_root: str | None) -> Sequence:
+    from mipstereo.data import kitti
+
+    depth_dir = None
+    if depth_root is not None:
+        for split in ("val", "train"):
+            candidate = Path(depth_root) / split / drive.name
+            if candidate.is_dir():
+                depth_dir = candidate
+                break
+    return kitti.load(drive, depth_dir=depth_dir)
+
+
+def _load_euroc(mav0: Path) -> Sequence:
+    from mipstereo.data import euroc
+
+    return euroc.load(mav0)

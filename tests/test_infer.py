@@ -1,0 +1,76 @@
+"""`mipstereo infer`: files in the field's formats that read back to the estimator's arrays."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import imageio.v3 as iio
+import numpy as np
+import pytest
+import torch
+
+from mipstereo import models
+from mipstereo.cli import main
+from mipstereo.data import folder, synthetic
+from mipstereo.fusion import SequenceEstimator
+from mipstereo.infer import read_disparity_png
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("infer")
+    torch.manual_seed(0)
+    model = models.build("dispnetc", width=0.0625, max_displacement=8)
+    ckpt = root / "tiny.pt"
+    models.save_checkpoint(ckpt, model, priors={}, metadata={})
+    seq_dir = folder.save(synthetic.render("handheld", 5, size=(64, 128), seed=11), root / "seq")
+    return ckpt, seq_dir
+
+
+@pytest.mark.parametrize("mode", ["filter", "smoother"])
+def test_infer_writes_outputs_that_read_back(setup, tmp_path, mode):
+    ckpt, seq_dir = setup
+    out = tmp_path / "out"
+    code = main(["infer", str(seq_dir), "--model", str(ckpt), "--prior", "gyro", "--mode", mode,
+                 "--depth", "png", "--out", str(out)])
+    assert code == 0
+    seq = folder.load(seq_dir)
+    expected = SequenceEstimator(models.load(ckpt), prior="gyro", mode=mode).run(seq).disparity
+    for i in range(len(seq)):
+        d = read_disparity_png(out / "disparity" / f"{i:06d}.png")
+        # Rounding to the 1/256 px grid; non-positive estimates are written as 0 = invalid.
+        assert np.abs(d - np.maximum(expected[i], 0)).max() <= 1 / 512 + 1e-6
+        depth_mm = cv2.imread(str(out / "depth" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
+        assert depth_mm.dtype == np.uint16
+        valid = d > 0.5
+        np.testing.assert_allclose(depth_mm[valid] / 1000.0, seq.calib.fx * seq.calib.baseline_m / d[valid],
+                                   rtol=0.01, atol=0.002)
+        assert iio.imread(out / "preview" / f"{i:06d}.png").shape == (*seq.size, 3)
+    video = iio.imread(out / "video.mp4", index=None)
+    assert video.shape[0] == len(seq) and video.shape[2] >= 2 * seq.size[1]
+    assert json.loads((out / "run.json").read_text())["frames_done"] == len(seq)
+
+
+def test_infer_refuses_non_empty_out_and_resumes(setup, tmp_path, capsys):
+    ckpt, seq_dir = setup
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    assert main(["infer", str(seq_dir), "--model", str(ckpt), "--out", str(out)]) == 2
+    assert "not empty" in capsys.readouterr().err
+    assert (out / "keep.txt").read_text() == "mine"
+
+    fresh = tmp_path / "fresh"
+    args = ["infer", str(seq_dir), "--model", str(ckpt), "--prior", "time", "--no-video", "--out", str(fresh)]
+    assert main(args) == 0
+    full = [read_disparity_png(fresh / "disparity" / f"{i:06d}.png") for i in range(5)]
+    # Simulate an interruption after frame 2: later files gone, run.json says 3 frames done.
+    run = json.loads((fresh / "run.json").read_text())
+    run["frames_done"] = 3
+    (fresh / "run.json").write_text(json.dumps(run))
+    for i in (3, 4):
+        (fresh / "disparity" / f"{i:06d}.png").unlink()
+    assert main([*args, "--resume"]) == 0
+    for i in range(5):
+        np.testing.assert_array_equal(read_disparity_png(fresh / "disparity" / f"{i:06d}.png"), full[i])
