@@ -8,6 +8,8 @@ Imports nothing from the vision code.
 from .dense import dense_posterior, pairwise_distance
 from .fit import fit_prior
 from .kernels import PUBLISHED_HYPERPARAMETERS, GPPrior, Kernel, Matern32, Product
+from .prior_file import load_prior_file as load_prior_file
+from .prior_file import save_prior_file as save_prior_file
 from .statespace import METHODS, StreamingFilter, log_marginal_likelihood, posterior
 
 __all__ = [
