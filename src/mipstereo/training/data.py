@@ -1,0 +1,295 @@
+"""The training sample stream: an infinite, seeded sequence of stereo samples with ground truth.
+
+Purity. Sample ``i`` of stage ``s`` is a pure function of ``(config.seed, s, i)``: which scene it
+comes from, which frames, the crop window and the colour jitter are all drawn from generators
+seeded with those numbers. A resumed run, or process ``r`` of ``W`` taking its share of the global
+batch, therefore gets exactly the samples an uninterrupted single process would have seen; no
+data-loader state needs saving.
+
+Scenes. Rendering is the expensive part, so a scene of ``data.scene_frames`` frames is rendered
+once and ``data.samples_per_scene`` samples are drawn from it. Samples are dealt to scenes so that
+the ``P`` (= global batch size) samples of one step come from ``P`` different scenes and each scene
+serves one batch position for ``samples_per_scene`` consecutive steps::
+
+    block = i // (P * samples_per_scene);  slot = i % P;  scene_id = block * P + slot
+
+so every process renders only the scenes of its own batch positions, and a cache of ``P`` scenes
+per process is enough.
+
+Seeds (disjoint by construction, :mod:`mipstereo.training.config`): training scene ``scene_id`` of
+stage ``s`` is rendered with seed ``TRAIN_SEED_START + h`` where ``h`` is a 32-bit hash of
+``(config.seed, s, scene_id)`` (NumPy ``SeedSequence``), so always >= 1,000,000; its preset is
+drawn with the ``data.presets`` weights. Validation sequences use seeds 100,000 + k and test
+sequences (``evaluate``, ``demo``) 0--999.
+
+Samples. Stage 1 takes one pair per sample, stage 2 a mini-sequence of ``stage2.frames`` pairs
+whose frame intervals are drawn uniformly from ``1..max_gap`` (paper Sec. ``experiments``: random
+intervals so that longer length-scales can be learned). The GP's kernel inputs of every stage-2
+prior (``fusion.prior_inputs``) are computed once on the *whole* scene and then indexed, so a
+mini-sequence with gaps sees the inputs that the same frames have in a full test sequence (time,
+cumulative rotation distance and cumulative pose distance all accumulate over the skipped frames).
+
+Augmentations, all keeping the stereo geometry valid:
+
+- one random crop window, the same in both views and in every frame of a mini-sequence: a
+  horizontal shift of both views leaves the disparity unchanged, and a camera's field of view does
+  not move between frames;
+- colour jitter (gamma, brightness gain, contrast around mid-grey, saturation), drawn
+  once per sample and applied to all its frames; with probability ``data.asymmetric`` the right
+  view gets its own draw (two real cameras never respond alike, as RAFT-Stereo's asymmetric
+  jitter);
+- no horizontal flips: a flipped pair is a valid pair only with the views swapped, which needs the
+  right view's disparity (we have the left one's), and it would mirror the gyro and poses too.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from mipstereo.data.sequence import Sequence
+from mipstereo.training.config import TRAIN_SEED_START, VALIDATION_SEED_START, TrainConfig
+
+__all__ = ["Batch", "Scene", "SampleStream", "scene_seed", "validation_sequences", "load_folder_sequences"]
+
+_STREAM_SCENE, _STREAM_SAMPLE = 0, 1  # independent generator streams for scene choice and sample draws
+
+
+@dataclass
+class Scene:
+    """A source of frames: images [K, H, W, 3] uint8, disparity [K, H, W] px (0/NaN = no GT),
+    and the kernel input of each prior for every frame (``{prior: [K] or [K, 2]}``)."""
+
+    name: str
+    left: object
+    right: object
+    disparity: object
+    inputs: dict[str, np.ndarray]
+
+    def __len__(self) -> int:
+        return len(self.left)
+
+
+@dataclass
+class Batch:
+    """One process's share of a step.
+
+    left, right: RGB in [0, 1] [b, F, 3, h, w]; disparity: [b, F, h, w] px (0 = no GT);
+    inputs: prior -> per-sample kernel inputs, each [F] or [F, 2] float64; names: scene per sample.
+    """
+
+    left: torch.Tensor
+    right: torch.Tensor
+    disparity: torch.Tensor
+    inputs: dict[str, list[np.ndarray]]
+    names: list[str]
+
+    def to(self, device: torch.device) -> Batch:
+        return Batch(self.left.to(device), self.right.to(device), self.disparity.to(device),
+                     self.inputs, self.names)
+
+
+def scene_seed(seed: int, stage: int, scene_id: int) -> int:
+    """Render seed of a training scene: >= TRAIN_SEED_START, a hash of (seed, stage, scene_id)."""
+    state = np.random.SeedSequence([int(seed), int(stage), int(scene_id)]).generate_state(1, np.uint32)
+    return TRAIN_SEED_START + int(state[0])
+
+
+def _scene_inputs(seq: Sequence, priors: list[str]) -> dict[str, np.ndarray]:
+    from mipstereo.fusion import prior_inputs
+
+    out = {}
+    for prior in priors:
+        if prior == "none":
+            continue
+        try:
+            out[prior] = np.asarray(prior_inputs(seq, prior), dtype=np.float64)
+        except ValueError as error:
+            raise ValueError(f"training sequence {seq.name!r} cannot feed stage-2 prior {prior!r}: {error}") from None
+    return out
+
+
+class _SyntheticScenes:
+    """Training scenes rendered by mipstereo.data.synthetic.render, cached per process."""
+
+    def __init__(self, config: TrainConfig, priors: list[str]):
+        data = config.data
+        self.seed, self.priors = config.seed, priors
+        names = sorted(data.presets)
+        weights = np.array([data.presets[n] for n in names], dtype=np.float64)
+        self.presets, self.weights = names, weights / weights.sum()
+        self.frames, self.size, self.clean = data.scene_frames, tuple(data.render_size), data.clean
+
+    def scene(self, stage: int, scene_id: int) -> Scene:
+        from mipstereo.data import synthetic
+
+        rng = np.random.default_rng([self.seed, stage, scene_id, _STREAM_SCENE])
+        preset = self.presets[int(rng.choice(len(self.presets), p=self.weights))]
+        seq = synthetic.render(preset, self.frames, size=self.size, seed=scene_seed(self.seed, stage, scene_id),
+                               clean=self.clean)
+        return Scene(seq.name, np.asarray(seq.left), np.asarray(seq.right), np.asarray(seq.disparity),
+                     _scene_inputs(seq, self.priors))
+
+
+def load_folder_sequences(specs: list[str], what: str) -> list[Sequence]:
+    """Sequences named by folder specs (``mipstereo.sources`` syntax), each with ground truth."""
+    from mipstereo.sources import resolve_sources
+
+    sequences = []
+    for name, load in resolve_sources(list(specs)):
+        seq = load()
+        if seq.disparity is None:
+            raise ValueError(f"{what} sequence {name!r} has no ground-truth disparity (disparity/ in the folder)")
+        if len(seq) == 0:
+            raise ValueError(f"{what} sequence {name!r} has no frames")
+        sequences.append(seq)
+    return sequences
+
+
+class _FolderScenes:
+    """Training sequences read from folders; a 'scene' is a whole sequence, frames read lazily."""
+
+    def __init__(self, config: TrainConfig, priors: list[str]):
+        self.seed = config.seed
+        crop = tuple(config.data.crop_size)
+        self.scenes = []
+        for seq in load_folder_sequences(config.data.folders, "training"):
+            if seq.size[0] < crop[0] or seq.size[1] < crop[1]:
+                raise ValueError(f"training sequence {seq.name!r} is {seq.size[0]}x{seq.size[1]} px, smaller "
+                                 f"than data.crop_size {crop[0]}x{crop[1]}")
+            self.scenes.append(Scene(seq.name, seq.left, seq.right, seq.disparity, _scene_inputs(seq, priors)))
+        lengths = np.array([len(s) for s in self.scenes], dtype=np.float64)
+        self.weights = lengths / lengths.sum()  # every frame equally likely
+
+    def scene(self, stage: int, scene_id: int) -> Scene:
+        rng = np.random.default_rng([self.seed, stage, scene_id, _STREAM_SCENE])
+        return self.scenes[int(rng.choice(len(self.scenes), p=self.weights))]
+
+
+class SampleStream:
+    """Samples and batches of the training stream (see the module docstring)."""
+
+    def __init__(self, config: TrainConfig):
+        self.config = config
+        self.priors = [p for p in config.stage2.priors if p != "none"] if config.stage2.steps > 0 else []
+        source = _SyntheticScenes if config.data.source == "synthetic" else _FolderScenes
+        self._source = source(config, self.priors)
+        self._cache: OrderedDict[tuple[int, int], Scene] = OrderedDict()
+
+    # -- public ---------------------------------------------------------------------------------
+
+    def batch(self, stage: int, step: int, rank: int = 0, world_size: int = 1) -> Batch:
+        """Process ``rank``'s share of step ``step`` (0-based, within ``stage`` 1 or 2)."""
+        size = self._batch_size(stage)
+        if size % world_size:
+            raise ValueError(f"stage{stage}.batch_size = {size} does not split over {world_size} processes")
+        share = size // world_size
+        first = step * size + rank * share
+        samples = [self.sample(stage, first + k) for k in range(share)]
+        inputs = {prior: [s[3][prior] for s in samples] for prior in (self.priors if stage == 2 else [])}
+        return Batch(torch.stack([s[0] for s in samples]), torch.stack([s[1] for s in samples]),
+                     torch.stack([s[2] for s in samples]), inputs, [s[4] for s in samples])
+
+    def sample(self, stage: int, index: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict, str]:
+        """Sample ``index`` of ``stage``: left, right [F, 3, h, w], disparity [F, h, w], inputs, scene name."""
+        scene = self._scene(stage, self._scene_id(stage, index))
+        rng = np.random.default_rng([self.config.seed, stage, index, _STREAM_SAMPLE])
+        frames = self._frames(rng, len(scene), stage, scene.name)
+        (y0, x0), (h, w) = self._crop(rng, scene), self.config.data.crop_size
+        window = (slice(y0, y0 + h), slice(x0, x0 + w))
+        left = np.stack([np.asarray(scene.left[i])[window] for i in frames])
+        right = np.stack([np.asarray(scene.right[i])[window] for i in frames])
+        disparity = np.stack([np.asarray(scene.disparity[i], dtype=np.float32)[window] for i in frames])
+        left_t, right_t = (torch.from_numpy(x).permute(0, 3, 1, 2).float().div_(255.0) for x in (left, right))
+        left_t, right_t = self._jitter(rng, left_t, right_t)
+        inputs = {prior: values[frames] - values[frames[0]] for prior, values in scene.inputs.items()}
+        disparity_t = torch.from_numpy(np.nan_to_num(disparity, nan=0.0, posinf=0.0, neginf=0.0))
+        return left_t, right_t, disparity_t, inputs, scene.name
+
+    # -- internals ------------------------------------------------------------------------------
+
+    def _batch_size(self, stage: int) -> int:
+        return self.config.stage1.batch_size if stage == 1 else self.config.stage2.batch_size
+
+    def _scene_id(self, stage: int, index: int) -> int:
+        slots = self._batch_size(stage)
+        block = index // (slots * self.config.data.samples_per_scene)
+        return block * slots + index % slots
+
+    def _scene(self, stage: int, scene_id: int) -> Scene:
+        key = (stage, scene_id)
+        if key not in self._cache:
+            self._cache[key] = self._source.scene(stage, scene_id)
+            while len(self._cache) > self._batch_size(stage):
+                self._cache.popitem(last=False)
+        self._cache.move_to_end(key)
+        return self._cache[key]
+
+    def _frames(self, rng: np.random.Generator, length: int, stage: int, name: str) -> np.ndarray:
+        if stage == 1:
+            return np.array([rng.integers(length)])
+        count, max_gap = self.config.stage2.frames, self.config.stage2.max_gap
+        # the largest gap that still fits, so short folder sequences work (a scene has >= count frames)
+        max_gap = min(max_gap, (length - 1) // (count - 1))
+        if max_gap < 1:
+            raise ValueError(f"training sequence {name!r} has {length} frames, fewer than a mini-sequence of {count}")
+        gaps = rng.integers(1, max_gap + 1, size=count - 1)
+        start = rng.integers(length - int(gaps.sum()))
+        return start + np.concatenate([[0], np.cumsum(gaps)])
+
+    def _crop(self, rng: np.random.Generator, scene: Scene) -> tuple[int, int]:
+        height, width = np.asarray(scene.left[0]).shape[:2]
+        h, w = self.config.data.crop_size
+        return int(rng.integers(height - h + 1)), int(rng.integers(width - w + 1))
+
+    def _jitter(self, rng: np.random.Generator, left: torch.Tensor, right: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        params = self._jitter_params(rng)
+        right_params = self._jitter_params(rng)  # always drawn, so the stream does not depend on the branch
+        asymmetric = rng.random() < self.config.data.asymmetric
+        return _colour_jitter(left, params), _colour_jitter(right, right_params if asymmetric else params)
+
+    def _jitter_params(self, rng: np.random.Generator) -> tuple[float, float, float, float]:
+        d = self.config.data
+        return tuple(float(1.0 + rng.uniform(-r, r)) for r in (d.gamma, d.brightness, d.contrast, d.saturation))
+
+
+def _luma(images: torch.Tensor) -> torch.Tensor:
+    """Rec. 601 luma of RGB [..., 3, h, w] -> [..., 1, h, w]."""
+    weights = images.new_tensor([0.299, 0.587, 0.114]).view(3, 1, 1)
+    return (images * weights).sum(-3, keepdim=True)
+
+
+def _colour_jitter(images: torch.Tensor, params: tuple[float, float, float, float]) -> torch.Tensor:
+    """Gamma, gain, contrast (around mid-grey) and saturation on RGB in [0, 1] [F, 3, h, w].
+
+    Every step is a function of the pixel's own colour (contrast pivots on a fixed 0.5, not on the
+    image mean, which differs between the views), so with equal parameters two views that match
+    pixel for pixel still match exactly.
+    """
+    gamma, gain, contrast, saturation = params
+    x = images.clamp(0.0, 1.0).pow(gamma) * gain
+    x = (x - 0.5) * contrast + 0.5
+    grey = _luma(x)
+    x = grey + (x - grey) * saturation
+    return x.clamp_(0.0, 1.0)
+
+
+def validation_sequences(config: TrainConfig) -> list[Sequence]:
+    """Held-out sequences for validation: synthetic seeds VALIDATION_SEED_START + k at the crop size,
+    one set per preset with a positive weight, or ``validation.folders``."""
+    val = config.validation
+    if val.sequences == 0:
+        return []
+    if config.data.source == "folders" or val.folders:
+        return load_folder_sequences(val.folders, "validation") if val.folders else []
+    from mipstereo.data import synthetic
+
+    presets = [p for p in sorted(config.data.presets) if config.data.presets[p] > 0]
+    return [synthetic.render(preset, val.frames, size=tuple(config.data.crop_size), seed=VALIDATION_SEED_START + k,
+                             clean=config.data.clean)
+            for preset in presets for k in range(val.sequences)]
+

@@ -1,0 +1,582 @@
+"""``train(config) -> Path``: stage 1 per frame, stage 2 jointly with the GP on mini-sequences.
+
+Stage 1 trains the network on single pairs with its multi-scale loss (:mod:`.losses`). Stage 2
+(paper Sec. ``experiments``) encodes mini-sequences of ``stage2.frames`` pairs with random frame
+intervals, replaces each sequence's latent codes by the GP posterior mean (``gp.posterior``,
+method ``"smoother"``: eq. ``gp-regression``, differentiable), decodes every frame and applies the
+same loss to all of them; the gradient reaches the network and the prior's γ², ℓ, σ² (GPPrior raw
+softplus parameters, their own Adam learning rate ``stage2.gp_lr``).
+
+One network for all priors. Stage 2 fine-tunes a single network with the prior kind chosen per
+step round robin over ``stage2.priors``; each kind's hyperparameters are updated only on its own
+steps (the others get no gradient, and Adam skips parameters without one). One network instead of
+one copy per prior because (a) the bundled model is one checkpoint whose network serves every
+prior, (b) it costs one stage 2 instead of one per prior on a 2-core CPU, and (c) with ``"none"``
+in the round robin the same network keeps its per-frame path trained, so the "no prior" baseline
+of an ablation uses the very network the priors use, trained as long.
+
+Initial hyperparameters (``stage2.init = "latents"``). The published values (γ² = 3.16, ℓ = 1.16,
+σ² = 1.20) belong to the public DispNetC's latent scale and KITTI's time base; ours differ. The
+prior is zero-mean, so E[y²] = γ² + σ² for each latent value y: we set γ² + σ² to the mean square of
+the latents of the first stage-2 batch (the same batch on every process) and split it in the
+published ratio γ² : σ² = 3.16 : 1.20; ℓ is ``stage2.lengthscale_spacings`` times the median gap of
+the kernel input between consecutive frames of that batch (per factor for ``time*gyro``, each
+factor's magnitude √γ²). ``init = "published"`` keeps the published values.
+
+Learning rates. Warm-up then cosine decay within each stage, a pure function of the global step
+(so the step alone restores the schedule); the GP group keeps ``stage2.gp_lr`` constant.
+
+Multiple processes (``torchrun --nproc_per_node N -m mipstereo train ...``): DDP over gloo (CPU) or
+nccl (CUDA). The global batch of every step is split evenly; each process averages its share and
+DDP averages gradients, which equals the single-process mean over the global batch. The GP
+priors are parameters of the DDP module, so their gradients are averaged too. Networks with batch
+norm (PSMNet) normalise with per-process statistics, as DDP does by default, so only networks
+without it (DispNetC) match a single process to float tolerance. Only rank 0 writes files and
+shows progress; on resume only rank 0 inspects the checkpoints and tells the others which step.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import Tensor, nn
+from tqdm.auto import tqdm
+
+from mipstereo import gp, models
+from mipstereo.training import checkpoints
+from mipstereo.training.config import (
+    TEST_SEEDS,
+    TRAIN_SEED_START,
+    VALIDATION_SEED_START,
+    TrainConfig,
+    config_from_dict,
+    config_to_dict,
+    dump_toml,
+)
+from mipstereo.training.data import Batch, SampleStream, validation_sequences
+from mipstereo.training.losses import multiscale_loss
+from mipstereo.training.prior_init import prior_from_latents
+
+__all__ = ["LOG_COLUMNS", "TrainingModule", "train"]
+
+LOG_COLUMNS = ("step", "stage", "prior", "data", "loss", "lr", "gp_lr", "magnitude", "lengthscale", "noise_var",
+               "d1_all", "epe", "seconds")
+
+
+# ----------------------------------------------------------------------------------------------------
+# the module DDP wraps
+
+
+class TrainingModule(nn.Module):
+    """Network + one GPPrior per trained prior kind; ``forward`` returns the mean loss of a batch.
+
+    Everything that needs a gradient is inside, so one DDP wrapper averages all gradients.
+    """
+
+    def __init__(self, network: nn.Module, priors: dict[str, gp.GPPrior], loss_kind: str):
+        super().__init__()
+        self.network = network
+        self.priors = nn.ModuleDict(priors)
+        self.loss_kind = loss_kind
+        weights = getattr(network, "multiscale_weights", None)
+        self.weights = tuple(weights) if weights is not None else None
+        self.max_disparity = getattr(network, "maxdisp", None)
+
+    def forward(self, left: Tensor, right: Tensor, disparity: Tensor, inputs: list[np.ndarray] | None,
+                prior: str) -> Tensor:
+        """left, right [b, F, 3, h, w]; disparity [b, F, h, w] px; inputs: per-sample kernel inputs
+        ([F] or [F, 2]) of ``prior`` (None for "none"). Returns the mean over samples of the mean
+        over frames of the multi-scale loss (0-dim)."""
+        b, frames = left.shape[:2]
+        latent, skips = self.network.encode(left.flatten(0, 1), right.flatten(0, 1))
+        if prior != "none":
+            latent = self._fuse(latent, inputs, self.priors[prior], b, frames)
+        outputs = self.network.decode(latent, skips, multiscale=True)
+        weights = self.weights or (1.0,) * len(outputs)
+        per_frame = multiscale_loss(outputs, disparity.flatten(0, 1), weights, self.loss_kind, self.max_disparity)
+        return per_frame.view(b, frames).mean(dim=1).mean()
+
+    @staticmethod
+    def _fuse(latent: Tensor, inputs: list[np.ndarray], prior: gp.GPPrior, b: int, frames: int) -> Tensor:
+        """Each mini-sequence's codes [F, D] -> GP posterior mean (eq. gp-regression, smoother)."""
+        codes = latent.reshape(b, frames, -1)
+        fused = [gp.posterior(codes[i], inputs[i], prior.kernel, prior.noise_var, method="smoother")[0]
+                 for i in range(b)]
+        return torch.stack(fused).to(latent.dtype).reshape(latent.shape)
+
+
+# ----------------------------------------------------------------------------------------------------
+# process group, devices, threads
+
+
+@dataclass
+class _Dist:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+    local_world: int = 1
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def active(self) -> bool:
+        return self.world > 1
+
+
+def _setup_distributed(config: TrainConfig) -> tuple[_Dist, bool]:
+    """Join the torchrun process group if there is one; returns the layout and whether we created it."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    use_cuda = config.device.startswith("cuda") or (config.device == "auto" and torch.cuda.is_available())
+    if use_cuda and not torch.cuda.is_available():
+        raise ValueError(f"device {config.device!r}: CUDA is not available on this machine")
+    if use_cuda:
+        named = config.device not in ("auto", "cuda")
+        device = torch.device(config.device) if named else torch.device(f"cuda:{local_rank}")
+        torch.cuda.set_device(device)
+    else:
+        device = torch.device("cpu")
+    info = _Dist(int(os.environ.get("RANK", "0")), world, local_rank,
+                 int(os.environ.get("LOCAL_WORLD_SIZE", str(world))), device)
+    created = False
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+        created = True
+    return info, created
+
+
+def _set_threads(config: TrainConfig, layout: _Dist) -> int:
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    threads = config.threads or max(1, cores // layout.local_world)
+    torch.set_num_threads(threads)
+    return threads
+
+
+# ----------------------------------------------------------------------------------------------------
+# learning rates and initial hyperparameters
+
+
+def _stage_of(config: TrainConfig, step: int) -> tuple[int, int]:
+    """Global step (0-based) -> (stage, step within the stage)."""
+    return (1, step) if step < config.stage1.steps else (2, step - config.stage1.steps)
+
+
+def _network_lr(config: TrainConfig, step: int) -> float:
+    """Linear warm-up to the stage's lr, then cosine decay to final_lr_ratio x lr at its last step."""
+    stage, local = _stage_of(config, step)
+    s = config.stage1 if stage == 1 else config.stage2
+    if local < s.warmup_steps:
+        return s.lr * (local + 1) / (s.warmup_steps + 1)
+    span = max(1, s.steps - s.warmup_steps - 1)
+    progress = min(1.0, (local - s.warmup_steps) / span)
+    floor = s.lr * s.final_lr_ratio
+    return floor + (s.lr - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def _set_learning_rates(optimizer: torch.optim.Optimizer, config: TrainConfig, step: int) -> tuple[float, float]:
+    stage, _ = _stage_of(config, step)
+    s = config.stage1 if stage == 1 else config.stage2
+    network_group, gp_group = optimizer.param_groups
+    network_group["lr"], network_group["weight_decay"] = _network_lr(config, step), s.weight_decay
+    gp_group["lr"] = config.stage2.gp_lr
+    return network_group["lr"], gp_group["lr"]
+
+
+def _initial_priors(config: TrainConfig) -> dict[str, gp.GPPrior]:
+    from mipstereo.fusion import default_prior
+
+    kinds = [p for p in config.stage2.priors if p != "none"] if config.stage2.steps > 0 else []
+    return {kind: default_prior(kind) for kind in kinds}
+
+
+@torch.no_grad()
+def _init_priors_from_latents(module: TrainingModule, stream: SampleStream, config: TrainConfig,
+                              device: torch.device) -> dict[str, dict]:
+    """Set every prior from the first stage-2 global batch (the same on every process): see
+    :mod:`.prior_init`. Returns the initial values."""
+    batch = stream.batch(2, 0, rank=0, world_size=1).to(device)
+    latent, _ = module.network.encode(batch.left.flatten(0, 1), batch.right.flatten(0, 1))
+    second_moment = float(latent.double().pow(2).mean())
+    out = {}
+    for kind, prior in module.priors.items():
+        start = prior_from_latents(kind, second_moment, batch.inputs[kind], config.stage2.lengthscale_spacings)
+        prior.load_state_dict(start.state_dict())
+        out[kind] = prior.to_dict()
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# logging
+
+
+def _hyper_columns(prior: gp.GPPrior | None) -> dict[str, str]:
+    if prior is None:
+        return {"magnitude": "", "lengthscale": "", "noise_var": ""}
+    d = prior.to_dict()
+    if d["kernel"] == "product":
+        mags, lens = ([repr(f[k]) for f in d["factors"]] for k in ("magnitude", "lengthscale"))
+        return {"magnitude": ";".join(mags), "lengthscale": ";".join(lens), "noise_var": repr(d["noise_var"])}
+    return {"magnitude": repr(d["magnitude"]), "lengthscale": repr(d["lengthscale"]), "noise_var": repr(d["noise_var"])}
+
+
+class _Log:
+    """log.csv (rank 0): rewritten from the resumed rows at start, then appended and flushed per row."""
+
+    def __init__(self, path: Path, rows: list[dict[str, str]], tensorboard_dir: Path | None):
+        self.path, self.rows = path, list(rows)
+        text = io.StringIO()
+        writer = csv.DictWriter(text, LOG_COLUMNS)
+        writer.writeheader()
+        writer.writerows(self.rows)
+        temporary = path.with_name(f".{path.name}.tmp")
+        temporary.write_text(text.getvalue())
+        os.replace(temporary, path)
+        self._stream = path.open("a", newline="")
+        self._writer = csv.DictWriter(self._stream, LOG_COLUMNS)
+        self._board = _tensorboard(tensorboard_dir)
+
+    def add(self, **values: Any) -> None:
+        row = {k: _cell(values.get(k)) for k in LOG_COLUMNS}
+        self.rows.append(row)
+        self._writer.writerow(row)
+        self._stream.flush()
+        if self._board is not None:
+            tag = f"{values['stage']}/{values['prior']}" + (f"/{values['data']}" if values.get("data") else "")
+            for key in ("loss", "d1_all", "epe", "lr"):
+                if isinstance(values.get(key), float):
+                    self._board.add_scalar(f"{key}/{tag}", values[key], int(values["step"]))
+
+    def close(self) -> None:
+        self._stream.close()
+        if self._board is not None:
+            self._board.close()
+
+
+def _cell(value: Any) -> str:
+    """CSV text: floats in full precision (repr round-trips), None as empty."""
+    if value is None:
+        return ""
+    return repr(value) if isinstance(value, float) else str(value)
+
+
+def _tensorboard(folder: Path | None):
+    if folder is None:
+        return None
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # tensorboard is optional (pip install mipstereo[tensorboard])
+        import warnings
+
+        warnings.warn("tensorboard = true but the tensorboard package is not installed; writing log.csv only",
+                      RuntimeWarning, stacklevel=3)
+        return None
+    return SummaryWriter(str(folder))
+
+
+# ----------------------------------------------------------------------------------------------------
+# validation
+
+
+@torch.no_grad()
+def _validate(network: nn.Module, priors: nn.ModuleDict, sequences: list, kinds: list[str],
+              device: torch.device) -> dict[str, dict[str, dict[str, float]]]:
+    """{prior: {preset or "all": {"d1_all", "epe"}}} on the validation sequences (smoother mode)."""
+    from mipstereo import metrics
+    from mipstereo.fusion import SequenceEstimator
+
+    predictions: dict[str, dict[str, list]] = {kind: {} for kind in kinds}
+    truths: dict[str, list] = {}
+    was_training = network.training
+    try:
+        for seq in sequences:
+            group = seq.name.rsplit("-s", 1)[0]
+            truths.setdefault(group, []).append(np.asarray(seq.disparity))
+            encoded = SequenceEstimator(network, "none", device=device).encode(seq)
+            try:
+                for kind in kinds:
+                    gp_prior = None if kind == "none" else priors[kind].to_dict()
+                    result = SequenceEstimator(network, kind, "smoother", gp_prior=gp_prior, device=device
+                                               ).decode_encoded(seq, encoded)
+                    predictions[kind].setdefault(group, []).append(result.disparity)
+            finally:
+                encoded.close()
+    finally:
+        network.train(was_training)
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for kind in kinds:
+        out[kind] = {}
+        groups = {**{g: (predictions[kind][g], truths[g]) for g in truths},
+                  "all": ([p for g in truths for p in predictions[kind][g]], [t for g in truths for t in truths[g]])}
+        for group, (preds, gts) in groups.items():
+            pred, gt = np.concatenate(preds), np.concatenate(gts)
+            out[kind][group] = {"d1_all": float(metrics.d1_all(pred, gt)), "epe": float(metrics.epe(pred, gt))}
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# provenance
+
+
+def _git_commit() -> str | None:
+    try:
+        result = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
+                                text=True, timeout=10, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return result.stdout.strip() or None if result.returncode == 0 else None
+
+
+def _hardware(layout: _Dist, threads: int) -> dict[str, Any]:
+    info: dict[str, Any] = {
+        "platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(), "threads_per_process": threads, "processes": layout.world,
+        "device": str(layout.device), "torch": torch.__version__, "python": platform.python_version(),
+    }
+    if layout.device.type == "cuda":
+        info["gpu"] = torch.cuda.get_device_name(layout.device)
+    return info
+
+
+# ----------------------------------------------------------------------------------------------------
+# the loop
+
+
+@dataclass
+class _RunState:
+    step: int = 0
+    elapsed_s: float = 0.0
+    priors_initialised: bool = False
+    initial_priors: dict = field(default_factory=dict)
+    validation: dict = field(default_factory=dict)
+    log: list = field(default_factory=list)
+
+
+def _prepare_run_folder(config: TrainConfig, out: Path, resume: bool, layout: _Dist) -> None:
+    ckpt_dir = out / "checkpoints"
+    if not resume and checkpoints.list_checkpoints(ckpt_dir):
+        raise FileExistsError(f"{out} already holds checkpoints of a run; pass --resume to continue it, "
+                              "or choose another --out")
+    if layout.main:
+        out.mkdir(parents=True, exist_ok=True)
+        if not resume or not (out / "config.toml").exists():
+            temporary = out / ".config.toml.tmp"
+            temporary.write_text(dump_toml(config))
+            os.replace(temporary, out / "config.toml")
+
+
+def _check_resumable(config: TrainConfig, saved: dict[str, Any], where: Path) -> None:
+    saved_config = config_from_dict(saved, source=str(where))
+    for key in ("seed", "model", "data"):
+        if getattr(saved_config, key) != getattr(config, key):
+            raise ValueError(f"cannot resume {where}: {key} differs from the run's own config "
+                             f"({getattr(saved_config, key)!r} vs {getattr(config, key)!r}); resume with "
+                             "--config RUNDIR/config.toml")
+
+
+def _resume(config: TrainConfig, out: Path, module: TrainingModule, optimizer: torch.optim.Optimizer,
+            layout: _Dist) -> _RunState:
+    folder = out / "checkpoints"
+    step = [None]
+    if layout.main:
+        step[0] = checkpoints.load_latest(folder).step
+    if layout.active:
+        dist.broadcast_object_list(step, src=0)
+    ckpt = checkpoints.load_training_checkpoint(folder, step[0])
+    state = ckpt.state
+    _check_resumable(config, state["config"], ckpt.state_path)
+    module.network.load_state_dict(ckpt.network.state_dict())
+    module.priors.load_state_dict(state["gp_state"])
+    optimizer.load_state_dict(state["optimizer"])
+    torch.set_rng_state(state["rng"]["torch"])
+    if torch.cuda.is_available() and state["rng"].get("cuda"):
+        torch.cuda.set_rng_state_all(state["rng"]["cuda"])
+    return _RunState(step=ckpt.step, elapsed_s=float(state["elapsed_s"]),
+                     priors_initialised=bool(state["priors_initialised"]), initial_priors=state["initial_priors"],
+                     validation=state["validation"], log=list(state["log"]))
+
+
+def _save(config: TrainConfig, out: Path, module: TrainingModule, optimizer: torch.optim.Optimizer,
+          run: _RunState) -> None:
+    state = {
+        "step": run.step,
+        "optimizer": optimizer.state_dict(),
+        "scheduler": {"kind": "warmup-cosine per stage, a function of the global step", "step": run.step},
+        "gp_state": module.priors.state_dict(),
+        "rng": {"torch": torch.get_rng_state(),
+                "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []},
+        "log": run.log,
+        "elapsed_s": run.elapsed_s,
+        "priors_initialised": run.priors_initialised,
+        "initial_priors": run.initial_priors,
+        "validation": run.validation,
+        "config": config_to_dict(config),
+    }
+    priors = {kind: p.to_dict() for kind, p in module.priors.items()}
+    stage = _stage_of(config, run.step - 1)[0]  # of the last completed step
+    checkpoints.write_checkpoint(out / "checkpoints", module.network, priors, {"stage": stage}, state,
+                                 keep=config.keep_checkpoints)
+
+
+def _global_mean(value: Tensor, layout: _Dist) -> float:
+    value = value.detach()
+    if layout.active:
+        value = value.clone()
+        dist.all_reduce(value)
+        value /= layout.world
+    return float(value)
+
+
+def train(config: TrainConfig, resume: bool = False, command: str | None = None) -> Path:
+    """Train ``config``'s network and priors; returns the path of the final checkpoint (RUNDIR/model.pt).
+
+    resume: continue from the newest loadable checkpoint in ``config.out``/checkpoints. command: the
+    command line recorded in the checkpoint's metadata (default: this process's argv).
+    """
+    layout, created_group = _setup_distributed(config)
+    try:
+        return _train(config, resume, command, layout)
+    finally:
+        if created_group and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _train(config: TrainConfig, resume: bool, command: str | None, layout: _Dist) -> Path:
+    out = Path(config.out)
+    threads = _set_threads(config, layout)
+    _prepare_run_folder(config, out, resume, layout)
+    torch.manual_seed(config.seed)
+    network = models.build(config.model.name, **config.model.build_kwargs())
+    multiple = int(network.size_multiple)
+    if any(s % multiple for s in config.data.crop_size):
+        raise ValueError(f"data.crop_size {config.data.crop_size} must be a multiple of {multiple} for "
+                         f"{config.model.name}")
+    loss_kind = config.stage1.loss if config.stage1.loss != "auto" else (
+        "smooth_l1" if config.model.name == "psmnet" else "l1")
+    module = TrainingModule(network, _initial_priors(config), loss_kind).to(layout.device)
+    optimizer = torch.optim.Adam([{"params": list(module.network.parameters())},
+                                  {"params": list(module.priors.parameters())}], lr=config.stage1.lr)
+    run = _resume(config, out, module, optimizer, layout) if resume else _RunState()
+    model = module
+    if layout.active:
+        model = nn.parallel.DistributedDataParallel(
+            module, device_ids=[layout.device.index] if layout.device.type == "cuda" else None,
+            find_unused_parameters=True)  # priors not drawn this step (and all of them in stage 1) get no gradient
+    stream = SampleStream(config)
+    val_sequences = validation_sequences(config) if layout.main else []
+    log = _Log(out / "log.csv", run.log, out / "tensorboard" if config.tensorboard else None) if layout.main else None
+    kinds = list(module.priors)
+    total = config.total_steps
+    bar = tqdm(total=total, initial=run.step, desc="train", unit="step", dynamic_ncols=True,
+               disable=not (config.progress and layout.main))
+    started = time.perf_counter() - run.elapsed_s
+    module.train()
+    try:
+        while run.step < total:
+            stage, local = _stage_of(config, run.step)
+            if stage == 2 and not run.priors_initialised:
+                if config.stage2.init == "latents":
+                    run.initial_priors = _init_priors_from_latents(module, stream, config, layout.device)
+                else:
+                    run.initial_priors = {k: p.to_dict() for k, p in module.priors.items()}
+                run.priors_initialised = True
+            prior = config.stage2.priors[local % len(config.stage2.priors)] if stage == 2 else "none"
+            batch: Batch = stream.batch(stage, local, layout.rank, layout.world).to(layout.device)
+            lr, gp_lr = _set_learning_rates(optimizer, config, run.step)
+            loss = model(batch.left, batch.right, batch.disparity, batch.inputs.get(prior), prior)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            clip = (config.stage1 if stage == 1 else config.stage2).grad_clip
+            if clip > 0:
+                nn.utils.clip_grad_norm_(module.parameters(), clip)
+            optimizer.step()
+            value = _global_mean(loss, layout)
+            if not math.isfinite(value):
+                raise FloatingPointError(f"training diverged: loss {value} at step {run.step + 1} (stage {stage}, "
+                                         f"prior {prior}); lower stage{stage}.lr")
+            run.step += 1
+            run.elapsed_s = time.perf_counter() - started
+            if log is not None:
+                log.add(step=run.step, stage=f"stage{stage}", prior=prior, data="train", loss=value, lr=lr,
+                        gp_lr=gp_lr if stage == 2 else None, seconds=run.elapsed_s,
+                        **_hyper_columns(module.priors[prior] if prior != "none" else None))
+            bar.set_postfix(stage=stage, prior=prior, loss=f"{value:.3f}", refresh=False)
+            bar.update(1)
+            every = config.validation.every
+            if (every and run.step % every == 0) or run.step == total:
+                run.validation = _validate_and_log(module, val_sequences, kinds if stage == 2 else [], run, log,
+                                                   layout)
+            if run.step % config.checkpoint_every == 0 or run.step == total:
+                if layout.main:
+                    _save(config, out, module, optimizer, run)
+                if layout.active:
+                    dist.barrier()  # nobody runs ahead of a checkpoint that is being written
+        if layout.main and not run.validation and val_sequences:
+            run.validation = _validate_and_log(module, val_sequences, kinds, run, log, layout)
+    finally:
+        bar.close()
+        if log is not None:
+            log.close()
+    final = out / "model.pt"
+    if layout.main:
+        priors = {kind: p.to_dict() for kind, p in module.priors.items()}
+        metadata = _metadata(config, command, run, layout, threads)
+        models.save_checkpoint(final, module.network, priors=priors, metadata=metadata)
+    if layout.active:
+        dist.barrier()
+    return final
+
+
+def _validate_and_log(module: TrainingModule, sequences: list, kinds: list[str], run: _RunState,
+                      log: _Log | None, layout: _Dist) -> dict:
+    if not layout.main or not sequences:
+        return run.validation
+    scores = _validate(module.network, module.priors, sequences, ["none", *kinds], layout.device)
+    for kind, groups in scores.items():
+        for group, values in groups.items():
+            log.add(step=run.step, stage="val", prior=kind, data=group, d1_all=values["d1_all"], epe=values["epe"],
+                    seconds=run.elapsed_s)
+    return scores
+
+
+def _metadata(config: TrainConfig, command: str | None, run: _RunState, layout: _Dist, threads: int) -> dict:
+    val = config.validation
+    return {
+        "trained_by": "mipstereo train",
+        "command": command if command is not None else shlex.join([os.path.basename(sys.argv[0]), *sys.argv[1:]]),
+        "config": config_to_dict(config),
+        "config_toml": dump_toml(config),
+        "seeds": {
+            "config_seed": config.seed,
+            "training_scenes": f">= {TRAIN_SEED_START}: {TRAIN_SEED_START} + 32-bit hash of (seed, stage, scene)",
+            "validation": [VALIDATION_SEED_START + k for k in range(val.sequences)],
+            "held_out_test": f"{TEST_SEEDS.start}-{TEST_SEEDS.stop - 1} (never used in training)",
+        },
+        "steps": {"stage1": config.stage1.steps, "stage2": config.stage2.steps},
+        "samples_seen": {"stage1": config.stage1.steps * config.stage1.batch_size,
+                         "stage2": config.stage2.steps * config.stage2.batch_size},
+        "initial_priors": run.initial_priors,
+        "wall_time_s": run.elapsed_s,
+        "hardware": _hardware(layout, threads),
+        "git_commit": _git_commit(),
+        "validation": run.validation,
+    }
