@@ -13,10 +13,16 @@ Modules: ``textures`` (photographs shipped with scikit-image and procedural text
 
 from mipstereo.data.synthetic.camera_path import CameraPath
 from mipstereo.data.synthetic.corruptions import Corruptions, FrameCorruption
-from mipstereo.data.synthetic.generate import render, render_frame, resolve_preset, stereo_calibration
+from mipstereo.data.synthetic.generate import (
+    build_world,
+    render,
+    render_frame,
+    resolve_preset,
+    stereo_calibration,
+)
 from mipstereo.data.synthetic.imu import GyroNoise
 from mipstereo.data.synthetic.presets import PRESETS, Preset
 from mipstereo.data.synthetic.scene import Plane, Scene
 
-__all__ = ["render", "PRESETS", "Preset", "GyroNoise", "Corruptions", "FrameCorruption", "Scene", "Plane",
-           "CameraPath", "render_frame", "resolve_preset", "stereo_calibration"]
+__all__ = ["render", "build_world", "PRESETS", "Preset", "GyroNoise", "Corruptions", "FrameCorruption",
+           "Scene", "Plane", "CameraPath", "render_frame", "resolve_preset", "stereo_calibration"]

@@ -152,7 +152,8 @@ def orbit_path(rng: np.random.Generator, target: np.ndarray, radius_m: float, he
     f = rate_rad_s / (2 * np.pi) * rng.choice([-1.0, 1.0])
     circle_amp = np.array([[radius_m, 0.0, radius_m]])
     circle_phase = np.array([[theta0, 0.0, theta0 - np.pi / 2]])
-    wobble = Sines.random(rng, [0.0, 0.0, 0.0], 0.0, [(0.05, 0.15), (0.002, 0.005)], [(0.05, 0.12), (1.0, 2.5)])
+    wobble = Sines.random(rng, [0.0, 0.0, 0.0], 0.0, [(0.05, 0.15), (0.002, 0.005)],
+                          [(0.05, 0.12), (1.0, 2.5)])
     position = Sines(
         offset=np.array([target[0], -height_m, target[2]]),
         slope=np.zeros(3),
@@ -160,5 +161,6 @@ def orbit_path(rng: np.random.Generator, target: np.ndarray, radius_m: float, he
         freq_hz=np.concatenate([np.full((1, 3), f), wobble.freq_hz]),
         phase=np.concatenate([circle_phase, wobble.phase]),
     )
-    angles = Sines.random(rng, [0.0, 0.0, 0.0], 0.0, [(0.03, 0.08), (0.004, 0.01)], [(0.05, 0.15), (1.0, 2.5)])
+    angles = Sines.random(rng, [0.0, 0.0, 0.0], 0.0, [(0.03, 0.08), (0.004, 0.01)],
+                          [(0.05, 0.15), (1.0, 2.5)])
     return CameraPath(position, angles, tuple(float(v) for v in target))

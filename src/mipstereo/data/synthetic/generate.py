@@ -17,7 +17,8 @@ from mipstereo.data.synthetic.raycast import RenderedView, Surfaces, cast_points
 from mipstereo.data.synthetic.scene import Scene
 from mipstereo.data.synthetic.textures import texture_atlas
 
-__all__ = ["render", "resolve_preset", "stereo_calibration", "occlusion_mask", "StereoFrame", "render_frame"]
+__all__ = ["render", "build_world", "resolve_preset", "stereo_calibration", "occlusion_mask", "StereoFrame",
+           "render_frame", "exposure_flows"]
 
 # Relative inverse-depth margin of the occlusion test: float32 rounding is ~1e-7, while a poster
 # 2 cm in front of a wall 10 m away still differs by 2e-3.
@@ -45,9 +46,14 @@ def resolve_preset(preset: str | Preset, clean: bool = False, **overrides: Any) 
                          f"valid: {', '.join(sorted(fields))}")
     for name, cls in (("gyro_noise", GyroNoise), ("corruptions", Corruptions)):
         if isinstance(overrides.get(name), dict):
+            known = {f.name for f in dataclasses.fields(cls)}
+            if set(overrides[name]) - known:
+                raise ValueError(f"unknown {name} option(s) {', '.join(sorted(set(overrides[name]) - known))}; "
+                                 f"valid: {', '.join(sorted(known))}")
             overrides[name] = dataclasses.replace(getattr(preset, name), **overrides[name])
         elif name in overrides and not isinstance(overrides[name], cls):
-            raise ValueError(f"{name} must be a {cls.__name__} or a dict of its fields, got {overrides[name]!r}")
+            raise ValueError(f"{name} must be a {cls.__name__} or a dict of its fields, "
+                             f"got {overrides[name]!r}")
     preset = dataclasses.replace(preset, **overrides)
     if clean:
         preset = dataclasses.replace(preset, gyro_noise=GyroNoise.off(), corruptions=Corruptions.off())
@@ -97,9 +103,10 @@ def occlusion_mask(left: RenderedView, right: RenderedView, disparity: np.ndarra
     return hidden | outside
 
 
-def _flows(calib: Calibration, view: RenderedView, path: CameraPath, t: float, exposure_s: float,
-           baseline_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Image motion [H, W, 2] px of each pixel's scene point to the opening and closing of the shutter.
+def exposure_flows(calib: Calibration, view: RenderedView, path: CameraPath, t: float, exposure_s: float,
+                   baseline_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Image motion [H, W, 2] px of each pixel's scene point to the opening and closing of the shutter
+    (times t -/+ exposure_s / 2) of the camera ``baseline_m`` to the right of the path (0: the left).
 
     A point seen at pixel x with inverse depth w is, in homogeneous camera coordinates,
     [K^-1 x; w]; at another pose (R', c') it projects through R'^T R K^-1 x + w R'^T (c - c'),
@@ -144,6 +151,20 @@ def render_frame(scene: Scene, calib: Calibration, R: np.ndarray, p: np.ndarray,
     return StereoFrame(left, right, disparity, occlusion_mask(left, right, disparity))
 
 
+def build_world(preset: str | Preset, n_frames: int, seed: int = 0, **overrides: Any
+                ) -> tuple[Scene, CameraPath]:
+    """The scene and camera path that :func:`render` uses for these arguments (no images rendered)."""
+    config = resolve_preset(preset, **overrides)
+    duration_s = (_check_frames(n_frames) - 1) / float(config.fps)
+    return config.world(np.random.default_rng([int(seed), _STREAM_WORLD]), duration_s)
+
+
+def _check_frames(n_frames: int) -> int:
+    if isinstance(n_frames, bool) or int(n_frames) != n_frames or n_frames < 1:
+        raise ValueError(f"n_frames must be a positive integer, got {n_frames!r}")
+    return int(n_frames)
+
+
 def render(preset: str | Preset, n_frames: int, size: tuple[int, int] = (256, 512), seed: int = 0,
            clean: bool = False, progress: bool = False, **overrides: Any) -> Sequence:
     """Render a synthetic rectified stereo sequence with exact ground truth and a gyro stream.
@@ -166,18 +187,16 @@ def render(preset: str | Preset, n_frames: int, size: tuple[int, int] = (256, 51
         hidden in or outside the right view), "bad_frames" [N] bool (glare or dropout),
         "bad_kind" [N] str ("", "glare", "dropout"), "exposure_gain" [N, 2] (left, right).
     """
-    if int(n_frames) != n_frames or n_frames < 1:
-        raise ValueError(f"n_frames must be a positive integer, got {n_frames!r}")
-    n_frames = int(n_frames)
+    n_frames = _check_frames(n_frames)
     config = resolve_preset(preset, clean, **overrides)
     calib = stereo_calibration(config, size)
-    streams = [np.random.default_rng([int(seed), stream])
-               for stream in (_STREAM_WORLD, _STREAM_IMU, _STREAM_CORRUPTIONS)]
     times = np.arange(n_frames) / float(config.fps)
-    scene, path = config.world(streams[_STREAM_WORLD], float(times[-1]))
+    scene, path = build_world(config, n_frames, seed)
     positions, rotations = path.pose(times)
-    gyro = simulate_gyro(path, float(times[-1]), config.imu_rate_hz, config.gyro_noise, streams[_STREAM_IMU])
-    plan = plan_corruptions(config.corruptions, n_frames, streams[_STREAM_CORRUPTIONS])
+    gyro = simulate_gyro(path, float(times[-1]), config.imu_rate_hz, config.gyro_noise,
+                         np.random.default_rng([int(seed), _STREAM_IMU]))
+    plan = plan_corruptions(config.corruptions, n_frames,
+                            np.random.default_rng([int(seed), _STREAM_CORRUPTIONS]))
 
     h, w = calib.height, calib.width
     left = np.empty((n_frames, h, w, 3), np.uint8)
@@ -190,7 +209,7 @@ def render(preset: str | Preset, n_frames: int, size: tuple[int, int] = (256, 51
         views = (frame.left, frame.right)
 
         def flows(view: int, exposure_s: float, t: float = float(times[i]), views=views):
-            return _flows(calib, views[view], path, t, exposure_s, calib.baseline_m if view else 0.0)
+            return exposure_flows(calib, views[view], path, t, exposure_s, calib.baseline_m if view else 0.0)
 
         left[i], right[i] = apply_corruptions((frame.left.image, frame.right.image), plan[i], flows)
         disparity[i], occlusion[i] = frame.disparity, frame.occlusion

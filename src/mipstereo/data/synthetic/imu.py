@@ -68,7 +68,7 @@ def imu_times(t_end_s: float, rate_hz: float) -> np.ndarray:
 
 
 def clean_rates(path: CameraPath, t: np.ndarray) -> np.ndarray:
-    """Mean body-frame rate over each interval [t_k, t_{k+1}) [M, 3] rad/s (last one: over [t_M-1, t_M-1 + dt]).
+    """Mean body-frame rate over each interval [t_k, t_{k+1}) [M, 3] rad/s.
 
     t [M] s must be strictly increasing; the last sample holds the rate over one more interval of
     the same length, so that the stream is defined up to and past its last timestamp.

@@ -157,8 +157,8 @@ def driving_world(rng: np.random.Generator, duration_s: float) -> tuple[Scene, C
                 planes += box((side * (road_half - 1.1), 0.0, z), (1.8, 1.45, 4.2), 0.0, ("plain", "plain"),
                               200.0, _tint(rng, 0.4), rng)
             else:
-                planes += box((side * (road_half + 0.6), -0.15, z), (0.25, 4.0, 0.25), 0.0, ("noise", "plain"),
-                              400.0, _tint(rng, 0.1), rng)[:4]
+                planes += box((side * (road_half + 0.6), -0.15, z), (0.25, 4.0, 0.25), 0.0,
+                              ("noise", "plain"), 400.0, _tint(rng, 0.1), rng)[:4]
             z += float(rng.uniform(8.0, 20.0))
     planes.append(rectangle((-40.0, -25.0, z1), ex, ey, (80.0, 25.0), "windows", 512.0 / 6.0, _tint(rng)))
     return Scene(tuple(planes)), path
@@ -190,8 +190,8 @@ def orbit_world(rng: np.random.Generator, duration_s: float) -> tuple[Scene, Cam
         planes += box((x, 0.0, z), dims, float(rng.uniform(-0.8, 0.8)), (sides, "plain"),
                       float(rng.uniform(250, 450)), _tint(rng), rng)
         if k == 0:  # one crate on top of another
-            planes += box((x, -dims[1], z), (0.4, 0.4, 0.4), float(rng.uniform(-0.8, 0.8)), ("grass", "plain"),
-                          300.0, _tint(rng), rng)
+            planes += box((x, -dims[1], z), (0.4, 0.4, 0.4), float(rng.uniform(-0.8, 0.8)),
+                          ("grass", "plain"), 300.0, _tint(rng), rng)
     path = orbit_path(rng, target=np.array([0.0, -0.5, 0.0]), radius_m=float(rng.uniform(2.6, 3.4)),
                       height_m=float(rng.uniform(1.3, 1.8)), rate_rad_s=float(rng.uniform(0.25, 0.45)))
     return Scene(tuple(planes)), path

@@ -29,9 +29,9 @@ def contact_sheet(seq: Sequence, path: str | os.PathLike, n_frames: int = 4) -> 
     if n == 0:
         raise ValueError(f"sequence {seq.name!r} has no frames to show")
     frames = np.unique(np.linspace(0, n - 1, min(n_frames, n)).round().astype(int))
-    disparities = [None if seq.disparity is None else np.asarray(seq.disparity[i], np.float32) for i in frames]
-    valid_max = [float(np.nanmax(np.where(d > 0, d, np.nan), initial=0.0)) for d in disparities if d is not None]
-    d_max = max(valid_max, default=1.0) or 1.0
+    disparities = [None if seq.disparity is None else np.asarray(seq.disparity[i], np.float32)
+                   for i in frames]
+    d_max = max((float(np.nanmax(d, initial=0.0)) for d in disparities if d is not None), default=1.0) or 1.0
     bad = np.asarray(seq.extras.get("bad_frames", np.zeros(n, bool)))
     h, w = seq.size
     columns = 3 if seq.disparity is not None else 2

@@ -38,7 +38,8 @@ LOD_BIAS = 0.5  # extra blur (in mip levels): keeps texture content below ~0.35 
 # Sub-pixel sample offsets (px) where the visible surface changes: "n-rooks" patterns have one
 # sample per row and column, which resolves near-horizontal and near-vertical edges as finely as
 # an n x n grid would with n instead of n**2 samples.
-AA_PATTERN = (np.array([[0, 3], [1, 6], [2, 1], [3, 4], [4, 7], [5, 2], [6, 5], [7, 0]], np.float32) + 0.5) / 8 - 0.5
+AA_PATTERN = (np.array([[0, 3], [1, 6], [2, 1], [3, 4], [4, 7], [5, 2], [6, 5], [7, 0]], np.float32)
+              + 0.5) / 8 - 0.5
 AA_CONTRAST = 4.0  # grey levels: surface changes with less contrast than this are not anti-aliased
 _REMAP_ROW = 1024  # cv2.remap needs sides below 32767: point lists are wrapped into rows of this length
 

@@ -57,7 +57,8 @@ class Plane:
         if abs(float(u @ v)) > 1e-9:
             raise ValueError(f"plane axes must be orthogonal, got u.v = {float(u @ v):.3g}")
         if min(self.size_m) <= 0 or self.texels_per_m <= 0:
-            raise ValueError(f"plane size {self.size_m} and texels_per_m {self.texels_per_m} must be positive")
+            raise ValueError(f"plane size {self.size_m} and texels_per_m {self.texels_per_m} "
+                             f"must be positive")
         if self.side not in (-1, 0, 1):
             raise ValueError(f"plane side must be -1, 0 or 1, got {self.side!r}")
         object.__setattr__(self, "origin", np.asarray(self.origin, np.float64).reshape(3))
