@@ -44,8 +44,7 @@ def contact_sheet(seq: Sequence, path: str | os.PathLike, n_frames: int = 4) -> 
             axes[row, col].imshow(image)
             axes[row, col].set_title(title, fontsize=9)
         if d is not None:
-            cmap = matplotlib.colormaps["turbo"].copy()
-            cmap.set_bad("black")
+            cmap = matplotlib.colormaps["turbo"].with_extremes(bad="black")
             shown = axes[row, 2].imshow(np.where(d > 0, d, np.nan), cmap=cmap, vmin=0.0, vmax=d_max)
             axes[row, 2].set_title(f"disparity {i} (px)", fontsize=9)
             fig.colorbar(shown, ax=axes[row, 2], fraction=0.046, pad=0.02)
