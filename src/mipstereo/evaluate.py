@@ -28,6 +28,7 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -43,6 +44,7 @@ from mipstereo.sources import SequenceSource
 __all__ = ["EvaluateConfig", "BASELINES", "RESULT_FIELDS", "evaluate", "format_table", "write_results"]
 
 BASELINES = ("output-gp", "output-ema", "sgbm")
+OutputsHook = Callable[[Sequence, dict[str, np.ndarray]], None]
 RESULT_FIELDS = ("sequence", "prior", "mode", "d1_all", "epe", "ssim", "psnr", "tepe", "flicker", "fps",
                  "fps_encoder", "fps_fusion", "fps_decoder", "n_frames")
 
@@ -57,7 +59,8 @@ class EvaluateConfig:
     baselines: tuple[str, ...] = BASELINES  # what else a user would try instead of the prior
     batch_size: int = 4  # frames per encoder/decoder batch
     ema_alpha: float = 0.5  # output-ema: weight of the newest frame
-    figures: bool = True  # write the paper's figures for the first sequence
+    figures: bool = True  # write the paper's figures
+    figure_sequences: int = 1  # ... for this many sequences (the first ones rank 0 evaluates)
     figure_frames: int = 4  # frames in the strip figure
     progress: bool = True
     gp_priors: dict[str, dict] = field(default_factory=dict)  # per-prior hyperparameters (else published)
@@ -147,8 +150,13 @@ def _score(seq: Sequence, pred: np.ndarray) -> dict:
 
 
 def evaluate_sequence(model: torch.nn.Module, seq: Sequence, config: EvaluateConfig,
-                      figures_dir: Path | None = None) -> tuple[list[dict], dict]:
-    """All rows for one sequence, and the pixel counts for pooling ("prior|mode" -> sums)."""
+                      figures_dir: Path | None = None, on_outputs: OutputsHook | None = None,
+                      ) -> tuple[list[dict], dict]:
+    """All rows for one sequence, and the pixel counts for pooling ("prior|mode" -> sums).
+
+    ``on_outputs(seq, outputs)``, when given, receives the disparity maps [N, H, W] keyed
+    "prior|mode" (and "none"), e.g. to write a video without running the network again.
+    """
     rows, outputs, latents = [], {}, {}
     n = len(seq)
     latent_priors = [p for p in config.priors if p in PRIORS and (p == "none" or _has_motion_for(seq, p))]
@@ -196,6 +204,8 @@ def evaluate_sequence(model: torch.nn.Module, seq: Sequence, config: EvaluateCon
                                                                          outputs[r["prior"]]), gt) for r in rows}
     if figures_dir is not None:
         _figures(seq, outputs, latents, figures_dir, config)
+    if on_outputs is not None:
+        on_outputs(seq, outputs)
     return rows, pooled
 
 
@@ -207,7 +217,7 @@ def _has_motion_for(seq: Sequence, prior: str) -> bool:
 
 def _figures(seq: Sequence, outputs: dict, latents: dict, out: Path, config: EvaluateConfig) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    matrices = {}
+    distances, covariances = {}, {}
     for prior in ("time", "gyro", "pose", "pose-full"):
         if not _has_motion_for(seq, prior):
             continue
@@ -216,11 +226,13 @@ def _figures(seq: Sequence, outputs: dict, latents: dict, out: Path, config: Eva
         given = config.gp_priors.get(prior)
         prior_module = gp.GPPrior.from_dict(given) if given is not None else default_prior(prior)
         with torch.no_grad():
-            cov = prior_module.kernel.double().covariance(torch.as_tensor(distance, dtype=torch.float64)).numpy()
-        matrices[f"D {prior}"] = distance
-        matrices[f"K {prior}"] = cov
+            d = torch.as_tensor(distance, dtype=torch.float64)
+            covariances[f"K {prior}"] = prior_module.kernel.double().covariance(d).numpy()
+        distances[f"D {prior}"] = distance
+    matrices = {**distances, **covariances}  # distances on the first row, covariances below
     if matrices:
-        viz.plot_matrices(matrices, out / "distance_covariance.png", title=f"{seq.name}: distances and covariances")
+        viz.plot_matrices(matrices, out / "distance_covariance.png", title=f"{seq.name}: distances and covariances",
+                          columns=len(distances))
     fused_prior = next((p for p in ("gyro", "pose", "time") if p in latents and latents[p][1] is not None), None)
     if fused_prior is not None:
         raw, fused = latents[fused_prior]
@@ -268,7 +280,8 @@ def _aggregate(rows: list[dict], pooled: list[dict]) -> list[dict]:
 
 
 def evaluate(model: torch.nn.Module, sources: list[SequenceSource], config: EvaluateConfig,
-             out_dir: Path | None = None) -> tuple[list[dict], list[tuple[str, str]]]:
+             out_dir: Path | None = None, on_outputs: OutputsHook | None = None,
+             ) -> tuple[list[dict], list[tuple[str, str]]]:
     """Evaluate every source; returns (rows incl. ``ALL`` rows, failures as (name, message)).
 
     Under ``torchrun`` (``WORLD_SIZE`` > 1) each rank takes sources rank, rank + world, ... and the
@@ -285,9 +298,9 @@ def evaluate(model: torch.nn.Module, sources: list[SequenceSource], config: Eval
         except Exception as error:  # a broken sequence is reported and skipped; the rest still run
             failures.append((name, f"{type(error).__name__}: {error}"))
             continue
-        figures_dir = (out_dir / "figures" / seq.name) if (out_dir and config.figures and k == 0 and rank == 0) \
-            else None
-        seq_rows, seq_pooled = evaluate_sequence(model, seq, config, figures_dir)
+        wants_figures = out_dir is not None and config.figures and k < config.figure_sequences and rank == 0
+        figures_dir = out_dir / "figures" / seq.name if wants_figures else None
+        seq_rows, seq_pooled = evaluate_sequence(model, seq, config, figures_dir, on_outputs)
         rows.extend(seq_rows)
         pooled.append(seq_pooled)
     if world > 1:

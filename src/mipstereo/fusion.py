@@ -392,13 +392,14 @@ class SequenceEstimator:
         clock = _timer(self.device)
         clock.seconds["encoder"] = encoded.encoder_seconds
         y = encoded.store.latents
-        with clock.stage("fusion"):
-            if self.prior == "none":
-                mean, variance = y, torch.zeros(n, dtype=y.dtype)
-            elif self.mode == "filter":
-                mean, variance = self._fuse_causal(seq, y)
-            else:
-                mean, variance = self._fuse_offline(seq, y, encoded.store.allocate)
+        if self.prior == "none":
+            mean, variance = y, torch.zeros(n, dtype=y.dtype)
+        else:
+            with clock.stage("fusion"):
+                if self.mode == "filter":
+                    mean, variance = self._fuse_causal(seq, y)
+                else:
+                    mean, variance = self._fuse_offline(seq, y, encoded.store.allocate)
         disparity = np.empty((n, *seq.size), dtype=self._numpy_dtype)
         for start, stop in tqdm(list(self._batches(n)), desc=f"{self.prior}/{self.mode}", unit="batch",
                                 disable=not progress, leave=False):

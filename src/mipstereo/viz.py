@@ -168,13 +168,15 @@ def error_to_color(pred: Any, gt: Any, valid: Any | None = None) -> np.ndarray:
 # figures
 
 
-def plot_matrices(matrices: dict[str, Any], path: str | os.PathLike, title: str | None = None) -> Path:
-    """Frame-by-frame matrices side by side, one panel each (e.g. distance and covariance per kernel).
+def plot_matrices(matrices: dict[str, Any], path: str | os.PathLike, title: str | None = None,
+                  columns: int | None = None) -> Path:
+    """Frame-by-frame matrices in a grid, one panel each (e.g. distance and covariance per kernel).
 
     Args:
         matrices: panel title -> square matrix [N, N] (numpy or tensor); NaN shows blank.
         path: PNG to write.
         title: optional figure title.
+        columns: panels per row (default: all in one row), filled row by row.
     Returns:
         ``path`` as a :class:`~pathlib.Path`.
     """
@@ -186,9 +188,13 @@ def plot_matrices(matrices: dict[str, Any], path: str | os.PathLike, title: str 
         if a.shape[0] != a.shape[1]:
             raise ValueError(f"matrix {name!r} must be square [N, N], got shape {a.shape}")
         arrays[name] = a.astype(np.float64)
-    fig = Figure(figsize=(3.6 * len(arrays), 3.4 + (0.3 if title else 0.0)), layout="constrained")
-    axes = fig.subplots(1, len(arrays), squeeze=False)[0]
-    for ax, (name, a) in zip(axes, arrays.items(), strict=True):
+    cols = len(arrays) if columns is None else max(1, min(int(columns), len(arrays)))
+    rows = -(-len(arrays) // cols)
+    fig = Figure(figsize=(3.6 * cols, 3.4 * rows + (0.3 if title else 0.0)), layout="constrained")
+    axes = fig.subplots(rows, cols, squeeze=False).reshape(-1)
+    for ax in axes[len(arrays):]:
+        ax.set_axis_off()
+    for ax, (name, a) in zip(axes, arrays.items(), strict=False):
         image = ax.imshow(a, cmap=MATRIX_CMAP, interpolation="nearest", origin="upper")
         fig.colorbar(image, ax=ax, shrink=0.85)
         ax.set_title(name)
