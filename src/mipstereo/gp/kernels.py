@@ -316,7 +316,7 @@ class GPPrior(nn.Module):
     def to_dict(self) -> dict[str, Any]:
         """Plain floats: {"kernel": "matern32", "magnitude", "lengthscale", "noise_var"} or
         {"kernel": "product", "factors": [{"magnitude", "lengthscale"}, {...}], "noise_var"}."""
-        noise = float(self.noise_var.detach())
+        noise = _plain(self.noise_var)
         if isinstance(self.kernel, Matern32):
             return {"kernel": "matern32", **_factor_dict(self.kernel), "noise_var": noise}
         return {
@@ -345,8 +345,14 @@ class GPPrior(nn.Module):
         return cls(kernel, d["noise_var"])
 
 
+def _plain(value: Tensor) -> float:
+    # 15 significant digits: softplus(inverse_softplus(0.1)) is 0.10000000000000002, and files should
+    # show the 0.1 that went in.
+    return float(f"{float(value.detach()):.15g}")
+
+
 def _factor_dict(kernel: Matern32) -> dict[str, float]:
-    return {"magnitude": float(kernel.magnitude.detach()), "lengthscale": float(kernel.lengthscale.detach())}
+    return {"magnitude": _plain(kernel.magnitude), "lengthscale": _plain(kernel.lengthscale)}
 
 
 def _factor_from_dict(d: Any, where: str) -> Matern32:

@@ -21,7 +21,8 @@ Two decisions shape the code:
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import contextlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -164,107 +165,6 @@ def _smoothed_covariances(gain: Tensor, residual: Tensor) -> Tensor:
     return smoothed
 
 
-# ----------------------------------------------------------------------------------------------------
-# D-wide passes: one code path for both modes
-# ----------------------------------------------------------------------------------------------------
-#
-# Without autograd every per-frame result is written with ``out=`` into preallocated rows (the caller's
-# allocator for O(N·D) buffers, two ping-pong [s, D] scratch states otherwise), so nothing is allocated
-# per frame. Under autograd the same operations run with ``out=None`` and results are collected, because
-# autograd cannot record writes into a shared buffer.
-
-
-class _Rows:
-    """Per-frame rows [D]: views of a preallocated [N, D] buffer, or (under autograd) a list."""
-
-    def __init__(self, buffer: Tensor | None, n: int) -> None:
-        self.buffer = buffer
-        self._rows: Sequence[Tensor | None] = buffer.unbind(0) if buffer is not None else [None] * n
-
-    def slot(self, k: int) -> Tensor | None:
-        return self._rows[k] if self.buffer is not None else None
-
-    def put(self, k: int, value: Tensor) -> None:
-        if self.buffer is None:
-            self._rows[k] = value  # type: ignore[index]
-        elif value.data_ptr() != self._rows[k].data_ptr():  # type: ignore[union-attr]
-            self._rows[k].copy_(value)  # type: ignore[union-attr]
-
-    def get(self, k: int) -> Tensor:
-        return self._rows[k]  # type: ignore[return-value]
-
-    def tensor(self) -> Tensor:
-        return self.buffer if self.buffer is not None else torch.stack(list(self._rows))  # type: ignore[arg-type]
-
-
-class _PingPong:
-    """Two alternating [s, D] scratch states (None under autograd: every step gets a fresh tensor)."""
-
-    def __init__(self, shape: tuple[int, int], like: Tensor, inplace: bool) -> None:
-        self._buffers = [like.new_empty(shape), like.new_empty(shape)] if inplace else None
-        self._index = 0
-
-    def next(self) -> Tensor | None:
-        if self._buffers is None:
-            return None
-        self._index ^= 1
-        return self._buffers[self._index]
-
-
-def _filter_step(a: Tensor, k: Tensor, x: Tensor, y_k: Tensor, p_out: Tensor | None, v_out: Tensor | None):
-    """One Kalman step for all D dims: x [s, D] -> (m_k [s, D], v_k [D]); m_k lives in p_out."""
-    p = torch.mm(a, x, out=p_out)  # predicted mean m⁻_k
-    v = torch.sub(y_k, p[0], out=v_out)  # innovation v_k = y_k − H m⁻_k
-    return p.addr_(k, v), v  # m_k = m⁻_k + K_k v_k
-
-
-def _forward_pass(
-    y: Tensor,
-    a: Tensor,
-    gain: Tensor,
-    inplace: bool,
-    innovations: _Rows | None = None,
-    means: _Rows | None = None,
-    squared_innovations: list[Tensor] | None = None,
-) -> None:
-    """Kalman filter over all frames; stores innovations v_k, filtered means H m_k and/or Σ_d v_kd²."""
-    n, d = y.shape
-    s = a.shape[-1]
-    x = y.new_zeros(s, d)
-    states = _PingPong((s, d), y, inplace)
-    scratch_v = y.new_empty(d) if inplace and innovations is None else None
-    a_k, k_k, rows = a.unbind(0), gain.unbind(0), y.unbind(0)
-    for k in range(n):
-        v_out = innovations.slot(k) if innovations is not None else scratch_v
-        x, v = _filter_step(a_k[k], k_k[k], x, rows[k], states.next(), v_out)
-        if innovations is not None:
-            innovations.put(k, v)
-        if means is not None:
-            means.put(k, x[0])
-        if squared_innovations is not None:
-            squared_innovations.append(torch.dot(v, v))
-
-
-def _smoother_step(g: Tensor, k: Tensor, c: Tensor, v: Tensor, y_k: Tensor, c_out: Tensor | None, row_out):
-    """c_k = K_k v_k + G_k c_{k+1} and H m^s_k = y_k − v_k + H c_k; row_out may alias v."""
-    c_new = torch.mm(g, c, out=c_out).addr_(k, v)
-    return c_new, torch.sub(y_k, v, out=row_out).add_(c_new[0])
-
-
-def _smoother_pass(
-    y: Tensor, gain_k: Tensor, gain_g: Tensor, inplace: bool, innovations: _Rows, out: _Rows
-) -> None:
-    """Backward RTS pass in innovation form; ``out`` may share its buffer with ``innovations``."""
-    n, d = y.shape
-    s = gain_g.shape[-1]
-    c = y.new_zeros(s, d)
-    states = _PingPong((s, d), y, inplace)
-    k_k, g_k, rows = gain_k.unbind(0), gain_g.unbind(0), y.unbind(0)
-    for k in range(n - 1, -1, -1):
-        c, row = _smoother_step(g_k[k], k_k[k], c, innovations.get(k), rows[k], states.next(), out.slot(k))
-        out.put(k, row)
-
-
 @dataclass(frozen=True)
 class _LagTerms:
     """Small matrices of the fixed-lag smoother, which works in blocks of B = lag + 1 frames.
@@ -329,6 +229,107 @@ def _lag_terms(f: _Filtered, gain: Tensor, residual: Tensor, lag: int) -> _LagTe
     return _LagTerms(r=r, q=(phi_from_start @ f.gain[:, :, None])[:, :, 0], var=var)
 
 
+# ----------------------------------------------------------------------------------------------------
+# D-wide passes: one code path for both modes
+# ----------------------------------------------------------------------------------------------------
+#
+# Without autograd every per-frame result is written with ``out=`` into preallocated rows (the caller's
+# allocator for O(N·D) buffers, two ping-pong [s, D] scratch states otherwise), so nothing is allocated
+# per frame and each frame costs a handful of fused operations. Under autograd the same operations run
+# with ``out=None`` and the results are collected instead, because autograd cannot record writes into a
+# shared buffer.
+
+
+class _Rows:
+    """Per-frame rows [D]: views of a preallocated [N, D] buffer, or (under autograd) a list to fill."""
+
+    def __init__(self, buffer: Tensor | None, n: int) -> None:
+        self.buffer = buffer
+        self.slots: list[Tensor | None] = list(buffer.unbind(0)) if buffer is not None else [None] * n
+
+    def tensor(self) -> Tensor:
+        return self.buffer if self.buffer is not None else torch.stack(self.slots)  # type: ignore[arg-type]
+
+
+class _PingPong:
+    """Two alternating [s, D] scratch states and views of their first rows; (None, None) under autograd,
+    where every step makes fresh tensors."""
+
+    def __init__(self, shape: tuple[int, int], like: Tensor, inplace: bool) -> None:
+        buffers = (like.new_empty(shape), like.new_empty(shape)) if inplace else ()
+        self._pairs = [(b, b[0]) for b in buffers]
+        self._index = 0
+
+    def next(self) -> tuple[Tensor | None, Tensor | None]:
+        if not self._pairs:
+            return None, None
+        self._index ^= 1
+        return self._pairs[self._index]
+
+
+def _filter_step(a, k, x, y_k, p_out, p0_out, v_out) -> tuple[Tensor, Tensor, Tensor]:
+    """One Kalman step for all D dims: m_{k−1} [s, D] -> (m_k [s, D], H m_k [D], v_k [D]).
+
+    m_k is written into p_out (whose first row is p0_out) and v_k into v_out when they are given.
+    """
+    p = torch.mm(a, x, out=p_out)  # predicted mean m⁻_k = A_k m_{k−1}
+    p0 = p[0] if p0_out is None else p0_out
+    v = torch.sub(y_k, p0, out=v_out)  # innovation v_k = y_k − H m⁻_k
+    return p.addr_(k, v), p0, v  # m_k = m⁻_k + K_k v_k
+
+
+def _smoother_step(g, k, c, v, y_k, c_out, c0_out, row_out) -> tuple[Tensor, Tensor]:
+    """c_k = K_k v_k + G_k c_{k+1} (into c_out) and H m^s_k = y_k − v_k + H c_k (into row_out, which may
+    be v's own storage: v is read before it is overwritten)."""
+    c_new = torch.mm(g, c, out=c_out).addr_(k, v)
+    c0 = c_new[0] if c0_out is None else c0_out
+    return c_new, torch.sub(y_k, v, out=row_out).add_(c0)
+
+
+def _forward_pass(
+    y: Tensor,
+    a: Tensor,
+    gain: Tensor,
+    inplace: bool,
+    innovations: _Rows | None = None,
+    means: _Rows | None = None,
+    squared_innovations: list[Tensor] | None = None,
+) -> None:
+    """Kalman filter over all frames; keeps innovations v_k, filtered means H m_k and/or Σ_d v_kd²."""
+    n, d = y.shape
+    s = a.shape[-1]
+    x = y.new_zeros(s, d)
+    states = _PingPong((s, d), y, inplace)
+    scratch = [y.new_empty(d)] * n if inplace and innovations is None else [None] * n
+    v_slots = innovations.slots if innovations is not None else scratch
+    a_k, k_k, rows = a.unbind(0), gain.unbind(0), y.unbind(0)
+    for k in range(n):
+        p_out, p0_out = states.next()
+        x, x0, v = _filter_step(a_k[k], k_k[k], x, rows[k], p_out, p0_out, v_slots[k])
+        if not inplace:
+            v_slots[k] = v
+        if means is not None:
+            if inplace:
+                means.slots[k].copy_(x0)  # type: ignore[union-attr]
+            else:
+                means.slots[k] = x0
+        if squared_innovations is not None:
+            squared_innovations.append(torch.dot(v, v))
+
+
+def _smoother_pass(
+    y: Tensor, gain_k: Tensor, gain_g: Tensor, inplace: bool, innovations: _Rows, out: _Rows
+) -> None:
+    """Backward RTS pass in innovation form; ``out`` may share its buffer with ``innovations``."""
+    n, d = y.shape
+    c = y.new_zeros(gain_g.shape[-1], d)
+    states = _PingPong(tuple(c.shape), y, inplace)
+    k_k, g_k, rows, v_k, slots = gain_k.unbind(0), gain_g.unbind(0), y.unbind(0), innovations.slots, out.slots
+    for k in range(n - 1, -1, -1):
+        c_out, c0_out = states.next()
+        c, slots[k] = _smoother_step(g_k[k], k_k[k], c, v_k[k], rows[k], c_out, c0_out, slots[k])
+
+
 def _fixed_lag_pass(
     y: Tensor,
     terms: _LagTerms,
@@ -344,35 +345,28 @@ def _fixed_lag_pass(
     n, d = y.shape
     s = gain_g.shape[-1]
     block = lag + 1
-    window = min(block - 1, max(0, n - block))
+    window = min(block - 1, max(0, n - block))  # w_j needed per block: j = end .. end + lag − 1
     sums = _Rows(allocate((window, s, d), y.dtype, y.device) if inplace and window else None, window)
     zero_state = y.new_zeros(s, d)
     states = _PingPong((s, d), y, inplace)
-    k_k, g_k, rows = gain_k.unbind(0), gain_g.unbind(0), y.unbind(0)
-    q_k, r_k = terms.q.unbind(0), terms.r.unbind(0)
+    k_k, g_k, rows, v_k, slots = gain_k.unbind(0), gain_g.unbind(0), y.unbind(0), innovations.slots, out.slots
+    q_k, r_k = terms.q.unbind(0), terms.r[:, None, :].unbind(0)
     for start in range(0, n, block):
         end = start + block
-        w = None
-        for t in range(
-            min(window, n - end)
-        ):  # w_j over the next block, before its innovations are overwritten
-            v = innovations.get(end + t)
-            slot = sums.slot(t)
-            w = (
-                torch.outer(q_k[end + t], v, out=slot)
-                if w is None
-                else torch.addr(w, q_k[end + t], v, out=slot)
+        # Prefix sums over the next block first: its innovations are still intact.
+        for t in range(min(window, n - end)):
+            q, v, slot = q_k[end + t], v_k[end + t], sums.slots[t] if inplace else None
+            sums.slots[t] = (
+                torch.outer(q, v, out=slot) if t == 0 else torch.addr(sums.slots[t - 1], q, v, out=slot)
             )
-            sums.put(t, w)
         c = zero_state
         for i in range(min(end, n) - 1, start - 1, -1):
-            c, row = _smoother_step(
-                g_k[i], k_k[i], c, innovations.get(i), rows[i], states.next(), out.slot(i)
-            )
+            c_out, c0_out = states.next()
+            c, row = _smoother_step(g_k[i], k_k[i], c, v_k[i], rows[i], c_out, c0_out, slots[i])
             reach = min(i + lag, n - 1) - end
             if reach >= 0:
-                row.unsqueeze(0).addmm_(r_k[i][None], sums.get(reach))
-            out.put(i, row)
+                row.unsqueeze(0).addmm_(r_k[i], sums.slots[reach])
+            slots[i] = row
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -422,12 +416,15 @@ def posterior(
         lag: frames of look-ahead for ``"fixed-lag"`` (int >= 0); only that method takes it.
         allocate: ``allocate(shape, dtype, device) -> tensor`` for the O(N·D) buffers (the output, and
             for ``"fixed-lag"`` a [lag, s, D] window), e.g. a memory-mapped ``torch.from_file``; default
-            ``torch.empty``. Not used under autograd, which keeps its own tensors.
+            ``torch.empty``. Only without autograd (see below).
 
     Returns:
-        mean [N, D] in y's dtype (the smoother's output buffer), var [N] (shared by all D dims).
+        mean [N, D] in y's dtype, var [N] (shared by all D dims).
 
-    Gradients flow to y, noise_var and the kernel's hyperparameters whenever autograd is recording.
+    Gradients flow to y, noise_var and the kernel's hyperparameters whenever autograd is recording —
+    which, as the kernel's parameters require grad, is any call outside ``torch.no_grad()``. That path
+    keeps every frame's intermediates for backward (O(N·s·D) memory), so run inference under
+    ``torch.no_grad()``: then the only O(N·D) memory is the output buffer, written in place.
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
@@ -452,22 +449,35 @@ def posterior(
     else:
         terms = _lag_terms(f, gain_g, residual, lag)
         var = terms.var
-    inplace = not (torch.is_grad_enabled() and (y.requires_grad or f.gain.requires_grad))
+    inplace = not _needs_grad(y, f)
+    if allocate is not None and not inplace:
+        raise ValueError(
+            "allocate was given but autograd is recording (the kernel's parameters require grad); "
+            "call posterior under torch.no_grad() to write into the allocated buffers"
+        )
     out = _Rows(_allocate_checked(allocate or _default_allocate, (n, d), y) if inplace else None, n)
     a, k = f.transition.to(y.dtype), f.gain.to(y.dtype)
-    if method == "filter":
-        _forward_pass(y, a, k, inplace, means=out)
-    else:
-        # The innovations live in the output buffer until the backward pass overwrites them.
-        innovations = out if inplace else _Rows(None, n)
-        _forward_pass(y, a, k, inplace, innovations=innovations)
-        g = gain_g.to(y.dtype)
-        if method == "smoother":
-            _smoother_pass(y, k, g, inplace, innovations, out)
+    # no_grad on the in-place path: nothing there is differentiable, and it spares autograd's
+    # bookkeeping on every per-frame view and operation.
+    with torch.no_grad() if inplace else contextlib.nullcontext():
+        if method == "filter":
+            _forward_pass(y, a, k, inplace, means=out)
         else:
-            lag_terms = _LagTerms(terms.r.to(y.dtype), terms.q.to(y.dtype), terms.var)
-            _fixed_lag_pass(y, lag_terms, k, g, lag, inplace, innovations, out, allocate or _default_allocate)
+            # The innovations live in the output buffer until the backward pass overwrites them.
+            innovations = out if inplace else _Rows(None, n)
+            _forward_pass(y, a, k, inplace, innovations=innovations)
+            g = gain_g.to(y.dtype)
+            if method == "smoother":
+                _smoother_pass(y, k, g, inplace, innovations, out)
+            else:
+                lag_terms = _LagTerms(terms.r.to(y.dtype), terms.q.to(y.dtype), terms.var)
+                allocate = allocate or _default_allocate
+                _fixed_lag_pass(y, lag_terms, k, g, lag, inplace, innovations, out, allocate)
     return out.tensor(), var.to(y.dtype)
+
+
+def _needs_grad(y: Tensor, f: _Filtered) -> bool:
+    return torch.is_grad_enabled() and (y.requires_grad or f.gain.requires_grad)
 
 
 def log_marginal_likelihood(y: Tensor, inputs: Any, kernel: Kernel, noise_var: Any) -> Tensor:
@@ -476,9 +486,10 @@ def log_marginal_likelihood(y: Tensor, inputs: Any, kernel: Kernel, noise_var: A
     0-dim tensor in y's dtype (accumulated in float64)."""
     y, x, sigma2 = _prepare(y, inputs, kernel, noise_var)
     f = _filter_covariances(*_state_space(kernel, x), sigma2)
-    inplace = not (torch.is_grad_enabled() and (y.requires_grad or f.gain.requires_grad))
+    inplace = not _needs_grad(y, f)
     squares: list[Tensor] = []
-    _forward_pass(y, f.transition.to(y.dtype), f.gain.to(y.dtype), inplace, squared_innovations=squares)
+    with torch.no_grad() if inplace else contextlib.nullcontext():
+        _forward_pass(y, f.transition.to(y.dtype), f.gain.to(y.dtype), inplace, squared_innovations=squares)
     ss = torch.stack(squares).to(torch.float64)
     s_k = f.innovation_var
     total = y.shape[1] * torch.log(2.0 * torch.pi * s_k).sum() + (ss / s_k).sum()
@@ -508,7 +519,7 @@ class StreamingFilter:
         self._last_input: np.ndarray | None = None
         self._cov: np.ndarray | None = None
         self._state: Tensor | None = None
-        self._states: list[Tensor] = []
+        self._states: _PingPong | None = None
         self._innovation: Tensor | None = None
         self.variance: float | None = None
 
@@ -542,6 +553,7 @@ class StreamingFilter:
         self.variance = float(self._cov[0, 0])
         return np.concatenate([a, gain[:, None]], 1)
 
+    @torch.no_grad()
     def update(self, y_t: Tensor, input_t: Any, out: Tensor | None = None) -> Tensor:
         """Fuse one frame.
 
@@ -557,23 +569,28 @@ class StreamingFilter:
         if not isinstance(y_t, Tensor) or not y_t.is_floating_point():
             raise ValueError(f"y_t must be a floating-point torch.Tensor, got {type(y_t).__name__}")
         flat = y_t.reshape(-1)
-        if self._state is not None and (
-            flat.shape != self._state.shape[1:] or flat.dtype != self._state.dtype
+        state = self._state
+        if state is not None and (
+            flat.shape != state.shape[1:] or flat.dtype != state.dtype or flat.device != state.device
         ):
             raise ValueError(
-                f"y_t has {flat.numel()} {flat.dtype} values but earlier frames had "
-                f"{self._state.shape[1]} {self._state.dtype}; call reset() to start a new sequence"
+                f"y_t has {flat.numel()} {flat.dtype} values on {flat.device} but earlier frames had "
+                f"{state.shape[1]} {state.dtype} on {state.device}; call reset() to start a new sequence"
             )
-        gap = self._gap(input_t)
-        step = torch.from_numpy(self._gains(gap)).to(device=flat.device, dtype=flat.dtype)
-        if self._state is None:
-            self._states = [flat.new_empty(self._pinf.shape[0], flat.numel()) for _ in range(2)]
-            self._state = flat.new_zeros(self._pinf.shape[0], flat.numel())
+        low, high = torch.aminmax(flat)
+        if not bool(torch.isfinite(low) & torch.isfinite(high)):
+            raise ValueError(f"y_t must be finite, got {float(low)}..{float(high)} (frame input {input_t!r})")
+        step = torch.from_numpy(self._gains(self._gap(input_t))).to(device=flat.device, dtype=flat.dtype)
+        s = step.shape[0]
+        if state is None:
+            state = flat.new_zeros(s, flat.numel())
+            self._states = _PingPong((s, flat.numel()), flat, inplace=True)
             self._innovation = flat.new_empty(flat.numel())
-        s = self._pinf.shape[0]
-        target = self._states[0] if self._state.data_ptr() != self._states[0].data_ptr() else self._states[1]
-        self._state, _ = _filter_step(step[:, :s], step[:, s], self._state, flat, target, self._innovation)
+        p_out, p0_out = self._states.next()
+        self._state, mean, _ = _filter_step(
+            step[:, :s], step[:, s], state, flat, p_out, p0_out, self._innovation
+        )
         if out is None:
-            return self._state[0].clone().reshape(y_t.shape)
-        out.view(-1).copy_(self._state[0])
+            return mean.clone().reshape(y_t.shape)
+        out.view(-1).copy_(mean)
         return out
