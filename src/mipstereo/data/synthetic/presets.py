@@ -120,6 +120,25 @@ def handheld_world(rng: np.random.Generator, duration_s: float) -> tuple[Scene, 
     return Scene(tuple(planes)), path
 
 
+def _lengthwise(origin, u, v, size_m: tuple[float, float], axis: int, texture: str, texels_per_m: float,
+                tint: tuple[float, float, float], offset: tuple[float, float], piece_m: float = 30.0
+                ) -> list[Plane]:
+    """A long rectangle cut along ``axis`` (0: u, 1: v) into pieces of ``piece_m`` with one continuous
+    texture. Long thin surfaces (kerbs, lane marks) seen along a street have huge screen bounding
+    boxes; pieces have small ones, which is what the ray caster's cost grows with."""
+    direction = np.asarray(u if axis == 0 else v, np.float64)
+    length = size_m[axis]
+    pieces = []
+    for start in np.arange(0.0, length, piece_m):
+        extent = list(size_m)
+        extent[axis] = float(min(piece_m, length - start))
+        shift = list(offset)
+        shift[axis] += float(start * texels_per_m)
+        pieces.append(rectangle(np.asarray(origin, np.float64) + start * direction, u, v, tuple(extent),
+                                texture, texels_per_m, tint, tuple(shift)))
+    return pieces
+
+
 def driving_world(rng: np.random.Generator, duration_s: float) -> tuple[Scene, CameraPath]:
     """A straight street: road with lane marks, kerbs, sidewalks, building blocks of varying setback
     (their side walls make occlusions), parked cars, poles, and a building closing the view."""
@@ -130,17 +149,18 @@ def driving_world(rng: np.random.Generator, duration_s: float) -> tuple[Scene, C
     ex, ey, ez = np.eye(3)
     planes: list[Plane] = []
     road_half, walk = 6.5, 3.5
-    planes.append(rectangle((-road_half, 0.0, z0), ex, ez, (2 * road_half, z1 - z0), "gravel", 220.0,
-                            (0.45, 0.45, 0.48), _offsets(rng)))
-    # The dashed centre line, 1 cm above the asphalt: one strip, its texture a 3 m dash every 9 m.
-    planes.append(rectangle((-0.08, -0.01, z0), ex, ez, (0.16, z1 - z0), "dashes", TEXTURE_SIZE / 9.0))
+    planes += _lengthwise((-road_half, 0.0, z0), ex, ez, (2 * road_half, z1 - z0), 1, "gravel", 220.0,
+                          (0.45, 0.45, 0.48), _offsets(rng))
+    # The dashed centre line, 1 cm above the asphalt: its texture is a 3 m dash every 9 m.
+    planes += _lengthwise((-0.08, -0.01, z0), ex, ez, (0.16, z1 - z0), 1, "dashes", TEXTURE_SIZE / 9.0,
+                          (1.0, 1.0, 1.0), (0.0, 0.0))
     for side in (-1.0, 1.0):
         kerb_x = side * road_half
-        planes.append(rectangle((kerb_x, -0.15, z0), ez, ey, (z1 - z0, 0.15), "noise", 300.0,
-                                (0.7, 0.7, 0.7), _offsets(rng)))
+        planes += _lengthwise((kerb_x, -0.15, z0), ez, ey, (z1 - z0, 0.15), 0, "noise", 300.0,
+                              (0.7, 0.7, 0.7), _offsets(rng))
         walk_x0 = kerb_x if side > 0 else kerb_x - walk
-        planes.append(rectangle((walk_x0, -0.15, z0), ex, ez, (walk, z1 - z0), "tiles", 256.0,
-                                _tint(rng, 0.1), _offsets(rng)))
+        planes += _lengthwise((walk_x0, -0.15, z0), ex, ez, (walk, z1 - z0), 1, "tiles", 256.0,
+                              _tint(rng, 0.1), _offsets(rng))
         z = z0
         while z < z1:  # building blocks
             width = float(rng.uniform(8.0, 20.0))

@@ -415,8 +415,9 @@ def _box_filtered(geom: ViewGeometry, scene: Scene, atlas: TextureAtlas, surface
     shaded once, at the centroid of its samples (its texture is already filtered to the pixel),
     and the colours are weighted by coverage.
     """
-    sub_x = x[None, :].astype(np.float32) + AA_PATTERN[:, :1]  # [S, K]
-    sub_y = y[None, :].astype(np.float32) + AA_PATTERN[:, 1:]
+    x, y = x.astype(np.float32), y.astype(np.float32)
+    sub_x = x[None, :] + AA_PATTERN[:, :1]  # [S, K]
+    sub_y = y[None, :] + AA_PATTERN[:, 1:]
     n_samples = len(AA_PATTERN)
     hits = cast_points(geom, sub_x, sub_y, seen).plane
     colour = np.zeros((len(x), 3), np.float32)
@@ -426,8 +427,9 @@ def _box_filtered(geom: ViewGeometry, scene: Scene, atlas: TextureAtlas, surface
         if not count.any():
             continue
         inv_count = 1.0 / np.maximum(count, 1).astype(np.float32)
-        cx = (sub_x[:, :rows] * covered).sum(axis=0) * inv_count
-        cy = (sub_y[:, :rows] * covered).sum(axis=0) * inv_count
+        # Uncovered pixels (weight 0) are evaluated at their centre, where the values are sane.
+        cx = np.where(count > 0, (sub_x[:, :rows] * covered).sum(axis=0) * inv_count, x[:rows])
+        cy = np.where(count > 0, (sub_y[:, :rows] * covered).sum(axis=0) * inv_count, y[:rows])
         if column[0] >= 0:
             part = shade(geom, scene, atlas, surfaces, cx, cy, surface_at(geom, column[:rows], cx, cy))
         else:
