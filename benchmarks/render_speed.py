@@ -39,14 +39,17 @@ def parse_sizes(text: str) -> list[tuple[int, int]]:
     return sizes
 
 
-def seconds_per_frame(preset: str, size: tuple[int, int], frames: int, repeats: int, clean: bool) -> float:
-    """Best wall time per frame over ``repeats`` renders of ``frames`` frames (scene setup included)."""
-    best = np.inf
+def seconds_per_frame(preset: str, size: tuple[int, int], frames: int, repeats: int, clean: bool
+                      ) -> tuple[float, float]:
+    """Best wall and best CPU (this process) time per frame over ``repeats`` renders of ``frames``
+    frames, scene setup included. On a shared machine the CPU time is the steadier figure."""
+    best_wall = best_cpu = np.inf
     for repeat in range(repeats):
-        start = time.perf_counter()
+        wall, cpu = time.perf_counter(), time.process_time()
         synthetic.render(preset, frames, size=size, seed=repeat, clean=clean)
-        best = min(best, (time.perf_counter() - start) / frames)
-    return best
+        best_wall = min(best_wall, (time.perf_counter() - wall) / frames)
+        best_cpu = min(best_cpu, (time.process_time() - cpu) / frames)
+    return best_wall, best_cpu
 
 
 def network_seconds(size: tuple[int, int], width: float, repeats: int) -> float:
@@ -77,17 +80,19 @@ def main() -> None:
 
     texture_atlas()  # built once per process (~1 s); not part of a frame's cost
     load = os.getloadavg()[0]
-    lines = ["| preset | size | clean fps | clean ms/frame | corrupted fps | network ms | clean / network |",
-             "|---|---|---:|---:|---:|---:|---:|"]
+    lines = ["| preset | size | clean fps | clean ms/frame | clean CPU ms/frame | corrupted fps "
+             "| corrupted CPU ms/frame | network ms | clean / network |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for size in args.sizes:
         net_s = network_seconds(size, args.net_width, args.repeats) if args.net_width > 0 else float("nan")
         for preset in args.presets.split(","):
-            clean = seconds_per_frame(preset, size, args.frames, args.repeats, clean=True)
-            corrupted = seconds_per_frame(preset, size, args.frames, args.repeats, clean=False)
+            clean, clean_cpu = seconds_per_frame(preset, size, args.frames, args.repeats, clean=True)
+            corrupted, corrupted_cpu = seconds_per_frame(preset, size, args.frames, args.repeats, clean=False)
             ratio = f"{clean / net_s:.2f}" if np.isfinite(net_s) else "-"
             net_text = f"{net_s * 1e3:.0f}" if np.isfinite(net_s) else "-"
             lines.append(f"| {preset} | {size[0]}x{size[1]} | {1 / clean:.1f} | {clean * 1e3:.1f} | "
-                         f"{1 / corrupted:.1f} | {net_text} | {ratio} |")
+                         f"{clean_cpu * 1e3:.1f} | {1 / corrupted:.1f} | {corrupted_cpu * 1e3:.1f} | "
+                         f"{net_text} | {ratio} |")
             print(lines[-1], flush=True)
     load = max(load, os.getloadavg()[0])
     header = (f"## Synthetic renderer speed (issue 3)\n\n"
@@ -96,8 +101,9 @@ def main() -> None:
               f"{torch.__version__} ({torch.get_num_threads()} threads) for the network column. Command: "
               f"`python benchmarks/render_speed.py --frames {args.frames} --repeats {args.repeats} "
               f"--net-width {args.net_width}`. A frame = left + right image, exact disparity, occlusion mask "
-              f"(and the gyro samples); best of {args.repeats} renders of {args.frames} frames; network = "
-              f"DispNetC(width={args.net_width}) forward on one pair, batch 1.\n")
+              f"(and the gyro samples); best of {args.repeats} renders of {args.frames} frames (wall clock, and "
+              f"CPU time of the rendering process, steadier on a shared box); network = "
+              f"DispNetC(width={args.net_width}) forward on one pair, batch 1, wall clock.\n")
     section = header + "\n" + "\n".join(lines) + "\n"
     print()
     print(section)

@@ -15,11 +15,14 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
+from scipy.special import ndtri
 
-__all__ = ["Corruptions", "FrameCorruption", "plan_corruptions", "apply_corruptions", "BAD_KINDS"]
+__all__ = ["Corruptions", "FrameCorruption", "plan_corruptions", "apply_corruptions", "motion_blur",
+           "standard_normal", "BAD_KINDS"]
 
 BAD_KINDS = ("glare", "dropout")
 
@@ -170,11 +173,26 @@ def _glare(image: np.ndarray, frame: FrameCorruption) -> np.ndarray:
                                                                                      np.float32)
 
 
+@lru_cache(maxsize=1)
+def _normal_quantiles() -> np.ndarray:
+    """Standard normal quantiles at the centres of 2**16 equal-probability bins [65536] float32."""
+    return ndtri((np.arange(1 << 16) + 0.5) / (1 << 16)).astype(np.float32)
+
+
+def standard_normal(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+    """Standard normal samples [shape] float32 by inverse-CDF lookup of 16-bit uniform integers.
+
+    Exact up to the 2**-16 probability grid (tails cut at 4.4 sigma); several times faster than
+    ``rng.standard_normal`` for float32 here, which matters at a million samples per frame.
+    """
+    return np.take(_normal_quantiles(), rng.integers(0, 1 << 16, shape, dtype=np.uint16))
+
+
 def _sensor(image: np.ndarray, frame: FrameCorruption, rng: np.random.Generator) -> np.ndarray:
     """Shot and read noise, then clipping and rounding to 8 bits: uint8 [H, W, 3]."""
     if frame.read_noise > 0 or frame.shot_noise > 0:
         std = np.sqrt(frame.read_noise**2 + frame.shot_noise * np.clip(image, 0.0, 255.0))
-        image = image + std * rng.standard_normal(image.shape, dtype=np.float32)
+        image = image + std * standard_normal(rng, image.shape)
     return np.clip(image + 0.5, 0, 255).astype(np.uint8)
 
 

@@ -47,8 +47,9 @@ def resolve_preset(preset: str | Preset, clean: bool = False, **overrides: Any) 
     for name, cls in (("gyro_noise", GyroNoise), ("corruptions", Corruptions)):
         if isinstance(overrides.get(name), dict):
             known = {f.name for f in dataclasses.fields(cls)}
-            if set(overrides[name]) - known:
-                raise ValueError(f"unknown {name} option(s) {', '.join(sorted(set(overrides[name]) - known))}; "
+            unknown_fields = sorted(set(overrides[name]) - known)
+            if unknown_fields:
+                raise ValueError(f"unknown {name} option(s) {', '.join(unknown_fields)}; "
                                  f"valid: {', '.join(sorted(known))}")
             overrides[name] = dataclasses.replace(getattr(preset, name), **overrides[name])
         elif name in overrides and not isinstance(overrides[name], cls):
@@ -112,19 +113,22 @@ def exposure_flows(calib: Calibration, view: RenderedView, path: CameraPath, t: 
     [K^-1 x; w]; at another pose (R', c') it projects through R'^T R K^-1 x + w R'^T (c - c'),
     which also holds for the sky (w = 0, pure rotation).
     """
-    h, w = calib.height, calib.width
-    xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    rays = np.stack([(xs - calib.cx) / calib.fx, (ys - calib.cy) / calib.fy, np.ones_like(xs)], axis=-1)
+    cols = np.arange(calib.width, dtype=np.float64)
+    rows = np.arange(calib.height, dtype=np.float64)
+    ray_x = ((cols - calib.cx) / calib.fx).astype(np.float32)[None, :]  # K^-1 x, one row and one column
+    ray_y = ((rows - calib.cy) / calib.fy).astype(np.float32)[:, None]
     p, R = path.pose(np.array([t - exposure_s / 2, t + exposure_s / 2]))
     centres = p + R[:, :, 0] * baseline_m  # the right camera sits a baseline along the x axis
     out = []
     for k in range(2):
         rotation = (R[k].T @ view.geometry.R).astype(np.float32)
         shift = (R[k].T @ (view.geometry.c - centres[k])).astype(np.float32)
-        moved = rays @ rotation.T + view.inverse_depth[..., None] * shift
-        z = np.maximum(moved[..., 2], 1e-6)
-        flow = np.stack([calib.fx * moved[..., 0] / z + calib.cx - xs,
-                         calib.fy * moved[..., 1] / z + calib.cy - ys], axis=-1)
+        moved = [(m[0] * ray_x + m[2]) + m[1] * ray_y + s * view.inverse_depth
+                 for m, s in zip(rotation, shift, strict=True)]
+        inv_z = 1.0 / np.maximum(moved[2], np.float32(1e-6))
+        flow = np.empty((calib.height, calib.width, 2), np.float32)
+        flow[..., 0] = moved[0] * inv_z * np.float32(calib.fx) + (calib.cx - cols).astype(np.float32)
+        flow[..., 1] = moved[1] * inv_z * np.float32(calib.fy) + (calib.cy - rows).astype(np.float32)[:, None]
         out.append(flow)
     return out[0], out[1]
 
