@@ -18,6 +18,7 @@ import cv2
 import imageio.v3 as iio
 import numpy as np
 import pytest
+from scipy import stats
 from scipy.spatial.transform import Rotation
 from skimage.metrics import peak_signal_noise_ratio
 
@@ -25,7 +26,7 @@ from mipstereo import cli
 from mipstereo.data import folder
 from mipstereo.data.synthetic import PRESETS, CameraPath, Corruptions, GyroNoise, Scene, build_world, render
 from mipstereo.data.synthetic.camera_path import Sines
-from mipstereo.data.synthetic.corruptions import motion_blur
+from mipstereo.data.synthetic.corruptions import motion_blur, standard_normal
 from mipstereo.data.synthetic.generate import exposure_flows, render_frame, stereo_calibration
 from mipstereo.data.synthetic.imu import clean_rates, simulate_gyro
 from mipstereo.data.synthetic.scene import box, rectangle
@@ -239,6 +240,12 @@ def test_bad_frames_are_recorded_and_visibly_bad(kind):
         brightening = [v.mean() - c.mean() for v, c in zip(views, (clean.left[1], clean.right[1]), strict=True)]
         assert max(brightening) > 50
     assert np.abs(seq.left[0].astype(float) - clean.left[0]).mean() < 10  # good frames stay good
+
+
+def test_sensor_noise_sampler_is_standard_normal():
+    samples = standard_normal(np.random.default_rng(0), (200_000,)).astype(np.float64)
+    assert stats.kstest(samples, "norm").pvalue > 0.01
+    assert abs(samples.mean()) < 0.01 and abs(samples.std() - 1.0) < 0.01
 
 
 def test_motion_blur_with_constant_flow_is_a_box_filter_along_it():

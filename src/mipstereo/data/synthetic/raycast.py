@@ -294,7 +294,7 @@ class Surfaces:
 
     Attributes:
         offset_s, offset_t: float32 [P + 1] texture offsets (texels) along u and v.
-        gain: float32 [3, P + 1] RGB gains.
+        gain: float32 [P + 1, 3] RGB gains.
         atlas_y: float32 [P + 1] atlas y of texel (0, 0) of the plane's texture minus half a texel
             (remap addresses texel centres); the same at every level.
         level_x: float32 [n_levels] atlas x of texel (0, 0) of each level minus half a texel.
@@ -311,10 +311,9 @@ class Surfaces:
         arr = scene.arrays
         texture = np.array([atlas.index(p.texture) for p in scene.planes] + [0], np.int64)
         offset = np.concatenate([arr["offset_texels"], np.zeros((1, 2))]).astype(np.float32)
-        gain = np.concatenate([arr["gain"], np.zeros((1, 3), np.float32)]).T
-        return cls(np.ascontiguousarray(offset[:, 0]), np.ascontiguousarray(offset[:, 1]),
-                   np.ascontiguousarray(gain), atlas.texture_y[texture] - np.float32(0.5),
-                   atlas.level_x - np.float32(0.5))
+        gain = np.concatenate([arr["gain"], np.zeros((1, 3), np.float32)])
+        return cls(np.ascontiguousarray(offset[:, 0]), np.ascontiguousarray(offset[:, 1]), gain,
+                   atlas.texture_y[texture] - np.float32(0.5), atlas.level_x - np.float32(0.5))
 
 
 def _sky(geom: ViewGeometry, scene: Scene, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -353,23 +352,22 @@ def shade(geom: ViewGeometry, scene: Scene, atlas: TextureAtlas, surfaces: Surfa
     level += np.float32(LOD_BIAS)
     np.clip(level, np.float32(0.0), np.float32(top), out=level)
     base = np.minimum(level.astype(np.int32), np.int32(top - 1))  # level >= 0, so truncation is floor
-    frac = (level - base.astype(np.float32))[..., None]
+    frac = level - base.astype(np.float32)
     scale = np.exp2(-base.astype(np.float32))
     atlas_y = np.take(surfaces.atlas_y, index)
-    colour = None
+    samples = []
     for k in (0, 1):
         map_x = coords[0] * scale + np.take(surfaces.level_x, base + np.int32(k))
         map_y = coords[1] * scale + atlas_y
-        sample = _remap(atlas.image, map_x, map_y).astype(np.float32)
-        if colour is None:
-            colour = sample
-            scale *= np.float32(0.5)
-        else:
-            sample -= colour
-            sample *= frac
-            colour += sample
-    for channel in range(3):
-        colour[..., channel] *= np.take(surfaces.gain[channel], index)
+        samples.append(_remap(atlas.image, map_x, map_y))
+        scale *= np.float32(0.5)
+    # Blend the two levels in 8 bits (half a grey level of rounding, below any sensor noise),
+    # then apply each plane's RGB gain.
+    image_shape = frac.shape if frac.ndim == 2 else (1, frac.size)  # OpenCV wants [rows, cols, 3]
+    blended = cv2.blendLinear(samples[0].reshape(*image_shape, 3), samples[1].reshape(*image_shape, 3),
+                              (1.0 - frac).reshape(image_shape), frac.reshape(image_shape))
+    gain = np.take(surfaces.gain, index, axis=0).reshape(*image_shape, 3)
+    colour = cv2.multiply(blended, gain, dtype=cv2.CV_32F).reshape(*frac.shape, 3)
     if not hit.all():
         colour[~hit] = _sky(geom, scene, x[~hit], y[~hit])
     return colour
