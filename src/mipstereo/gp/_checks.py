@@ -20,21 +20,31 @@ def check_latents(y: Any, name: str = "y") -> Tensor:
         raise ValueError(f"{name} must be floating point, got {y.dtype}")
     if y.shape[0] < 1 or y.shape[1] < 1:
         raise ValueError(f"{name} must have at least one frame and one dimension, got {tuple(y.shape)}")
-    low, high = torch.aminmax(y.detach())
-    if not (math.isfinite(float(low)) and math.isfinite(float(high))):
-        frame, dim = _first_nonfinite(y.detach())
+    bad = first_nonfinite(y.detach())
+    if bad is not None:
+        frame, dim = bad
         raise ValueError(f"{name} must be finite, got {float(y[frame, dim])} at frame {frame}, dim {dim}")
     return y
 
 
-def _first_nonfinite(y: Tensor) -> tuple[int, int]:
-    # Row blocks, so locating the bad value never allocates a mask the size of y.
+def sum_of_squares_is_finite(x: Tensor) -> bool:
+    """A one-pass screen for NaN/inf: they make Σx² non-finite (so can overflow, so a False needs a second
+    look). torch.dot is used because it is several times faster than a reduction on this box."""
+    flat = x.reshape(-1)
+    return math.isfinite(float(torch.dot(flat, flat)))
+
+
+def first_nonfinite(y: Tensor) -> tuple[int, int] | None:
+    """(frame, dim) of the first NaN/inf in y [N, D], or None; row blocks keep the screen's memory small."""
     rows = max(1, (1 << 22) // max(1, y.shape[1]))
     for start in range(0, y.shape[0], rows):
-        bad = torch.nonzero(~torch.isfinite(y[start : start + rows]))
+        block = y[start : start + rows]
+        if sum_of_squares_is_finite(block):
+            continue
+        bad = torch.nonzero(~torch.isfinite(block))
         if bad.numel():
             return start + int(bad[0, 0]), int(bad[0, 1])
-    raise AssertionError("aminmax saw a non-finite value that isfinite cannot find")
+    return None
 
 
 def check_inputs(inputs: Any, n: int, columns: int, device: torch.device, name: str = "inputs") -> Tensor:

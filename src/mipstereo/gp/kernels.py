@@ -76,18 +76,19 @@ class _TorchOps:
 
 
 class _FloatOps:
-    """The same operations for NumPy float64 scalars and arrays (the streaming filter's per-frame path)."""
+    """The same operations for Python floats (the streaming filter's per-frame path): plain float
+    arithmetic costs tens of nanoseconds where a NumPy scalar operation costs about a microsecond."""
 
-    exp = staticmethod(np.exp)
-    expm1 = staticmethod(np.expm1)
-
-    @staticmethod
-    def gammainc3(u: Any) -> Any:
-        return scipy.special.gammainc(3.0, u)
+    exp = staticmethod(math.exp)
+    expm1 = staticmethod(math.expm1)
 
     @staticmethod
-    def clamp_max(x: Any, limit: float) -> Any:
-        return np.minimum(x, limit)
+    def gammainc3(u: float) -> float:
+        return float(scipy.special.gammainc(3.0, u))
+
+    @staticmethod
+    def clamp_max(x: float, limit: float) -> float:
+        return min(x, limit)
 
 
 def _matern32_entries(dt: Any, lam: Any, gamma2: Any, ops: type) -> tuple[tuple[Any, ...], tuple[Any, ...]]:
@@ -214,7 +215,7 @@ class Matern32(nn.Module):
         gamma2, lam = float(self.magnitude.detach()), math.sqrt(3.0) / float(self.lengthscale.detach())
 
         def step(gap: float) -> tuple[np.ndarray, np.ndarray]:
-            (a00, a01, a10, a11), (q00, q01, q11) = _matern32_entries(np.float64(gap), lam, gamma2, _FloatOps)
+            (a00, a01, a10, a11), (q00, q01, q11) = _matern32_entries(float(gap), lam, gamma2, _FloatOps)
             return np.array([[a00, a01], [a10, a11]]), np.array([[q00, q01], [q01, q11]])
 
         return np.diag([gamma2, gamma2 * lam * lam]), step

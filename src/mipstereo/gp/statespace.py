@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ._checks import check_inputs, check_latents, check_noise_var
+from ._checks import check_inputs, check_latents, check_noise_var, sum_of_squares_is_finite
 from .dense import dense_posterior, pairwise_distance
 from .kernels import Kernel, Matern32, Product
 
@@ -499,7 +499,8 @@ def log_marginal_likelihood(y: Tensor, inputs: Any, kernel: Kernel, noise_var: A
 class StreamingFilter:
     """Causal GP fusion one frame at a time, for real-time use: ``update(y_t, input_t) -> mean_t``.
 
-    Memory is one [s, D] state and its s×s covariance, whatever the number of frames seen. The result
+    Memory is two [s+1, D] buffers and an s×s covariance, whatever the number of frames seen, and the
+    D-wide work per frame is one copy of y_t, one [s, s+1] @ [s+1, D] product and the copy out. The result
     equals ``posterior(..., method="filter")`` row by row. The kernel's hyperparameters are read at
     construction and at :meth:`reset`.
 
@@ -518,12 +519,12 @@ class StreamingFilter:
         self._pinf, self._state_space = self.kernel.numpy_state_space()
         self._last_input: np.ndarray | None = None
         self._cov: np.ndarray | None = None
-        self._state: Tensor | None = None
-        self._states: _PingPong | None = None
-        self._innovation: Tensor | None = None
+        self._stacks: list[Tensor] | None = None  # two [s+1, D]: state rows, then this frame's y
         self.variance: float | None = None
 
     def _gap(self, input_t: Any) -> np.ndarray | None:
+        if isinstance(input_t, Tensor):
+            input_t = input_t.detach().cpu().numpy()
         value = np.asarray(input_t, dtype=np.float64).reshape(-1)
         if value.size != self._columns or not np.isfinite(value).all():
             raise ValueError(
@@ -539,7 +540,7 @@ class StreamingFilter:
         return gap
 
     def _gains(self, gap: np.ndarray | None) -> np.ndarray:
-        """Returns [A | K] [s, s+1] for this frame and advances the covariance."""
+        """[Ā | K] [s, s+1] for this frame (m_t = Ā m_{t−1} + K y_t, Ā = (I − K H) A); advances P."""
         if gap is None:
             a, predicted = np.zeros_like(self._pinf), self._pinf
         else:
@@ -551,7 +552,10 @@ class StreamingFilter:
         cov = predicted - np.outer(gain, gain) * innovation_var
         self._cov = 0.5 * (cov + cov.T)
         self.variance = float(self._cov[0, 0])
-        return np.concatenate([a, gain[:, None]], 1)
+        step = np.empty((a.shape[0], a.shape[0] + 1))
+        step[:, :-1] = a - np.outer(gain, a[0])
+        step[:, -1] = gain
+        return step
 
     @torch.no_grad()
     def update(self, y_t: Tensor, input_t: Any, out: Tensor | None = None) -> Tensor:
@@ -569,7 +573,7 @@ class StreamingFilter:
         if not isinstance(y_t, Tensor) or not y_t.is_floating_point():
             raise ValueError(f"y_t must be a floating-point torch.Tensor, got {type(y_t).__name__}")
         flat = y_t.reshape(-1)
-        state = self._state
+        state = self._stacks[0] if self._stacks is not None else None
         if state is not None and (
             flat.shape != state.shape[1:] or flat.dtype != state.dtype or flat.device != state.device
         ):
@@ -577,20 +581,19 @@ class StreamingFilter:
                 f"y_t has {flat.numel()} {flat.dtype} values on {flat.device} but earlier frames had "
                 f"{state.shape[1]} {state.dtype} on {state.device}; call reset() to start a new sequence"
             )
-        low, high = torch.aminmax(flat)
-        if not bool(torch.isfinite(low) & torch.isfinite(high)):
-            raise ValueError(f"y_t must be finite, got {float(low)}..{float(high)} (frame input {input_t!r})")
+        if not sum_of_squares_is_finite(flat) and not bool(torch.isfinite(flat).all()):
+            bad = int(torch.nonzero(~torch.isfinite(flat))[0, 0])
+            raise ValueError(f"y_t must be finite, got {float(flat[bad])} at element {bad}")
         step = torch.from_numpy(self._gains(self._gap(input_t))).to(device=flat.device, dtype=flat.dtype)
         s = step.shape[0]
-        if state is None:
-            state = flat.new_zeros(s, flat.numel())
-            self._states = _PingPong((s, flat.numel()), flat, inplace=True)
-            self._innovation = flat.new_empty(flat.numel())
-        p_out, p0_out = self._states.next()
-        self._state, mean, _ = _filter_step(
-            step[:, :s], step[:, s], state, flat, p_out, p0_out, self._innovation
-        )
+        if self._stacks is None:
+            # [m; y] stacked, so the whole update is one small matrix product: m_t = [Ā | K] [m_{t−1}; y_t].
+            self._stacks = [flat.new_zeros(s + 1, flat.numel()) for _ in range(2)]
+        previous, current = self._stacks
+        previous[s].copy_(flat)
+        torch.mm(step, previous, out=current[:s])
+        self._stacks = [current, previous]
         if out is None:
-            return mean.clone().reshape(y_t.shape)
-        out.view(-1).copy_(mean)
+            return current[0].clone().reshape(y_t.shape)
+        out.view(-1).copy_(current[0])
         return out
