@@ -24,7 +24,16 @@ from skimage.metrics import peak_signal_noise_ratio
 
 from mipstereo import cli
 from mipstereo.data import folder
-from mipstereo.data.synthetic import PRESETS, CameraPath, Corruptions, GyroNoise, Scene, build_world, render
+from mipstereo.data.synthetic import (
+    PRESETS,
+    CameraPath,
+    Corruptions,
+    FrameCorruption,
+    GyroNoise,
+    Scene,
+    build_world,
+    render,
+)
 from mipstereo.data.synthetic.camera_path import Sines
 from mipstereo.data.synthetic.corruptions import motion_blur, standard_normal
 from mipstereo.data.synthetic.generate import exposure_flows, render_frame, stereo_calibration
@@ -134,7 +143,7 @@ def test_box_in_front_of_wall_occludes_a_band_as_wide_as_the_disparity_jump():
     band = np.flatnonzero(occluded[row, int(d_wall) + 2:int(np.ceil(box_left))]) + int(d_wall) + 2
     assert abs(len(band) - (d_box - d_wall)) <= 1.0
     assert band.min() >= box_left - (d_box - d_wall) - 1 and band.max() < box_left
-    assert not occluded[row, int(box_right) + 1:].any(), "the left camera sees no hidden wall right of the box"
+    assert not occluded[row, int(box_right) + 1:].any(), "no hidden wall right of the box in the left view"
     assert occluded[row, :int(d_wall - 0.5)].all(), "wall columns that leave the right view are occluded"
     # Consistency with the images: hidden pixels cannot be warped, visible ones can.
     error = np.abs(warp_right_to_left(seq.right[0], d).astype(float) - seq.left[0]).mean(axis=-1)
@@ -168,8 +177,8 @@ def test_gyro_rates_are_in_the_camera_frame():
     rate, pitch = 0.7, 0.3
     t = np.arange(0, 1.0, 0.005)
     omega = clean_rates(static_path((0.0, 0.0, 0.0), yaw_rate=rate, pitch=pitch), t)
-    np.testing.assert_allclose(omega, np.tile([0.0, rate * np.cos(pitch), -rate * np.sin(pitch)], (len(t), 1)),
-                               atol=1e-9)
+    expected = np.tile([0.0, rate * np.cos(pitch), -rate * np.sin(pitch)], (len(t), 1))
+    np.testing.assert_allclose(omega, expected, atol=1e-9)
 
 
 def test_gyro_noise_has_the_stated_densities():
@@ -237,7 +246,8 @@ def test_bad_frames_are_recorded_and_visibly_bad(kind):
         assert any((v.reshape(v.shape[0], -1) == 0).all(axis=1).any() for v in views)
         assert not (seq.left[0].reshape(SMALL[0], -1) == 0).all(axis=1).any()
     else:
-        brightening = [v.mean() - c.mean() for v, c in zip(views, (clean.left[1], clean.right[1]), strict=True)]
+        references = (clean.left[1], clean.right[1])
+        brightening = [v.mean() - c.mean() for v, c in zip(views, references, strict=True)]
         assert max(brightening) > 50
     assert np.abs(seq.left[0].astype(float) - clean.left[0]).mean() < 10  # good frames stay good
 
@@ -246,6 +256,20 @@ def test_sensor_noise_sampler_is_standard_normal():
     samples = standard_normal(np.random.default_rng(0), (200_000,)).astype(np.float64)
     assert stats.kstest(samples, "norm").pvalue > 0.01
     assert abs(samples.mean()) < 0.01 and abs(samples.std() - 1.0) < 0.01
+
+
+def test_corruptions_can_be_set_frame_by_frame():
+    plan = [FrameCorruption(), FrameCorruption(gains=(1.5, 1.5)),
+            FrameCorruption(kind="dropout", views=(False, True), size=1.0)]
+    seq = render("handheld", 3, size=SMALL, seed=10, corruptions=plan)
+    clean = render("handheld", 3, size=SMALL, seed=10, clean=True)
+    np.testing.assert_array_equal(seq.left[0], clean.left[0])
+    np.testing.assert_allclose(seq.left[1].astype(float), np.clip(1.5 * clean.left[1].astype(float), 0, 255),
+                               atol=1.0)
+    assert (seq.right[2] == 0).all() and np.array_equal(seq.left[2], clean.left[2])
+    np.testing.assert_array_equal(seq.extras["bad_frames"], [False, False, True])
+    with pytest.raises(ValueError, match="2 per-frame corruptions for 3 frames"):
+        render("handheld", 3, size=SMALL, corruptions=plan[:2])
 
 
 def test_motion_blur_with_constant_flow_is_a_box_filter_along_it():

@@ -10,7 +10,12 @@ from tqdm import tqdm
 
 from mipstereo.data.sequence import Calibration, Poses, Sequence
 from mipstereo.data.synthetic.camera_path import CameraPath
-from mipstereo.data.synthetic.corruptions import Corruptions, apply_corruptions, plan_corruptions
+from mipstereo.data.synthetic.corruptions import (
+    Corruptions,
+    FrameCorruption,
+    apply_corruptions,
+    plan_corruptions,
+)
 from mipstereo.data.synthetic.imu import GyroNoise, simulate_gyro
 from mipstereo.data.synthetic.presets import PRESETS, Preset
 from mipstereo.data.synthetic.raycast import RenderedView, Surfaces, cast_points, render_view
@@ -32,8 +37,9 @@ def resolve_preset(preset: str | Preset, clean: bool = False, **overrides: Any) 
     """The preset (by name or as given) with fields replaced by ``overrides``.
 
     Nested options may be given as dicts of their fields, e.g.
-    ``corruptions={"bad_frame_prob": 0.2}`` or ``gyro_noise={"bias_std": 0.0}``. ``clean`` turns
-    every image corruption and all gyro noise off (after the overrides).
+    ``corruptions={"bad_frame_prob": 0.2}`` or ``gyro_noise={"bias_std": 0.0}``; ``corruptions``
+    may also be a per-frame list of :class:`FrameCorruption` (one per frame, used as given).
+    ``clean`` turns every image corruption and all gyro noise off (after the overrides).
     """
     if isinstance(preset, str):
         if preset not in PRESETS:
@@ -44,7 +50,14 @@ def resolve_preset(preset: str | Preset, clean: bool = False, **overrides: Any) 
     if unknown:
         raise ValueError(f"unknown option(s) {', '.join(sorted(unknown))} for preset {preset.name!r}; "
                          f"valid: {', '.join(sorted(fields))}")
+    if isinstance(overrides.get("corruptions"), (list, tuple)):
+        plan = tuple(overrides["corruptions"])
+        if not all(isinstance(frame, FrameCorruption) for frame in plan):
+            raise ValueError("a per-frame corruptions list must hold FrameCorruption entries")
+        overrides["corruptions"] = plan
     for name, cls in (("gyro_noise", GyroNoise), ("corruptions", Corruptions)):
+        if name == "corruptions" and isinstance(overrides.get(name), tuple):
+            continue
         if isinstance(overrides.get(name), dict):
             known = {f.name for f in dataclasses.fields(cls)}
             unknown_fields = sorted(set(overrides[name]) - known)
@@ -199,8 +212,13 @@ def render(preset: str | Preset, n_frames: int, size: tuple[int, int] = (256, 51
     positions, rotations = path.pose(times)
     gyro = simulate_gyro(path, float(times[-1]), config.imu_rate_hz, config.gyro_noise,
                          np.random.default_rng([int(seed), _STREAM_IMU]))
-    plan = plan_corruptions(config.corruptions, n_frames,
-                            np.random.default_rng([int(seed), _STREAM_CORRUPTIONS]))
+    if isinstance(config.corruptions, tuple):
+        if len(config.corruptions) != n_frames:
+            raise ValueError(f"{len(config.corruptions)} per-frame corruptions for {n_frames} frames")
+        plan = list(config.corruptions)
+    else:
+        plan = plan_corruptions(config.corruptions, n_frames,
+                                np.random.default_rng([int(seed), _STREAM_CORRUPTIONS]))
 
     h, w = calib.height, calib.width
     left = np.empty((n_frames, h, w, 3), np.uint8)

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mipstereo.data.synthetic.camera_path import CameraPath, driving_path, handheld_path, orbit_path
-from mipstereo.data.synthetic.corruptions import Corruptions
+from mipstereo.data.synthetic.corruptions import Corruptions, FrameCorruption
 from mipstereo.data.synthetic.imu import GyroNoise
 from mipstereo.data.synthetic.scene import Plane, Scene, box, rectangle, room
 from mipstereo.data.synthetic.textures import POSTERS, TEXTURE_SIZE
@@ -44,7 +44,8 @@ class Preset:
             672 px wide), 0.58 is KITTI's (721 px at 1242).
         baseline_m: stereo baseline; 0.12 m is a ZED, 0.54 m KITTI.
         gyro_noise: the gyro's error model.
-        corruptions: the image corruptions.
+        corruptions: the image corruptions: options drawn per frame (:class:`Corruptions`) or a
+            per-frame list of :class:`FrameCorruption`, one per frame, used as given.
     """
 
     name: str
@@ -54,7 +55,7 @@ class Preset:
     focal_ratio: float = 0.55
     baseline_m: float = 0.12
     gyro_noise: GyroNoise = field(default_factory=GyroNoise)
-    corruptions: Corruptions = field(default_factory=Corruptions)
+    corruptions: Corruptions | tuple[FrameCorruption, ...] = field(default_factory=Corruptions)
 
     def __post_init__(self) -> None:
         for name in ("fps", "imu_rate_hz", "focal_ratio", "baseline_m"):
