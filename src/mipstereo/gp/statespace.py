@@ -84,6 +84,25 @@ def _sym(m: Tensor) -> Tensor:
     return 0.5 * (m + m.transpose(-1, -2))
 
 
+def small_solve(a: Tensor, b: Tensor) -> Tensor:
+    """Solve a x = b for a batch of small systems, a [B, s, s], b [B, s, m], by Gauss–Jordan elimination
+    with partial pivoting, vectorised over the batch (s steps of a few elementwise operations).
+
+    torch.linalg.solve handles a batch one LAPACK call per matrix, which costs ~10 µs per 2×2 system on
+    CPU — more than everything else in a long sequence put together. Out of place, so differentiable.
+    """
+    s = a.shape[-1]
+    m = torch.cat([a, b], -1)
+    rows = torch.arange(s, device=a.device)
+    for j in range(s):
+        pivot = j + m[:, j:, j].abs().argmax(-1, keepdim=True)  # [B, 1]
+        order = torch.where(rows == j, pivot, torch.where(rows == pivot, j, rows))  # swap rows j, pivot
+        m = m.gather(1, order[:, :, None].expand_as(m))
+        pivot_row = m[:, j : j + 1, :] / m[:, j : j + 1, j : j + 1]
+        m = torch.where((rows == j)[None, :, None], pivot_row, m - m[:, :, j : j + 1] * pivot_row)
+    return m[:, :, s:]
+
+
 def _scan(
     elements: tuple[Tensor, ...], combine: Callable[..., tuple[Tensor, ...]], reverse: bool
 ) -> tuple[Tensor, ...]:
@@ -113,12 +132,12 @@ def _combine_filter(
     2021, Lemma 8): element i precedes element j."""
     eye = torch.eye(a_i.shape[-1], dtype=a_i.dtype, device=a_i.device)
     m = eye + c_i @ j_j
-    solved = torch.linalg.solve(m, torch.cat([a_i, c_i], -1))
+    solved = small_solve(m, torch.cat([a_i, c_i], -1))
     s = a_i.shape[-1]
     a_ij = a_j @ solved[..., :s]
     c_ij = _sym(a_j @ solved[..., s:] @ a_j.transpose(-1, -2)) + c_j
     # (I + J_j C_i)⁻¹ = (I + C_i J_j)⁻ᵀ because C and J are symmetric.
-    j_ij = _sym(a_i.transpose(-1, -2) @ torch.linalg.solve(m.transpose(-1, -2), j_j @ a_i)) + j_i
+    j_ij = _sym(a_i.transpose(-1, -2) @ small_solve(m.transpose(-1, -2), j_j @ a_i)) + j_i
     return a_ij, c_ij, j_ij
 
 
@@ -153,7 +172,7 @@ def _smoother_gains(f: _Filtered) -> tuple[Tensor, Tensor]:
     """RTS gains G_k = P_k A_{k+1}ᵀ (P⁻_{k+1})⁻¹ (G_{N−1} = 0) and L_k = P_k − G_k P⁻_{k+1} G_kᵀ, [N, s, s]:
     the smoothed covariance obeys P^s_k = L_k + G_k P^s_{k+1} G_kᵀ."""
     a_next, p = f.transition[1:], f.filtered
-    gain_t = torch.linalg.solve(f.predicted[1:], a_next @ p[:-1])
+    gain_t = small_solve(f.predicted[1:], a_next @ p[:-1])
     gain = torch.cat([gain_t.transpose(-1, -2), torch.zeros_like(p[:1])])
     propagated = torch.cat([a_next @ p[:-1], torch.zeros_like(p[:1])])
     return gain, _sym(p - gain @ propagated)
