@@ -79,19 +79,18 @@ def warp_right_to_left(right: np.ndarray, disparity: np.ndarray) -> np.ndarray:
 
 
 def nearest_depth(scene: Scene, centre: np.ndarray, direction: np.ndarray) -> float:
-    """Ray/rectangle intersection written from the plane description alone: the smallest t > 0
-    with centre + t * direction inside a rectangle, or inf."""
-    best = np.inf
-    for plane in scene.planes:
-        denom = plane.normal @ direction
-        if abs(denom) < 1e-12:
-            continue
-        t = plane.normal @ (plane.origin - centre) / denom
-        point = centre + t * direction - plane.origin
-        a, b = point @ plane.u, point @ plane.v
-        if t > 0 and 0 <= a <= plane.size_m[0] and 0 <= b <= plane.size_m[1]:
-            best = min(best, t)
-    return best
+    """Ray/rectangle intersection written from the planes' attributes alone: the smallest t > 0 with
+    centre + t * direction inside a rectangle, or inf."""
+    origin = np.array([p.origin for p in scene.planes])
+    u, v = np.array([p.u for p in scene.planes]), np.array([p.v for p in scene.planes])
+    normal = np.cross(u, v)
+    size = np.array([p.size_m for p in scene.planes])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.einsum("pi,pi->p", normal, origin - centre) / (normal @ direction)
+    point = centre + t[:, None] * direction - origin
+    a, b = np.einsum("pi,pi->p", point, u), np.einsum("pi,pi->p", point, v)
+    inside = (t > 0) & (a >= 0) & (a <= size[:, 0]) & (b >= 0) & (b <= size[:, 1])
+    return float(t[inside].min()) if inside.any() else np.inf
 
 
 # ----------------------------------------------------------------------------- ground truth
@@ -153,23 +152,40 @@ def test_box_in_front_of_wall_occludes_a_band_as_wide_as_the_disparity_jump():
 
 def test_disparities_stay_within_the_small_networks_range():
     for preset in PRESETS:
-        seq = render(preset, 25, size=(32, 128), seed=3, clean=True, fps=1.0)  # 25 s of motion
-        max_at_512 = float(seq.disparity.max()) * 512 / 128
+        seq = render(preset, 12, size=(16, 64), seed=3, clean=True, fps=0.5)  # 24 s of motion
+        max_at_512 = float(seq.disparity.max()) * 512 / 64
         assert 3.0 < max_at_512 <= 120.0, f"{preset}: max disparity {max_at_512:.0f} px at 512 wide"
 
 
 # ------------------------------------------------------------------------------------------ gyro
 
 
-@pytest.mark.parametrize("preset", sorted(PRESETS))
-def test_integrated_clean_gyro_reproduces_the_poses(preset):
-    seq = render(preset, 100, size=(16, 24), seed=4, clean=True)
-    R = integrate_gyro(seq.gyro.t, seq.gyro.omega, seq.times, R0=seq.poses.R[0])
+def relative_rotation_error_deg(seq_gyro, times: np.ndarray, R_poses: np.ndarray) -> np.ndarray:
+    """Angle between R_0^T R_i from the integrated gyro and from the poses, per frame [N] degrees."""
+    R = integrate_gyro(seq_gyro.t, seq_gyro.omega, times, R0=R_poses[0])
     relative_gyro = Rotation.from_matrix(R[0].T @ R)
-    relative_poses = Rotation.from_matrix(seq.poses.R[0].T @ seq.poses.R)
-    error_deg = np.degrees((relative_gyro.inv() * relative_poses).magnitude())
-    assert error_deg.max() < 0.05
+    relative_poses = Rotation.from_matrix(R_poses[0].T @ R_poses)
     assert np.degrees(relative_poses.magnitude()).max() > 1.0, "the path should actually rotate"
+    return np.degrees((relative_gyro.inv() * relative_poses).magnitude())
+
+
+def test_integrated_clean_gyro_of_a_rendered_sequence_reproduces_its_poses():
+    seq = render("handheld", 100, size=(8, 12), seed=4, clean=True)  # the images do not matter here
+    assert relative_rotation_error_deg(seq.gyro, seq.times, seq.poses.R).max() < 0.05
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+def test_integrated_clean_gyro_reproduces_the_path(preset):
+    # What render does for its gyro and poses, without the images (the driving street is slow to draw).
+    config = PRESETS[preset]
+    _, path = build_world(preset, 100, seed=4)
+    times = np.arange(100) / config.fps
+    _, R = path.pose(times)
+    gyro = simulate_gyro(path, times[-1], config.imu_rate_hz, GyroNoise.off(), np.random.default_rng(0))
+    assert relative_rotation_error_deg(gyro, times, R).max() < 0.05
+    short = render(preset, 3, size=(8, 12), seed=4, clean=True)
+    np.testing.assert_allclose(short.poses.R, R[:3], atol=1e-12)
+    np.testing.assert_allclose(short.gyro.omega, gyro.omega[:len(short.gyro)], atol=1e-9)
 
 
 def test_gyro_rates_are_in_the_camera_frame():
@@ -344,11 +360,11 @@ def test_preset_fields_are_overridable():
 
 def test_synth_writes_a_folder_that_loads_back(tmp_path, capsys):
     out = tmp_path / "seq"
-    argv = ["synth", "--preset", "handheld", "--frames", "3", "--size", "32x64", "--seed", "1",
+    argv = ["synth", "--preset", "handheld", "--frames", "2", "--size", "32x64", "--seed", "1",
             "--out", str(out), "--preview"]
     assert cli.main(argv) == 0
     loaded = folder.load(out)
-    expected = render("handheld", 3, size=(32, 64), seed=1)
+    expected = render("handheld", 2, size=(32, 64), seed=1)
     np.testing.assert_array_equal(np.asarray(loaded.left), expected.left)
     np.testing.assert_array_equal(np.asarray(loaded.right), expected.right)
     np.testing.assert_allclose(np.asarray(loaded.disparity), expected.disparity, atol=1 / 512 + 1e-6)
@@ -361,8 +377,8 @@ def test_synth_writes_a_folder_that_loads_back(tmp_path, capsys):
     assert cli.main(argv) == 2  # refuses to overwrite
     assert "not empty" in capsys.readouterr().err
     assert cli.main([*argv, "--force", "--clean"]) == 0
-    assert np.abs(np.asarray(folder.load(out).left) - render("handheld", 3, (32, 64), seed=1, clean=True).left
-                  ).max() == 0
+    clean = render("handheld", 2, (32, 64), seed=1, clean=True)
+    np.testing.assert_array_equal(np.asarray(folder.load(out).left), clean.left)
 
 
 def test_synth_rejects_a_bad_size(tmp_path, capsys):
