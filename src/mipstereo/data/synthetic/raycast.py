@@ -15,8 +15,10 @@ fx * baseline * w, exactly.
 Texturing samples a mip-mapped atlas (``textures.texture_atlas``) trilinearly, the level chosen
 from the exact Jacobian of the pixel-to-texel map so that both views are filtered to the same
 band limit and warping one into the other with the true disparity reproduces it (the photometric
-check of the tests). Pixels where the visible surface changes are supersampled (box filter), so
-creases and silhouettes are anti-aliased too.
+check of the tests). Pixels where the visible surface changes (with visible contrast) are
+box-filtered: 8 depth samples give each surface's coverage of the pixel and each surface is shaded
+once at the centroid of its samples, so creases and silhouettes are anti-aliased too. Depth,
+disparity and the visible plane stay point samples at pixel centres.
 """
 
 from __future__ import annotations
