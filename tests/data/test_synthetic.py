@@ -32,6 +32,7 @@ from mipstereo.data.synthetic import (
     GyroNoise,
     Scene,
     build_world,
+    raycast,
     render,
 )
 from mipstereo.data.synthetic.camera_path import Sines
@@ -126,6 +127,18 @@ def test_depth_from_disparity_is_the_distance_along_the_ray(preset, rng):
             else:
                 np.testing.assert_allclose(calib.fx * calib.baseline_m / d, depth, rtol=1e-4,
                                            err_msg=f"frame {i} pixel ({x}, {y})")
+
+
+def test_small_planes_tested_together_give_the_same_buffer_as_one_by_one(monkeypatch):
+    scene, path = build_world("driving", 20, seed=2)
+    calib = stereo_calibration(PRESETS["driving"], SMALL)
+    p, R = path.pose(np.array([1.0]))
+    geom = raycast.view_geometry(scene, calib, R[0], p[0])
+    together = raycast.cast_grid(geom)
+    monkeypatch.setattr(raycast, "SMALL_BOX_PX", -1)
+    one_by_one = raycast.cast_grid(geom)
+    for name in ("w", "plane", "s", "t", "footprint"):
+        np.testing.assert_array_equal(getattr(together, name), getattr(one_by_one, name), err_msg=name)
 
 
 def test_box_in_front_of_wall_occludes_a_band_as_wide_as_the_disparity_jump():

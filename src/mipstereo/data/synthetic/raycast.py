@@ -43,6 +43,7 @@ LOD_BIAS = 0.5  # extra blur (in mip levels): keeps texture content below ~0.35 
 AA_PATTERN = (np.array([[0, 3], [1, 6], [2, 1], [3, 4], [4, 7], [5, 2], [6, 5], [7, 0]], np.float32)
               + 0.5) / 8 - 0.5
 AA_CONTRAST = 4.0  # grey levels: surface changes with less contrast than this are not anti-aliased
+SMALL_BOX_PX = 2048  # planes whose screen box is at most this many pixels are depth-tested together
 _REMAP_ROW = 1024  # cv2.remap needs sides below 32767: point lists are wrapped into rows of this length
 
 
@@ -215,17 +216,62 @@ def _depth_test(coef: np.ndarray, foot: np.ndarray, extent: np.ndarray, x: np.nd
 
 
 def cast_grid(geom: ViewGeometry) -> SurfaceBuffer:
-    """Nearest surface at every pixel centre [H, W] (see :class:`SurfaceBuffer`)."""
+    """Nearest surface at every pixel centre [H, W] (see :class:`SurfaceBuffer`).
+
+    Planes with a large screen box are tested one by one on their box, nearest first; the many
+    small ones (far objects of a street) together, pixel by pixel (``_depth_test_small``), where
+    numpy's per-call cost would otherwise dominate.
+    """
     h, w = geom.calib.height, geom.calib.width
     xs = np.arange(w, dtype=np.float32)[None, :]
     ys = np.arange(h, dtype=np.float32)[:, None]
     best = SurfaceBuffer.empty((h, w))
-    for p, (y0, y1, x0, x1), w_max in zip(geom.candidates, geom.boxes, geom.w_max, strict=True):
+    areas = (geom.boxes[:, 1] - geom.boxes[:, 0]) * (geom.boxes[:, 3] - geom.boxes[:, 2])
+    small = areas <= SMALL_BOX_PX
+    for p, (y0, y1, x0, x1), w_max in zip(geom.candidates[~small], geom.boxes[~small], geom.w_max[~small],
+                                          strict=True):
         region = best.region((slice(y0, y1), slice(x0, x1)))
         if w_max < region.w.min():  # wholly behind what is already drawn there
             continue
         _depth_test(geom.coef[p], geom.footprint[p], geom.extent[p], xs[:, x0:x1], ys[y0:y1], region, int(p))
+    if small.any():
+        _depth_test_small(geom, geom.candidates[small], geom.boxes[small], best)
     return best
+
+
+def _depth_test_small(geom: ViewGeometry, planes: np.ndarray, boxes: np.ndarray, best: SurfaceBuffer) -> None:
+    """The depth test of ``_depth_test`` for many planes at once: every (pixel, plane) pair of the
+    planes' boxes [B, 4] is tested, and at each pixel the nearest hit wins against ``best`` [H, W]."""
+    width = best.w.shape[1]
+    heights, widths = boxes[:, 1] - boxes[:, 0], boxes[:, 3] - boxes[:, 2]
+    areas = heights * widths
+    owner = np.repeat(np.arange(len(planes)), areas)
+    local = np.arange(int(areas.sum())) - np.repeat(np.cumsum(areas) - areas, areas)
+    row = boxes[owner, 0] + local // widths[owner]
+    col = boxes[owner, 2] + local % widths[owner]
+    x, y = col.astype(np.float32), row.astype(np.float32)
+    plane = planes[owner]
+    c = geom.coef[plane].reshape(-1, 9).T  # [9, pairs]: (w, w s, w t) x (x, y, 1)
+    w, s, t = ((c[k] * x + c[k + 2]) + c[k + 1] * y for k in (0, 3, 6))  # rounded as in _depth_test
+    extent = geom.extent[plane]
+    pixel = row * width + col
+    hit = (w > best.w.reshape(-1)[pixel]) & (w < 1.0 / Z_NEAR_M) & (s >= 0.0) & (t >= 0.0)
+    hit &= (s <= extent[:, 0] * w) & (t <= extent[:, 1] * w)
+    keep = np.flatnonzero(hit)
+    if len(keep) == 0:
+        return
+    order = keep[np.lexsort((w[keep], pixel[keep]))]  # by pixel, nearest (largest w) last
+    last = np.append(pixel[order][1:] != pixel[order][:-1], True)
+    win = order[last]
+    f = geom.footprint[plane[win]]  # [K, 2, 4]
+    along_x = (f[:, 0, 0] * y[win] + f[:, 0, 1]) ** 2 + (f[:, 1, 0] * y[win] + f[:, 1, 1]) ** 2
+    along_y = (f[:, 0, 2] - f[:, 0, 0] * x[win]) ** 2 + (f[:, 1, 2] - f[:, 1, 0] * x[win]) ** 2
+    target = pixel[win]
+    best.w.reshape(-1)[target] = w[win]
+    best.plane.reshape(-1)[target] = plane[win]
+    best.s.reshape(-1)[target] = s[win]
+    best.t.reshape(-1)[target] = t[win]
+    best.footprint.reshape(-1)[target] = np.maximum(along_x, along_y)
 
 
 def _columns(planes: np.ndarray) -> list[tuple[np.ndarray, int]]:
