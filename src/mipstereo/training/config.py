@@ -180,8 +180,13 @@ def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
 
 
 def apply_overrides(data: dict[str, Any], overrides: list[str] | tuple[str, ...]) -> dict[str, Any]:
-    """A copy of ``data`` with each ``dotted.key=value`` set (value parsed as TOML, else a string)."""
+    """A copy of ``data`` with each ``dotted.key=value`` set (value parsed as TOML, else a string).
+
+    A key inside a table-valued field merges into what the file (or else the default) has there:
+    ``--set data.presets.orbit=0.5`` adds orbit to the presets.
+    """
     out = _deep_copy(data)
+    defaults = config_to_dict(TrainConfig())
     for item in overrides:
         key, sep, text = item.partition("=")
         key = key.strip()
@@ -191,10 +196,11 @@ def apply_overrides(data: dict[str, Any], overrides: list[str] | tuple[str, ...]
             value = tomllib.loads(f"v = {text.strip()}")["v"]
         except tomllib.TOMLDecodeError:
             value = text.strip()
-        node = out
+        node, default = out, defaults
         parts = key.split(".")
         for part in parts[:-1]:
-            child = node.setdefault(part, {})
+            default = default.get(part, {}) if isinstance(default, dict) else {}
+            child = node.setdefault(part, _deep_copy(default) if isinstance(default, dict) else {})
             if not isinstance(child, dict):
                 raise ValueError(f"--set {item!r}: {part!r} is a value, not a table")
             node = child

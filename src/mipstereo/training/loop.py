@@ -350,7 +350,7 @@ def _hardware(layout: _Dist, threads: int) -> dict[str, Any]:
     info: dict[str, Any] = {
         "platform": platform.platform(), "processor": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(), "threads_per_process": threads, "processes": layout.world,
-        "device": str(layout.device), "torch": torch.__version__, "python": platform.python_version(),
+        "device": str(layout.device), "torch": str(torch.__version__), "python": platform.python_version(),
     }
     if layout.device.type == "cuda":
         info["gpu"] = torch.cuda.get_device_name(layout.device)
@@ -484,6 +484,8 @@ def _train(config: TrainConfig, resume: bool, command: str | None, layout: _Dist
     stream = SampleStream(config)
     val_sequences = validation_sequences(config) if layout.main else []
     log = _Log(out / "log.csv", run.log, out / "tensorboard" if config.tensorboard else None) if layout.main else None
+    if log is not None:
+        run.log = log.rows  # one list: what the CSV holds is what a checkpoint saves
     kinds = list(module.priors)
     total = config.total_steps
     bar = tqdm(total=total, initial=run.step, desc="train", unit="step", dynamic_ncols=True,

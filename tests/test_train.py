@@ -1,0 +1,401 @@
+"""Training: configs, the sample stream, losses, one step of each stage, and real runs of ``mipstereo train``.
+
+The end-to-end tests start real processes: an uninterrupted run is the reference; a second run is
+killed with SIGKILL once a checkpoint exists and resumed, a third runs under ``torchrun`` with two
+gloo processes; both must reproduce the reference's loss curve (log.csv) to float tolerance.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tomllib
+import torch
+
+from mipstereo import gp, models
+from mipstereo.data import folder
+from mipstereo.models import CheckpointError
+from mipstereo.training import TRAIN_SEED_START, VALIDATION_SEED_START, TrainingModule, load_config, train
+from mipstereo.training import checkpoints as ckpt
+from mipstereo.training.config import config_from_dict, config_to_dict, dump_toml
+from mipstereo.training.data import SampleStream, scene_seed
+from mipstereo.training.loop import _initial_priors
+from mipstereo.training.losses import downsample_ground_truth, multiscale_loss
+from train_fixtures import SIZE, cli, read_log, shifted_sequence, toml_config, write_sequences
+
+# ----------------------------------------------------------------------------------------------------
+# fixtures
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory) -> Path:
+    return write_sequences(tmp_path_factory.mktemp("train-data"))
+
+
+@pytest.fixture(scope="module")
+def val_dir(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("val-data")
+    folder.save(shifted_sequence(7, n=4), root / "val7")
+    return root / "val7"
+
+
+@pytest.fixture(scope="module")
+def config_file(tmp_path_factory, data_dir, val_dir) -> Path:
+    path = tmp_path_factory.mktemp("config") / "tiny.toml"
+    path.write_text(toml_config(Path("unused"), data_dir, val_dir))
+    return path
+
+
+@pytest.fixture(scope="module")
+def reference_run(tmp_path_factory, config_file) -> Path:
+    """An uninterrupted single-process run, in this process: 2 stage-1 and 5 stage-2 steps,
+    checkpoints every 2 steps, validation at steps 4 and 7."""
+    out = tmp_path_factory.mktemp("runs") / "reference"
+    threads = torch.get_num_threads()
+    try:
+        train(load_config(config_file, [f"out='{out}'"]), command="reference run")
+    finally:
+        torch.set_num_threads(threads)
+    return out
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny tensors on a shared 2-core machine run fastest on one thread (as the runs are configured)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _curve(rows: list[dict[str, str]]) -> list[tuple]:
+    """The comparable part of log.csv: labels exactly, numbers as floats (seconds left out)."""
+    numeric = ("loss", "lr", "gp_lr", "noise_var", "d1_all", "epe")
+    out = []
+    for row in rows:
+        numbers = [float(row[k]) if row[k] else np.nan for k in numeric]
+        for key in ("magnitude", "lengthscale"):
+            if row[key]:
+                numbers.extend(float(v) for v in row[key].split(";"))
+            else:
+                numbers.append(np.nan)
+        out.append(((row["step"], row["stage"], row["prior"], row["data"]), np.array(numbers)))
+    return out
+
+
+def _assert_same_curve(rows, reference, rtol: float) -> None:
+    got, want = _curve(rows), _curve(reference)
+    assert [g[0] for g in got] == [w[0] for w in want]
+    for (label, a), (_, b) in zip(got, want, strict=True):
+        np.testing.assert_allclose(a, b, rtol=rtol, atol=1e-7, equal_nan=True, err_msg=f"row {label}")
+
+
+# ----------------------------------------------------------------------------------------------------
+# config
+
+
+def test_unknown_key_names_the_key_and_the_file(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text("seed = 1\n[stage1]\nstepz = 10\n")
+    with pytest.raises(ValueError, match=r"bad\.toml: unknown key 'stage1\.stepz' \(known in \[stage1\]: steps"):
+        load_config(path)
+    path.write_text("sede = 1\n")
+    with pytest.raises(ValueError, match=r"bad\.toml: unknown key 'sede'"):
+        load_config(path)
+    path.write_text("[stage1]\nsteps = 'ten'\n")
+    with pytest.raises(ValueError, match=r"bad\.toml: stage1\.steps must be an integer, got 'ten'"):
+        load_config(path)
+    path.write_text("[stage2]\npriors = ['gyro', 'pose-full']\n")
+    with pytest.raises(ValueError, match=r"bad\.toml: stage2\.priors has 'pose-full'"):
+        load_config(path)
+    path.write_text("[stage1\n")
+    with pytest.raises(ValueError, match=r"bad\.toml: not valid TOML"):
+        load_config(path)
+
+
+def test_overrides_and_toml_round_trip(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text("[stage1]\nsteps = 3\n")
+    config = load_config(path, ["stage1.steps=7", "stage2.priors=['gyro']", "out=runs/x y", "data.presets.orbit=0.5"])
+    assert (config.stage1.steps, config.stage2.priors, config.out) == (7, ["gyro"], "runs/x y")
+    assert config.data.presets == {"handheld": 0.5, "driving": 0.5, "orbit": 0.5}
+    # dump_toml is read back by the standard library's TOML parser (an independent reader)
+    assert config_from_dict(tomllib.loads(dump_toml(config))) == config
+    with pytest.raises(ValueError, match="--set expects key=value"):
+        load_config(path, ["stage1.steps"])
+
+
+def test_repository_configs_load():
+    root = Path(__file__).resolve().parents[1] / "configs"
+    files = sorted(root.glob("*.toml"))
+    assert files, f"no configs in {root}"
+    for path in files:
+        config = load_config(path)
+        assert config.total_steps > 0, path
+
+
+# ----------------------------------------------------------------------------------------------------
+# sample stream
+
+
+def test_stream_is_a_pure_function_of_seed_and_index(tmp_path, data_dir, config_file):
+    config = load_config(config_file, [f"out='{tmp_path}'"])
+    a, b = SampleStream(config), SampleStream(config)
+    for stage, index in ((1, 5), (2, 3), (1, 0)):  # b draws them in another order: no hidden state
+        first = a.sample(stage, index)
+        second = b.sample(stage, index) if stage != 1 or index != 0 else SampleStream(config).sample(1, 0)
+        for x, y in zip(first[:3], second[:3], strict=True):
+            assert torch.equal(x, y)
+    # a process's share of a step is its slice of the single-process batch
+    whole = a.batch(2, 4, rank=0, world_size=1)
+    halves = [b.batch(2, 4, rank=r, world_size=2) for r in (0, 1)]
+    assert torch.equal(torch.cat([h.left for h in halves]), whole.left)
+    assert torch.equal(torch.cat([h.disparity for h in halves]), whole.disparity)
+    for prior in ("gyro", "time*gyro"):
+        np.testing.assert_array_equal(np.stack(halves[0].inputs[prior] + halves[1].inputs[prior]),
+                                      np.stack(whole.inputs[prior]))
+
+
+def test_training_seeds_are_disjoint_from_validation_and_test():
+    seeds = [scene_seed(s, stage, i) for s in (0, 1, 2**31) for stage in (1, 2) for i in range(200)]
+    assert min(seeds) >= TRAIN_SEED_START > VALIDATION_SEED_START + 999 and VALIDATION_SEED_START > 999
+    assert len(set(seeds)) == len(seeds)
+
+
+def test_mini_sequences_have_random_gaps_and_their_frames_inputs(tmp_path, config_file):
+    config = load_config(config_file, [f"out='{tmp_path}'", "stage2.max_gap=3"])
+    stream = SampleStream(config)
+    gaps = set()
+    for index in range(24):
+        _, _, _, inputs, _ = stream.sample(2, index)
+        t = inputs["time"] * 10.0  # frame i is at i / 10 s: the time input counts frames
+        np.testing.assert_allclose(t, np.round(t), atol=1e-9)
+        step = np.diff(np.round(t)).astype(int)
+        assert len(t) == 3 and t[0] == 0 and np.all((step >= 1) & (step <= 3))
+        gaps.update(step.tolist())
+        assert np.all(np.diff(inputs["gyro"]) > 0) and inputs["time*gyro"].shape == (3, 2)
+    assert gaps == {1, 2, 3}
+
+
+def test_crop_and_colour_jitter_keep_the_stereo_geometry(tmp_path):
+    root = tmp_path / "data"
+    folder.save(shifted_sequence(3, n=4, size=(80, 96), disparity=5), root / "s")
+    overrides = [f"out='{tmp_path}'", "data.asymmetric=0.0", "data.brightness=0.3", "data.gamma=0.3"]
+    config = load_config(_write(tmp_path, toml_config(tmp_path, root)), overrides)
+    stream = SampleStream(config)
+    seen = set()
+    for index in range(6):
+        left, right, disparity, _, _ = stream.sample(2, index)
+        assert left.shape == (3, 3, *SIZE) and torch.all(disparity == 5.0)
+        # the right view is still the left one shifted by the disparity, pixel for pixel
+        assert torch.equal(right[..., :-5], left[..., 5:])
+        seen.add(round(float(left.mean()), 3))
+    assert len(seen) > 1  # jitter and crops do change the images
+
+
+def _write(folder_: Path, text: str) -> Path:
+    path = folder_ / "c.toml"
+    path.write_text(text)
+    return path
+
+
+# ----------------------------------------------------------------------------------------------------
+# losses
+
+
+def test_ground_truth_downsampling_averages_valid_pixels_only():
+    gt = torch.tensor([[[1.0, 3.0, 0.0, 0.0], [5.0, float("nan"), 0.0, 0.0]]])  # [1, 2, 4]
+    valid = (gt > 0) & torch.isfinite(gt)
+    coarse, mask = downsample_ground_truth(gt, valid, (1, 2))
+    # block 0 holds 1, 3, 5 (the NaN is ignored), block 1 no GT
+    torch.testing.assert_close(coarse, torch.tensor([[[3.0, 0.0]]]))
+    assert mask.tolist() == [[[True, False]]]
+
+
+def test_multiscale_loss_by_hand():
+    gt = torch.zeros(2, 4, 4)
+    gt[0] = torch.arange(16.0).view(4, 4) + 1
+    gt[0, 0, 0] = 0.0  # no GT there
+    full = gt + 0.5
+    full[1] = 7.0  # sample 1 has no GT at all: contributes 0
+    half = torch.full((2, 2, 2), 4.0)
+    weights = (0.7, 0.3)
+    loss = multiscale_loss([full, half], gt, weights, "l1")
+    blocks = np.array([[np.mean([2, 5, 6]), np.mean([3, 4, 7, 8])],
+                       [np.mean([9, 10, 13, 14]), np.mean([11, 12, 15, 16])]])
+    expected = 0.7 * 0.5 + 0.3 * np.abs(4.0 - blocks).mean()
+    np.testing.assert_allclose(loss.numpy(), [expected, 0.0], rtol=1e-6)
+    # smooth L1 (PSMNet): 0.5 x^2 below 1 px, |x| - 0.5 above; masked at maxdisp
+    pred = gt.clone()
+    pred[0, 1] += torch.tensor([0.4, 2.0, -3.0, 0.0])
+    smooth = multiscale_loss([pred], gt, (1.0,), "smooth_l1", max_disparity=12.0)
+    count = int(((gt[0] > 0) & (gt[0] < 12)).sum())
+    np.testing.assert_allclose(float(smooth[0]), (0.5 * 0.16 + 1.5 + 2.5) / count, rtol=1e-6)
+
+
+# ----------------------------------------------------------------------------------------------------
+# one step of each stage (in process)
+
+
+def _module_and_batch(config_file, tmp_path, stage: int):
+    config = load_config(config_file, [f"out='{tmp_path}'"])
+    torch.manual_seed(0)
+    network = models.build("dispnetc", **config.model.build_kwargs())
+    module = TrainingModule(network, _initial_priors(config), "l1")
+    return config, module, SampleStream(config).batch(stage, 0)
+
+
+def test_a_few_steps_reduce_the_loss(config_file, tmp_path):
+    _, module, batch = _module_and_batch(config_file, tmp_path, 1)
+    optimizer = torch.optim.Adam(module.network.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(8):
+        loss = module(batch.left, batch.right, batch.disparity, None, "none")
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < 0.8 * losses[0], losses
+
+
+def test_stage2_step_trains_the_drawn_priors_hyperparameters_only(config_file, tmp_path):
+    _, module, batch = _module_and_batch(config_file, tmp_path, 2)
+    before = {k: v.detach().clone() for k, v in module.priors.state_dict().items()}
+    optimizer = torch.optim.Adam([{"params": list(module.network.parameters())},
+                                  {"params": list(module.priors.parameters()), "lr": 0.05}], lr=1e-4)
+    loss = module(batch.left, batch.right, batch.disparity, batch.inputs["gyro"], "gyro")
+    loss.backward()
+    drawn = module.priors["gyro"]
+    for name, parameter in drawn.named_parameters():
+        assert parameter.grad is not None and float(parameter.grad.abs()) > 0, name
+    for kind in ("time", "pose", "time*gyro"):
+        assert all(p.grad is None for p in module.priors[kind].parameters()), kind
+    optimizer.step()
+    after = module.priors.state_dict()
+    for key, value in after.items():
+        assert torch.equal(value, before[key]) != key.startswith("gyro."), key
+    # the fused decode differs from the per-frame one: the GP really sits between encoder and decoder
+    with torch.no_grad():
+        fused = module(batch.left, batch.right, batch.disparity, batch.inputs["gyro"], "gyro")
+        plain = module(batch.left, batch.right, batch.disparity, None, "none")
+    assert float(fused) != float(plain)
+
+
+def test_fusion_in_training_is_the_gp_posterior_mean():
+    """TrainingModule._fuse against a dense GP regression written here (eq. gp-regression)."""
+    prior = gp.GPPrior(gp.Matern32(0.7, 0.3), 0.2)
+    y = torch.randn(2 * 3, 4, 1, 1, dtype=torch.float64)
+    inputs = [np.array([0.0, 0.1, 0.4]), np.array([0.0, 0.25, 0.3])]
+    with torch.no_grad():
+        fused = TrainingModule._fuse(y, inputs, prior, 2, 3).reshape(2, 3, 4).numpy()
+    for i, x in enumerate(inputs):
+        r = np.sqrt(3) * np.abs(x[:, None] - x[None, :]) / 0.3
+        cov = 0.7 * (1 + r) * np.exp(-r)
+        expected = cov @ np.linalg.solve(cov + 0.2 * np.eye(3), y.reshape(2, 3, 4)[i].numpy())
+        np.testing.assert_allclose(fused[i], expected, rtol=1e-8)
+
+
+# ----------------------------------------------------------------------------------------------------
+# real runs
+
+
+def test_run_writes_the_final_checkpoint_and_log(reference_run):
+    network, priors, metadata = models.load_checkpoint(reference_run / "model.pt")
+    assert set(priors) == {"time", "gyro", "time*gyro", "pose"}
+    assert priors["time*gyro"]["kernel"] == "product"
+    for key in ("config", "command", "seeds", "wall_time_s", "hardware", "git_commit", "validation"):
+        assert key in metadata, key
+    assert metadata["command"] == "reference run"
+    assert set(metadata["validation"]) == {"none", "time", "gyro", "time*gyro", "pose"}
+    rows = read_log(reference_run / "log.csv")
+    train_rows = [r for r in rows if r["data"] == "train"]
+    assert [r["prior"] for r in train_rows] == ["none"] * 2 + ["none", "time", "gyro", "time*gyro", "pose"]
+    assert {r["step"] for r in rows if r["stage"] == "val"} == {"4", "7"}
+    # the hyperparameters learnt: gyro's after its step differ from the initial ones
+    initial = metadata["initial_priors"]["gyro"]
+    assert priors["gyro"]["lengthscale"] != initial["lengthscale"]
+    assert priors["gyro"]["noise_var"] != initial["noise_var"]
+    assert sorted(p.name for p in (reference_run / "checkpoints").iterdir()) == [
+        "step-00000006.pt", "step-00000006.state.pt", "step-00000007.pt", "step-00000007.state.pt"]
+    assert tomllib.loads((reference_run / "config.toml").read_text())["stage2"]["steps"] == 5
+
+
+def test_resume_after_sigkill_reproduces_the_run(reference_run, config_file, tmp_path):
+    out = tmp_path / "killed"
+    command = [sys.executable, "-m", "mipstereo", "train", "--config", str(config_file), "--out", str(out)]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 240
+    while not (out / "checkpoints" / "step-00000002.pt").exists():
+        assert process.poll() is None, process.stderr.read().decode()
+        assert time.monotonic() < deadline, "no checkpoint within 240 s"
+        time.sleep(0.01)
+    process.send_signal(signal.SIGKILL)
+    assert process.wait(timeout=60) == -signal.SIGKILL  # it really died mid-run
+    assert not (out / "model.pt").exists()
+    cli("train", "--config", str(config_file), "--out", str(out), "--resume")
+    _assert_same_curve(read_log(out / "log.csv"), read_log(reference_run / "log.csv"), rtol=1e-5)
+    _assert_same_weights(out / "model.pt", reference_run / "model.pt", atol=1e-6)
+
+
+def test_two_process_torchrun_matches_one_process(reference_run, config_file, tmp_path):
+    out = tmp_path / "ddp"
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+               "-m", "mipstereo", "train", "--config", str(config_file), "--out", str(out)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    result = subprocess.run(command, capture_output=True, text=True, timeout=300, env=env, check=False)
+    assert result.returncode == 0, result.stdout + result.stderr
+    _assert_same_curve(read_log(out / "log.csv"), read_log(reference_run / "log.csv"), rtol=1e-4)
+    _assert_same_weights(out / "model.pt", reference_run / "model.pt", atol=1e-5)
+    assert models.load_checkpoint(out / "model.pt")[2]["hardware"]["processes"] == 2
+
+
+def _assert_same_weights(a: Path, b: Path, atol: float) -> None:
+    (net_a, priors_a, _), (net_b, priors_b, _) = models.load_checkpoint(a), models.load_checkpoint(b)
+    for (key, x), y in zip(net_a.state_dict().items(), net_b.state_dict().values(), strict=True):
+        torch.testing.assert_close(x, y, atol=atol, rtol=1e-4, msg=key)
+    for kind, values in priors_a.items():
+        np.testing.assert_allclose(gp.GPPrior.from_dict(values).state_dict()["raw_noise_var"],
+                                   gp.GPPrior.from_dict(priors_b[kind]).state_dict()["raw_noise_var"], rtol=1e-4)
+
+
+def test_corrupt_checkpoint_is_refused_and_the_previous_one_used(reference_run, config_file, tmp_path):
+    out = tmp_path / "corrupt"
+    shutil.copytree(reference_run, out)
+    (out / "model.pt").unlink()
+    newest = out / "checkpoints" / "step-00000007.pt"
+    newest.write_bytes(newest.read_bytes()[: newest.stat().st_size // 2])  # truncated, as by a full disk
+    with pytest.raises(CheckpointError, match=r"step-00000007\.pt: truncated or corrupt checkpoint file"):
+        ckpt.load_training_checkpoint(out / "checkpoints", 7)
+    config = load_config(config_file, [f"out='{out}'"])
+    with pytest.warns(RuntimeWarning, match="refused checkpoint of step 7"):
+        train(config, resume=True)
+    assert (out / "checkpoints" / "step-00000007.pt.corrupt").exists()  # kept for inspection
+    _assert_same_curve(read_log(out / "log.csv"), read_log(reference_run / "log.csv"), rtol=1e-5)
+    # a state file that is garbage is refused too, naming the file
+    state = out / "checkpoints" / "step-00000007.state.pt"
+    state.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match=r"step-00000007\.state\.pt: truncated or corrupt"):
+        ckpt.load_training_checkpoint(out / "checkpoints", 7)
+
+
+def test_refuses_to_overwrite_a_run_and_to_resume_nothing(reference_run, config_file, tmp_path):
+    config = load_config(config_file, [f"out='{reference_run}'"])
+    with pytest.raises(FileExistsError, match="already holds checkpoints"):
+        train(config)
+    with pytest.raises(FileNotFoundError, match="no checkpoint to resume from"):
+        train(load_config(config_file, [f"out='{tmp_path / 'empty'}'"]), resume=True)
+
+
+def test_state_dicts_of_checkpoint_pairs_agree(reference_run):
+    loaded = ckpt.load_latest(reference_run / "checkpoints")
+    assert loaded.step == 7 and loaded.state["log"][-1]["step"] == "7"
+    assert config_to_dict(load_config(reference_run / "config.toml")) == loaded.state["config"]
+    assert torch.equal(loaded.network.pr6.weight, models.load_checkpoint(reference_run / "model.pt")[0].pr6.weight)
