@@ -39,7 +39,8 @@ class Preset:
         world: builds the scene and the camera path from a generator and the duration (s).
         fps: frame rate; 10 as the paper's ZED and KITTI sequences.
         imu_rate_hz: gyro rate; 200 Hz is a phone's default fast rate. A multiple of ``fps`` puts
-            every frame on a gyro sample, which makes integration exact.
+            every frame on a gyro sample, which makes integration exact (otherwise the zero-order hold
+            over split intervals is off by ~1e-3 degrees over 100 frames).
         focal_ratio: fx / width (fy = fx): 0.55 is a ZED at its default lens (fx ~ 350 px at
             672 px wide), 0.58 is KITTI's (721 px at 1242).
         baseline_m: stereo baseline; 0.12 m is a ZED, 0.54 m KITTI.
