@@ -11,7 +11,8 @@ def parse_size(text: str) -> tuple[int, int]:
     try:
         h, w = (int(v) for v in text.lower().split("x"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"size must look like HxW in pixels, e.g. 256x512; got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"size must look like HxW in pixels, e.g. 256x512; "
+                                         f"got {text!r}") from None
     if not (8 <= h <= 8192 and 8 <= w <= 8192):
         raise argparse.ArgumentTypeError(f"size must be between 8 and 8192 pixels per side; got {text!r}")
     return h, w
@@ -35,7 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=_positive, default=100, help="number of frames (default: 100)")
     parser.add_argument("--size", type=parse_size, default=(256, 512), metavar="HxW",
                         help="image size in pixels (default: 256x512)")
-    parser.add_argument("--seed", type=int, default=0, help="scene, path, noise and corruptions seed (default: 0)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the scene, path, noise and corruptions (default: 0)")
     parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder to write")
     parser.add_argument("--force", action="store_true", help="replace DIR if it is not empty")
     parser.add_argument("--clean", action="store_true", help="no image corruptions and a noise-free gyro")
