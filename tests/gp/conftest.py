@@ -1,8 +1,10 @@
-"""Tests of the GP run without autograd unless they ask for it (``with torch.enable_grad():``).
+"""Tests of the GP run without autograd unless they ask for it (``with torch.enable_grad():``), on one
+thread.
 
 The kernels' parameters require grad, so outside ``no_grad`` every posterior would take the autograd
 path; inference — the in-place path — is what most tests check, and the autograd path has its own
-tests (gradcheck, equal values, fitting).
+tests (gradcheck, equal values, fitting). The tensors here are tiny: a second OpenMP thread buys nothing
+and, on a loaded machine, makes every parallel operation wait for a descheduled thread.
 """
 
 from __future__ import annotations
@@ -12,6 +14,11 @@ import torch
 
 
 @pytest.fixture(autouse=True)
-def _no_autograd():
-    with torch.no_grad():
-        yield
+def _no_autograd_one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with torch.no_grad():
+            yield
+    finally:
+        torch.set_num_threads(threads)

@@ -106,23 +106,40 @@ def small_solve(a: Tensor, b: Tensor) -> Tensor:
 def _scan(
     elements: tuple[Tensor, ...], combine: Callable[..., tuple[Tensor, ...]], reverse: bool
 ) -> tuple[Tensor, ...]:
-    """Inclusive Hillis–Steele scan over dim 0 of an associative ``combine(earlier..., later...)``.
+    """Inclusive scan over dim 0 of an associative ``combine(earlier..., later...)``.
 
-    Forward: result k = e_0 ∘ … ∘ e_k. Reverse: result k = e_k ∘ … ∘ e_{N−1}. Out of place, so autograd
-    can differentiate through it.
+    Forward: result k = e_0 ∘ … ∘ e_k. Reverse: result k = e_k ∘ … ∘ e_{N−1}. Work-efficient (about 2N
+    combines in log₂N rounds, as jax.lax.associative_scan) and out of place, so autograd can
+    differentiate through it.
     """
+    if reverse:
+        flipped = tuple(torch.flip(e, [0]) for e in elements)
+        half = len(elements)
+
+        def swapped(*pair: Tensor) -> tuple[Tensor, ...]:
+            return combine(*pair[half:], *pair[:half])
+
+        return tuple(torch.flip(e, [0]) for e in _prefix_scan(flipped, swapped))
+    return _prefix_scan(elements, combine)
+
+
+def _prefix_scan(
+    elements: tuple[Tensor, ...], combine: Callable[..., tuple[Tensor, ...]]
+) -> tuple[Tensor, ...]:
     n = elements[0].shape[0]
-    offset = 1
-    while offset < n:
-        earlier = tuple(e[:-offset] for e in elements)
-        later = tuple(e[offset:] for e in elements)
-        merged = combine(*earlier, *later)
-        if reverse:
-            elements = tuple(torch.cat([m, e[-offset:]]) for m, e in zip(merged, elements, strict=True))
-        else:
-            elements = tuple(torch.cat([e[:offset], m]) for m, e in zip(merged, elements, strict=True))
-        offset *= 2
-    return elements
+    if n < 2:
+        return elements
+    # Scan the pairwise combinations: that gives every odd-indexed prefix.
+    odd = _prefix_scan(combine(*(e[0 : n - 1 : 2] for e in elements), *(e[1:n:2] for e in elements)), combine)
+    # Even-indexed prefixes from the odd ones before them.
+    tail = (n - 1) // 2
+    even = combine(*(o[:tail] for o in odd), *(e[2:n:2] for e in elements)) if tail else ()
+    result = []
+    for i, element in enumerate(elements):
+        evens = torch.cat([element[:1], even[i]]) if tail else element[:1]
+        pairs = torch.stack([evens[: odd[i].shape[0]], odd[i]], 1).flatten(0, 1)
+        result.append(torch.cat([pairs, evens[odd[i].shape[0] :]]))
+    return tuple(result)
 
 
 def _combine_filter(
