@@ -8,6 +8,9 @@
     video.mp4              left image | disparity, side by side
     run.json               what produced it (model, prior, mode, frames done)
 
+and, with ``rerun=FILE.rrd``, a Rerun recording (see :mod:`mipstereo.recording`) of every frame, the
+gyroscope stream and back-projected 3-D points; on resume it again holds every frame.
+
 Each file is written under a temporary name and renamed, so an interrupted run leaves only whole
 files. Causal modes (``filter``, or prior ``none``) stream: frames are written as they are
 estimated, in constant memory. ``resume=True`` continues after the last frame written; the
@@ -20,6 +23,8 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -49,6 +54,7 @@ class InferConfig:
     batch_size: int = 4  # frames per network batch
     resume: bool = False  # continue an interrupted run in OUT
     force: bool = False  # write into a non-empty OUT that is not a run to resume
+    rerun: Path | None = None  # a .rrd file for the Rerun viewer; optional: needs the rerun-sdk package
 
 
 def _atomic_write(path: Path, write) -> None:
@@ -150,36 +156,61 @@ def infer(model: torch.nn.Module, seq: Sequence, out: Path, config: InferConfig,
     run_info = {"sequence": seq.name, "n_frames": len(seq), "model": model_name, "prior": config.prior,
                 "mode": config.mode, "lag": config.lag}
     done = _check_out(out, config, run_info)
-    out.mkdir(parents=True, exist_ok=True)
-    estimator = SequenceEstimator(model, prior=config.prior, mode=config.mode, gp_prior=gp_prior,
-                                  lag=config.lag, batch_size=config.batch_size)
     vmax = _disparity_range(seq, model)
-    writer = _Writer(out, seq, config, vmax)
-    record = {**run_info, "config": asdict(config), "frames_done": done}
+    # Opened first, so a missing rerun-sdk fails before OUT is touched.
+    with _open_recording(config, seq, vmax) as recording:
+        out.mkdir(parents=True, exist_ok=True)
+        estimator = SequenceEstimator(model, prior=config.prior, mode=config.mode, gp_prior=gp_prior,
+                                      lag=config.lag, batch_size=config.batch_size)
+        writer = _Writer(out, seq, config, vmax)
+        record = {**run_info, "config": asdict(config), "frames_done": done}
 
-    def mark(frames_done: int) -> None:
-        record["frames_done"] = frames_done
-        _atomic_write(out / "run.json", lambda t: Path(t).write_text(json.dumps(record, indent=1)))
+        def mark(frames_done: int) -> None:
+            record["frames_done"] = frames_done
+            text = json.dumps(record, indent=1, default=str)  # default=str: the Path of config.rerun
+            _atomic_write(out / "run.json", lambda t: Path(t).write_text(text))
 
-    mark(done)
-    bar = tqdm(total=len(seq), initial=done, desc=f"infer {seq.name}", unit="frame", disable=not progress)
-    if estimator.is_causal:
-        for frame in estimator.iter_frames(seq):
-            if frame.index >= done:
-                writer.write(frame.index, frame.disparity)
-                mark(frame.index + 1)
-                bar.update(1)
-    else:
-        result = estimator.run(seq)
-        for i in range(done, len(seq)):
-            writer.write(i, result.disparity[i])
-            mark(i + 1)
-            bar.update(1)
-    bar.close()
+        mark(done)
+        bar = tqdm(total=len(seq), initial=done, desc=f"infer {seq.name}", unit="frame", disable=not progress)
+        # Frames before ``done`` are recorded too (their files are not rewritten): the .rrd is new each run.
+        if estimator.is_causal:
+            for frame in estimator.iter_frames(seq):
+                recording(frame.index, frame.disparity, frame.variance)
+                if frame.index >= done:
+                    writer.write(frame.index, frame.disparity)
+                    mark(frame.index + 1)
+                    bar.update(1)
+        else:
+            result = estimator.run(seq)
+            for i in range(len(seq)):
+                recording(i, result.disparity[i], float(result.variance[i]))
+                if i >= done:
+                    writer.write(i, result.disparity[i])
+                    mark(i + 1)
+                    bar.update(1)
+        bar.close()
     if config.video:
         record["video"] = str(writer.video().name)
         mark(len(seq))
     return record
+
+
+@contextmanager
+def _open_recording(config: InferConfig, seq: Sequence,
+                    vmax: float) -> Iterator[Callable[[int, np.ndarray, float], None]]:
+    """``record(i, disparity, variance)`` into ``config.rerun`` (with the gyro stream), or a no-op."""
+    if config.rerun is None:
+        yield lambda i, disparity, variance: None
+        return
+    from mipstereo.recording import RerunRecorder
+
+    with RerunRecorder(config.rerun, seq.calib, poses=seq.poses, vmax_px=vmax) as recorder:
+        if seq.gyro is not None:
+            recorder.log_gyro(seq.gyro.t, seq.gyro.omega)
+        def record(i: int, disparity: np.ndarray, variance: float) -> None:
+            recorder.log_frame(i, float(seq.times[i]), np.asarray(seq.left[i]), disparity, variance)
+
+        yield record
 
 
 def _disparity_range(seq: Sequence, model: torch.nn.Module) -> float:

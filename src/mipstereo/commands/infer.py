@@ -20,6 +20,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also write depth: png = uint16 millimetres, npy = float32 metres")
     parser.add_argument("--no-previews", action="store_true", help="skip the colour PNGs")
     parser.add_argument("--no-video", action="store_true", help="skip video.mp4")
+    parser.add_argument("--rerun", type=Path, default=None, metavar="FILE.rrd",
+                        help="also write a Rerun recording (images, disparity, depth, 3-D points, gyro); "
+                             "needs pip install 'mipstereo[rerun]'")
     parser.add_argument("--kitti-depth", default=None, metavar="DIR", help="root of data_depth_annotated")
     parser.add_argument("--force", action="store_true", help="write into a non-empty --out")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
@@ -34,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"{args.source} holds {len(sources)} sequences; infer takes one (pick a sub-folder)")
     config = InferConfig(prior=args.prior, mode=args.mode, lag=args.lag, depth=args.depth,
                          previews=not args.no_previews, video=not args.no_video, batch_size=args.batch_size,
-                         resume=args.resume, force=args.force)
+                         resume=args.resume, force=args.force, rerun=args.rerun)
     model, gp_priors = load_model_and_priors(args)
     _, load = sources[0]
     record = infer(model, load(), args.out, config, gp_prior=gp_priors.get(args.prior), model_name=args.model)
