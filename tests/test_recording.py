@@ -117,6 +117,12 @@ def test_infer_rerun_recording_reads_back(setup, tmp_path, mode):
         packed = np.array(colors[k], dtype=np.uint64)  # RGBA as one uint32, red in the top byte
         np.testing.assert_array_equal(np.stack([(packed >> s) & 255 for s in (24, 16, 8)], 1), rgb)
 
+    order = np.argsort(_column(chunks["/world/camera/image/left"], "frame"))
+    blobs = _column(chunks["/world/camera/image/left"], "EncodedImage:blob")
+    for i, k in enumerate(order):
+        bgr = cv2.imdecode(np.frombuffer(bytes(blobs[k][0]), np.uint8), cv2.IMREAD_COLOR)
+        assert cv2.PSNR(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), np.asarray(seq.left[i])) > 30  # JPEG quality 90
+
     order = np.argsort(_column(chunks["/world/camera/image/depth"], "frame"))
     buffers = _column(chunks["/world/camera/image/depth"], "DepthImage:buffer")
     for i, k in enumerate(order):
@@ -173,11 +179,13 @@ def test_recorder_discards_partial_file_and_replaces_old_one(tmp_path):
         raise RuntimeError("crash mid-run")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.rrd"] and path.read_bytes() == b"old"
 
-    with RerunRecorder(path, calib) as recorder:
+    left = np.random.default_rng(0).integers(0, 256, (16, 32, 3), dtype=np.uint8)
+    with RerunRecorder(path, calib, jpeg_quality=None) as recorder:
         with pytest.raises(ValueError, match="frame 3: disparity must be"):
-            recorder.log_frame(3, 0.0, np.zeros((16, 32, 3), np.uint8), np.ones((16, 31)))
-        recorder.log_frame(0, 0.0, np.zeros((16, 32, 3), np.uint8), np.ones((16, 32)))
-    assert sorted(_chunks(path)) and path.read_bytes()[:3] != b"old"
+            recorder.log_frame(3, 0.0, left, np.ones((16, 31)))
+        recorder.log_frame(0, 0.0, left, np.ones((16, 32)))
+    (raw,) = _column(_chunks(path)["/world/camera/image/left"], "Image:buffer")
+    np.testing.assert_array_equal(np.array(raw[0], np.uint8).reshape(left.shape), left)  # lossless
     with pytest.raises(ValueError, match="must end in .rrd"):
         RerunRecorder(tmp_path / "a.rerun", calib)
 

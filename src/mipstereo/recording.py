@@ -27,6 +27,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+import cv2
 import numpy as np
 
 from mipstereo import viz
@@ -133,8 +134,14 @@ class RerunRecorder:
             self._stream.log(f"gyro/{axis}", series, static=True)
 
     def _image(self, rgb: np.ndarray) -> Any:
-        image = self._rr.Image(rgb)
-        return image if self.jpeg_quality is None else image.compress(jpeg_quality=self.jpeg_quality)
+        if self.jpeg_quality is None:
+            return self._rr.Image(rgb)
+        # OpenCV rather than Image.compress: faster, and it raises instead of silently logging raw pixels.
+        ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                                [cv2.IMWRITE_JPEG_QUALITY, int(self.jpeg_quality)])
+        if not ok:
+            raise ValueError(f"JPEG encoding failed for an image of shape {rgb.shape}")
+        return self._rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg")
 
     def log_frame(self, index: int, timestamp_s: float, left: np.ndarray, disparity: np.ndarray,
                   variance: float | None = None) -> None:
