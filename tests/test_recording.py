@@ -8,6 +8,7 @@ disparity against an independent ``SequenceEstimator`` run.
 from __future__ import annotations
 
 import json
+import subprocess
 import sys
 
 import cv2
@@ -167,6 +168,10 @@ def test_resumed_run_records_every_frame(setup, tmp_path):
     assert json.loads((out / "run.json").read_text())["config"]["rerun"] == str(out / "rec.rrd")
     chunks = _chunks(out / "rec.rrd")
     assert sorted(_column(chunks["/world/camera/image/left"], "frame")) == list(range(N_FRAMES))
+    # Rerun's own checker (its exit code is 0 even for a garbage file, hence the message).
+    verify = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(out / "rec.rrd")],
+                            capture_output=True, text=True, timeout=120)
+    assert "1 file verified without error" in verify.stdout + verify.stderr
 
 
 def test_recorder_discards_partial_file_and_replaces_old_one(tmp_path):

@@ -1,7 +1,7 @@
 """A Rerun recording (``.rrd``) of a run: images, disparity, depth, 3-D points and the gyroscope.
 
-Open the file with the Rerun viewer (``rerun FILE.rrd``; same or newer version as the SDK that wrote
-it). Entities::
+Open the file with the Rerun viewer (``rerun FILE.rrd``; best the version of the SDK that wrote it).
+Entities::
 
     world                         view coordinates RDF (x right, y down, z forward) without poses
     world/camera                  left-camera-to-world pose per frame, when the sequence has poses
