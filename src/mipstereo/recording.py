@@ -105,9 +105,13 @@ class RerunRecorder:
         fd, tmp = tempfile.mkstemp(prefix=f".{self.path.stem}.", suffix=".rrd.part", dir=self.path.parent)
         os.close(fd)
         self._tmp: Path | None = Path(tmp)
-        self._stream = rr.RecordingStream(application_id)
-        self._stream.save(self._tmp, default_blueprint=self._blueprint())
-        self._log_static()
+        try:
+            self._stream = rr.RecordingStream(application_id)
+            self._stream.save(self._tmp, default_blueprint=self._blueprint())
+            self._log_static()
+        except BaseException:
+            self._tmp.unlink(missing_ok=True)
+            raise
 
     def _blueprint(self) -> Any:
         rrb = self._rr.blueprint
