@@ -10,9 +10,9 @@ Two decisions shape the code:
 
 * The small matrices are computed in float64 (on y's device) whatever y's dtype, with parallel
   prefix scans (Särkkä & García-Fernández 2021, "Temporal parallelization of Bayesian smoothers"), so
-  they cost O(N log N) vectorised work instead of N Python steps, stay differentiable, and the Riccati
-  recursion keeps its positive definiteness at dt = 1e-4 as well as at dt = 1e3. The D-wide recursion
-  runs in y's dtype.
+  they cost O(N) vectorised work in O(log N) rounds instead of N Python steps, stay differentiable, and
+  the Riccati recursion keeps its positive definiteness at dt = 1e-4 as well as at dt = 1e3. The D-wide
+  recursion runs in y's dtype.
 * The smoother stores only the innovations v_k = y_k − H m⁻_k ([N, D], in the output buffer): with
   c_k = m^s_k − m⁻_k the RTS recursion becomes c_k = K_k v_k + G_k c_{k+1}, and the smoothed value is
   H m^s_k = y_k − v_k + H c_k, so no [N, s, D] filtered states are kept. One buffer of y's size is all
@@ -55,7 +55,7 @@ def input_columns(kernel: Kernel) -> int:
 
 
 # ----------------------------------------------------------------------------------------------------
-# Small matrices: transitions, filter and smoother covariances (float64, O(N log N) vectorised work)
+# Small matrices: transitions, filter and smoother covariances (float64, O(N) vectorised work)
 # ----------------------------------------------------------------------------------------------------
 
 
@@ -88,8 +88,9 @@ def small_solve(a: Tensor, b: Tensor) -> Tensor:
     """Solve a x = b for a batch of small systems, a [B, s, s], b [B, s, m], by Gauss–Jordan elimination
     with partial pivoting, vectorised over the batch (s steps of a few elementwise operations).
 
-    torch.linalg.solve handles a batch one LAPACK call per matrix, which costs ~10 µs per 2×2 system on
-    CPU — more than everything else in a long sequence put together. Out of place, so differentiable.
+    torch.linalg.solve handles a batch one LAPACK call per matrix, which costs about ten microseconds
+    per 2×2 system on CPU — more than everything else in a long sequence put together. Out of place, so
+    differentiable.
     """
     s = a.shape[-1]
     m = torch.cat([a, b], -1)
@@ -145,8 +146,8 @@ def _prefix_scan(
 def _combine_filter(
     a_i: Tensor, c_i: Tensor, j_i: Tensor, a_j: Tensor, c_j: Tensor, j_j: Tensor
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Covariance part of the parallel Kalman filter's associative operator (Särkkä & García-Fernández
-    2021, Lemma 8): element i precedes element j."""
+    """Covariance part (A, C, J) of the associative filtering operator of Särkkä & García-Fernández
+    (2021); element i precedes element j."""
     eye = torch.eye(a_i.shape[-1], dtype=a_i.dtype, device=a_i.device)
     m = eye + c_i @ j_j
     solved = small_solve(m, torch.cat([a_i, c_i], -1))
