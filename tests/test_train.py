@@ -164,6 +164,24 @@ def test_stream_is_a_pure_function_of_seed_and_index(tmp_path, data_dir, config_
                                       np.stack(whole.inputs[prior]))
 
 
+def test_synthetic_scenes_rendered_ahead_in_the_background_are_the_same(tmp_path):
+    overrides = [f"out='{tmp_path}'", "data.source='synthetic'", "data.render_size=[64, 64]", "data.crop_size=[64, 64]",
+                 "data.scene_frames=4",
+                 "data.samples_per_scene=2", "stage2.steps=0"]
+    config_file = _write(tmp_path, "")
+    background = SampleStream(load_config(config_file, overrides))
+    inline = SampleStream(load_config(config_file, [*overrides, "data.prefetch=false"]))
+    try:
+        for stage, step in ((1, 0), (1, 2)):  # step 2 uses the scenes rendered ahead at step 0
+            a, b = background.batch(stage, step), inline.batch(stage, step)
+            assert torch.equal(a.left, b.left) and torch.equal(a.disparity, b.disparity) and a.names == b.names
+            assert all(name.rsplit("-s", 1)[0] in ("handheld", "driving") for name in a.names)
+            assert all(int(name.rsplit("-s", 1)[1]) >= TRAIN_SEED_START for name in a.names)
+        assert background._pending  # the next block was being rendered ahead
+    finally:
+        background.close()
+
+
 def test_training_seeds_are_disjoint_from_validation_and_test():
     seeds = [scene_seed(s, stage, i) for s in (0, 1, 2**31) for stage in (1, 2) for i in range(200)]
     assert min(seeds) >= TRAIN_SEED_START > VALIDATION_SEED_START + 999 and VALIDATION_SEED_START > 999

@@ -86,6 +86,7 @@ class DataConfig:
     crop_size: list[int] = field(default_factory=lambda: [128, 256])  # H, W fed to the net; multiple of 64
     scene_frames: int = 16  # frames per rendered scene: fits 3 frames with gaps up to 7
     samples_per_scene: int = 16  # draws per rendered scene: about one rendered frame per sample
+    prefetch: bool = True  # render the next scenes in a background thread while the network trains
     clean: bool = False  # False: the presets' blur, noise and glare, as test sequences have them
     brightness: float = 0.2  # gain range 1 +- 0.2: exposure differences of real cameras
     contrast: float = 0.2  # contrast range 1 +- 0.2 around mid-grey

@@ -22,6 +22,9 @@ stage ``s`` is rendered with seed ``TRAIN_SEED_START + h`` where ``h`` is a 32-b
 drawn with the ``data.presets`` weights. Validation sequences use seeds 100,000 + k and test
 sequences (``evaluate``, ``demo``) 0--999.
 
+Prefetch (``data.prefetch``, synthetic scenes): a background thread renders the scenes of the
+next block while the current one trains, so that rendering overlaps the network's work.
+
 Samples. Stage 1 takes one pair per sample, stage 2 a mini-sequence of ``stage2.frames`` pairs
 whose frame intervals are drawn uniformly from ``1..max_gap`` (paper Sec. ``experiments``: random
 intervals so that longer length-scales can be learned). The GP's kernel inputs of every stage-2
@@ -45,6 +48,7 @@ Augmentations, all keeping the stereo geometry valid:
 from __future__ import annotations
 
 from collections import OrderedDict
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -175,20 +179,37 @@ class SampleStream:
     def __init__(self, config: TrainConfig):
         self.config = config
         self.priors = [p for p in config.stage2.priors if p != "none"] if config.stage2.steps > 0 else []
-        source = _SyntheticScenes if config.data.source == "synthetic" else _FolderScenes
-        self._source = source(config, self.priors)
+        synthetic = config.data.source == "synthetic"
+        self._source = (_SyntheticScenes if synthetic else _FolderScenes)(config, self.priors)
         self._cache: OrderedDict[tuple[int, int], Scene] = OrderedDict()
+        # One background thread renders the next block's scenes while the network trains: NumPy and
+        # OpenCV release the GIL, so it uses the core the training threads leave (config.threads).
+        # All rendering goes through it, so two renders never run at once.
+        background = synthetic and config.data.prefetch
+        self._renderer = ThreadPoolExecutor(1, thread_name_prefix="render") if background else None
+        self._pending: dict[tuple[int, int], Future] = {}
+
+    def close(self) -> None:
+        """Stop the background renderer (scenes not started yet are dropped)."""
+        if self._renderer is not None:
+            for future in self._pending.values():
+                future.cancel()
+            self._renderer.shutdown(wait=True)
+            self._renderer, self._pending = None, {}
 
     # -- public ---------------------------------------------------------------------------------
 
-    def batch(self, stage: int, step: int, rank: int = 0, world_size: int = 1) -> Batch:
-        """Process ``rank``'s share of step ``step`` (0-based, within ``stage`` 1 or 2)."""
+    def batch(self, stage: int, step: int, rank: int = 0, world_size: int = 1, prefetch: bool = True) -> Batch:
+        """Process ``rank``'s share of step ``step`` (0-based, within ``stage`` 1 or 2); with ``prefetch``
+        the scenes its positions need a block later start rendering in the background."""
         size = self._batch_size(stage)
         if size % world_size:
             raise ValueError(f"stage{stage}.batch_size = {size} does not split over {world_size} processes")
         share = size // world_size
         first = step * size + rank * share
         samples = [self.sample(stage, first + k) for k in range(share)]
+        if prefetch:
+            self._prefetch(stage, [first + k + size * self.config.data.samples_per_scene for k in range(share)])
         inputs = {prior: [s[3][prior] for s in samples] for prior in (self.priors if stage == 2 else [])}
         return Batch(torch.stack([s[0] for s in samples]), torch.stack([s[1] for s in samples]),
                      torch.stack([s[2] for s in samples]), inputs, [s[4] for s in samples])
@@ -219,10 +240,22 @@ class SampleStream:
         block = index // (slots * self.config.data.samples_per_scene)
         return block * slots + index % slots
 
+    def _prefetch(self, stage: int, indices: list[int]) -> None:
+        """Start rendering the scenes of these future sample indices (a block ahead)."""
+        if self._renderer is None:
+            return
+        for index in indices:
+            key = (stage, self._scene_id(stage, index))
+            if key not in self._cache and key not in self._pending:
+                self._pending[key] = self._renderer.submit(self._source.scene, *key)
+
     def _scene(self, stage: int, scene_id: int) -> Scene:
         key = (stage, scene_id)
         if key not in self._cache:
-            self._cache[key] = self._source.scene(stage, scene_id)
+            if key not in self._pending and self._renderer is not None:
+                self._pending[key] = self._renderer.submit(self._source.scene, stage, scene_id)
+            future = self._pending.pop(key, None)
+            self._cache[key] = future.result() if future is not None else self._source.scene(stage, scene_id)
             while len(self._cache) > self._batch_size(stage):
                 self._cache.popitem(last=False)
         self._cache.move_to_end(key)

@@ -214,7 +214,7 @@ def _init_priors_from_latents(module: TrainingModule, stream: SampleStream, conf
                               device: torch.device) -> dict[str, dict]:
     """Set every prior from the first stage-2 global batch (the same on every process): see
     :mod:`.prior_init`. Returns the initial values."""
-    batch = stream.batch(2, 0, rank=0, world_size=1).to(device)
+    batch = stream.batch(2, 0, rank=0, world_size=1, prefetch=False).to(device)
     latent, _ = module.network.encode(batch.left.flatten(0, 1), batch.right.flatten(0, 1))
     second_moment = float(latent.double().pow(2).mean())
     out = {}
@@ -536,6 +536,7 @@ def _train(config: TrainConfig, resume: bool, command: str | None, layout: _Dist
             run.validation = _validate_and_log(module, val_sequences, kinds, run, log, layout)
     finally:
         bar.close()
+        stream.close()
         if log is not None:
             log.close()
     final = out / "model.pt"
