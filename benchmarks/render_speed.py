@@ -74,7 +74,8 @@ def main() -> None:
     parser.add_argument("--sizes", type=parse_sizes, default=[(256, 512), (375, 1242)], help="HxW[,HxW...]")
     parser.add_argument("--frames", type=int, default=8, help="frames per timed render")
     parser.add_argument("--repeats", type=int, default=3, help="timed renders; the best counts")
-    parser.add_argument("--net-width", type=float, default=0.25, help="DispNetC width to compare with (0: skip)")
+    parser.add_argument("--net-width", type=float, default=0.25,
+                        help="DispNetC width to compare with (0: skip)")
     parser.add_argument("--append", default=None, help="also append the section to this markdown file")
     args = parser.parse_args()
 
@@ -101,7 +102,8 @@ def main() -> None:
               f"{torch.__version__} ({torch.get_num_threads()} threads) for the network column. Command: "
               f"`python benchmarks/render_speed.py --frames {args.frames} --repeats {args.repeats} "
               f"--net-width {args.net_width}`. A frame = left + right image, exact disparity, occlusion mask "
-              f"(and the gyro samples); best of {args.repeats} renders of {args.frames} frames (wall clock, and "
+              f"(and the gyro samples); best of {args.repeats} renders of {args.frames} frames "
+              f"(wall clock, and "
               f"CPU time of the rendering process, steadier on a shared box); network = "
               f"DispNetC(width={args.net_width}) forward on one pair, batch 1, wall clock.\n")
     section = header + "\n" + "\n".join(lines) + "\n"
