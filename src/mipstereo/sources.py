@@ -27,13 +27,13 @@ SequenceSource = tuple[str, Callable[[], Sequence]]
 
 
 def parse_size(text: str) -> tuple[int, int]:
-    """'256x512' -> (256, 512) as (H, W)."""
+    """'256x512' -> (256, 512) as (H, W); anything else is a clear error."""
     try:
         h, w = (int(v) for v in text.lower().split("x"))
     except ValueError:
-        raise ValueError(f"size must look like HxW, e.g. 256x512; got {text!r}") from None
-    if h <= 0 or w <= 0:
-        raise ValueError(f"size must be positive, got {text!r}")
+        raise ValueError(f"size must look like HxW in pixels, e.g. 256x512; got {text!r}") from None
+    if not (8 <= h <= 8192 and 8 <= w <= 8192):
+        raise ValueError(f"size must be between 8 and 8192 pixels per side; got {text!r}")
     return h, w
 
 

@@ -7,15 +7,13 @@ from pathlib import Path
 
 
 def parse_size(text: str) -> tuple[int, int]:
-    """'256x512' -> (256, 512) as (H, W); anything else is a clear error."""
+    """argparse type for HxW: :func:`mipstereo.sources.parse_size` with argparse's error type."""
+    from mipstereo.sources import parse_size as parse
+
     try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size must look like HxW in pixels, e.g. 256x512; "
-                                         f"got {text!r}") from None
-    if not (8 <= h <= 8192 and 8 <= w <= 8192):
-        raise argparse.ArgumentTypeError(f"size must be between 8 and 8192 pixels per side; got {text!r}")
-    return h, w
+        return parse(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
 
 
 def _positive(text: str) -> int:
