@@ -554,16 +554,22 @@ class StreamingFilter:
     def reset(self) -> None:
         """Forget all frames (the next update starts from the prior) and re-read the hyperparameters."""
         self._pinf, self._state_space = self.kernel.numpy_state_space()
-        self._last_input: np.ndarray | None = None
+        self._last_input: Any = None
         self._cov: np.ndarray | None = None
         self._stacks: list[Tensor] | None = None  # two [s+1, D]: state rows, then this frame's y
         self.variance: float | None = None
 
-    def _gap(self, input_t: Any) -> np.ndarray | None:
+    def _gap(self, input_t: Any) -> Any:
+        """The gap to the previous frame's input (a float, or an array of 2 for a Product); None first."""
         if isinstance(input_t, Tensor):
             input_t = input_t.detach().cpu().numpy()
-        value = np.asarray(input_t, dtype=np.float64).reshape(-1)
-        if value.size != self._columns or not np.isfinite(value).all():
+        try:
+            value = (
+                float(input_t) if self._columns == 1 else np.asarray(input_t, dtype=np.float64).reshape(-1)
+            )
+        except (TypeError, ValueError):
+            value = None
+        if value is None or np.size(value) != self._columns or not np.isfinite(value).all():
             raise ValueError(
                 f"input_t must be {self._columns} finite number(s) for this kernel, got {input_t!r}"
             )
@@ -571,28 +577,24 @@ class StreamingFilter:
         if last is None:
             return None
         gap = value - last
-        if (gap < 0).any():
+        if np.any(gap < 0):
             self._last_input = last
-            raise ValueError(f"input_t must be non-decreasing: got {value.tolist()} after {last.tolist()}")
+            raise ValueError(f"input_t must be non-decreasing: got {value} after {last}")
         return gap
 
-    def _gains(self, gap: np.ndarray | None) -> np.ndarray:
+    def _gains(self, gap: Any) -> np.ndarray:
         """[Ā | K] [s, s+1] for this frame (m_t = Ā m_{t−1} + K y_t, Ā = (I − K H) A); advances P."""
         if gap is None:
             a, predicted = np.zeros_like(self._pinf), self._pinf
         else:
-            a, q = self._state_space(gap if self._columns > 1 else gap[0])
+            a, q = self._state_space(gap)
             predicted = a @ self._cov @ a.T + q
-            predicted = 0.5 * (predicted + predicted.T)
         innovation_var = predicted[0, 0] + self.noise_var
         gain = predicted[:, 0] / innovation_var
-        cov = predicted - np.outer(gain, gain) * innovation_var
+        cov = predicted - np.outer(gain, predicted[0])  # = P⁻ − K S Kᵀ
         self._cov = 0.5 * (cov + cov.T)
         self.variance = float(self._cov[0, 0])
-        step = np.empty((a.shape[0], a.shape[0] + 1))
-        step[:, :-1] = a - np.outer(gain, a[0])
-        step[:, -1] = gain
-        return step
+        return np.concatenate([a - np.outer(gain, a[0]), gain[:, None]], 1)
 
     @torch.no_grad()
     def update(self, y_t: Tensor, input_t: Any, out: Tensor | None = None) -> Tensor:
