@@ -95,6 +95,43 @@ def _validation_and_checkpoint_seconds(config_path: Path, model_path: Path) -> t
     return validation, checkpoint, sum(len(s) for s in sequences)
 
 
+def _cpu_seconds_per_step(config_path: Path) -> dict[str, tuple[float, float, float]]:
+    """Per stage: CPU s per step of the network step, of preparing a batch, of rendering (amortised),
+    on one thread in this process (``time.thread_time``, so other jobs on the machine do not count)."""
+    from mipstereo import models
+    from mipstereo.training import load_config
+    from mipstereo.training.data import SampleStream
+    from mipstereo.training.loop import TrainingModule, _initial_priors
+
+    config = load_config(config_path, ["data.prefetch=false"])
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    network = models.build(config.model.name, **config.model.build_kwargs())
+    module = TrainingModule(network, _initial_priors(config), "l1")
+    optimizer = torch.optim.Adam(module.parameters(), lr=1e-5)
+    stream = SampleStream(config)
+    every = config.data.samples_per_scene
+    out = {}
+    for stage, priors in ((1, ["none"]), (2, config.stage2.priors)):
+        compute, prepare, render = [], [], []
+        for step in range(every + 1):  # steps 0 and `every` render a block of scenes
+            start = time.thread_time()
+            batch = stream.batch(stage, step)
+            loaded = time.thread_time()
+            prior = priors[step % len(priors)]
+            loss = module(batch.left, batch.right, batch.disparity, batch.inputs.get(prior), prior)
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            done = time.thread_time()
+            (render if step % every == 0 else prepare).append(loaded - start)
+            if step > 0:
+                compute.append(done - loaded)
+        prep = sum(prepare) / len(prepare)
+        out[f"stage{stage}"] = (sum(compute) / len(compute), prep, (sum(render) / len(render) - prep) / every)
+    return out
+
+
 def _dummy_batch(config) -> tuple[torch.Tensor, ...]:
     h, w = config.data.crop_size
     images = torch.rand(1, 1, 3, h, w)
@@ -121,6 +158,7 @@ def main() -> None:
         torch.set_num_threads(best[1])
         model = Path(tmp) / "p{}t{}{}".format(*layouts[0]) / "model.pt"
         validation_s, checkpoint_s, val_frames = _validation_and_checkpoint_seconds(args.config, model)
+    cpu = _cpu_seconds_per_step(args.config)
 
     print(f"machine: {_machine()}")
     print(f"config: {args.config.name}: {config.model.name} width {config.model.width}, crop "
@@ -139,12 +177,28 @@ def main() -> None:
     validations = (total_steps // every if every else 0) + (0 if every and total_steps % every == 0 else 1)
     saves = math.ceil(total_steps / config.checkpoint_every)
     total = s1.steps / r1 + s2.steps / r2 + validations * validation_s + saves * checkpoint_s
+    print("CPU seconds per step on one thread (what an otherwise idle machine takes; rendering runs on the "
+          "other core when it is in the background):")
+    print()
+    print("| stage | network step | batch preparation | rendering (amortised) | idle 1 x 1 background: s/step |")
+    print("|---|---|---|---|---|")
+    idle = {}
+    for stage, (net, prep, render) in cpu.items():
+        idle[stage] = max(net + prep, render)
+        print(f"| {stage} | {net:.3f} | {prep:.3f} | {render:.3f} | "
+              f"{idle[stage]:.3f} ({1 / idle[stage]:.2f} steps/s) |")
+    print()
     print(f"one validation pass ({val_frames} frames, {1 + len([p for p in s2.priors if p != 'none'])} priors): "
           f"{validation_s:.1f} s; one checkpoint write: {checkpoint_s:.2f} s")
     print(f"predicted wall time of the recipe ({s1.steps} + {s2.steps} steps, {validations} validations, {saves} "
           f"checkpoints) with the fastest layout, {best[0]} x {best[1]} threads"
           f"{', background rendering' if best[2] else ''}: {total / 60:.1f} min "
           f"(stage 1 {s1.steps / r1 / 60:.1f}, stage 2 {s2.steps / r2 / 60:.1f} min)")
+    idle_total = (s1.steps * idle["stage1"] + s2.steps * idle["stage2"] + validations * validation_s
+                  + saves * checkpoint_s)
+    print(f"predicted on an otherwise idle machine (1 x 1, background rendering, from CPU time): "
+          f"{idle_total / 60:.1f} min")
+    print(f"load average while measuring: {os.getloadavg()[0]:.2f} (1 min)")
 
 
 if __name__ == "__main__":

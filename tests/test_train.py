@@ -412,6 +412,22 @@ def test_refuses_to_overwrite_a_run_and_to_resume_nothing(reference_run, config_
         train(load_config(config_file, [f"out='{tmp_path / 'empty'}'"]), resume=True)
 
 
+def test_fine_tuning_starts_from_the_checkpoint_and_its_priors(reference_run, config_file, tmp_path):
+    start = reference_run / "model.pt"
+    out = tmp_path / "fine-tune"
+    overrides = [f"out='{out}'", f"model.init='{start}'", "stage1.steps=0", "stage2.steps=1",
+                 "stage2.priors=['gyro', 'time']", "validation.sequences=0"]
+    network, priors, metadata = models.load_checkpoint(train(load_config(config_file, overrides)))
+    assert metadata["initial_priors"] == {kind: priors_of(start)[kind] for kind in ("gyro", "time")}
+    assert priors["time"] == metadata["initial_priors"]["time"]  # only gyro's step ran
+    with pytest.raises(ValueError, match=r"model.init .* is a dispnetc .* but \[model\] builds"):
+        train(load_config(config_file, [f"out='{tmp_path / 'x'}'", f"model.init='{start}'", "model.width=0.25"]))
+
+
+def priors_of(path: Path) -> dict:
+    return models.load_checkpoint(path)[1]
+
+
 def test_state_dicts_of_checkpoint_pairs_agree(reference_run):
     loaded = ckpt.load_latest(reference_run / "checkpoints")
     assert loaded.step == 7 and loaded.state["log"][-1]["step"] == "7"

@@ -64,6 +64,7 @@ class ModelConfig:
     max_displacement: int = 40  # dispnetc only: correlation range at 1/4 res, 40 -> 160 px (paper)
     maxdisp: int = 192  # psmnet only: disparity levels, the official value
     spp_pool_sizes: list[int] = field(default_factory=lambda: [64, 32, 16, 8])  # psmnet only: official
+    init: str = ""  # a mipstereo checkpoint or bundled model to fine-tune (weights and priors); "" = from scratch
 
     def build_kwargs(self) -> dict[str, Any]:
         """The keyword arguments of ``models.build`` for this architecture."""
@@ -125,7 +126,9 @@ class Stage2Config:
     weight_decay: float = 0.0  # as stage 1
     grad_clip: float = 10.0  # as stage 1 (the GP parameters are clipped with the network)
     gp_lr: float = 0.02  # Adam on the raw (softplus) hyperparameters: ~2 % change per step of a prior
-    init: str = "latents"  # "latents": γ², σ² from the latents' second moment, ℓ from input spacing; "published"
+    # "auto": model.init's trained prior of a kind if it has one, else "latents" (γ², σ² from the latents'
+    # mean square, ℓ from the input spacing: our latent scale is not the published one); or "published"
+    init: str = "auto"
     lengthscale_spacings: float = 3.0  # "latents" init: ℓ = this x the median kernel-input gap between frames
 
 
@@ -354,8 +357,8 @@ def check_config(config: TrainConfig, source: str = "<config>") -> None:
                                   f"{stage2.max_gap}: needs >= {1 + (stage2.frames - 1) * stage2.max_gap}")
     if stage2.gp_lr <= 0 or stage2.lengthscale_spacings <= 0:
         fail("stage2.gp_lr", "and stage2.lengthscale_spacings must be > 0")
-    if stage2.init not in ("latents", "published"):
-        fail("stage2.init", f"must be 'latents' or 'published', got {stage2.init!r}")
+    if stage2.init not in ("auto", "latents", "published"):
+        fail("stage2.init", f"must be 'auto', 'latents' or 'published', got {stage2.init!r}")
     if config.validation.every < 0 or config.validation.sequences < 0 or config.validation.frames < 1:
         fail("validation", "every and sequences must be >= 0 and frames >= 1")
 

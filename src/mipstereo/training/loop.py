@@ -15,13 +15,18 @@ prior, (b) it costs one stage 2 instead of one per prior on a 2-core CPU, and (c
 in the round robin the same network keeps its per-frame path trained, so the "no prior" baseline
 of an ablation uses the very network the priors use, trained as long.
 
-Initial hyperparameters (``stage2.init = "latents"``). The published values (γ² = 3.16, ℓ = 1.16,
+Fine-tuning: ``model.init`` names a mipstereo checkpoint or bundled model whose weights (and trained
+priors) the run starts from, e.g. the bundled model on a user's own camera data with
+``stage1.steps = 0``.
+
+Initial hyperparameters (``stage2.init = "auto"``: a prior that ``model.init`` trained is kept, the
+others start as ``"latents"``). The published values (γ² = 3.16, ℓ = 1.16,
 σ² = 1.20) belong to the public DispNetC's latent scale and KITTI's time base; ours differ. The
 prior is zero-mean, so E[y²] = γ² + σ² for each latent value y: we set γ² + σ² to the mean square of
 the latents of the first stage-2 batch (the same batch on every process) and split it in the
 published ratio γ² : σ² = 3.16 : 1.20; ℓ is ``stage2.lengthscale_spacings`` times the median gap of
 the kernel input between consecutive frames of that batch (per factor for ``time*gyro``, each
-factor's magnitude √γ²). ``init = "published"`` keeps the published values.
+factor's magnitude √γ²). ``init = "published"`` keeps the published (or model.init's) values.
 
 Learning rates. Warm-up then cosine decay within each stage, a pure function of the global step
 (so the step alone restores the schedule); the GP group keeps ``stage2.gp_lr`` constant.
@@ -202,27 +207,46 @@ def _set_learning_rates(optimizer: torch.optim.Optimizer, config: TrainConfig, s
     return network_group["lr"], gp_group["lr"]
 
 
-def _initial_priors(config: TrainConfig) -> dict[str, gp.GPPrior]:
+def _initial_priors(config: TrainConfig, trained: dict[str, dict] | None = None) -> dict[str, gp.GPPrior]:
+    """One GPPrior per stage-2 kind: ``trained[kind]`` (from model.init) if given, else the published values."""
     from mipstereo.fusion import default_prior
 
     kinds = [p for p in config.stage2.priors if p != "none"] if config.stage2.steps > 0 else []
-    return {kind: default_prior(kind) for kind in kinds}
+    trained = trained or {}
+    return {kind: gp.GPPrior.from_dict(trained[kind]) if kind in trained else default_prior(kind) for kind in kinds}
+
+
+def _build_network(config: TrainConfig) -> tuple[nn.Module, dict[str, dict]]:
+    """The network (random, or ``model.init``'s weights) and the priors ``model.init`` carries."""
+    network = models.build(config.model.name, **config.model.build_kwargs())
+    if not config.model.init:
+        return network, {}
+    start = models.load(config.model.init)
+    if start.name != network.name or start.config != network.config:
+        raise ValueError(f"model.init {config.model.init!r} is a {start.name} {start.config}, but [model] builds a "
+                         f"{network.name} {network.config}; make [model] match it")
+    network.load_state_dict(start.state_dict())
+    return network, dict(getattr(start, "priors", {}) or {})
 
 
 @torch.no_grad()
-def _init_priors_from_latents(module: TrainingModule, stream: SampleStream, config: TrainConfig,
-                              device: torch.device) -> dict[str, dict]:
-    """Set every prior from the first stage-2 global batch (the same on every process): see
-    :mod:`.prior_init`. Returns the initial values."""
-    batch = stream.batch(2, 0, rank=0, world_size=1, prefetch=False).to(device)
-    latent, _ = module.network.encode(batch.left.flatten(0, 1), batch.right.flatten(0, 1))
-    second_moment = float(latent.double().pow(2).mean())
-    out = {}
-    for kind, prior in module.priors.items():
-        start = prior_from_latents(kind, second_moment, batch.inputs[kind], config.stage2.lengthscale_spacings)
-        prior.load_state_dict(start.state_dict())
-        out[kind] = prior.to_dict()
-    return out
+def _init_priors(module: TrainingModule, stream: SampleStream, config: TrainConfig, trained: set[str],
+                 device: torch.device) -> dict[str, dict]:
+    """Stage 2's starting hyperparameters (``stage2.init``); returns them as dicts.
+
+    Priors set from the latents use the first stage-2 global batch, the same on every process
+    (:mod:`.prior_init`); ``trained`` names the kinds that came from ``model.init``.
+    """
+    from_latents = [k for k in module.priors if config.stage2.init == "latents"
+                    or (config.stage2.init == "auto" and k not in trained)]
+    if from_latents:
+        batch = stream.batch(2, 0, rank=0, world_size=1, prefetch=False).to(device)
+        latent, _ = module.network.encode(batch.left.flatten(0, 1), batch.right.flatten(0, 1))
+        second_moment = float(latent.double().pow(2).mean())
+        for kind in from_latents:
+            start = prior_from_latents(kind, second_moment, batch.inputs[kind], config.stage2.lengthscale_spacings)
+            module.priors[kind].load_state_dict(start.state_dict())
+    return {kind: prior.to_dict() for kind, prior in module.priors.items()}
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -465,14 +489,14 @@ def _train(config: TrainConfig, resume: bool, command: str | None, layout: _Dist
     threads = _set_threads(config, layout)
     _prepare_run_folder(config, out, resume, layout)
     torch.manual_seed(config.seed)
-    network = models.build(config.model.name, **config.model.build_kwargs())
+    network, trained_priors = _build_network(config)
     multiple = int(network.size_multiple)
     if any(s % multiple for s in config.data.crop_size):
         raise ValueError(f"data.crop_size {config.data.crop_size} must be a multiple of {multiple} for "
                          f"{config.model.name}")
     loss_kind = config.stage1.loss if config.stage1.loss != "auto" else (
         "smooth_l1" if config.model.name == "psmnet" else "l1")
-    module = TrainingModule(network, _initial_priors(config), loss_kind).to(layout.device)
+    module = TrainingModule(network, _initial_priors(config, trained_priors), loss_kind).to(layout.device)
     optimizer = torch.optim.Adam([{"params": list(module.network.parameters())},
                                   {"params": list(module.priors.parameters())}], lr=config.stage1.lr)
     run = _resume(config, out, module, optimizer, layout) if resume else _RunState()
@@ -496,10 +520,7 @@ def _train(config: TrainConfig, resume: bool, command: str | None, layout: _Dist
         while run.step < total:
             stage, local = _stage_of(config, run.step)
             if stage == 2 and not run.priors_initialised:
-                if config.stage2.init == "latents":
-                    run.initial_priors = _init_priors_from_latents(module, stream, config, layout.device)
-                else:
-                    run.initial_priors = {k: p.to_dict() for k, p in module.priors.items()}
+                run.initial_priors = _init_priors(module, stream, config, set(trained_priors), layout.device)
                 run.priors_initialised = True
             prior = config.stage2.priors[local % len(config.stage2.priors)] if stage == 2 else "none"
             batch: Batch = stream.batch(stage, local, layout.rank, layout.world).to(layout.device)
