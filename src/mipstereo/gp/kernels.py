@@ -94,7 +94,7 @@ class _FloatOps:
 def _matern32_entries(dt: Any, lam: Any, gamma2: Any, ops: type) -> tuple[tuple[Any, ...], tuple[Any, ...]]:
     """Entries of A = expm(F dt) and Q = Pinf - A Pinf A^T for Matérn-3/2, λ = √3/ℓ.
 
-    Written once for tensors and NumPy values (``ops`` picks the backend) so the batch path and the
+    Written once for tensors and Python floats (``ops`` picks the backend) so the batch path and the
     streaming path evaluate the very same formulas. Returns ``(a00, a01, a10, a11), (q00, q01, q11)``.
     """
     x = ops.clamp_max(lam * dt, _MAX_SCALED_GAP)
@@ -122,8 +122,7 @@ def _batched_kron(a: Tensor, b: Tensor) -> Tensor:
 
 def _check_gaps(dt: Tensor, columns: int) -> Tensor:
     dt = torch.as_tensor(dt)
-    expected = (dt.shape[0], columns) if columns > 1 else (dt.shape[0],)
-    if dt.ndim != len(expected) or tuple(dt.shape) != expected:
+    if dt.ndim != (2 if columns > 1 else 1) or (columns > 1 and dt.shape[1] != columns):
         shape = "[N]" if columns == 1 else f"[N, {columns}]"
         raise ValueError(f"dt must have shape {shape}, got {tuple(dt.shape)}")
     if dt.numel() and not bool(torch.isfinite(dt).all() and (dt >= 0).all()):
