@@ -504,7 +504,8 @@ def _train(config: TrainConfig, resume: bool, command: str | None, layout: _Dist
     if layout.active:
         model = nn.parallel.DistributedDataParallel(
             module, device_ids=[layout.device.index] if layout.device.type == "cuda" else None,
-            find_unused_parameters=True)  # priors not drawn this step (and all of them in stage 1) get no gradient
+            # priors not drawn this step (all of them in stage 1) get no gradient
+            find_unused_parameters=len(module.priors) > 0)
     stream = SampleStream(config)
     val_sequences = validation_sequences(config) if layout.main else []
     log = _Log(out / "log.csv", run.log, out / "tensorboard" if config.tensorboard else None) if layout.main else None
