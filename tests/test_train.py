@@ -346,6 +346,7 @@ def test_run_writes_the_final_checkpoint_and_log(reference_run):
     assert tomllib.loads((reference_run / "config.toml").read_text())["stage2"]["steps"] == 5
 
 
+@pytest.mark.slow
 def test_resume_after_sigkill_reproduces_the_run(reference_run, config_file, tmp_path):
     out = tmp_path / "killed"
     command = [sys.executable, "-m", "mipstereo", "train", "--config", str(config_file), "--out", str(out)]
@@ -363,6 +364,7 @@ def test_resume_after_sigkill_reproduces_the_run(reference_run, config_file, tmp
     _assert_same_weights(out / "model.pt", reference_run / "model.pt", atol=1e-6)
 
 
+@pytest.mark.slow
 def test_two_process_torchrun_matches_one_process(reference_run, config_file, tmp_path):
     out = tmp_path / "ddp"
     command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
