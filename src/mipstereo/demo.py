@@ -12,7 +12,6 @@ output-smoothing baselines and SGBM, and writes under ``out/``:
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from mipstereo import viz
+from mipstereo.atomic import atomic_write_text
 from mipstereo.data.sequence import Sequence
 from mipstereo.evaluate import BASELINES, EvaluateConfig, evaluate, format_table, write_results
 from mipstereo.sources import SequenceSource
@@ -91,8 +91,6 @@ def run_demo(config: DemoConfig, out: Path, progress: bool = True) -> dict:
     rows, failures = evaluate(model, _sources(config), eval_config, out_dir=out, on_outputs=hook)
     table = format_table(rows)
     write_results(rows, out)
-    tmp = out / ".table.md.tmp"
-    tmp.write_text(table + "\n")
-    os.replace(tmp, out / "table.md")
+    atomic_write_text(out / "table.md", table + "\n")
     return {"rows": rows, "failures": failures, "table": table, "seconds": time.perf_counter() - start,
             "video": video[0] if video else None}

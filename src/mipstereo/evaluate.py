@@ -37,6 +37,7 @@ import torch
 from tqdm.auto import tqdm
 
 from mipstereo import gp, metrics, viz
+from mipstereo.atomic import atomic_path, atomic_write_text
 from mipstereo.data.sequence import Sequence
 from mipstereo.fusion import MODES, PRIORS, SequenceEstimator, default_prior, prior_inputs
 from mipstereo.sources import SequenceSource
@@ -357,16 +358,12 @@ def write_results(rows: list[dict], out_dir: Path) -> tuple[Path, Path]:
     """results.json (a list of rows) and results.csv, each written atomically."""
     out_dir.mkdir(parents=True, exist_ok=True)
     json_path, csv_path = out_dir / "results.json", out_dir / "results.csv"
-    tmp = json_path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps([{k: r.get(k) for k in RESULT_FIELDS} for r in rows], indent=1))
-    os.replace(tmp, json_path)
-    tmp = csv_path.with_suffix(".csv.tmp")
-    with open(tmp, "w", newline="") as f:
+    atomic_write_text(json_path, json.dumps([{k: r.get(k) for k in RESULT_FIELDS} for r in rows], indent=1))
+    with atomic_path(csv_path) as tmp, open(tmp, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=RESULT_FIELDS)
         writer.writeheader()
         for r in rows:
             writer.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in RESULT_FIELDS})
-    os.replace(tmp, csv_path)
     return json_path, csv_path
 
 

@@ -21,8 +21,6 @@ filter's state at that frame is rebuilt by running the network over the frames b
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
@@ -34,6 +32,7 @@ import torch
 from tqdm.auto import tqdm
 
 from mipstereo import viz
+from mipstereo.atomic import atomic_path
 from mipstereo.data.sequence import Sequence
 from mipstereo.fusion import SequenceEstimator
 
@@ -58,15 +57,8 @@ class InferConfig:
 
 
 def _atomic_write(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp:
+        write(str(tmp))
 
 
 def write_disparity_png(path: Path, disparity_px: np.ndarray) -> None:

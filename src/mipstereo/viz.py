@@ -15,10 +15,8 @@ returns the path it wrote.
 
 from __future__ import annotations
 
-import contextlib
 import os
-import uuid
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +26,13 @@ from matplotlib import colormaps
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from mipstereo.atomic import atomic_path
 from mipstereo.metrics import D1_ABS_THRESHOLD_PX, D1_REL_THRESHOLD
+
+
+def _atomic_path(path: str | os.PathLike):
+    Path(path).parent.mkdir(parents=True, exist_ok=True)  # figure folders are made on demand
+    return atomic_path(path)
 
 __all__ = [
     "disparity_to_color",
@@ -81,28 +85,9 @@ def _numpy(x: Any, name: str, ndim: int | tuple[int, ...]) -> np.ndarray:
     return a
 
 
-@contextlib.contextmanager
-def _atomic_target(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path beside ``path`` (same suffix) and move it onto ``path`` on success.
-
-    The writer creates the temporary file itself (not mkstemp, whose 0600 mode would stick to the
-    result), so the file gets the usual permissions of the umask.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.{uuid.uuid4().hex[:8]}{path.suffix or '.tmp'}")
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
-
 def _save(fig: Figure, path: str | os.PathLike) -> Path:
     FigureCanvasAgg(fig)  # attach the Agg canvas explicitly: no pyplot, no backend switching
-    with _atomic_target(path) as tmp:
+    with _atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=_DPI)
     return Path(path)
 
@@ -341,7 +326,7 @@ def write_video(frames: Iterable[Any], path: str | os.PathLike, fps: float = 10)
     """
     if not fps > 0:
         raise ValueError(f"fps must be positive, got {fps!r}")
-    with _atomic_target(path) as tmp:
+    with _atomic_path(path) as tmp:
         writer = imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264",
                                     pixelformat="yuv420p", macro_block_size=1, ffmpeg_log_level="error")
         try:

@@ -17,9 +17,10 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
+
+from mipstereo.atomic import atomic_write_text
 
 from .kernels import GPPrior
 
@@ -90,14 +91,5 @@ def save_prior_file(
         raise ValueError(
             f"{path}: metadata must be JSON-serialisable with finite numbers ({error})"
         ) from None
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "w", encoding="utf-8") as stream:
-            stream.write(text)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+    atomic_write_text(path, text, durable=True)
     return path

@@ -21,13 +21,14 @@ from __future__ import annotations
 
 import os
 import pickle
-import tempfile
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import Tensor, nn
+
+from mipstereo.atomic import atomic_torch_save
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -81,7 +82,7 @@ def save_checkpoint(
         "priors": priors,
         "metadata": metadata,
     }
-    _atomic_torch_save(checkpoint, path)
+    atomic_torch_save(checkpoint, path)
     return path
 
 
@@ -236,33 +237,3 @@ def _check_plain(where: str, value: object) -> None:
         f"{where} must hold only plain Python types (dict, list, str, int, float, bool, None), "
         f"got {type(value).__name__}"
     )
-
-
-def _atomic_torch_save(obj: object, path: Path) -> None:
-    if not path.parent.is_dir():
-        raise FileNotFoundError(f"cannot write checkpoint {path}: folder {path.parent} does not exist")
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "wb") as stream:
-            torch.save(obj, stream)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-    _fsync_folder(path.parent)
-
-
-def _fsync_folder(folder: Path) -> None:
-    # makes the rename itself durable; not possible on every platform (e.g. Windows), where it is skipped
-    try:
-        descriptor = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(descriptor)
-    except OSError:
-        pass
-    finally:
-        os.close(descriptor)

@@ -17,19 +17,18 @@ from __future__ import annotations
 
 import os
 import re
-import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import torch
 from torch import nn
 
+from mipstereo.atomic import atomic_torch_save
 from mipstereo.models import CheckpointError, load_checkpoint, save_checkpoint
 from mipstereo.models.checkpoint import read_weights_file
 
-__all__ = ["STATE_FORMAT", "TrainingCheckpoint", "atomic_torch_save", "list_checkpoints", "load_latest",
+__all__ = ["STATE_FORMAT", "TrainingCheckpoint", "list_checkpoints", "load_latest",
            "load_training_checkpoint", "write_checkpoint"]
 
 STATE_FORMAT = "mipstereo-train-state"
@@ -50,20 +49,6 @@ class TrainingCheckpoint:
     @property
     def step(self) -> int:
         return int(self.state["step"])
-
-
-def atomic_torch_save(obj: object, path: Path) -> None:
-    """``torch.save`` to a temporary file beside ``path``, fsync, then rename over ``path``."""
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "wb") as stream:
-            torch.save(obj, stream)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
 
 
 def _paths(folder: Path, step: int) -> tuple[Path, Path]:

@@ -62,6 +62,7 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from mipstereo import gp, models
+from mipstereo.atomic import atomic_write_text
 from mipstereo.training import checkpoints
 from mipstereo.training.config import (
     TEST_SEEDS,
@@ -272,9 +273,7 @@ class _Log:
         writer = csv.DictWriter(text, LOG_COLUMNS)
         writer.writeheader()
         writer.writerows(self.rows)
-        temporary = path.with_name(f".{path.name}.tmp")
-        temporary.write_text(text.getvalue())
-        os.replace(temporary, path)
+        atomic_write_text(path, text.getvalue())
         self._stream = path.open("a", newline="")
         self._writer = csv.DictWriter(self._stream, LOG_COLUMNS)
         self._board = _tensorboard(tensorboard_dir)
@@ -403,9 +402,7 @@ def _prepare_run_folder(config: TrainConfig, out: Path, resume: bool, layout: _D
     if layout.main:
         out.mkdir(parents=True, exist_ok=True)
         if not resume or not (out / "config.toml").exists():
-            temporary = out / ".config.toml.tmp"
-            temporary.write_text(dump_toml(config))
-            os.replace(temporary, out / "config.toml")
+            atomic_write_text(out / "config.toml", dump_toml(config))
 
 
 def _check_resumable(config: TrainConfig, saved: dict[str, Any], where: Path) -> None:

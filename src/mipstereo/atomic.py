@@ -1,0 +1,73 @@
+"""Writing files so that a crash never leaves a half-written file under the final name.
+
+Every writer in the project goes through :func:`atomic_path`: it hands out a temporary name in the
+target's own folder (so the final :func:`os.replace` is a rename on one file system), and on
+success flushes the data to disk and renames the file over the target; on failure the temporary
+file is removed and the target is left as it was.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import torch
+
+__all__ = ["atomic_path", "atomic_write_text", "atomic_torch_save", "fsync_folder"]
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, durable: bool = False) -> Iterator[Path]:
+    """Yield a temporary path beside ``path`` (same suffix); on success move it onto ``path``.
+
+    The caller creates the temporary file itself (not with mkstemp, whose 0600 mode would stick to
+    the result), so it gets the usual permissions of the umask. ``durable=True`` also fsyncs the
+    file and its folder, so that the rename survives a power cut (checkpoints).
+    """
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise FileNotFoundError(f"cannot write {path}: folder {path.parent} does not exist")
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.{uuid.uuid4().hex[:8]}{path.suffix or '.tmp'}")
+    try:
+        yield tmp
+        if durable:
+            with open(tmp, "rb+") as stream:
+                os.fsync(stream.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    if durable:
+        fsync_folder(path.parent)
+
+
+def atomic_write_text(path: str | os.PathLike, text: str, durable: bool = False) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically."""
+    with atomic_path(path, durable=durable) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return Path(path)
+
+
+def atomic_torch_save(obj: object, path: str | os.PathLike) -> Path:
+    """``torch.save`` to a temporary file beside ``path``, fsync, then rename over ``path``."""
+    with atomic_path(path, durable=True) as tmp, open(tmp, "wb") as stream:
+        torch.save(obj, stream)
+    return Path(path)
+
+
+def fsync_folder(folder: Path) -> None:
+    """Make a rename inside ``folder`` durable; skipped where folders cannot be opened (Windows)."""
+    try:
+        descriptor = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(descriptor)
+    except OSError:
+        pass
+    finally:
+        os.close(descriptor)
