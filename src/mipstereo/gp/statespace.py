@@ -22,6 +22,7 @@ Two decisions shape the code:
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -556,7 +557,8 @@ class StreamingFilter:
         self._pinf, self._state_space = self.kernel.numpy_state_space()
         self._last_input: Any = None
         self._cov: np.ndarray | None = None
-        self._stacks: list[Tensor] | None = None  # two [s+1, D]: state rows, then this frame's y
+        # Two [s+1, D] stacks (state rows, then this frame's y), each with its row views.
+        self._buffers: list[tuple[Tensor, Tensor, Tensor, Tensor]] | None = None
         self.variance: float | None = None
 
     def _gap(self, input_t: Any) -> Any:
@@ -567,9 +569,12 @@ class StreamingFilter:
             value = (
                 float(input_t) if self._columns == 1 else np.asarray(input_t, dtype=np.float64).reshape(-1)
             )
+            valid = (
+                math.isfinite(value) if self._columns == 1 else value.size == 2 and np.isfinite(value).all()
+            )
         except (TypeError, ValueError):
-            value = None
-        if value is None or np.size(value) != self._columns or not np.isfinite(value).all():
+            valid = False
+        if not valid:
             raise ValueError(
                 f"input_t must be {self._columns} finite number(s) for this kernel, got {input_t!r}"
             )
@@ -577,7 +582,7 @@ class StreamingFilter:
         if last is None:
             return None
         gap = value - last
-        if np.any(gap < 0):
+        if (gap < 0) if self._columns == 1 else (gap < 0).any():
             self._last_input = last
             raise ValueError(f"input_t must be non-decreasing: got {value} after {last}")
         return gap
@@ -596,7 +601,6 @@ class StreamingFilter:
         self.variance = float(self._cov[0, 0])
         return np.concatenate([a - np.outer(gain, a[0]), gain[:, None]], 1)
 
-    @torch.no_grad()
     def update(self, y_t: Tensor, input_t: Any, out: Tensor | None = None) -> Tensor:
         """Fuse one frame.
 
@@ -611,28 +615,29 @@ class StreamingFilter:
         """
         if not isinstance(y_t, Tensor) or not y_t.is_floating_point():
             raise ValueError(f"y_t must be a floating-point torch.Tensor, got {type(y_t).__name__}")
-        flat = y_t.reshape(-1)
-        state = self._stacks[0] if self._stacks is not None else None
-        if state is not None and (
-            flat.shape != state.shape[1:] or flat.dtype != state.dtype or flat.device != state.device
+        flat = y_t.detach().reshape(-1)  # the filter is for inference: nothing here is differentiated
+        if self._buffers is not None and (
+            flat.numel() != self._numel or flat.dtype != self._dtype or flat.device != self._device
         ):
             raise ValueError(
                 f"y_t has {flat.numel()} {flat.dtype} values on {flat.device} but earlier frames had "
-                f"{state.shape[1]} {state.dtype} on {state.device}; call reset() to start a new sequence"
+                f"{self._numel} {self._dtype} on {self._device}; call reset() to start a new sequence"
             )
         if not sum_of_squares_is_finite(flat) and not bool(torch.isfinite(flat).all()):
             bad = int(torch.nonzero(~torch.isfinite(flat))[0, 0])
             raise ValueError(f"y_t must be finite, got {float(flat[bad])} at element {bad}")
         step = torch.from_numpy(self._gains(self._gap(input_t))).to(device=flat.device, dtype=flat.dtype)
-        s = step.shape[0]
-        if self._stacks is None:
+        if self._buffers is None:
+            self._numel, self._dtype, self._device = flat.numel(), flat.dtype, flat.device
+            s = step.shape[0]
             # [m; y] stacked, so the whole update is one small matrix product: m_t = [Ā | K] [m_{t−1}; y_t].
-            self._stacks = [flat.new_zeros(s + 1, flat.numel()) for _ in range(2)]
-        previous, current = self._stacks
-        previous[s].copy_(flat)
-        torch.mm(step, previous, out=current[:s])
-        self._stacks = [current, previous]
+            stacks = [flat.new_zeros(s + 1, flat.numel()) for _ in range(2)]
+            self._buffers = [(stack, stack[s], stack[:s], stack[0]) for stack in stacks]
+        (previous, y_row, _, _), (_, _, state_rows, mean) = self._buffers
+        y_row.copy_(flat)
+        torch.mm(step, previous, out=state_rows)
+        self._buffers.reverse()
         if out is None:
-            return current[0].clone().reshape(y_t.shape)
-        out.view(-1).copy_(current[0])
+            return mean.clone().reshape(y_t.shape)
+        out.view(-1).copy_(mean)
         return out
