@@ -362,6 +362,7 @@ class SequenceEstimator:
                             latents=np.stack(raw) if keep else None,
                             fused_latents=np.stack(fused) if keep else None)
 
+    @torch.no_grad()
     def encode(self, seq: Sequence, progress: bool = False) -> EncodedSequence:
         """Run the encoder once over every frame; keep latents [N, D] and skips for any prior.
 

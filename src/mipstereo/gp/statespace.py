@@ -549,7 +549,7 @@ class StreamingFilter:
     def __init__(self, kernel: Kernel, noise_var: Any) -> None:
         self._columns = input_columns(kernel)
         self.kernel = kernel
-        self.noise_var = float(check_noise_var(noise_var, torch.device("cpu")))
+        self.noise_var = float(check_noise_var(noise_var, torch.device("cpu")).detach())
         self.reset()
 
     def reset(self) -> None:
