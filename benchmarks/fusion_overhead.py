@@ -13,10 +13,8 @@ throughput; filter's peak memory independent of N (within 10 %).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
-import resource
 import subprocess
 import sys
 import tempfile
@@ -57,15 +55,18 @@ def throughputs(model, seq, batch_size: int, device: str, repeats: int) -> list[
 
 
 def peak_rss_mb(args: argparse.Namespace, seq_dir: str, width: float) -> float:
-    """Peak resident memory of a fresh process running filter mode over a lazily loaded folder."""
+    """Peak resident memory of a fresh process streaming filter mode over a lazily loaded folder."""
     code = (
         "import resource, sys, torch; from mipstereo import models; from mipstereo.data import folder;"
         "from mipstereo.fusion import SequenceEstimator;"
         f"torch.manual_seed(0); m = models.build('dispnetc', width={width});"
         f"est = SequenceEstimator(m, prior='gyro', mode='filter', batch_size={args.batch_size},"
         f" device='{args.device}');"
-        f"est.run(folder.load('{seq_dir}'));"
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)"
+        f"seq = folder.load('{seq_dir}');"
+        "[None for _ in est.iter_frames(seq)];"  # stream: each frame's output is dropped once produced
+        # VmHWM, not ru_maxrss: Linux carries ru_maxrss over from the (large) parent across exec.
+        "hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM')];"
+        "print(int(hwm[0].split()[1]) / 1024 if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return float(out.stdout.strip().splitlines()[-1])
@@ -111,7 +112,6 @@ def main() -> None:
             folder.save(synthetic.render("handheld", n, size=size, seed=1), path)
             peaks.append(peak_rss_mb(args, path, widths[-1]))
         print("| peak RSS (MB) | " + " | ".join(f"{p:.0f}" for p in peaks) + f" | {peaks[-1] / peaks[0]:.3f} |")
-    print(json.dumps({"own_peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 
 
 if __name__ == "__main__":

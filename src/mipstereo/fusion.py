@@ -220,7 +220,9 @@ class SequenceEstimator:
         prior: one of :data:`PRIORS`.
         mode: one of :data:`MODES`.
         gp_prior: the kernel hyperparameters and noise variance; a :class:`mipstereo.gp.GPPrior`,
-            its ``to_dict()`` form, or None for the published values (:func:`default_prior`).
+            its ``to_dict()`` form, or None: then the model's own (``model.priors[prior]``, set by
+            :func:`mipstereo.models.load` for checkpoints trained with priors), else the published
+            values (:func:`default_prior`).
         lag: frames of look-ahead for ``mode="fixed-lag"``.
         batch_size: frames per encoder/decoder batch.
         device: where the network runs (default: the model's device).
@@ -245,6 +247,8 @@ class SequenceEstimator:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.model = model.eval()
         self.prior, self.mode, self.lag = prior, mode, (None if lag is None else int(lag))
+        if gp_prior is None and prior != "none":
+            gp_prior = (getattr(model, "priors", None) or {}).get(prior)  # trained with the network
         if isinstance(gp_prior, dict):
             gp_prior = gp.GPPrior.from_dict(gp_prior)
         self.gp_prior = gp_prior if gp_prior is not None or prior == "none" else default_prior(prior)

@@ -66,7 +66,15 @@ class BundledWeights:
 
 
 # name -> bundled model; filled in as trained models are added to src/mipstereo/weights/
-BUNDLED_WEIGHTS: dict[str, BundledWeights] = {}
+BUNDLED_WEIGHTS: dict[str, BundledWeights] = {
+    "dispnetc-small-synthetic": BundledWeights(
+        file="dispnetc-small-synthetic.pt",
+        description="DispNetC width 0.25 (2.8 M parameters) with jointly trained time, gyro, time*gyro and pose "
+                    "priors, trained on synthetic handheld + driving sequences at 128x256",
+        recipe="mipstereo train --config configs/dispnetc-small-synthetic.toml (1500 per-frame + 750 joint "
+               "steps, 26 min on a shared 2-core CPU); model card: dispnetc-small-synthetic.md",
+    ),
+}
 
 _OFFICIAL_PREFIX = "module."  # nn.DataParallel's wrapper name in the official checkpoints
 
