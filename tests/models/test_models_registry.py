@@ -27,7 +27,8 @@ def test_build_by_name_with_config():
     assert isinstance(build("psmnet", **PSMNET_TINY), PSMNet)
     with pytest.raises(ValueError, match="available: dispnetc, psmnet"):
         build("gcnet")
-    assert models.available_models() == {"architectures": ["dispnetc", "psmnet"], "bundled": []}
+    assert models.available_models() == {"architectures": ["dispnetc", "psmnet"],
+                                         "bundled": ["dispnetc-small-synthetic"]}
 
 
 def test_official_psmnet_checkpoint_loads_and_reproduces_outputs(tmp_path):
@@ -80,7 +81,7 @@ def test_unknown_names_and_missing_files_get_helpful_errors(tmp_path):
     with pytest.raises(ValueError, match=r"needs weights: pass checkpoint=.*build\('dispnetc'\)"):
         load("dispnetc")
     with pytest.raises(
-        ValueError, match="unknown model 'dispnetc-huge'.*none installed yet.*dispnetc, psmnet"
+        ValueError, match="unknown model 'dispnetc-huge'.*dispnetc-small-synthetic.*dispnetc, psmnet"
     ):
         load("dispnetc-huge")
     with pytest.raises(FileNotFoundError, match="missing.pt"):
@@ -102,7 +103,21 @@ def test_bundled_weights_load_by_name(tmp_path, monkeypatch):
     )
     loaded = load("dispnetc-tiny")
     assert loaded.metadata == {"bundled": "dispnetc-tiny", "description": "a test model", "epochs": 1}
-    assert models.available_models()["bundled"] == ["dispnetc-tiny"]
+    assert models.available_models()["bundled"] == ["dispnetc-small-synthetic", "dispnetc-tiny"]
     left, right = stereo_pair((64, 128), batch=1)
     with torch.no_grad():
         assert torch.equal(loaded(left, right), model(left, right))
+
+
+def test_the_bundled_model_loads_with_its_priors_and_model_card():
+    """The shipped weights: the architecture in their card, a prior per kind, a card beside them."""
+    model = load("dispnetc-small-synthetic")
+    assert isinstance(model, DispNetC) and model.config == {"width": 0.25, "max_displacement": 16}
+    assert sorted(model.priors) == ["gyro", "pose", "time", "time*gyro"]
+    for prior in model.priors.values():
+        assert prior["noise_var"] > 0
+    card = registry.WEIGHTS_DIR / "dispnetc-small-synthetic.md"
+    assert "mipstereo train --config configs/dispnetc-small-synthetic.toml" in card.read_text()
+    left, right = stereo_pair((64, 128), batch=1)
+    with torch.no_grad():
+        assert torch.isfinite(model(left, right)).all()
