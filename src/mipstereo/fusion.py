@@ -31,7 +31,7 @@ import math
 import os
 import tempfile
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -109,10 +109,13 @@ class FusionResult:
 
     Attributes:
         disparity: [N, H, W] px (float32; float64 for a float64 network), at the sequence's image size.
-        variance: latent posterior variance per frame [N] (eq. ``gp-regression``; shared by all
-            latent dimensions; the prior's σ²-free variance γ² - ... is 0 for prior ``none``).
-        seconds: wall time per stage, keys ``encoder``, ``fusion``, ``decoder``.
+        variance: latent posterior variance per frame [N] (eq. ``gp-regression``, the same for
+            every latent dimension); 0 for prior ``none``.
+        seconds: wall time per stage, keys ``encoder``, ``fusion``, ``decoder``
+            (:func:`mipstereo.metrics.frames_per_second` turns them into rates).
         prior, mode: what produced it.
+        latents, fused_latents: the encoder's codes and what the decoder read, [N, D], when the
+            estimator was made with ``keep_latents=True``.
     """
 
     disparity: np.ndarray
@@ -122,14 +125,6 @@ class FusionResult:
     mode: str
     latents: np.ndarray | None = None
     fused_latents: np.ndarray | None = None
-    extras: dict = field(default_factory=dict)
-
-    def frames_per_second(self) -> dict[str, float]:
-        n = self.disparity.shape[0]
-        out = {stage: (n / s if s > 0 else float("inf")) for stage, s in self.seconds.items()}
-        total = sum(self.seconds.values())
-        out["total"] = n / total if total > 0 else float("inf")
-        return out
 
 
 def _timer(device: torch.device) -> StageTimer:
