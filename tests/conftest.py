@@ -22,5 +22,16 @@ def dtype(request) -> torch.dtype:
 
 
 @pytest.fixture
+def one_torch_thread():
+    """Tiny tensors run fastest on one thread on a 2-core machine; the setting is restored afterwards."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+@pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(0)

@@ -21,13 +21,7 @@ from mipstereo.fusion import SequenceEstimator, prior_inputs
 from mipstereo.gp import load_prior_file, save_prior_file
 from train_fixtures import shifted_sequence
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _matern(d: np.ndarray, magnitude: float, lengthscale: float) -> np.ndarray:

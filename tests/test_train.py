@@ -67,13 +67,7 @@ def reference_run(tmp_path_factory, config_file) -> Path:
     return out
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny tensors on a shared 2-core machine run fastest on one thread (as the runs are configured)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _curve(rows: list[dict[str, str]]) -> list[tuple]:

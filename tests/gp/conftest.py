@@ -14,11 +14,6 @@ import torch
 
 
 @pytest.fixture(autouse=True)
-def _no_autograd_one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        with torch.no_grad():
-            yield
-    finally:
-        torch.set_num_threads(threads)
+def _no_autograd_one_thread(one_torch_thread):
+    with torch.no_grad():
+        yield
