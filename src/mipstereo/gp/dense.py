@@ -22,6 +22,17 @@ def pairwise_distance(inputs: Tensor) -> Tensor:
     return (inputs[:, None, :] - inputs[None, :, :]).abs()
 
 
+def _noise_diagonal(noise_var: Any, n: int, y: Tensor) -> Tensor:
+    """σ² as a float/0-dim tensor, or per frame [N] -> the [N] diagonal of the noise covariance."""
+    if isinstance(noise_var, Tensor) and noise_var.ndim == 1 and noise_var.numel() > 1:
+        if noise_var.shape[0] != n:
+            raise ValueError(f"per-frame noise_var has {noise_var.shape[0]} entries for {n} frames")
+        if not bool(torch.isfinite(noise_var).all()) or bool((noise_var <= 0).any()):
+            raise ValueError("per-frame noise_var must be finite and > 0")
+        return noise_var.to(device=y.device, dtype=y.dtype)
+    return check_noise_var(noise_var, y.device).to(y.dtype).expand(n)
+
+
 def dense_posterior(
     y: Tensor, distance: Tensor, kernel: Kernel, noise_var: Any, causal: bool = False
 ) -> tuple[Tensor, Tensor]:
@@ -31,12 +42,14 @@ def dense_posterior(
         y: latent codes [N, D]; the computation runs in y's dtype and on its device.
         distance: [N, N] distances d(t_i, t_j) for a :class:`Matern32`, or [N, N, 2] for a :class:`Product`.
         kernel: the covariance function κ(d).
-        noise_var: σ² > 0 (float or 0-dim tensor, differentiable).
+        noise_var: σ² > 0 (float or 0-dim tensor, differentiable), or one variance per frame [N]
+            (heteroscedastic noise: y_i = z_i + ε_i, ε_i ~ N(0, σ²_i)).
         causal: if True, frame i's posterior uses only frames 0..i (what a filter can know).
 
     Returns:
-        mean [N, D] = C (C + σ²I)⁻¹ Y and var [N] = diag(C − C (C + σ²I)⁻¹ C) (eq. ``gp-regression``), or
-        their causal counterparts. The variance is the same for every latent dimension.
+        mean [N, D] = C (C + Σ)⁻¹ Y and var [N] = diag(C − C (C + Σ)⁻¹ C) with Σ = σ²I (eq.
+        ``gp-regression``) or diag(σ²_i), or their causal counterparts. The variance is the same for
+        every latent dimension.
     """
     y = check_latents(y)
     n = y.shape[0]
@@ -49,10 +62,8 @@ def dense_posterior(
         )
     if not bool(torch.isfinite(distance).all()) or bool((distance < 0).any()):
         raise ValueError("distance must be finite and >= 0")
-    sigma2 = check_noise_var(noise_var, y.device).to(y.dtype)
     cov = kernel.covariance(distance.to(device=y.device, dtype=y.dtype))
-    eye = torch.eye(n, dtype=y.dtype, device=y.device)
-    chol, info = torch.linalg.cholesky_ex(cov + sigma2 * eye)
+    chol, info = torch.linalg.cholesky_ex(cov + torch.diag_embed(_noise_diagonal(noise_var, n, y)))
     if int(info) != 0:
         raise ValueError(f"C + σ²I is not positive definite (Cholesky failed at row {int(info) - 1})")
     # whitened[:, i] = L⁻¹ C[:, i]; forward substitution is causal, so its first i+1 rows are the

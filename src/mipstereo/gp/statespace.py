@@ -35,7 +35,7 @@ from ._checks import check_inputs, check_latents, check_noise_var, sum_of_square
 from .dense import dense_posterior, pairwise_distance
 from .kernels import Kernel, Matern32, Product
 
-__all__ = ["posterior", "log_marginal_likelihood", "StreamingFilter", "METHODS", "Allocator"]
+__all__ = ["posterior", "log_marginal_likelihood", "StreamingFilter", "METHODS", "Allocator", "transitions"]
 
 METHODS = ("dense", "smoother", "filter", "fixed-lag")
 
@@ -79,6 +79,17 @@ def _state_space(kernel: Kernel, x: Tensor) -> tuple[Tensor, Tensor]:
     pinf = kernel.Pinf().to(x)
     first_a = torch.zeros_like(pinf)[None]
     return (torch.cat([first_a, kernel.transition(dt)]), torch.cat([pinf[None], kernel.process_noise(dt)]))
+
+
+def transitions(kernel: Kernel, inputs: Any) -> tuple[Tensor, Tensor]:
+    """Per-frame transition A_k and process noise Q_k [N, s, s] (float64) for kernel inputs [N] or [N, 2].
+
+    A_0 = 0 and Q_0 = Pinf, so frame 0's prediction is the stationary prior. Differentiable in the
+    kernel's hyperparameters; the inputs must be finite and non-decreasing.
+    """
+    n = len(inputs)
+    device = inputs.device if isinstance(inputs, Tensor) else torch.device("cpu")
+    return _state_space(kernel, check_inputs(inputs, n, input_columns(kernel), device))
 
 
 def _sym(m: Tensor) -> Tensor:

@@ -117,6 +117,8 @@ class DispNetC(nn.Module):
     name = "dispnetc"
     size_multiple = 64
     multiscale_weights = DISPNETC_MULTISCALE_WEIGHTS
+    # the tensors fusion may fuse, latent first, with their stride in input pixels
+    fusion_levels = {"conv6b": 64, "conv5b": 32, "conv4b": 16, "conv3b": 8, "conv2": 4, "conv1": 2}
 
     def __init__(self, width: float = 1.0, max_displacement: int = 40):
         super().__init__()

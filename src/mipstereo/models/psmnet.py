@@ -247,6 +247,9 @@ class PSMNet(nn.Module):
     name = "psmnet"
     size_multiple = 16
     multiscale_weights = PSMNET_MULTISCALE_WEIGHTS
+    # the tensors fusion may fuse, latent first (the first hourglass's encoder output, then its skips),
+    # with their stride in input pixels; the disparity axis of the cost volumes is fused as channels
+    fusion_levels = {"latent": 16, "pre1": 8, "cost0": 4}
 
     def __init__(
         self, maxdisp: int = 192, width: float = 1.0, spp_pool_sizes: Sequence[int] = (64, 32, 16, 8)

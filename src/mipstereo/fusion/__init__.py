@@ -1,0 +1,25 @@
+"""Fusion: where the vision side meets the GP (paper Sec. ``gp``, Fig. 1).
+
+:mod:`.priors` (prior kinds as objects), :mod:`.engine` (the one fusion engine: offline solve and
+causal stepper over named levels, per-frame noise), :mod:`.compensation` (warps for motion
+compensation), :mod:`.parameters` (per-level priors and noise heads), :mod:`.estimators`
+(``SequenceEstimator`` / ``StreamingEstimator``: encode once, fuse, decode). The model is in
+docs/fusion.md.
+"""
+
+from mipstereo.fusion.engine import COMPENSATIONS, MODES, NOISE_MODELS, FusionConfig, NoiseHead, fuse_offline
+from mipstereo.fusion.estimators import (
+    EncodedSequence,
+    FusionResult,
+    SequenceEstimator,
+    StreamedFrame,
+    StreamingEstimator,
+    network_levels,
+)
+from mipstereo.fusion.parameters import FusionParameters
+from mipstereo.fusion.priors import PRIORS, PriorKind, default_prior, frame_rotations, get_prior, prior_inputs
+
+__all__ = ["PRIORS", "MODES", "COMPENSATIONS", "NOISE_MODELS", "FusionConfig", "FusionParameters", "NoiseHead",
+           "PriorKind", "EncodedSequence", "FusionResult", "SequenceEstimator", "StreamedFrame",
+           "StreamingEstimator", "default_prior", "get_prior", "prior_inputs", "frame_rotations",
+           "fuse_offline", "network_levels"]

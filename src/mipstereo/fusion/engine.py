@@ -1,0 +1,424 @@
+"""The fusion engine: GP posterior of every fused level of a network, offline or causally.
+
+One engine serves the estimators, training, ``fit-prior`` and the output-GP baseline. A *level* is a
+tensor the network lets us fuse — its latent or one of its skips — observed once per frame:
+``y_t`` [C, h, w] (a non-spatial code [D] is treated as [D, 1, 1]). Each level has its own GP prior
+(kernel hyperparameters and noise σ²) over the prior kind's input, and every channel and pixel of a
+level is an independent GP sharing that prior (eq. ``gp``). The model is written out in
+docs/fusion.md; in short, per level and pixel p:
+
+    z_t(p) = f(x_t) along the pixel's track,  y_t(p) = z_t(p) + ε_t,  ε_t ~ N(0, σ² · w_t)
+
+where ``w_t`` is 1 (``noise="fixed"``), inflated from the frame's standardized innovation
+(``"robust"``, causal), or predicted from the frame's code by a small head (``"learned"``). With
+``compensate="rotation"`` a pixel's track follows the camera rotation (the infinite homography
+K_s R K_s⁻¹ at the level's stride, :mod:`.compensation`): before each prediction the previous state
+(mean and derivative, and its covariance) is resampled into the current grid, and pixels whose
+source lies outside the previous view restart from the prior.
+
+Two paths compute the same posterior:
+
+* the *shared* path — no compensation and fixed noise — runs :func:`mipstereo.gp.posterior`, whose
+  gains are shared by every value of the level (O(N) small matrices, one D-wide pass each way);
+* the *general* path keeps one s×s state covariance per pixel (or one per level when nothing differs
+  between pixels) and runs the Kalman filter and RTS smoother frame by frame with per-frame noise
+  and warps. :class:`CausalStepper` is its forward step, also used live by the streaming estimator.
+
+Both equal a dense float64 GP solve with the same (heteroscedastic) noise where the model is a GP
+(tests/fusion/test_engine.py).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from mipstereo import gp
+from mipstereo.fusion.compensation import warp
+
+__all__ = ["MODES", "COMPENSATIONS", "NOISE_MODELS", "FusionConfig", "LevelPosterior", "LevelWarps",
+           "NoiseHead", "CausalStepper", "fuse_offline", "fuse_dense"]
+
+MODES = ("smoother", "filter", "fixed-lag", "dense")
+COMPENSATIONS = ("none", "rotation")
+NOISE_MODELS = ("fixed", "robust", "learned")
+# A frame whose standardized innovation exceeds this many times the median of the earlier frames'
+# has its noise inflated by the excess (faulty frames measured 10-38x the median; clean ones < 2x).
+ROBUST_THRESHOLD = 3.0
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """What is fused and how.
+
+    Attributes:
+        levels: "latent" (the paper: the bottleneck only), "all" (every level the network declares),
+            or level names.
+        compensate: "none", or "rotation" (warp each level's state by the camera rotation between
+            frames, from the gyro or the poses).
+        noise: "fixed" (σ² as trained), "robust" (inflate a frame's σ² from its standardized
+            innovation, causally) or "learned" (a head predicts log σ²_t from the frame's code).
+    """
+
+    levels: str | tuple[str, ...] = "latent"
+    compensate: str = "none"
+    noise: str = "fixed"
+
+    def __post_init__(self) -> None:
+        if isinstance(self.levels, list):
+            object.__setattr__(self, "levels", tuple(self.levels))
+        if isinstance(self.levels, str) and "," in self.levels:
+            object.__setattr__(self, "levels", tuple(s.strip() for s in self.levels.split(",") if s.strip()))
+        if not (self.levels in ("latent", "all") or (isinstance(self.levels, tuple) and self.levels)):
+            raise ValueError(f"levels must be 'latent', 'all' or a list of level names, got {self.levels!r}")
+        if self.compensate not in COMPENSATIONS:
+            raise ValueError(f"unknown compensate {self.compensate!r}; expected one of {', '.join(COMPENSATIONS)}")
+        if self.noise not in NOISE_MODELS:
+            raise ValueError(f"unknown noise model {self.noise!r}; expected one of {', '.join(NOISE_MODELS)}")
+
+    def level_names(self, available: Sequence[str]) -> tuple[str, ...]:
+        """The fused levels among a network's ``available`` ones (latent first)."""
+        if self.levels == "latent":
+            return (available[0],)
+        if self.levels == "all":
+            return tuple(available)
+        names = ("latent" if name == "latent" else name for name in self.levels)
+        chosen = tuple(available[0] if name == "latent" else name for name in names)
+        unknown = [name for name in chosen if name not in available]
+        if unknown:
+            raise ValueError(f"unknown level(s) {', '.join(unknown)}; this network declares "
+                             f"{', '.join(available)} (or use 'latent' / 'all')")
+        return tuple(dict.fromkeys(chosen))
+
+    @property
+    def is_paper(self) -> bool:
+        return self.levels == "latent" and self.compensate == "none" and self.noise == "fixed"
+
+    def as_dict(self) -> dict[str, str]:
+        levels = self.levels if isinstance(self.levels, str) else ",".join(self.levels)
+        return {"levels": levels, "compensate": self.compensate, "noise": self.noise}
+
+
+class NoiseHead(nn.Module):
+    """log w_t from a frame's code: global average pool, then a linear map (starts at w_t = 1)."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.linear = nn.Linear(channels, 1)
+        nn.init.zeros_(self.linear.weight)
+        nn.init.zeros_(self.linear.bias)
+
+    def forward(self, y: Tensor) -> Tensor:
+        """y: level observations [N, C, h, w] -> log noise multipliers [N]."""
+        pooled = y.flatten(2).mean(-1) if y.dim() > 2 else y
+        return self.linear(pooled.to(self.linear.weight.dtype))[:, 0].to(y.dtype).clamp(-10.0, 10.0)
+
+
+@dataclass
+class LevelWarps:
+    """Per-frame warps of one level for motion compensation.
+
+    forward[t]: (grid [1, h, w, 2], inside [h, w]) sampling frame t-1's grid at frame t's pixels
+    (t = 1..N-1; index 0 unused). backward[t]: sampling frame t+1's grid at frame t's pixels
+    (t = 0..N-2), for the smoother.
+    """
+
+    forward: list[tuple[Tensor, Tensor] | None]
+    backward: list[tuple[Tensor, Tensor] | None]
+
+
+@dataclass
+class LevelPosterior:
+    """Posterior of one level: mean like the observations, and per frame the mean state variance
+    over pixels [N] and the noise variance used [N]."""
+
+    mean: Tensor
+    variance: Tensor
+    noise_var: Tensor
+
+
+# ----------------------------------------------------------------------------------------------------
+# Kalman steps with one s x s covariance per pixel (or per level), shared by offline and streaming
+
+
+def _as_field(y: Tensor) -> Tensor:
+    """One frame of a level as [C, h, w]: [C, h, w] stays, [C, D, h, w] -> [C·D, h, w], [D] -> [D, 1, 1]."""
+    if y.dim() == 3:
+        return y
+    return y.reshape(-1, *y.shape[-2:]) if y.dim() > 3 else y.reshape(-1, 1, 1)
+
+
+def _predict(m: Tensor, P: Tensor, A: Tensor, Q: Tensor, pinf: Tensor,
+             warp_t: tuple[Tensor, Tensor] | None) -> tuple[Tensor, Tensor]:
+    """m [s, C, h, w], P [s, s, hp, wp] -> the prediction for the next frame (warped first)."""
+    if warp_t is not None:
+        grid, inside = warp_t
+        m = warp(m, grid) * inside
+        P = P.expand(*P.shape[:2], *inside.shape) if P.shape[-2:] != inside.shape else P
+        P = torch.where(inside, warp(P, grid), pinf[:, :, None, None])
+    m = torch.einsum("ij,jchw->ichw", A, m)
+    P = torch.einsum("ij,jkhw,lk->ilhw", A, P, A) + Q[:, :, None, None]
+    return m, P
+
+
+def _update(m: Tensor, P: Tensor, y: Tensor, noise_var: Tensor) -> tuple[Tensor, Tensor]:
+    """Kalman update of the prediction (m, P) with observation y [C, h, w] of noise variance σ²_t."""
+    S = P[0, 0] + noise_var
+    K = P[:, 0] / S
+    m = m + K[:, None] * (y - m[0])[None]
+    P = P - K[:, None] * K[None, :] * S
+    return m, P
+
+
+def _standardized_innovation(m: Tensor, P: Tensor, y: Tensor, noise_var: Tensor) -> Tensor:
+    """mean over the level of (y - H m⁻)² / S: about 1 when the frame fits the model."""
+    return ((y - m[0]) ** 2 / (P[0, 0] + noise_var)).mean()
+
+
+def _robust_weight(ratio: float, history: list[float]) -> float:
+    """Noise multiplier of a frame from its standardized innovation and the earlier frames'."""
+    if not history:
+        return 1.0
+    reference = max(float(np.median(history)), 1e-12)
+    return max(1.0, ratio / (ROBUST_THRESHOLD * reference))
+
+
+def _small_inverse(M: Tensor) -> Tensor:
+    """Inverse of [s, s, ...] blocks (s = 2 closed form, else batched)."""
+    if M.shape[0] == 2:
+        a, b, c, d = M[0, 0], M[0, 1], M[1, 0], M[1, 1]
+        det = a * d - b * c
+        return torch.stack([torch.stack([d, -b]), torch.stack([-c, a])]) / det
+    moved = M.permute(*range(2, M.dim()), 0, 1)
+    return torch.linalg.inv(moved).permute(-2, -1, *range(M.dim() - 2))
+
+
+class CausalStepper:
+    """One level's causal GP fusion, frame by frame: the forward pass of the general path.
+
+    Args:
+        prior: the level's GP prior. noise: "fixed" | "robust" | "learned"; head: the level's
+        :class:`NoiseHead` for "learned".
+    """
+
+    def __init__(self, prior: gp.GPPrior, noise: str = "fixed", head: NoiseHead | None = None) -> None:
+        if noise == "learned" and head is None:
+            raise ValueError("noise 'learned' needs a trained noise head for this level (train with "
+                             "noise = 'learned', or use noise 'fixed' or 'robust')")
+        self.prior, self.noise, self.head = prior, noise, head
+        self.reset()
+
+    def reset(self) -> None:
+        self._m: Tensor | None = None
+        self._P: Tensor | None = None
+        self._history: list[float] = []
+        self._frames = 0
+        self.variance: float | None = None
+        self.noise_var: float | None = None
+
+    def step(self, y: Tensor, A: Tensor, Q: Tensor, warp_t: tuple[Tensor, Tensor] | None = None,
+             log_weight: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Fuse one frame: y [C, h, w] (or any shape) with transition A and process noise Q [s, s].
+
+        Returns the filtered mean [s, C, h, w], covariance [s, s, hp, wp], the predicted covariance
+        (for the smoother) and σ²_t (0-dim). The fused value is mean[0].
+        """
+        field = _as_field(y)
+        dtype = field.dtype
+        A, Q = A.to(dtype), Q.to(dtype)
+        pinf = self.prior.kernel.Pinf().to(device=field.device, dtype=dtype)
+        if self._m is None:
+            s = A.shape[0]
+            self._m = field.new_zeros((s, *field.shape))
+            self._P = pinf[:, :, None, None].clone()
+            warp_t = None
+        m, P = _predict(self._m, self._P, A, Q, pinf, warp_t)
+        sigma2 = self.prior.noise_var.to(device=field.device, dtype=dtype)
+        if self.noise == "robust":
+            ratio = float(_standardized_innovation(m, P, field, sigma2).detach())
+            sigma2 = sigma2 * _robust_weight(ratio, self._history)
+            if self._frames > 0:  # frame 0 is judged against the prior, not a prediction: not a reference
+                self._history.append(ratio)
+        elif self.noise == "learned":
+            weight = log_weight if log_weight is not None else self.head(field[None])[0]
+            sigma2 = sigma2 * torch.exp(weight)
+        predicted = P
+        self._frames += 1
+        self._m, self._P = _update(m, P, field, sigma2)
+        self.variance = float(self._P[0, 0].detach().mean())
+        self.noise_var = float(sigma2.detach())
+        return self._m, self._P, predicted, sigma2
+
+
+# ----------------------------------------------------------------------------------------------------
+# offline
+
+
+def _shared_path(y: Tensor, inputs: Tensor, prior: gp.GPPrior, mode: str, lag: int | None,
+                 allocate: Callable | None) -> LevelPosterior:
+    n = y.shape[0]
+    flat = y.reshape(n, -1)
+    method = "smoother" if mode == "smoother" else mode
+    mean, var = gp.posterior(flat, inputs, prior.kernel, prior.noise_var, method=method,
+                             lag=lag if mode == "fixed-lag" else None, allocate=allocate)
+    noise = prior.noise_var.detach().to(var.dtype).expand(n)
+    return LevelPosterior(mean.view(y.shape), var, noise)
+
+
+def _general_path(y: Tensor, A: Tensor, Q: Tensor, prior: gp.GPPrior, mode: str, lag: int | None,
+                  noise: str, head: NoiseHead | None, warps: LevelWarps | None) -> LevelPosterior:
+    n = y.shape[0]
+    stepper = CausalStepper(prior, noise, head)
+    log_weights = head(y if y.dim() == 4 else y.reshape(n, -1)) if noise == "learned" else None
+    means, covs, noise_vars = [], [], []
+    for t in range(n):
+        warp_t = warps.forward[t] if warps is not None and t > 0 else None
+        m, P, _, sigma2 = stepper.step(y[t], A[t], Q[t], warp_t,
+                                       None if log_weights is None else log_weights[t])
+        means.append(m)
+        covs.append(P)
+        noise_vars.append(sigma2)
+    noise_var = torch.stack(noise_vars)
+    if mode == "filter":
+        mean = torch.stack([m[0] for m in means])
+        variance = torch.stack([P[0, 0].mean() for P in covs])
+        return LevelPosterior(mean.reshape(y.shape), variance, noise_var)
+    pinf = prior.kernel.Pinf().to(device=y.device, dtype=y.dtype)
+    A, Q = A.to(y.dtype), Q.to(y.dtype)
+
+    def smooth_from(stop: int, start: int) -> tuple[Tensor, Tensor]:
+        """RTS from the filtered state at ``stop`` back to ``start``."""
+        ms, Ps = means[stop], covs[stop]
+        for t in range(stop - 1, start - 1, -1):
+            fwd = warps.forward[t + 1] if warps is not None else None
+            bwd = warps.backward[t] if warps is not None else None
+            ms, Ps = _rts_step(means[t], covs[t], ms, Ps, A[t + 1], Q[t + 1], pinf, fwd, bwd)
+        return ms, Ps
+
+    if mode == "fixed-lag":
+        smoothed = [smooth_from(min(t + int(lag), n - 1), t) for t in range(n)]
+    else:
+        smoothed = [(means[-1], covs[-1])]
+        for t in range(n - 2, -1, -1):
+            fwd = warps.forward[t + 1] if warps is not None else None
+            bwd = warps.backward[t] if warps is not None else None
+            smoothed.append(_rts_step(means[t], covs[t], *smoothed[-1], A[t + 1], Q[t + 1], pinf, fwd, bwd))
+        smoothed.reverse()
+    mean = torch.stack([m[0] for m, _ in smoothed])
+    variance = torch.stack([P[0, 0].mean() for _, P in smoothed])
+    return LevelPosterior(mean.reshape(y.shape), variance, noise_var)
+
+
+def _rts_step(m: Tensor, P: Tensor, ms_next: Tensor, Ps_next: Tensor, A: Tensor, Q: Tensor, pinf: Tensor,
+              fwd: tuple[Tensor, Tensor] | None, bwd: tuple[Tensor, Tensor] | None) -> tuple[Tensor, Tensor]:
+    """Smoothed state at t from the filtered (m, P) at t and the smoothed state at t + 1.
+
+    The gain G = P Aᵀ (A P Aᵀ + Q)⁻¹ is taken along the pixel's track in frame t's grid; the next
+    frame's correction (smoothed − predicted) is sampled back along the track (``bwd``), zero where
+    the track leaves the view.
+    """
+    m_pred, P_pred = _predict(m, P, A, Q, pinf, fwd)
+    PAt = torch.einsum("ijhw,kj->ikhw", P, A)
+    P_ahead = torch.einsum("ij,jkhw->ikhw", A, PAt) + Q[:, :, None, None]
+    G = torch.einsum("ijhw,jkhw->ikhw", PAt, _small_inverse(P_ahead))
+    dm, dP = ms_next - m_pred, Ps_next - P_pred
+    if bwd is not None:
+        grid, inside = bwd
+        dm = warp(dm, grid) * inside
+        dP = warp(dP.expand(*dP.shape[:2], *inside.shape), grid) * inside
+    return (m + torch.einsum("ijhw,jchw->ichw", G, dm),
+            P + torch.einsum("ijhw,jkhw,lkhw->ilhw", G, dP, G))
+
+
+def fuse_offline(levels: Mapping[str, Tensor], inputs: Tensor, priors: Mapping[str, gp.GPPrior], mode: str,
+                 *, lag: int | None = None, noise: str = "fixed", heads: Mapping[str, NoiseHead] | None = None,
+                 warps: Mapping[str, LevelWarps] | None = None, allocate: Callable | None = None
+                 ) -> dict[str, LevelPosterior]:
+    """Posterior of every level given the whole sequence (``smoother``/``fixed-lag``/``dense``) or its
+    causal counterpart (``filter``).
+
+    Args:
+        levels: level name -> observations [N, C, h, w] (or [N, D]).
+        inputs: the prior kind's kernel input per frame, [N] or [N, 2] (non-decreasing).
+        priors: level name -> its GP prior.
+        mode: one of :data:`MODES`; lag: frames of look-ahead for ``fixed-lag``.
+        noise, heads: the noise model and, for "learned", a head per level.
+        warps: level name -> :class:`LevelWarps` for motion compensation (None: no compensation).
+        allocate: buffer allocator for the shared path (memory-mapped spill of long sequences).
+
+    Returns:
+        level name -> :class:`LevelPosterior`.
+    """
+    if mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r}; expected one of {', '.join(MODES)}")
+    if mode == "fixed-lag" and (lag is None or int(lag) < 0):
+        raise ValueError(f"mode 'fixed-lag' needs lag >= 0 frames, got {lag!r}")
+    if mode == "dense":
+        if warps:
+            raise ValueError("the dense reference has no motion compensation; use mode smoother or filter")
+        return {name: fuse_dense(y, gp.pairwise_distance(_as_inputs(inputs, y)), priors[name], noise=noise,
+                                 head=(heads or {}).get(name), inputs=inputs) for name, y in levels.items()}
+    out = {}
+    for name, y in levels.items():
+        level_warps = (warps or {}).get(name)
+        if level_warps is None and noise == "fixed":
+            out[name] = _shared_path(y, inputs, priors[name], mode, lag, allocate)
+            continue
+        A, Q = gp.statespace.transitions(priors[name].kernel, inputs.to(torch.float64))
+        out[name] = _general_path(y, A.to(y.device), Q.to(y.device), priors[name], mode, lag, noise,
+                                  (heads or {}).get(name), level_warps)
+    return out
+
+
+def _as_inputs(inputs: Tensor, y: Tensor) -> Tensor:
+    return inputs.to(device=y.device, dtype=torch.float64)
+
+
+def fuse_dense(y: Tensor, distance: Tensor, prior: gp.GPPrior, *, noise: str = "fixed",
+               head: NoiseHead | None = None, inputs: Tensor | None = None, causal: bool = False
+               ) -> LevelPosterior:
+    """The dense O(N³) posterior of one level (the reference, and the path of non-Markovian kernels).
+
+    Per-frame noise for ``robust`` is the one the causal filter assigns (it needs Markovian
+    ``inputs``); for ``learned`` the head's.
+    """
+    n = y.shape[0]
+    flat = y.reshape(n, -1)
+    sigma2 = prior.noise_var.to(device=y.device, dtype=y.dtype)
+    if noise == "robust":
+        if inputs is None:
+            raise ValueError("noise 'robust' needs a Markovian prior (its weights come from the filter)")
+        A, Q = gp.statespace.transitions(prior.kernel, inputs.to(torch.float64))
+        noise_var = _general_path(y, A.to(y.device), Q.to(y.device), prior, "filter", None, "robust",
+                                  None, None).noise_var
+    elif noise == "learned":
+        if head is None:
+            raise ValueError("noise 'learned' needs a trained noise head for this level")
+        noise_var = sigma2 * torch.exp(head(y if y.dim() == 4 else flat))
+    else:
+        noise_var = sigma2.expand(n)
+    mean, var = gp.dense_posterior(flat, distance, prior.kernel,
+                                   noise_var if noise != "fixed" else prior.noise_var, causal=causal)
+    return LevelPosterior(mean.view(y.shape), var, noise_var.detach() if not torch.is_grad_enabled() else noise_var)
+
+
+def gap_transition(prior: gp.GPPrior, gap: float | np.ndarray | None, device: torch.device,
+                   dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """A and Q [s, s] for one gap between kernel inputs (None: the first frame, A = 0 and Q = Pinf)."""
+    pinf, step = prior.kernel.numpy_state_space()
+    if gap is None:
+        A, Q = np.zeros_like(pinf), pinf
+    else:
+        A, Q = step(gap if np.ndim(gap) else float(gap))
+    return (torch.as_tensor(A, device=device, dtype=dtype), torch.as_tensor(Q, device=device, dtype=dtype))
+
+
+def check_level_shapes(levels: Mapping[str, Tensor]) -> None:
+    for name, y in levels.items():
+        if not math.prod(y.shape[1:]):
+            raise ValueError(f"level {name!r} is empty: shape {tuple(y.shape)}")
