@@ -213,3 +213,68 @@ def test_rotation_distance_input_matches_scipy(model64):
     rel = Rotation.from_matrix(seq.poses.R[:-1]).inv() * Rotation.from_matrix(seq.poses.R[1:])
     steps = np.sqrt(2 - 2 * np.cos(rel.magnitude()))  # tr(I - R) = 3 - (1 + 2 cos θ)
     np.testing.assert_allclose(s, np.concatenate([[0], np.cumsum(steps)]), atol=1e-9)
+
+
+# -- levels, compensation and per-frame noise through the estimators ----------------------------------
+
+
+def tiny_dispnetc():
+    from mipstereo.models import DispNetC
+
+    torch.manual_seed(0)
+    return DispNetC(width=0.125, max_displacement=4).double()
+
+
+CONFIGS = [dict(levels="all", compensate="rotation", noise="robust"),
+           dict(levels=("latent", "conv2", "conv1"), compensate="none", noise="robust"),
+           dict(levels="all", compensate="rotation", noise="fixed")]
+
+
+@pytest.mark.parametrize("config", CONFIGS, ids=lambda c: "-".join(str(v) for v in c.values()))
+def test_streaming_and_offline_causal_paths_agree(config):
+    net = tiny_dispnetc()
+    seq = make_sequence(n=5, size=(64, 128), seed=3)
+    offline = SequenceEstimator(net, "gyro", "filter", **config)
+    encoded = offline.encode(seq)
+    from_store = offline.decode_encoded(seq, encoded)
+    encoded.close()
+    one_pass = offline.run(seq)
+    stream = StreamingEstimator(net, "gyro", K=seq.calib.K, **config)
+    pushed, start = [], seq.gyro.t[0]
+    for i in range(len(seq)):
+        upto = seq.gyro.t <= seq.times[i]
+        since = (seq.gyro.t > start) & upto if i else upto
+        pushed.append(stream.push(seq.left[i], seq.right[i], seq.times[i],
+                                  (seq.gyro.t[since], seq.gyro.omega[since])))
+        start = seq.times[i]
+    np.testing.assert_allclose(one_pass.disparity, from_store.disparity, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(np.stack(pushed), from_store.disparity, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(one_pass.noise_var, from_store.noise_var, rtol=1e-9)
+
+
+def test_all_levels_fuse_every_declared_skip():
+    net = tiny_dispnetc()
+    seq = make_sequence(n=4, size=(64, 128))
+    latent_only = SequenceEstimator(net, "time", "smoother").run(seq)
+    every = SequenceEstimator(net, "time", "smoother", levels="all").run(seq)
+    assert set(every.level_variance) == set(net.fusion_levels)
+    assert set(latent_only.level_variance) == {"conv6b"}
+    assert np.abs(every.disparity - latent_only.disparity).max() > 1e-6
+
+
+def test_estimator_restores_the_callers_training_mode():
+    net = tiny_dispnetc().train()
+    SequenceEstimator(net, "time", "smoother", levels="all").run(make_sequence(n=4, size=(64, 128)))
+    assert net.training
+
+
+def test_unknown_level_and_learned_noise_without_heads_are_clear_errors():
+    net = tiny_dispnetc()
+    with pytest.raises(ValueError, match="unknown level.*conv9.*conv6b"):
+        SequenceEstimator(net, "time", levels=("conv9",))
+    with pytest.raises(ValueError, match="noise 'learned' needs trained noise heads"):
+        SequenceEstimator(net, "time", noise="learned")
+    with pytest.raises(ValueError, match="compensate 'rotation' needs a gyroscope stream or poses"):
+        seq = make_sequence(n=4, size=(64, 128))
+        SequenceEstimator(net, "time", compensate="rotation").run(
+            Sequence(seq.left, seq.right, seq.times, seq.calib, name="bare"))
