@@ -187,7 +187,7 @@ def test_mini_sequences_have_random_gaps_and_their_frames_inputs(tmp_path, confi
     stream = SampleStream(config)
     gaps = set()
     for index in range(24):
-        _, _, _, inputs, _ = stream.sample(2, index)
+        inputs = stream.sample(2, index)[3]
         t = inputs["time"] * 10.0  # frame i is at i / 10 s: the time input counts frames
         np.testing.assert_allclose(t, np.round(t), atol=1e-9)
         step = np.diff(np.round(t)).astype(int)
@@ -205,7 +205,7 @@ def test_crop_and_colour_jitter_keep_the_stereo_geometry(tmp_path):
     stream = SampleStream(config)
     seen = set()
     for index in range(6):
-        left, right, disparity, _, _ = stream.sample(2, index)
+        left, right, disparity = stream.sample(2, index)[:3]
         assert left.shape == (3, 3, *SIZE) and torch.all(disparity == 5.0)
         # the right view is still the left one shifted by the disparity, pixel for pixel
         assert torch.equal(right[..., :-5], left[..., 5:])
@@ -261,7 +261,7 @@ def _module_and_batch(config_file, tmp_path, stage: int):
     config = load_config(config_file, [f"out='{tmp_path}'"])
     torch.manual_seed(0)
     network = models.build("dispnetc", **config.model.build_kwargs())
-    module = TrainingModule(network, _initial_priors(config), "l1")
+    module = TrainingModule(network, _initial_priors(config, network), "l1", config.stage2.fusion())
     return config, module, SampleStream(config).batch(stage, 0)
 
 
@@ -301,18 +301,38 @@ def test_stage2_step_trains_the_drawn_priors_hyperparameters_only(config_file, t
     assert float(fused) != float(plain)
 
 
-def test_fusion_in_training_is_the_gp_posterior_mean():
-    """TrainingModule._fuse against a dense GP regression written here (eq. gp-regression)."""
-    prior = gp.GPPrior(gp.Matern32(0.7, 0.3), 0.2)
+class _TwoLevels(torch.nn.Module):
+    """Stands in for a network that declares a latent and one skip level."""
+
+    fusion_levels = {"latent": None, "skip": 2}
+
+
+@pytest.mark.parametrize("levels", ["latent", "all"])
+def test_fusion_in_training_is_the_gp_posterior_mean(levels):
+    """TrainingModule._fuse against a dense GP regression written here (eq. gp-regression), every level."""
+    from mipstereo.fusion import FusionConfig, FusionParameters
+
+    prior = gp.GPPrior(gp.Matern32(0.7, 0.3), 0.2).double()
+    skip_prior = gp.GPPrior(gp.Matern32(1.3, 0.5), 0.1).double()
+    module = TrainingModule(_TwoLevels(), {"time": FusionParameters({"latent": prior, "skip": skip_prior})}, "l1",
+                            FusionConfig(levels))
     y = torch.randn(2 * 3, 4, 1, 1, dtype=torch.float64)
+    skip = torch.randn(2 * 3, 2, 2, 2, dtype=torch.float64)
     inputs = [np.array([0.0, 0.1, 0.4]), np.array([0.0, 0.25, 0.3])]
     with torch.no_grad():
-        fused = TrainingModule._fuse(y, inputs, prior, 2, 3).reshape(2, 3, 4).numpy()
-    for i, x in enumerate(inputs):
-        r = np.sqrt(3) * np.abs(x[:, None] - x[None, :]) / 0.3
-        cov = 0.7 * (1 + r) * np.exp(-r)
-        expected = cov @ np.linalg.solve(cov + 0.2 * np.eye(3), y.reshape(2, 3, 4)[i].numpy())
-        np.testing.assert_allclose(fused[i], expected, rtol=1e-8)
+        fused, skips = module._fuse(y, {"skip": skip}, inputs, module.priors["time"], 2, 3, None, None)
+    checks = [(fused, y, 0.7, 0.3, 0.2)]
+    if levels == "all":
+        checks.append((skips["skip"], skip, 1.3, 0.5, 0.1))
+    else:
+        assert skips["skip"] is skip
+    for out, observed, magnitude, lengthscale, noise in checks:
+        for i, x in enumerate(inputs):
+            r = np.sqrt(3) * np.abs(x[:, None] - x[None, :]) / lengthscale
+            cov = magnitude * (1 + r) * np.exp(-r)
+            frames = observed.reshape(2, 3, -1)[i].numpy()
+            expected = cov @ np.linalg.solve(cov + noise * np.eye(3), frames)
+            np.testing.assert_allclose(out.reshape(2, 3, -1)[i].numpy(), expected, rtol=1e-8)
 
 
 # ----------------------------------------------------------------------------------------------------

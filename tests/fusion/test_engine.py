@@ -16,8 +16,8 @@ import torch
 
 from mipstereo import gp
 from mipstereo.fusion import engine
-from mipstereo.fusion.compensation import level_intrinsics, rotation_grid, warp
-from mipstereo.fusion.engine import LevelWarps, NoiseHead, fuse_offline
+from mipstereo.fusion.compensation import LevelWarps, level_intrinsics, rotation_grid, warp
+from mipstereo.fusion.engine import NoiseHead, fuse_offline
 
 MAGNITUDE, LENGTHSCALE, NOISE = 1.7, 0.8, 0.25
 

@@ -12,12 +12,27 @@ samples bilinearly. What the engine does with them is written down in docs/fusio
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["level_intrinsics", "rotation_grid", "warp"]
+__all__ = ["LevelWarps", "level_intrinsics", "level_warps", "rotation_grid", "warp"]
+
+
+@dataclass
+class LevelWarps:
+    """Per-frame warps of one level for motion compensation.
+
+    forward[t]: (grid [1, h, w, 2], inside [h, w]) sampling frame t-1's grid at frame t's pixels
+    (t = 1..N-1; index 0 unused). backward[t]: sampling frame t+1's grid at frame t's pixels
+    (t = 0..N-2), for the smoother.
+    """
+
+    forward: list[tuple[Tensor, Tensor] | None]
+    backward: list[tuple[Tensor, Tensor] | None]
 
 
 def level_intrinsics(K: np.ndarray, stride: int) -> np.ndarray:
@@ -63,3 +78,19 @@ def warp(field: Tensor, grid: Tensor) -> Tensor:
     flat = field.reshape(1, -1, *field.shape[-2:])
     out = F.grid_sample(flat, grid.to(flat.dtype), mode="bilinear", padding_mode="zeros", align_corners=False)
     return out.reshape(*lead, *out.shape[-2:])
+
+
+def level_warps(rotations: np.ndarray, K: np.ndarray, stride: int, height: int, width: int,
+                device: torch.device, dtype: torch.dtype) -> LevelWarps:
+    """The warps of a level of ``stride`` px and size (height, width) over a sequence whose
+    consecutive frames are related by ``rotations`` R_{t-1}ᵀ R_t [N-1, 3, 3]; ``K``: the image's
+    intrinsics [3, 3]. A rotation that is exactly the identity gives no warp (None)."""
+    K_s = level_intrinsics(K, stride)
+
+    def grid(R: np.ndarray) -> tuple[Tensor, Tensor] | None:
+        if np.array_equal(R, np.eye(3)):
+            return None
+        return rotation_grid(R, K_s, height, width, device, dtype)
+
+    rotations = np.asarray(rotations, dtype=np.float64)
+    return LevelWarps([None, *(grid(R) for R in rotations)], [*(grid(R.T) for R in rotations), None])

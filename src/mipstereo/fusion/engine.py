@@ -39,7 +39,7 @@ import torch
 from torch import Tensor, nn
 
 from mipstereo import gp
-from mipstereo.fusion.compensation import warp
+from mipstereo.fusion.compensation import LevelWarps, warp
 
 __all__ = ["MODES", "COMPENSATIONS", "NOISE_MODELS", "FusionConfig", "LevelPosterior", "LevelWarps",
            "NoiseHead", "CausalStepper", "fuse_offline", "fuse_dense"]
@@ -117,19 +117,6 @@ class NoiseHead(nn.Module):
         """y: level observations [N, C, h, w] -> log noise multipliers [N]."""
         pooled = y.flatten(2).mean(-1) if y.dim() > 2 else y
         return self.linear(pooled.to(self.linear.weight.dtype))[:, 0].to(y.dtype).clamp(-10.0, 10.0)
-
-
-@dataclass
-class LevelWarps:
-    """Per-frame warps of one level for motion compensation.
-
-    forward[t]: (grid [1, h, w, 2], inside [h, w]) sampling frame t-1's grid at frame t's pixels
-    (t = 1..N-1; index 0 unused). backward[t]: sampling frame t+1's grid at frame t's pixels
-    (t = 0..N-2), for the smoother.
-    """
-
-    forward: list[tuple[Tensor, Tensor] | None]
-    backward: list[tuple[Tensor, Tensor] | None]
 
 
 @dataclass
@@ -295,8 +282,7 @@ def _general_path(y: Tensor, A: Tensor, Q: Tensor, prior: gp.GPPrior, mode: str,
         """RTS from the filtered state at ``stop`` back to ``start``."""
         ms, Ps = means[stop], covs[stop]
         for t in range(stop - 1, start - 1, -1):
-            fwd = warps.forward[t + 1] if warps is not None else None
-            bwd = warps.backward[t] if warps is not None else None
+            fwd, bwd = (warps.forward[t + 1], warps.backward[t]) if warps is not None else (None, None)
             ms, Ps = _rts_step(means[t], covs[t], ms, Ps, A[t + 1], Q[t + 1], pinf, fwd, bwd)
         return ms, Ps
 
@@ -305,8 +291,7 @@ def _general_path(y: Tensor, A: Tensor, Q: Tensor, prior: gp.GPPrior, mode: str,
     else:
         smoothed = [(means[-1], covs[-1])]
         for t in range(n - 2, -1, -1):
-            fwd = warps.forward[t + 1] if warps is not None else None
-            bwd = warps.backward[t] if warps is not None else None
+            fwd, bwd = (warps.forward[t + 1], warps.backward[t]) if warps is not None else (None, None)
             smoothed.append(_rts_step(means[t], covs[t], *smoothed[-1], A[t + 1], Q[t + 1], pinf, fwd, bwd))
         smoothed.reverse()
     mean = torch.stack([m[0] for m, _ in smoothed])

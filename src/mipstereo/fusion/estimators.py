@@ -27,13 +27,12 @@ from tqdm.auto import tqdm
 
 from mipstereo import gp
 from mipstereo.data.sequence import Sequence
-from mipstereo.fusion.compensation import level_intrinsics, rotation_grid
+from mipstereo.fusion.compensation import LevelWarps, level_intrinsics, level_warps, rotation_grid
 from mipstereo.fusion.engine import (
     MODES,
     CausalStepper,
     FusionConfig,
     LevelPosterior,
-    LevelWarps,
     fuse_dense,
     fuse_offline,
     gap_transition,
@@ -485,14 +484,8 @@ class SequenceEstimator:
 
     def _warps(self, seq: Sequence, levels: Mapping[str, torch.Tensor]) -> dict[str, LevelWarps]:
         rotations = frame_rotations(seq)
-        out = {}
-        for name, y in levels.items():
-            K_s = level_intrinsics(seq.calib.K, self.available_levels[name])
-            h, w = y.shape[-2:]
-            forward = [None] + [rotation_grid(R, K_s, h, w, y.device, y.dtype) for R in rotations]
-            backward = [rotation_grid(R.T, K_s, h, w, y.device, y.dtype) for R in rotations] + [None]
-            out[name] = LevelWarps(forward, backward)
-        return out
+        return {name: level_warps(rotations, seq.calib.K, self.available_levels[name], *y.shape[-2:], y.device,
+                                  y.dtype) for name, y in levels.items()}
 
 
 @dataclass
@@ -572,7 +565,8 @@ class _CausalFusion:
                 stepper = self._steppers[name]
                 A, Q = gap_transition(self.priors[name], gap, y.device, torch.float64)
                 warp_t = None
-                if rotation is not None and self.config.compensate == "rotation":
+                if rotation is not None and self.config.compensate == "rotation" and not np.array_equal(
+                        rotation, np.eye(3)):
                     K_s = level_intrinsics(self.K, self.strides[name])
                     warp_t = rotation_grid(rotation, K_s, *y.shape[-2:], y.device, y.dtype)
                 m, _, _, _ = stepper.step(y, A, Q, warp_t)

@@ -94,6 +94,9 @@ class DataConfig:
     saturation: float = 0.2  # saturation range 1 +- 0.2 (mix with the grey image)
     gamma: float = 0.15  # gamma range 1 +- 0.15: different response curves
     asymmetric: float = 0.2  # probability that the right view gets its own jitter (as RAFT-Stereo)
+    blur: float = 0.0  # probability per view of a Gaussian blur (sigma 0.4-1.6 px): lens and focus
+    noise: float = 0.0  # probability per view of Gaussian sensor noise (std 1-6 grey levels)
+    jpeg: float = 0.0  # probability per view of a JPEG round trip (quality 25-90): compressed streams
 
 
 @dataclass
@@ -130,6 +133,18 @@ class Stage2Config:
     # mean square, ℓ from the input spacing: our latent scale is not the published one); or "published"
     init: str = "auto"
     lengthscale_spacings: float = 3.0  # "latents" init: ℓ = this x the median kernel-input gap between frames
+    # the fusion configuration trained (mipstereo.fusion.FusionConfig): "latent" is the paper's
+    levels: list[str] = field(default_factory=lambda: ["latent"])  # or ["all"], or level names
+    compensate: str = "none"  # or "rotation": warp every level's state by the gyro rotation between frames
+    noise: str = "fixed"  # or "robust" / "learned" (a head per level predicts the frame's noise)
+    fault_prob: float = 0.0  # probability per frame of an injected glare/dropout: teaches distrust of bad frames
+
+    def fusion(self):
+        """The :class:`mipstereo.fusion.FusionConfig` trained."""
+        from mipstereo.fusion import FusionConfig
+
+        levels = self.levels[0] if len(self.levels) == 1 and self.levels[0] in ("latent", "all") else tuple(self.levels)
+        return FusionConfig(levels, self.compensate, self.noise)
 
 
 @dataclass
@@ -322,8 +337,9 @@ def check_config(config: TrainConfig, source: str = "<config>") -> None:
     for key in ("brightness", "contrast", "saturation", "gamma"):
         if not 0.0 <= getattr(data, key) < 1.0:
             fail(f"data.{key}", f"must be in [0, 1), got {getattr(data, key)}")
-    if not 0.0 <= data.asymmetric <= 1.0:
-        fail("data.asymmetric", f"must be a probability in [0, 1], got {data.asymmetric}")
+    for key in ("asymmetric", "blur", "noise", "jpeg"):
+        if not 0.0 <= getattr(data, key) <= 1.0:
+            fail(f"data.{key}", f"must be a probability in [0, 1], got {getattr(data, key)}")
     for name in ("stage1", "stage2"):
         stage = getattr(config, name)
         if stage.steps < 0:
@@ -357,6 +373,12 @@ def check_config(config: TrainConfig, source: str = "<config>") -> None:
                                   f"{stage2.max_gap}: needs >= {1 + (stage2.frames - 1) * stage2.max_gap}")
     if stage2.gp_lr <= 0 or stage2.lengthscale_spacings <= 0:
         fail("stage2.gp_lr", "and stage2.lengthscale_spacings must be > 0")
+    try:
+        stage2.fusion()
+    except ValueError as error:
+        fail("stage2", f"fusion configuration: {error}")
+    if not 0.0 <= stage2.fault_prob <= 1.0:
+        fail("stage2.fault_prob", f"must be a probability in [0, 1], got {stage2.fault_prob}")
     if stage2.init not in ("auto", "latents", "published"):
         fail("stage2.init", f"must be 'auto', 'latents' or 'published', got {stage2.init!r}")
     if config.validation.every < 0 or config.validation.sequences < 0 or config.validation.frames < 1:

@@ -41,19 +41,30 @@ Augmentations, all keeping the stereo geometry valid:
   once per sample and applied to all its frames; with probability ``data.asymmetric`` the right
   view gets its own draw (two real cameras never respond alike, as RAFT-Stereo's asymmetric
   jitter);
+- image degradations that break the synthetic look, each drawn per view (so the two views differ,
+  as two real cameras do): Gaussian blur (``data.blur``), sensor noise (``data.noise``) and JPEG
+  compression (``data.jpeg``), each the probability that a view gets it;
+- stage 2 only: transient faults (glare, row or whole-frame dropout, ``stage2.fault_prob`` per
+  frame, drawn by the renderer's own :func:`~mipstereo.data.synthetic.corruptions.plan_corruptions`),
+  so that fusion learns to distrust a bad frame; the ground truth stays the clean scene's;
 - no horizontal flips: a flipped pair is a valid pair only with the views swapped, which needs the
   right view's disparity (we have the left one's), and it would mirror the gyro and poses too.
+
+For motion compensation a sample also carries the camera rotation between its consecutive frames
+(from the integrated gyro, else the poses) and the intrinsics of its crop.
 """
 
 from __future__ import annotations
 
 from collections import OrderedDict
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 import torch
 
+from mipstereo import motion
 from mipstereo.data.sequence import Sequence
 from mipstereo.training.config import TRAIN_SEED_START, VALIDATION_SEED_START, TrainConfig
 
@@ -72,6 +83,8 @@ class Scene:
     right: object
     disparity: object
     inputs: dict[str, np.ndarray]
+    orientations: np.ndarray | None = None  # camera-to-world rotations [K, 3, 3] (gyro or poses)
+    K: np.ndarray | None = None  # intrinsics [3, 3] of the full frame
 
     def __len__(self) -> int:
         return len(self.left)
@@ -82,7 +95,9 @@ class Batch:
     """One process's share of a step.
 
     left, right: RGB in [0, 1] [b, F, 3, h, w]; disparity: [b, F, h, w] px (0 = no GT);
-    inputs: prior -> per-sample kernel inputs, each [F] or [F, 2] float64; names: scene per sample.
+    inputs: prior -> per-sample kernel inputs, each [F] or [F, 2] float64; names: scene per sample;
+    rotations: per sample R_{f-1}ᵀ R_f [F-1, 3, 3] between its frames (None without motion data);
+    intrinsics: per sample the crop's K [3, 3] (None when unknown).
     """
 
     left: torch.Tensor
@@ -90,16 +105,31 @@ class Batch:
     disparity: torch.Tensor
     inputs: dict[str, list[np.ndarray]]
     names: list[str]
+    rotations: list[np.ndarray | None] = field(default_factory=list)
+    intrinsics: list[np.ndarray | None] = field(default_factory=list)
 
     def to(self, device: torch.device) -> Batch:
         return Batch(self.left.to(device), self.right.to(device), self.disparity.to(device),
-                     self.inputs, self.names)
+                     self.inputs, self.names, self.rotations, self.intrinsics)
 
 
 def scene_seed(seed: int, stage: int, scene_id: int) -> int:
     """Render seed of a training scene: >= TRAIN_SEED_START, a hash of (seed, stage, scene_id)."""
     state = np.random.SeedSequence([int(seed), int(stage), int(scene_id)]).generate_state(1, np.uint32)
     return TRAIN_SEED_START + int(state[0])
+
+
+def _orientations(seq: Sequence) -> np.ndarray | None:
+    """Camera-to-world rotations [N, 3, 3] from the gyro (what a live system has), else the poses."""
+    if seq.gyro is not None:
+        return motion.integrate_gyro(seq.gyro.t, seq.gyro.omega, seq.times)
+    return None if seq.poses is None else np.asarray(seq.poses.R)
+
+
+def _scene(seq: Sequence, priors: list[str], materialise: bool) -> Scene:
+    frames = (np.asarray(seq.left), np.asarray(seq.right), np.asarray(seq.disparity)) if materialise else (
+        seq.left, seq.right, seq.disparity)
+    return Scene(seq.name, *frames, _scene_inputs(seq, priors), _orientations(seq), seq.calib.K)
 
 
 def _scene_inputs(seq: Sequence, priors: list[str]) -> dict[str, np.ndarray]:
@@ -134,8 +164,7 @@ class _SyntheticScenes:
         preset = self.presets[int(rng.choice(len(self.presets), p=self.weights))]
         seq = synthetic.render(preset, self.frames, size=self.size, seed=scene_seed(self.seed, stage, scene_id),
                                clean=self.clean)
-        return Scene(seq.name, np.asarray(seq.left), np.asarray(seq.right), np.asarray(seq.disparity),
-                     _scene_inputs(seq, self.priors))
+        return _scene(seq, self.priors, materialise=True)
 
 
 def load_folder_sequences(specs: list[str], what: str) -> list[Sequence]:
@@ -164,7 +193,7 @@ class _FolderScenes:
             if seq.size[0] < crop[0] or seq.size[1] < crop[1]:
                 raise ValueError(f"training sequence {seq.name!r} is {seq.size[0]}x{seq.size[1]} px, smaller "
                                  f"than data.crop_size {crop[0]}x{crop[1]}")
-            self.scenes.append(Scene(seq.name, seq.left, seq.right, seq.disparity, _scene_inputs(seq, priors)))
+            self.scenes.append(_scene(seq, priors, materialise=False))
         lengths = np.array([len(s) for s in self.scenes], dtype=np.float64)
         self.weights = lengths / lengths.sum()  # every frame equally likely
 
@@ -212,10 +241,12 @@ class SampleStream:
             self._prefetch(stage, [first + k + size * self.config.data.samples_per_scene for k in range(share)])
         inputs = {prior: [s[3][prior] for s in samples] for prior in (self.priors if stage == 2 else [])}
         return Batch(torch.stack([s[0] for s in samples]), torch.stack([s[1] for s in samples]),
-                     torch.stack([s[2] for s in samples]), inputs, [s[4] for s in samples])
+                     torch.stack([s[2] for s in samples]), inputs, [s[4] for s in samples],
+                     [s[5] for s in samples], [s[6] for s in samples])
 
-    def sample(self, stage: int, index: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict, str]:
-        """Sample ``index`` of ``stage``: left, right [F, 3, h, w], disparity [F, h, w], inputs, scene name."""
+    def sample(self, stage: int, index: int) -> tuple:
+        """Sample ``index`` of ``stage``: left, right [F, 3, h, w], disparity [F, h, w], inputs, scene name,
+        rotations between its frames [F-1, 3, 3] (or None) and the crop's intrinsics [3, 3] (or None)."""
         scene = self._scene(stage, self._scene_id(stage, index))
         rng = np.random.default_rng([self.config.seed, stage, index, _STREAM_SAMPLE])
         frames = self._frames(rng, len(scene), stage, scene.name)
@@ -224,11 +255,41 @@ class SampleStream:
         left = np.stack([np.asarray(scene.left[i])[window] for i in frames])
         right = np.stack([np.asarray(scene.right[i])[window] for i in frames])
         disparity = np.stack([np.asarray(scene.disparity[i], dtype=np.float32)[window] for i in frames])
+        if stage == 2 and self.config.stage2.fault_prob > 0:
+            left, right = _inject_faults(rng, left, right, self.config.stage2.fault_prob)
+        left, right = self._degrade(rng, left), self._degrade(rng, right)
         left_t, right_t = (torch.from_numpy(x).permute(0, 3, 1, 2).float().div_(255.0) for x in (left, right))
         left_t, right_t = self._jitter(rng, left_t, right_t)
         inputs = {prior: values[frames] - values[frames[0]] for prior, values in scene.inputs.items()}
         disparity_t = torch.from_numpy(np.nan_to_num(disparity, nan=0.0, posinf=0.0, neginf=0.0))
-        return left_t, right_t, disparity_t, inputs, scene.name
+        rotations = None
+        if scene.orientations is not None:
+            R = scene.orientations[frames]
+            rotations = np.einsum("nji,njk->nik", R[:-1], R[1:])
+        K = None
+        if scene.K is not None:
+            K = scene.K.copy()
+            K[0, 2] -= x0
+            K[1, 2] -= y0
+        return left_t, right_t, disparity_t, inputs, scene.name, rotations, K
+
+    def _degrade(self, rng: np.random.Generator, images: np.ndarray) -> np.ndarray:
+        """Blur, noise and JPEG on one view's frames uint8 [F, h, w, 3] (each with its probability)."""
+        d = self.config.data
+        draws = rng.random(3)  # always drawn, so the stream does not depend on the branches
+        sigma, noise_std, quality = rng.uniform(0.4, 1.6), rng.uniform(1.0, 6.0), int(rng.integers(25, 90))
+        noise_seed = int(rng.integers(2**31))
+        if draws[0] >= d.blur and draws[1] >= d.noise and draws[2] >= d.jpeg:
+            return images
+        out = images.astype(np.float32)
+        if draws[0] < d.blur:
+            out = np.stack([cv2.GaussianBlur(f, (0, 0), sigma) for f in out])
+        if draws[1] < d.noise:
+            out = out + np.random.default_rng(noise_seed).normal(0.0, noise_std, out.shape).astype(np.float32)
+        out = np.clip(out + 0.5, 0, 255).astype(np.uint8)
+        if draws[2] < d.jpeg:
+            out = np.stack([_jpeg(f, quality) for f in out])
+        return out
 
     # -- internals ------------------------------------------------------------------------------
 
@@ -288,6 +349,30 @@ class SampleStream:
     def _jitter_params(self, rng: np.random.Generator) -> tuple[float, float, float, float]:
         d = self.config.data
         return tuple(float(1.0 + rng.uniform(-r, r)) for r in (d.gamma, d.brightness, d.contrast, d.saturation))
+
+
+def _jpeg(image: np.ndarray, quality: int) -> np.ndarray:
+    """Round trip of an RGB uint8 image [h, w, 3] through JPEG at ``quality`` (OpenCV)."""
+    ok, encoded = cv2.imencode(".jpg", image[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise RuntimeError("OpenCV could not JPEG-encode a training image")
+    return cv2.imdecode(encoded, cv2.IMREAD_COLOR)[..., ::-1]
+
+
+def _inject_faults(rng: np.random.Generator, left: np.ndarray, right: np.ndarray, probability: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Glare or dropout on each frame [F, h, w, 3] with ``probability``, as the renderer plans them."""
+    from mipstereo.data.synthetic.corruptions import Corruptions, apply_corruptions, plan_corruptions
+
+    options = Corruptions(read_noise=0.0, shot_noise=0.0, flicker_std=0.0, mismatch_std=0.0, exposure_s=0.0,
+                          bad_frame_prob=probability)
+    plan = plan_corruptions(options, len(left), rng)
+    left, right = left.copy(), right.copy()
+    for i, frame in enumerate(plan):
+        if frame.bad:
+            left[i], right[i] = apply_corruptions((left[i].astype(np.float32), right[i].astype(np.float32)),
+                                                  frame, None)
+    return left, right
 
 
 def _luma(images: torch.Tensor) -> torch.Tensor:

@@ -61,8 +61,10 @@ import torch.distributed as dist
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from mipstereo import gp, models
+from mipstereo import models
 from mipstereo.atomic import atomic_write_text
+from mipstereo.fusion import FusionConfig, FusionParameters, fuse_offline, network_levels
+from mipstereo.fusion.compensation import level_warps
 from mipstereo.training import checkpoints
 from mipstereo.training.config import (
     TEST_SEEDS,
@@ -88,41 +90,65 @@ LOG_COLUMNS = ("step", "stage", "prior", "data", "loss", "lr", "gp_lr", "magnitu
 
 
 class TrainingModule(nn.Module):
-    """Network + one GPPrior per trained prior kind; ``forward`` returns the mean loss of a batch.
+    """Network + the fusion parameters of each trained prior kind; ``forward`` returns the mean loss.
 
-    Everything that needs a gradient is inside, so one DDP wrapper averages all gradients.
+    Everything that needs a gradient is inside, so one DDP wrapper averages all gradients. Stage 2
+    fuses the levels of ``fusion`` with the one engine (:func:`mipstereo.fusion.fuse_offline`,
+    smoother: exact and differentiable), per mini-sequence.
     """
 
-    def __init__(self, network: nn.Module, priors: dict[str, gp.GPPrior], loss_kind: str):
+    def __init__(self, network: nn.Module, priors: dict[str, FusionParameters], loss_kind: str,
+                 fusion: FusionConfig | None = None):
         super().__init__()
         self.network = network
         self.priors = nn.ModuleDict(priors)
         self.loss_kind = loss_kind
+        self.fusion = fusion or FusionConfig()
+        self.strides = network_levels(network)
+        self.levels = self.fusion.level_names(list(self.strides))
         weights = getattr(network, "multiscale_weights", None)
         self.weights = tuple(weights) if weights is not None else None
         self.max_disparity = getattr(network, "maxdisp", None)
 
     def forward(self, left: Tensor, right: Tensor, disparity: Tensor, inputs: list[np.ndarray] | None,
-                prior: str) -> Tensor:
+                prior: str, rotations: list | None = None, intrinsics: list | None = None) -> Tensor:
         """left, right [b, F, 3, h, w]; disparity [b, F, h, w] px; inputs: per-sample kernel inputs
-        ([F] or [F, 2]) of ``prior`` (None for "none"). Returns the mean over samples of the mean
-        over frames of the multi-scale loss (0-dim)."""
+        ([F] or [F, 2]) of ``prior`` (None for "none"); rotations, intrinsics: per sample, for
+        motion compensation. Returns the mean over samples of the mean over frames of the multi-scale
+        loss (0-dim)."""
         b, frames = left.shape[:2]
         latent, skips = self.network.encode(left.flatten(0, 1), right.flatten(0, 1))
         if prior != "none":
-            latent = self._fuse(latent, inputs, self.priors[prior], b, frames)
+            latent, skips = self._fuse(latent, skips, inputs, self.priors[prior], b, frames, rotations, intrinsics)
         outputs = self.network.decode(latent, skips, multiscale=True)
         weights = self.weights or (1.0,) * len(outputs)
         per_frame = multiscale_loss(outputs, disparity.flatten(0, 1), weights, self.loss_kind, self.max_disparity)
         return per_frame.view(b, frames).mean(dim=1).mean()
 
-    @staticmethod
-    def _fuse(latent: Tensor, inputs: list[np.ndarray], prior: gp.GPPrior, b: int, frames: int) -> Tensor:
-        """Each mini-sequence's codes [F, D] -> GP posterior mean (eq. gp-regression, smoother)."""
-        codes = latent.reshape(b, frames, -1)
-        fused = [gp.posterior(codes[i], inputs[i], prior.kernel, prior.noise_var, method="smoother")[0]
-                 for i in range(b)]
-        return torch.stack(fused).to(latent.dtype).reshape(latent.shape)
+    def _fuse(self, latent: Tensor, skips: dict, inputs: list[np.ndarray], params: FusionParameters, b: int,
+              frames: int, rotations: list | None, intrinsics: list | None) -> tuple[Tensor, dict]:
+        """Each mini-sequence's levels [F, ...] -> their GP posterior mean (eq. gp-regression, smoother)."""
+        observed = {name: (latent if k == 0 else skips[name]) for k, name in enumerate(self.levels)}
+        fused: dict[str, list[Tensor]] = {name: [] for name in self.levels}
+        priors = {name: params.priors[name] for name in self.levels}
+        heads = {name: params.heads[name] for name in self.levels if name in params.heads}
+        for i in range(b):
+            levels = {name: y.view(b, frames, *y.shape[1:])[i] for name, y in observed.items()}
+            warps = None
+            if self.fusion.compensate == "rotation":
+                if not rotations or rotations[i] is None or intrinsics[i] is None:
+                    raise ValueError("stage2.compensate = 'rotation' needs training sequences with a gyro or "
+                                     "poses and calibration")
+                warps = {name: level_warps(rotations[i], intrinsics[i], self.strides[name], *y.shape[-2:],
+                                           y.device, y.dtype) for name, y in levels.items()}
+            x = torch.as_tensor(np.asarray(inputs[i]), dtype=torch.float64, device=latent.device)
+            posterior = fuse_offline(levels, x, priors, "smoother", noise=self.fusion.noise, heads=heads, warps=warps)
+            for name in self.levels:
+                fused[name].append(posterior[name].mean.to(observed[name].dtype))
+        out = {name: torch.stack(fused[name]).reshape(observed[name].shape) for name in self.levels}
+        if len(self.levels) > 1:
+            skips = {**skips, **{name: out[name] for name in self.levels[1:]}}
+        return out[self.levels[0]], skips
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -208,13 +234,30 @@ def _set_learning_rates(optimizer: torch.optim.Optimizer, config: TrainConfig, s
     return network_group["lr"], gp_group["lr"]
 
 
-def _initial_priors(config: TrainConfig, trained: dict[str, dict] | None = None) -> dict[str, gp.GPPrior]:
-    """One GPPrior per stage-2 kind: ``trained[kind]`` (from model.init) if given, else the published values."""
+def _initial_priors(config: TrainConfig, network: nn.Module, trained: dict[str, dict] | None = None
+                    ) -> dict[str, FusionParameters]:
+    """The fusion parameters of every stage-2 kind: ``trained[kind]`` (from model.init) where given, else
+    the published values, for every trained level (a level without its own prior starts as the
+    latent's); new noise heads when ``stage2.noise = "learned"``."""
     from mipstereo.fusion import default_prior
 
     kinds = [p for p in config.stage2.priors if p != "none"] if config.stage2.steps > 0 else []
     trained = trained or {}
-    return {kind: gp.GPPrior.from_dict(trained[kind]) if kind in trained else default_prior(kind) for kind in kinds}
+    fusion = config.stage2.fusion()
+    levels = fusion.level_names(list(network_levels(network)))
+    channels = _level_channels(network, config, levels) if fusion.noise == "learned" else None
+    return {kind: FusionParameters.from_dict(trained[kind] if kind in trained else default_prior(kind).to_dict(),
+                                             levels, channels, with_heads=fusion.noise == "learned")
+            for kind in kinds}
+
+
+@torch.no_grad()
+def _level_channels(network: nn.Module, config: TrainConfig, levels: tuple[str, ...]) -> dict[str, int]:
+    """Channels of each level, from one encoder pass on a blank pair of the crop size."""
+    h, w = config.data.crop_size
+    blank = torch.zeros(1, 3, h, w)
+    latent, skips = network.encode(blank, blank)
+    return {name: int((latent if k == 0 else skips[name]).shape[1]) for k, name in enumerate(levels)}
 
 
 def _build_network(config: TrainConfig) -> tuple[nn.Module, dict[str, dict]]:
@@ -223,11 +266,38 @@ def _build_network(config: TrainConfig) -> tuple[nn.Module, dict[str, dict]]:
     if not config.model.init:
         return network, {}
     start = models.load(config.model.init)
-    if start.name != network.name or start.config != network.config:
+    if start.name != network.name or (start.config != network.config and not _widens_correlation(start, network)):
         raise ValueError(f"model.init {config.model.init!r} is a {start.name} {start.config}, but [model] builds a "
-                         f"{network.name} {network.config}; make [model] match it")
-    network.load_state_dict(start.state_dict())
+                         f"{network.name} {network.config}; make [model] match it (only dispnetc's "
+                         "max_displacement may grow)")
+    state = start.state_dict()
+    if start.config != network.config:
+        state = widen_correlation(state, start.max_displacement, network.max_displacement)
+    network.load_state_dict(state)
     return network, dict(getattr(start, "priors", {}) or {})
+
+
+def _widens_correlation(start: nn.Module, network: nn.Module) -> bool:
+    if start.name != "dispnetc":
+        return False
+    same = {k: v for k, v in start.config.items() if k != "max_displacement"}
+    return same == {k: v for k, v in network.config.items() if k != "max_displacement"} and (
+        network.config["max_displacement"] > start.config["max_displacement"])
+
+
+def widen_correlation(state: dict[str, Tensor], old: int, new: int) -> dict[str, Tensor]:
+    """DispNetC weights for a wider correlation range (max displacement ``old`` -> ``new`` px at 1/4 res).
+
+    ``conv3a`` reads [redir channels, correlation channels -d..d]; the channels of the displacements
+    the old network had keep their weights, the new ones start at zero, so the widened network computes
+    exactly the old function until training moves them.
+    """
+    weight = state["conv3a.0.weight"]
+    redir = weight.shape[1] - (2 * old + 1)
+    out = torch.zeros(weight.shape[0], redir + 2 * new + 1, *weight.shape[2:], dtype=weight.dtype)
+    out[:, :redir] = weight[:, :redir]
+    out[:, redir + new - old: redir + new + old + 1] = weight[:, redir:]
+    return {**state, "conv3a.0.weight": out}
 
 
 @torch.no_grad()
@@ -236,28 +306,31 @@ def _init_priors(module: TrainingModule, stream: SampleStream, config: TrainConf
     """Stage 2's starting hyperparameters (``stage2.init``); returns them as dicts.
 
     Priors set from the latents use the first stage-2 global batch, the same on every process
-    (:mod:`.prior_init`); ``trained`` names the kinds that came from ``model.init``.
+    (:mod:`.prior_init`), each level from its own mean square; ``trained`` names the kinds that came
+    from ``model.init``.
     """
     from_latents = [k for k in module.priors if config.stage2.init == "latents"
                     or (config.stage2.init == "auto" and k not in trained)]
     if from_latents:
         batch = stream.batch(2, 0, rank=0, world_size=1, prefetch=False).to(device)
-        latent, _ = module.network.encode(batch.left.flatten(0, 1), batch.right.flatten(0, 1))
-        second_moment = float(latent.double().pow(2).mean())
-        for kind in from_latents:
-            start = prior_from_latents(kind, second_moment, batch.inputs[kind], config.stage2.lengthscale_spacings)
-            module.priors[kind].load_state_dict(start.state_dict())
-    return {kind: prior.to_dict() for kind, prior in module.priors.items()}
+        latent, skips = module.network.encode(batch.left.flatten(0, 1), batch.right.flatten(0, 1))
+        for k, name in enumerate(module.levels):
+            second_moment = float((latent if k == 0 else skips[name]).double().pow(2).mean())
+            for kind in from_latents:
+                start = prior_from_latents(kind, second_moment, batch.inputs[kind], config.stage2.lengthscale_spacings)
+                module.priors[kind].priors[name].load_state_dict(start.state_dict())
+    return {kind: params.to_dict() for kind, params in module.priors.items()}
 
 
 # ----------------------------------------------------------------------------------------------------
 # logging
 
 
-def _hyper_columns(prior: gp.GPPrior | None) -> dict[str, str]:
-    if prior is None:
+def _hyper_columns(params: FusionParameters | None) -> dict[str, str]:
+    """The latent level's hyperparameters as log columns."""
+    if params is None:
         return {"magnitude": "", "lengthscale": "", "noise_var": ""}
-    d = prior.to_dict()
+    d = params.priors[params.latent_name].to_dict()
     if d["kernel"] == "product":
         mags, lens = ([repr(f[k]) for f in d["factors"]] for k in ("magnitude", "lengthscale"))
         return {"magnitude": ";".join(mags), "lengthscale": ";".join(lens), "noise_var": repr(d["noise_var"])}
@@ -322,7 +395,7 @@ def _tensorboard(folder: Path | None):
 
 @torch.no_grad()
 def _validate(network: nn.Module, priors: nn.ModuleDict, sequences: list, kinds: list[str],
-              device: torch.device) -> dict[str, dict[str, dict[str, float]]]:
+              device: torch.device, fusion: FusionConfig | None = None) -> dict[str, dict[str, dict[str, float]]]:
     """{prior: {preset or "all": {"d1_all", "epe"}}} on the validation sequences (smoother mode)."""
     from mipstereo import metrics
     from mipstereo.fusion import SequenceEstimator
@@ -338,8 +411,8 @@ def _validate(network: nn.Module, priors: nn.ModuleDict, sequences: list, kinds:
             try:
                 for kind in kinds:
                     gp_prior = None if kind == "none" else priors[kind].to_dict()
-                    result = SequenceEstimator(network, kind, "smoother", gp_prior=gp_prior, device=device
-                                               ).decode_encoded(seq, encoded)
+                    result = SequenceEstimator(network, kind, "smoother", gp_prior=gp_prior, device=device,
+                                               fusion=fusion).decode_encoded(seq, encoded)
                     predictions[kind].setdefault(group, []).append(result.disparity)
             finally:
                 encoded.close()
@@ -493,7 +566,8 @@ def _train(config: TrainConfig, resume: bool, command: str | None, layout: _Dist
                          f"{config.model.name}")
     loss_kind = config.stage1.loss if config.stage1.loss != "auto" else (
         "smooth_l1" if config.model.name == "psmnet" else "l1")
-    module = TrainingModule(network, _initial_priors(config, trained_priors), loss_kind).to(layout.device)
+    module = TrainingModule(network, _initial_priors(config, network, trained_priors), loss_kind,
+                            config.stage2.fusion()).to(layout.device)
     optimizer = torch.optim.Adam([{"params": list(module.network.parameters())},
                                   {"params": list(module.priors.parameters())}], lr=config.stage1.lr)
     run = _resume(config, out, module, optimizer, layout) if resume else _RunState()
@@ -523,7 +597,8 @@ def _train(config: TrainConfig, resume: bool, command: str | None, layout: _Dist
             prior = config.stage2.priors[local % len(config.stage2.priors)] if stage == 2 else "none"
             batch: Batch = stream.batch(stage, local, layout.rank, layout.world).to(layout.device)
             lr, gp_lr = _set_learning_rates(optimizer, config, run.step)
-            loss = model(batch.left, batch.right, batch.disparity, batch.inputs.get(prior), prior)
+            loss = model(batch.left, batch.right, batch.disparity, batch.inputs.get(prior), prior,
+                         batch.rotations, batch.intrinsics)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             clip = (config.stage1 if stage == 1 else config.stage2).grad_clip
@@ -572,7 +647,7 @@ def _validate_and_log(module: TrainingModule, sequences: list, kinds: list[str],
                       log: _Log | None, layout: _Dist) -> dict:
     if not layout.main or not sequences:
         return run.validation
-    scores = _validate(module.network, module.priors, sequences, ["none", *kinds], layout.device)
+    scores = _validate(module.network, module.priors, sequences, ["none", *kinds], layout.device, module.fusion)
     for kind, groups in scores.items():
         for group, values in groups.items():
             log.add(step=run.step, stage="val", prior=kind, data=group, d1_all=values["d1_all"], epe=values["epe"],
