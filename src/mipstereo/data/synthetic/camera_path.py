@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-__all__ = ["Sines", "CameraPath", "handheld_path", "driving_path", "orbit_path"]
+__all__ = ["Sines", "CameraPath", "handheld_path", "driving_path", "orbit_path", "flying_path"]
 
 
 @dataclass(frozen=True)
@@ -164,3 +164,14 @@ def orbit_path(rng: np.random.Generator, target: np.ndarray, radius_m: float, he
     angles = Sines.random(rng, [0.0, 0.0, 0.0], 0.0, [(0.03, 0.08), (0.004, 0.01)],
                           [(0.05, 0.15), (1.0, 2.5)])
     return CameraPath(position, angles, tuple(float(v) for v in target))
+
+
+def flying_path(rng: np.random.Generator) -> CameraPath:
+    """A camera drifting in front of flying objects, from the origin looking along +z: up to about
+    0.2 m of slow sway, pans and tilts of up to about 0.25 rad, and a little shake."""
+    position = Sines.random(rng, [0.0, 0.0, 0.0], 0.0, [(0.05, 0.15), (0.002, 0.005)],
+                            [(0.05, 0.2), (1.0, 2.5)])
+    angles = Sines.random(rng, [0.0, 0.0, 0.0], 0.0, [(0.05, 0.2), (0.005, 0.012)],
+                          [(0.05, 0.2), (0.8, 2.0)])
+    angles.amplitude[:, 2] *= 0.3  # rolls are smaller than pans and tilts
+    return CameraPath(position, angles, "angles")

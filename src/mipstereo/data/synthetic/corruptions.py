@@ -45,6 +45,10 @@ class Corruptions:
         bad_frame_prob: chance that a frame goes bad (glare or dropout); 0.05 is one in twenty.
         bad_frames: frames forced bad (indices), replacing the random draw; None = draw.
         bad_kinds: the kinds a bad frame is drawn from ("glare", "dropout").
+        occluders: near-occluder events per sequence (0: none): a dark textured card 0.2-0.5 m
+            from the camera (a hand, a passing object) crosses part of the view for 3-6 frames; it
+            is part of the scene, so the ground truth of what is visible stays exact. Its frames
+            are bad frames of kind "occluder" (see ``generate.render``).
     """
 
     read_noise: float = 1.5
@@ -55,6 +59,7 @@ class Corruptions:
     bad_frame_prob: float = 0.05
     bad_frames: tuple[int, ...] | None = None
     bad_kinds: tuple[str, ...] = BAD_KINDS
+    occluders: int = 0
 
     def __post_init__(self) -> None:
         for name in ("read_noise", "shot_noise", "flicker_std", "mismatch_std", "exposure_s"):
@@ -67,6 +72,8 @@ class Corruptions:
         if unknown or not self.bad_kinds:
             raise ValueError(f"Corruptions.bad_kinds must be a non-empty subset of {BAD_KINDS}, "
                              f"got {self.bad_kinds!r}")
+        if isinstance(self.occluders, bool) or int(self.occluders) != self.occluders or self.occluders < 0:
+            raise ValueError(f"Corruptions.occluders must be a non-negative integer, got {self.occluders!r}")
         if self.bad_frames is not None:
             object.__setattr__(self, "bad_frames", tuple(int(i) for i in self.bad_frames))
 
@@ -83,7 +90,7 @@ class FrameCorruption:
         gains: exposure gain of (left, right).
         exposure_s: shutter time for the motion blur, s.
         read_noise, shot_noise: as in :class:`Corruptions`.
-        kind: "" (a good frame), "glare" or "dropout".
+        kind: "" (a good frame), "glare", "dropout" or "occluder" (set by ``generate.render``).
         views: which views the bad event hits: (left, right) booleans.
         centre: glare centre (x, y) as fractions of the width and height.
         size: glare radius as a fraction of the width; for a dropout, the fraction of rows lost.

@@ -17,6 +17,7 @@ from mipstereo.data.synthetic.corruptions import (
     plan_corruptions,
 )
 from mipstereo.data.synthetic.imu import GyroNoise, simulate_gyro
+from mipstereo.data.synthetic.occluder import add_occluders, plan_occluders
 from mipstereo.data.synthetic.presets import PRESETS, Preset
 from mipstereo.data.synthetic.raycast import RenderedView, Surfaces, cast_points, render_view
 from mipstereo.data.synthetic.scene import Scene
@@ -30,7 +31,7 @@ __all__ = ["render", "build_world", "resolve_preset", "stereo_calibration", "occ
 OCCLUSION_TOLERANCE = 1e-4
 # Seeds of the independent random streams of a sequence: changing one part (e.g. the noise) does
 # not change the others (e.g. the scene).
-_STREAM_WORLD, _STREAM_IMU, _STREAM_CORRUPTIONS = 0, 1, 2
+_STREAM_WORLD, _STREAM_IMU, _STREAM_CORRUPTIONS, _STREAM_OCCLUDERS = 0, 1, 2, 3
 
 
 def resolve_preset(preset: str | Preset, clean: bool = False, **overrides: Any) -> Preset:
@@ -201,8 +202,12 @@ def render(preset: str | Preset, n_frames: int, size: tuple[int, int] = (256, 51
         disparity [N, H, W] float32 px (exact; 0 = no surface, i.e. sky at infinity), gyro at
         ``imu_rate_hz`` in the left-camera frame from 0 s to the last frame, exact poses (left
         camera to world; world y points down), and extras: "occlusion" [N, H, W] bool (left pixels
-        hidden in or outside the right view), "bad_frames" [N] bool (glare or dropout),
-        "bad_kind" [N] str ("", "glare", "dropout"), "exposure_gain" [N, 2] (left, right).
+        hidden in or outside the right view), "bad_frames" [N] bool (glare, dropout or a near
+        occluder in view), "bad_kind" [N] str ("", "glare", "dropout", "occluder"; a frame both
+        corrupted and occluded keeps its corruption's kind), "exposure_gain" [N, 2] (left, right).
+
+    Objects that move on their own (``Scene.motions``) are rendered at each frame's time; motion
+    blur (``Corruptions.exposure_s``) follows the camera's motion only.
     """
     n_frames = _check_frames(n_frames)
     config = resolve_preset(preset, clean, **overrides)
@@ -219,6 +224,12 @@ def render(preset: str | Preset, n_frames: int, size: tuple[int, int] = (256, 51
     else:
         plan = plan_corruptions(config.corruptions, n_frames,
                                 np.random.default_rng([int(seed), _STREAM_CORRUPTIONS]))
+    cards: list[int] = []
+    if isinstance(config.corruptions, Corruptions) and config.corruptions.occluders:
+        events = plan_occluders(config.corruptions.occluders, n_frames,
+                                np.random.default_rng([int(seed), _STREAM_OCCLUDERS]))
+        scene, cards = add_occluders(scene, path, events, float(config.fps))
+    kinds = [f.kind for f in plan]
 
     h, w = calib.height, calib.width
     left = np.empty((n_frames, h, w, 3), np.uint8)
@@ -227,8 +238,10 @@ def render(preset: str | Preset, n_frames: int, size: tuple[int, int] = (256, 51
     occlusion = np.empty((n_frames, h, w), bool)
     surfaces = Surfaces.of(scene, texture_atlas())
     for i in tqdm(range(n_frames), desc=f"rendering {config.name}", unit="frame", disable=not progress):
-        frame = render_frame(scene, calib, rotations[i], positions[i], surfaces)
+        frame = render_frame(scene.at(float(times[i])), calib, rotations[i], positions[i], surfaces)
         views = (frame.left, frame.right)
+        if cards and not kinds[i] and any(np.isin(view.plane, cards).any() for view in views):
+            kinds[i] = "occluder"
 
         def flows(view: int, exposure_s: float, t: float = float(times[i]), views=views):
             return exposure_flows(calib, views[view], path, t, exposure_s, calib.baseline_m if view else 0.0)
@@ -237,8 +250,8 @@ def render(preset: str | Preset, n_frames: int, size: tuple[int, int] = (256, 51
         disparity[i], occlusion[i] = frame.disparity, frame.occlusion
     extras = {
         "occlusion": occlusion,
-        "bad_frames": np.array([f.bad for f in plan], bool),
-        "bad_kind": np.array([f.kind for f in plan], dtype="<U7"),
+        "bad_frames": np.array([kind != "" for kind in kinds], bool),
+        "bad_kind": np.array(kinds, dtype="<U8"),
         "exposure_gain": np.array([f.gains for f in plan], np.float64).reshape(n_frames, 2),
     }
     return Sequence(left=left, right=right, times=times, calib=calib, disparity=disparity, gyro=gyro,

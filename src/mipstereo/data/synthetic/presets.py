@@ -6,6 +6,11 @@
   gentle turns, 10 fps, a KITTI-like rig (0.54 m baseline).
 * ``orbit``: a camera circling a stack of crates in a courtyard and looking at it: rotation and
   translation tied together, as in an object scan.
+* ``flying``: in the spirit of FlyingThings3D, 10-40 random faceted solids and cards (boxes, UV
+  spheres and ellipsoids, 12-gon cylinders, thin poles and bars, slanted cards) with natural
+  photographs and procedural textures, flying in front of a far textured wall, half of them moving
+  on their own (rigid motions the gyro cannot explain); disparity from a few px (the wall) up to
+  about a quarter of the width; a drifting, panning camera with a wider (0.25 m) baseline.
 
 Every room, street and courtyard holds texture-less surfaces (plain paint, car bodies) and
 repetitive ones (tiles, window grids, stripes) on purpose, beside photographic textures.
@@ -18,13 +23,29 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mipstereo.data.synthetic.camera_path import CameraPath, driving_path, handheld_path, orbit_path
+from mipstereo.data.synthetic.camera_path import (
+    CameraPath,
+    Sines,
+    driving_path,
+    euler_to_matrix,
+    flying_path,
+    handheld_path,
+    orbit_path,
+)
 from mipstereo.data.synthetic.corruptions import Corruptions, FrameCorruption
 from mipstereo.data.synthetic.imu import GyroNoise
-from mipstereo.data.synthetic.scene import Plane, Scene, box, rectangle, room
-from mipstereo.data.synthetic.textures import POSTERS, TEXTURE_SIZE
+from mipstereo.data.synthetic.primitives import (
+    Solid,
+    cuboid_faces,
+    lambert_gain,
+    prism_faces,
+    solid_planes,
+    uv_sphere_faces,
+)
+from mipstereo.data.synthetic.scene import Plane, RigidMotion, Scene, box, polygon, rectangle, room
+from mipstereo.data.synthetic.textures import NATURAL, POSTERS, TEXTURE_SIZE
 
-__all__ = ["Preset", "PRESETS", "handheld_world", "driving_world", "orbit_world"]
+__all__ = ["Preset", "PRESETS", "handheld_world", "driving_world", "orbit_world", "flying_world"]
 
 # A world builder: (generator, duration in s) -> the scene and the camera path through it.
 WorldBuilder = Callable[[np.random.Generator, float], tuple[Scene, CameraPath]]
@@ -219,10 +240,93 @@ def orbit_world(rng: np.random.Generator, duration_s: float) -> tuple[Scene, Cam
     return Scene(tuple(planes)), path
 
 
+_PROCEDURAL = ("noise", "tiles", "stripes", "windows", "plain")
+_FLYING_KINDS = ("box", "card", "pole", "sphere", "cylinder")
+_FLYING_KIND_P = (0.25, 0.2, 0.15, 0.2, 0.2)
+
+
+def _flying_texture(rng: np.random.Generator) -> str:
+    """A natural photograph two times in three, else a procedural texture."""
+    return str(rng.choice(NATURAL)) if rng.random() < 2 / 3 else str(rng.choice(_PROCEDURAL))
+
+
+def _flying_solid(rng: np.random.Generator, kind: str, radius_m: float) -> tuple[Solid, bool]:
+    """The faces of one flying object of about ``radius_m`` and whether it is a closed solid."""
+    r = radius_m
+    if kind == "box":
+        return cuboid_faces(tuple(float(v) for v in r * rng.uniform(0.3, 1.0, 3))), True
+    if kind == "card":
+        a, b = r * rng.uniform(0.5, 1.0), r * rng.uniform(0.3, 1.0)
+        if rng.random() < 0.3:  # a triangle
+            return [np.array([[-a, -b, 0.0], [a, -b, 0.0], [float(rng.uniform(-a, a)), b, 0.0]])], False
+        return [np.array([[-a, -b, 0.0], [a, -b, 0.0], [a, b, 0.0], [-a, b, 0.0]])], False
+    if kind == "pole":
+        thick = r * rng.uniform(0.04, 0.12)
+        if rng.random() < 0.5:
+            return prism_faces(6, thick, r * rng.uniform(1.0, 2.5)), True
+        return cuboid_faces((thick, thick * rng.uniform(0.5, 2.0), r * rng.uniform(1.0, 2.5))), True
+    if kind == "sphere":
+        radii = (r, r, r) if rng.random() < 0.5 else tuple(float(v) for v in r * rng.uniform(0.4, 1.0, 3))
+        return uv_sphere_faces(10, 6, radii), True
+    return prism_faces(12, r * rng.uniform(0.3, 0.8), r * rng.uniform(0.4, 1.5)), True
+
+
+def _rigid_motion(rng: np.random.Generator, centre: np.ndarray, depth_m: float
+                  ) -> Callable[[float], tuple[np.ndarray, np.ndarray]]:
+    """A smooth random rigid motion about ``centre`` [3] m: t -> (R [3, 3], shift [3] m)."""
+    drift = Sines.random(rng, [0.0, 0.0, 0.0], 0.0, [(0.03 * depth_m, 0.1 * depth_m)], [(0.05, 0.3)])
+    spin = Sines.random(rng, [0.0, 0.0, 0.0], 0.0, [(0.1, 0.6)], [(0.03, 0.2)])
+
+    def pose(t: float) -> tuple[np.ndarray, np.ndarray]:
+        times = np.array([t])
+        angles = spin(times)[0]
+        rotation = euler_to_matrix(angles[:1], angles[1:2], angles[2:])[0]
+        return rotation, centre + drift(times)[0] - rotation @ centre
+
+    return pose
+
+
+def flying_world(rng: np.random.Generator, duration_s: float) -> tuple[Scene, CameraPath]:
+    """Random faceted objects at 0.45 m to ~0.7 x the wall's depth in front of a textured wall 8-15 m
+    away (see the module docstring); the camera starts at the origin looking along +z."""
+    del duration_s  # the camera stays near the origin
+    light = np.array([rng.uniform(-1, 1), -rng.uniform(0.3, 1.0), -rng.uniform(0.0, 1.0)])
+    light /= np.linalg.norm(light)
+    ambient = float(rng.uniform(0.3, 0.6))
+    wall_z = float(rng.uniform(8.0, 15.0))
+    tilt = euler_to_matrix(*(np.array([v]) for v in rng.uniform(-0.3, 0.3, 2)), np.zeros(1))[0]
+    wall = np.array([[-2.0, -1.3, 0.0], [2.0, -1.3, 0.0], [2.0, 1.3, 0.0], [-2.0, 1.3, 0.0]]) * wall_z
+    wall = wall @ tilt.T + [0.0, 0.0, wall_z]
+    wall_tint = np.asarray(_tint(rng, 0.3))
+    planes: list[Plane] = polygon(wall, _flying_texture(rng), TEXTURE_SIZE / (wall_z * rng.uniform(0.25, 0.8)),
+                                  lambert_gain(tilt[:, 2], light, ambient, wall_tint, two_sided=True),
+                                  _offsets(rng))
+    motions = []
+    n_objects = int(rng.integers(10, 41))
+    for k in range(n_objects):
+        # Depth log-uniform; the first object is near, so that the disparity range is wide.
+        depth = 0.45 + 0.35 * rng.random() if k == 0 else float(np.exp(rng.uniform(np.log(0.6), np.log(0.7 * wall_z))))
+        centre = np.array([depth * rng.uniform(-0.8, 0.8), depth * rng.uniform(-0.45, 0.45), depth])
+        radius = depth * float(rng.uniform(0.06, 0.25))
+        kind = str(rng.choice(_FLYING_KINDS, p=_FLYING_KIND_P))
+        faces, closed = _flying_solid(rng, kind, radius)
+        rotation = euler_to_matrix(*(np.array([v]) for v in rng.uniform(-np.pi, np.pi, 3)))[0]
+        texture = _flying_texture(rng)
+        first = len(planes)
+        planes += solid_planes(faces, rotation, centre, texture, TEXTURE_SIZE / (radius * rng.uniform(1.0, 4.0)),
+                               np.asarray(_tint(rng, 0.4)), light, ambient, rng, closed)
+        if rng.random() < 0.5:
+            motions.append(RigidMotion(tuple(range(first, len(planes))), _rigid_motion(rng, centre, depth)))
+    return Scene(tuple(planes), motions=tuple(motions)), flying_path(rng)
+
+
 PRESETS: dict[str, Preset] = {
     "handheld": Preset("handheld", handheld_world, focal_ratio=0.55, baseline_m=0.12),
     "driving": Preset("driving", driving_world, focal_ratio=0.58, baseline_m=0.54,
                       gyro_noise=GyroNoise(noise_density=1.0e-3, bias_std=3.0e-3, bias_random_walk=5.0e-5),
                       corruptions=Corruptions(exposure_s=0.003, flicker_std=0.02)),
     "orbit": Preset("orbit", orbit_world, focal_ratio=0.55, baseline_m=0.12),
+    # A wider baseline than a ZED's: at 0.55 x width focal length, 0.25 m puts ~0.5 m at a quarter of
+    # the width in disparity and the wall (8-15 m) at 1-2 % of it.
+    "flying": Preset("flying", flying_world, focal_ratio=0.55, baseline_m=0.25),
 }

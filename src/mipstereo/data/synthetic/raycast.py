@@ -9,7 +9,8 @@ n_c = R^T n, its inverse depth is
 affine in (x, y); so are w times the in-plane coordinates (a texture coordinate s is
 ((c - o).u) w + (R^T u) . K^-1 [x, y, 1], scaled to texels). A view is therefore three affine
 functions per plane (``ViewGeometry.coef``) and ray casting is a depth test over them: the
-surface with the largest w > 0 whose (s, t) lie inside the rectangle wins. Disparity is
+surface with the largest w > 0 whose (s, t) lie inside the rectangle (and on the kept side of its
+cuts: p s + q t + r >= 0 is p (w s) + q (w t) + r w >= 0, linear in the same numerators) wins. Disparity is
 fx * baseline * w, exactly.
 
 Texturing samples a mip-mapped atlas (``textures.texture_atlas``) trilinearly, the level chosen
@@ -57,6 +58,8 @@ class ViewGeometry:
             (x, y, 1) in pixels. The extra last entry is all zero: "no surface", for index -1.
         footprint: float32 [P + 1, 2, 4] coefficients of the texel footprint (``_footprint_coefficients``).
         extent: float32 [P, 2] rectangle size in texels along u and v.
+        cut: float32 [P + 1, MAX_CUTS, 3] cuts of each plane as coefficients of (s, t, 1) texels.
+        has_cut: bool [P + 1] whether a plane has any cut (the others skip the test).
         candidates: int [Q] planes that may be visible (in front of the camera, inside the frustum,
             facing it), nearest first.
         boxes: int [Q, 4] (y0, y1, x0, x1) pixel bounding box (exclusive ends) of each candidate.
@@ -68,6 +71,8 @@ class ViewGeometry:
     coef: np.ndarray
     footprint: np.ndarray
     extent: np.ndarray
+    cut: np.ndarray
+    has_cut: np.ndarray
     candidates: np.ndarray
     boxes: np.ndarray
     w_max: np.ndarray
@@ -144,8 +149,10 @@ def view_geometry(scene: Scene, calib: Calibration, R: np.ndarray, c: np.ndarray
     # Front to back, so that planes hidden behind nearer ones can be skipped (``cast_grid``).
     candidates = candidates[np.argsort(-w_max[candidates], kind="stable")]
     extent = (arr["size_m"] * arr["texels_per_m"][:, None]).astype(np.float32)
-    return ViewGeometry(coef.astype(np.float32), _footprint_coefficients(coef), extent, candidates,
-                        boxes[candidates], w_max[candidates], R, c, calib)
+    cut = np.concatenate([arr["cut"], np.tile([0.0, 0.0, 1.0], (1, arr["cut"].shape[1], 1))]).astype(np.float32)
+    has_cut = np.any(cut[:, :, :2] != 0.0, axis=(1, 2))
+    return ViewGeometry(coef.astype(np.float32), _footprint_coefficients(coef), extent, cut, has_cut,
+                        candidates, boxes[candidates], w_max[candidates], R, c, calib)
 
 
 @dataclass
@@ -193,8 +200,10 @@ def _footprint_coefficients(coef: np.ndarray) -> np.ndarray:
 
 
 def _depth_test(coef: np.ndarray, foot: np.ndarray, extent: np.ndarray, x: np.ndarray, y: np.ndarray,
-                best: SurfaceBuffer, index: int) -> None:
-    """Write plane ``index`` into ``best`` where it is hit and nearer; x, y [px] broadcast to its shape."""
+                best: SurfaceBuffer, index: int, cut: np.ndarray | None = None) -> None:
+    """Write plane ``index`` into ``best`` where it is hit and nearer; x, y [px] broadcast to its shape.
+
+    ``cut`` [MAX_CUTS, 3, ...] (the plane's ``ViewGeometry.cut``) or None: no cuts."""
     w = (coef[0, 0] * x + coef[0, 2]) + coef[0, 1] * y
     hit = w > best.w  # best.w starts at 0 (nothing hit), so this also requires the plane in front
     hit &= w < 1.0 / Z_NEAR_M
@@ -206,6 +215,9 @@ def _depth_test(coef: np.ndarray, foot: np.ndarray, extent: np.ndarray, x: np.nd
         hit &= wt >= 0.0
         hit &= wt <= extent[row - 1] * w
         st.append(wt)
+    if cut is not None:
+        for k in range(cut.shape[0]):
+            hit &= (cut[k, 0] * st[0] + cut[k, 1] * st[1]) + cut[k, 2] * w >= 0.0
     along_x = (foot[0, 0] * y + foot[0, 1]) ** 2 + (foot[1, 0] * y + foot[1, 1]) ** 2
     along_y = (foot[0, 2] - foot[0, 0] * x) ** 2 + (foot[1, 2] - foot[1, 0] * x) ** 2
     np.copyto(best.w, w, where=hit)
@@ -233,7 +245,8 @@ def cast_grid(geom: ViewGeometry) -> SurfaceBuffer:
         region = best.region((slice(y0, y1), slice(x0, x1)))
         if w_max < region.w.min():  # wholly behind what is already drawn there
             continue
-        _depth_test(geom.coef[p], geom.footprint[p], geom.extent[p], xs[:, x0:x1], ys[y0:y1], region, int(p))
+        _depth_test(geom.coef[p], geom.footprint[p], geom.extent[p], xs[:, x0:x1], ys[y0:y1], region, int(p),
+                    geom.cut[p] if geom.has_cut[p] else None)
     if small.any():
         _depth_test_small(geom, geom.candidates[small], geom.boxes[small], best)
     return best
@@ -257,6 +270,9 @@ def _depth_test_small(geom: ViewGeometry, planes: np.ndarray, boxes: np.ndarray,
     pixel = row * width + col
     hit = (w > best.w.reshape(-1)[pixel]) & (w < 1.0 / Z_NEAR_M) & (s >= 0.0) & (t >= 0.0)
     hit &= (s <= extent[:, 0] * w) & (t <= extent[:, 1] * w)
+    cut = geom.cut[plane]  # [pairs, MAX_CUTS, 3]
+    for k in range(cut.shape[1]):
+        hit &= (cut[:, k, 0] * s + cut[:, k, 1] * t) + cut[:, k, 2] * w >= 0.0
     keep = np.flatnonzero(hit)
     if len(keep) == 0:
         return
@@ -295,7 +311,8 @@ def cast_points(geom: ViewGeometry, x: np.ndarray, y: np.ndarray, planes: np.nda
     best = SurfaceBuffer.empty(x.shape)
     if planes is None:
         for p in geom.candidates:
-            _depth_test(geom.coef[p], geom.footprint[p], geom.extent[p], x, y, best, int(p))
+            _depth_test(geom.coef[p], geom.footprint[p], geom.extent[p], x, y, best, int(p),
+                        geom.cut[p] if geom.has_cut[p] else None)
         return best
     for column, rows in _columns(planes):
         # Per-point coefficients [3, 3, 1, K'] broadcast along the samples of each point.
@@ -303,8 +320,9 @@ def cast_points(geom: ViewGeometry, x: np.ndarray, y: np.ndarray, planes: np.nda
         coef = np.moveaxis(geom.coef[column], 0, -1)[..., None, :]
         foot = np.moveaxis(geom.footprint[column], 0, -1)[..., None, :]
         extent = np.moveaxis(geom.extent[column], 0, -1)[..., None, :]
+        cut = np.moveaxis(geom.cut[column], 0, -1)[..., None, :] if geom.has_cut[column].any() else None
         _depth_test(coef, foot, extent, x[:, :rows], y[:, :rows], best.region((slice(None), slice(0, rows))),
-                    column[None, :])
+                    column[None, :], cut)
     return best
 
 

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 import skimage.data
 
-__all__ = ["TEXTURE_SIZE", "texture_library", "TextureAtlas", "texture_atlas"]
+__all__ = ["TEXTURE_SIZE", "texture_library", "TextureAtlas", "texture_atlas", "NATURAL"]
 
 TEXTURE_SIZE = 512  # texels per side; skimage's brick/grass/gravel photographs are 512 x 512
 ATLAS_PAD = 2  # wrapped texels around every level: bilinear lookups never leave their tile
@@ -36,7 +36,17 @@ _PHOTOS = {
     "coffee": skimage.data.coffee,
     "chelsea": skimage.data.chelsea,
     "rocket": skimage.data.rocket,
+    "camera": skimage.data.camera,
+    "hubble": skimage.data.hubble_deep_field,
+    "cells": skimage.data.immunohistochemistry,
+    "coins": skimage.data.coins,
+    "retina": skimage.data.retina,
+    "clock": skimage.data.clock,
 }
+# Natural photographs for the ``flying`` scenes. Never an image of a stereo pair used for
+# evaluation (skimage.data.stereo_motorcycle, Middlebury's Aloe): those would leak into training.
+NATURAL = ("brick", "grass", "gravel", "moon", "astronaut", "coffee", "chelsea", "rocket", "camera", "hubble",
+           "cells", "coins", "retina", "clock")
 # Photographs shown once on a bounded rectangle (posters); the others tile over large surfaces.
 POSTERS = ("astronaut", "coffee", "chelsea", "rocket")
 # Surfaces with (almost) no texture: the case where stereo needs a prior.
