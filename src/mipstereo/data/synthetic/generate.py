@@ -171,10 +171,23 @@ def render_frame(scene: Scene, calib: Calibration, R: np.ndarray, p: np.ndarray,
 
 def build_world(preset: str | Preset, n_frames: int, seed: int = 0, **overrides: Any
                 ) -> tuple[Scene, CameraPath]:
-    """The scene and camera path that :func:`render` uses for these arguments (no images rendered)."""
+    """The scene and camera path that :func:`render` uses for these arguments (no images rendered).
+
+    With ``Corruptions.occluders`` events, their cards are the scene's last planes, one per event.
+    """
     config = resolve_preset(preset, **overrides)
-    duration_s = (_check_frames(n_frames) - 1) / float(config.fps)
-    return config.world(np.random.default_rng([int(seed), _STREAM_WORLD]), duration_s)
+    n_frames = _check_frames(n_frames)
+    duration_s = (n_frames - 1) / float(config.fps)
+    scene, path = config.world(np.random.default_rng([int(seed), _STREAM_WORLD]), duration_s)
+    n_cards = _n_occluders(config)
+    if n_cards:
+        events = plan_occluders(n_cards, n_frames, np.random.default_rng([int(seed), _STREAM_OCCLUDERS]))
+        scene = add_occluders(scene, path, events, float(config.fps))
+    return scene, path
+
+
+def _n_occluders(config: Preset) -> int:
+    return config.corruptions.occluders if isinstance(config.corruptions, Corruptions) else 0
 
 
 def _check_frames(n_frames: int) -> int:
@@ -224,11 +237,7 @@ def render(preset: str | Preset, n_frames: int, size: tuple[int, int] = (256, 51
     else:
         plan = plan_corruptions(config.corruptions, n_frames,
                                 np.random.default_rng([int(seed), _STREAM_CORRUPTIONS]))
-    cards: list[int] = []
-    if isinstance(config.corruptions, Corruptions) and config.corruptions.occluders:
-        events = plan_occluders(config.corruptions.occluders, n_frames,
-                                np.random.default_rng([int(seed), _STREAM_OCCLUDERS]))
-        scene, cards = add_occluders(scene, path, events, float(config.fps))
+    cards = list(range(len(scene) - _n_occluders(config), len(scene)))
     kinds = [f.kind for f in plan]
 
     h, w = calib.height, calib.width

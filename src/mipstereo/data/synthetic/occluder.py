@@ -81,15 +81,13 @@ def _camera_pose(event: OccluderEvent, path: CameraPath, fps: float
     return pose
 
 
-def add_occluders(scene: Scene, path: CameraPath, events: list[OccluderEvent], fps: float
-                  ) -> tuple[Scene, list[int]]:
-    """The scene with one card per event, and the card's plane index for each event."""
-    planes, motions, indices = list(scene.planes), list(scene.motions), []
+def add_occluders(scene: Scene, path: CameraPath, events: list[OccluderEvent], fps: float) -> Scene:
+    """The scene with one card per event appended after its planes, in the order of ``events``."""
+    planes, motions = list(scene.planes), list(scene.motions)
     for event in events:
         hx, hy = event.half_size_m
         card = Plane(np.array([-hx, -hy, 0.0]), np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]),
                      (2 * hx, 2 * hy), event.texture, TEXTURE_SIZE / (2 * hx), (0.0, 0.0), event.gain, 0)
-        indices.append(len(planes))
         motions.append(RigidMotion((len(planes),), _camera_pose(event, path, fps)))
         planes.append(card)
-    return replace(scene, planes=tuple(planes), motions=tuple(motions)), indices
+    return replace(scene, planes=tuple(planes), motions=tuple(motions))
