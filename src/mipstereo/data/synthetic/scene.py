@@ -99,7 +99,12 @@ class Plane:
 
     def moved(self, rotation: np.ndarray, shift: np.ndarray) -> Plane:
         """The plane after the rigid motion x -> rotation @ x + shift (rotation [3, 3], shift [3] m)."""
-        return replace(self, origin=rotation @ self.origin + shift, u=rotation @ self.u, v=rotation @ self.v)
+        # A rotation keeps the axes orthonormal: skip __post_init__'s checks (this runs per plane
+        # and per frame for moving objects).
+        plane = object.__new__(Plane)
+        plane.__dict__.update(self.__dict__, origin=rotation @ self.origin + shift, u=rotation @ self.u,
+                              v=rotation @ self.v)
+        return plane
 
 
 @dataclass(frozen=True)
@@ -136,17 +141,21 @@ class Scene:
         if not self.planes:
             raise ValueError("a scene needs at least one plane")
         object.__setattr__(self, "planes", tuple(self.planes))
+        origin = np.stack([p.origin for p in self.planes])
+        u, v = np.stack([p.u for p in self.planes]), np.stack([p.v for p in self.planes])
+        size = np.array([p.size_m for p in self.planes], np.float64)
+        a, b = size[:, :1] * u, size[:, 1:] * v
         object.__setattr__(self, "arrays", {
-            "origin": np.stack([p.origin for p in self.planes]),
-            "u": np.stack([p.u for p in self.planes]),
-            "v": np.stack([p.v for p in self.planes]),
-            "normal": np.stack([p.normal for p in self.planes]),
-            "size_m": np.array([p.size_m for p in self.planes], np.float64),
+            "origin": origin,
+            "u": u,
+            "v": v,
+            "normal": np.cross(u, v),
+            "size_m": size,
             "texels_per_m": np.array([p.texels_per_m for p in self.planes], np.float64),
             "offset_texels": np.array([p.offset_texels for p in self.planes], np.float64),
             "gain": np.array([p.gain for p in self.planes], np.float32),
             "side": np.array([p.side for p in self.planes], np.float64),
-            "corners": np.stack([p.corners for p in self.planes]),
+            "corners": np.stack([origin, origin + a, origin + a + b, origin + b], axis=1),  # as Plane.corners
             "cut": np.stack([p.cut_texels() for p in self.planes]),
         })
         object.__setattr__(self, "motions", tuple(self.motions))
