@@ -270,9 +270,10 @@ def _depth_test_small(geom: ViewGeometry, planes: np.ndarray, boxes: np.ndarray,
     pixel = row * width + col
     hit = (w > best.w.reshape(-1)[pixel]) & (w < 1.0 / Z_NEAR_M) & (s >= 0.0) & (t >= 0.0)
     hit &= (s <= extent[:, 0] * w) & (t <= extent[:, 1] * w)
-    cut = geom.cut[plane]  # [pairs, MAX_CUTS, 3]
-    for k in range(cut.shape[1]):
-        hit &= (cut[:, k, 0] * s + cut[:, k, 1] * t) + cut[:, k, 2] * w >= 0.0
+    if geom.has_cut[planes].any():
+        cut = geom.cut[plane]  # [pairs, MAX_CUTS, 3]
+        for k in range(cut.shape[1]):
+            hit &= (cut[:, k, 0] * s + cut[:, k, 1] * t) + cut[:, k, 2] * w >= 0.0
     keep = np.flatnonzero(hit)
     if len(keep) == 0:
         return
