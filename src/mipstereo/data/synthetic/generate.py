@@ -17,6 +17,7 @@ from mipstereo.data.synthetic.corruptions import (
     plan_corruptions,
 )
 from mipstereo.data.synthetic.imu import GyroNoise, simulate_gyro
+from mipstereo.data.synthetic.occluder import add_occluders, plan_occluders
 from mipstereo.data.synthetic.presets import PRESETS, Preset
 from mipstereo.data.synthetic.raycast import RenderedView, Surfaces, cast_points, render_view
 from mipstereo.data.synthetic.scene import Scene
@@ -30,7 +31,7 @@ __all__ = ["render", "build_world", "resolve_preset", "stereo_calibration", "occ
 OCCLUSION_TOLERANCE = 1e-4
 # Seeds of the independent random streams of a sequence: changing one part (e.g. the noise) does
 # not change the others (e.g. the scene).
-_STREAM_WORLD, _STREAM_IMU, _STREAM_CORRUPTIONS = 0, 1, 2
+_STREAM_WORLD, _STREAM_IMU, _STREAM_CORRUPTIONS, _STREAM_OCCLUDERS = 0, 1, 2, 3
 
 
 def resolve_preset(preset: str | Preset, clean: bool = False, **overrides: Any) -> Preset:
@@ -170,10 +171,23 @@ def render_frame(scene: Scene, calib: Calibration, R: np.ndarray, p: np.ndarray,
 
 def build_world(preset: str | Preset, n_frames: int, seed: int = 0, **overrides: Any
                 ) -> tuple[Scene, CameraPath]:
-    """The scene and camera path that :func:`render` uses for these arguments (no images rendered)."""
+    """The scene and camera path that :func:`render` uses for these arguments (no images rendered).
+
+    With ``Corruptions.occluders`` events, their cards are the scene's last planes, one per event.
+    """
     config = resolve_preset(preset, **overrides)
-    duration_s = (_check_frames(n_frames) - 1) / float(config.fps)
-    return config.world(np.random.default_rng([int(seed), _STREAM_WORLD]), duration_s)
+    n_frames = _check_frames(n_frames)
+    duration_s = (n_frames - 1) / float(config.fps)
+    scene, path = config.world(np.random.default_rng([int(seed), _STREAM_WORLD]), duration_s)
+    n_cards = _n_occluders(config)
+    if n_cards:
+        events = plan_occluders(n_cards, n_frames, np.random.default_rng([int(seed), _STREAM_OCCLUDERS]))
+        scene = add_occluders(scene, path, events, float(config.fps))
+    return scene, path
+
+
+def _n_occluders(config: Preset) -> int:
+    return config.corruptions.occluders if isinstance(config.corruptions, Corruptions) else 0
 
 
 def _check_frames(n_frames: int) -> int:
@@ -201,8 +215,12 @@ def render(preset: str | Preset, n_frames: int, size: tuple[int, int] = (256, 51
         disparity [N, H, W] float32 px (exact; 0 = no surface, i.e. sky at infinity), gyro at
         ``imu_rate_hz`` in the left-camera frame from 0 s to the last frame, exact poses (left
         camera to world; world y points down), and extras: "occlusion" [N, H, W] bool (left pixels
-        hidden in or outside the right view), "bad_frames" [N] bool (glare or dropout),
-        "bad_kind" [N] str ("", "glare", "dropout"), "exposure_gain" [N, 2] (left, right).
+        hidden in or outside the right view), "bad_frames" [N] bool (glare, dropout or a near
+        occluder in view), "bad_kind" [N] str ("", "glare", "dropout", "occluder"; a frame both
+        corrupted and occluded keeps its corruption's kind), "exposure_gain" [N, 2] (left, right).
+
+    Objects that move on their own (``Scene.motions``) are rendered at each frame's time; motion
+    blur (``Corruptions.exposure_s``) follows the camera's motion only.
     """
     n_frames = _check_frames(n_frames)
     config = resolve_preset(preset, clean, **overrides)
@@ -219,6 +237,8 @@ def render(preset: str | Preset, n_frames: int, size: tuple[int, int] = (256, 51
     else:
         plan = plan_corruptions(config.corruptions, n_frames,
                                 np.random.default_rng([int(seed), _STREAM_CORRUPTIONS]))
+    cards = list(range(len(scene) - _n_occluders(config), len(scene)))
+    kinds = [f.kind for f in plan]
 
     h, w = calib.height, calib.width
     left = np.empty((n_frames, h, w, 3), np.uint8)
@@ -227,8 +247,10 @@ def render(preset: str | Preset, n_frames: int, size: tuple[int, int] = (256, 51
     occlusion = np.empty((n_frames, h, w), bool)
     surfaces = Surfaces.of(scene, texture_atlas())
     for i in tqdm(range(n_frames), desc=f"rendering {config.name}", unit="frame", disable=not progress):
-        frame = render_frame(scene, calib, rotations[i], positions[i], surfaces)
+        frame = render_frame(scene.at(float(times[i])), calib, rotations[i], positions[i], surfaces)
         views = (frame.left, frame.right)
+        if cards and not kinds[i] and any(np.isin(view.plane, cards).any() for view in views):
+            kinds[i] = "occluder"
 
         def flows(view: int, exposure_s: float, t: float = float(times[i]), views=views):
             return exposure_flows(calib, views[view], path, t, exposure_s, calib.baseline_m if view else 0.0)
@@ -237,8 +259,8 @@ def render(preset: str | Preset, n_frames: int, size: tuple[int, int] = (256, 51
         disparity[i], occlusion[i] = frame.disparity, frame.occlusion
     extras = {
         "occlusion": occlusion,
-        "bad_frames": np.array([f.bad for f in plan], bool),
-        "bad_kind": np.array([f.kind for f in plan], dtype="<U7"),
+        "bad_frames": np.array([kind != "" for kind in kinds], bool),
+        "bad_kind": np.array(kinds, dtype="<U8"),
         "exposure_gain": np.array([f.gains for f in plan], np.float64).reshape(n_frames, 2),
     }
     return Sequence(left=left, right=right, times=times, calib=calib, disparity=disparity, gyro=gyro,
