@@ -85,6 +85,9 @@ class DataConfig:
     folders: list[str] = field(default_factory=list)  # source "folders": sequence folders (or folders of them)
     render_size: list[int] = field(default_factory=lambda: [128, 256])  # H, W rendered: the test size
     crop_size: list[int] = field(default_factory=lambda: [128, 256])  # H, W fed to the net; multiple of 64
+    # more sizes, step by step in turn (each smaller one a downscaled view of the render): a network
+    # that must work at any size a user brings sees several scales; [] = crop_size only
+    extra_crop_sizes: list[list[int]] = field(default_factory=list)
     scene_frames: int = 16  # frames per rendered scene: fits 3 frames with gaps up to 7
     samples_per_scene: int = 16  # draws per rendered scene: about one rendered frame per sample
     prefetch: bool = True  # render the next scenes in a background thread while the network trains
@@ -331,6 +334,9 @@ def check_config(config: TrainConfig, source: str = "<config>") -> None:
             fail(f"data.{key}", f"must be [H, W] with positive entries, got {size}")
     if data.source == "synthetic" and any(c > r for c, r in zip(data.crop_size, data.render_size, strict=True)):
         fail("data.crop_size", f"{data.crop_size} is larger than data.render_size {data.render_size}")
+    for size in data.extra_crop_sizes:
+        if len(size) != 2 or min(size) < 1 or any(c > r for c, r in zip(size, data.crop_size, strict=True)):
+            fail("data.extra_crop_sizes", f"entries must be [H, W] no larger than data.crop_size, got {size}")
     for key in ("scene_frames", "samples_per_scene"):
         if getattr(data, key) < 1:
             fail(f"data.{key}", f"must be >= 1, got {getattr(data, key)}")

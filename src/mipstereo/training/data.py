@@ -236,7 +236,8 @@ class SampleStream:
             raise ValueError(f"stage{stage}.batch_size = {size} does not split over {world_size} processes")
         share = size // world_size
         first = step * size + rank * share
-        samples = [self.sample(stage, first + k) for k in range(share)]
+        crop = self.crop_sizes[step % len(self.crop_sizes)]
+        samples = [self.sample(stage, first + k, crop) for k in range(share)]
         if prefetch:
             self._prefetch(stage, [first + k + size * self.config.data.samples_per_scene for k in range(share)])
         inputs = {prior: [s[3][prior] for s in samples] for prior in (self.priors if stage == 2 else [])}
@@ -244,17 +245,30 @@ class SampleStream:
                      torch.stack([s[2] for s in samples]), inputs, [s[4] for s in samples],
                      [s[5] for s in samples], [s[6] for s in samples])
 
-    def sample(self, stage: int, index: int) -> tuple:
+    @property
+    def crop_sizes(self) -> list[tuple[int, int]]:
+        """The crop size of each step in turn: data.crop_size, then data.extra_crop_sizes."""
+        return [tuple(self.config.data.crop_size), *(tuple(s) for s in self.config.data.extra_crop_sizes)]
+
+    def sample(self, stage: int, index: int, crop: tuple[int, int] | None = None) -> tuple:
         """Sample ``index`` of ``stage``: left, right [F, 3, h, w], disparity [F, h, w], inputs, scene name,
-        rotations between its frames [F-1, 3, 3] (or None) and the crop's intrinsics [3, 3] (or None)."""
+        rotations between its frames [F-1, 3, 3] (or None) and the crop's intrinsics [3, 3] (or None).
+
+        ``crop`` (default data.crop_size): a size smaller than data.crop_size is cut from the frames
+        scaled down by crop / crop_size (the larger ratio; disparities scaled alike): a view at lower resolution.
+        """
         scene = self._scene(stage, self._scene_id(stage, index))
         rng = np.random.default_rng([self.config.seed, stage, index, _STREAM_SAMPLE])
         frames = self._frames(rng, len(scene), stage, scene.name)
-        (y0, x0), (h, w) = self._crop(rng, scene), self.config.data.crop_size
+        full = tuple(self.config.data.crop_size)
+        crop = full if crop is None else tuple(crop)
+        scale = max(crop[0] / full[0], crop[1] / full[1])
+        (y0, x0), (h, w) = self._crop(rng, scene, scale, crop), crop
         window = (slice(y0, y0 + h), slice(x0, x0 + w))
-        left = np.stack([np.asarray(scene.left[i])[window] for i in frames])
-        right = np.stack([np.asarray(scene.right[i])[window] for i in frames])
-        disparity = np.stack([np.asarray(scene.disparity[i], dtype=np.float32)[window] for i in frames])
+        left = np.stack([_scaled(np.asarray(scene.left[i]), scale, cv2.INTER_AREA)[window] for i in frames])
+        right = np.stack([_scaled(np.asarray(scene.right[i]), scale, cv2.INTER_AREA)[window] for i in frames])
+        disparity = np.stack([scale * _scaled(np.asarray(scene.disparity[i], dtype=np.float32), scale,
+                                              cv2.INTER_NEAREST)[window] for i in frames])
         if stage == 2 and self.config.stage2.fault_prob > 0:
             left, right = _inject_faults(rng, left, right, self.config.stage2.fault_prob)
         left, right = self._degrade(rng, left), self._degrade(rng, right)
@@ -269,6 +283,8 @@ class SampleStream:
         K = None
         if scene.K is not None:
             K = scene.K.copy()
+            K[:2] *= scale
+            K[:2, 2] += 0.5 * scale - 0.5  # pixel centres of the scaled grid
             K[0, 2] -= x0
             K[1, 2] -= y0
         return left_t, right_t, disparity_t, inputs, scene.name, rotations, K
@@ -334,9 +350,10 @@ class SampleStream:
         start = rng.integers(length - int(gaps.sum()))
         return start + np.concatenate([[0], np.cumsum(gaps)])
 
-    def _crop(self, rng: np.random.Generator, scene: Scene) -> tuple[int, int]:
+    def _crop(self, rng: np.random.Generator, scene: Scene, scale: float, crop: tuple[int, int]) -> tuple[int, int]:
         height, width = np.asarray(scene.left[0]).shape[:2]
-        h, w = self.config.data.crop_size
+        height, width = _scaled_size(height, scale), _scaled_size(width, scale)
+        h, w = crop
         return int(rng.integers(height - h + 1)), int(rng.integers(width - w + 1))
 
     def _jitter(self, rng: np.random.Generator, left: torch.Tensor, right: torch.Tensor
@@ -349,6 +366,18 @@ class SampleStream:
     def _jitter_params(self, rng: np.random.Generator) -> tuple[float, float, float, float]:
         d = self.config.data
         return tuple(float(1.0 + rng.uniform(-r, r)) for r in (d.gamma, d.brightness, d.contrast, d.saturation))
+
+
+def _scaled_size(n: int, scale: float) -> int:
+    return n if scale == 1.0 else int(round(n * scale))
+
+
+def _scaled(image: np.ndarray, scale: float, interpolation: int) -> np.ndarray:
+    """``image`` [H, W, ...] resized by ``scale`` (unchanged at 1)."""
+    if scale == 1.0:
+        return image
+    size = (_scaled_size(image.shape[1], scale), _scaled_size(image.shape[0], scale))
+    return cv2.resize(image, size, interpolation=interpolation)
 
 
 def _jpeg(image: np.ndarray, quality: int) -> np.ndarray:

@@ -561,9 +561,9 @@ def _train(config: TrainConfig, resume: bool, command: str | None, layout: _Dist
     torch.manual_seed(config.seed)
     network, trained_priors = _build_network(config)
     multiple = int(network.size_multiple)
-    if any(s % multiple for s in config.data.crop_size):
-        raise ValueError(f"data.crop_size {config.data.crop_size} must be a multiple of {multiple} for "
-                         f"{config.model.name}")
+    if any(s % multiple for size in (config.data.crop_size, *config.data.extra_crop_sizes) for s in size):
+        raise ValueError(f"data.crop_size {config.data.crop_size} and data.extra_crop_sizes must be multiples "
+                         f"of {multiple} for {config.model.name}")
     loss_kind = config.stage1.loss if config.stage1.loss != "auto" else (
         "smooth_l1" if config.model.name == "psmnet" else "l1")
     module = TrainingModule(network, _initial_priors(config, network, trained_priors), loss_kind,
