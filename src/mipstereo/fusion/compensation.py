@@ -57,7 +57,7 @@ def rotation_grid(R: np.ndarray, K_s: np.ndarray, height: int, width: int, devic
 
     Returns:
         grid [1, h, w, 2] in ``grid_sample`` coordinates (align_corners=False) and inside [h, w] bool:
-        the sample point lies within the source grid (pixel centres 0..w-1, 0..h-1).
+        the sample point lies within the source image (the area of its pixels, [-½, w-½] x [-½, h-½]).
     """
     H = K_s @ np.asarray(R, dtype=np.float64) @ np.linalg.inv(K_s)
     ys, xs = np.meshgrid(np.arange(height, dtype=np.float64), np.arange(width, dtype=np.float64), indexing="ij")
@@ -65,7 +65,8 @@ def rotation_grid(R: np.ndarray, K_s: np.ndarray, height: int, width: int, devic
     with np.errstate(divide="ignore", invalid="ignore"):
         u, v = points[0] / points[2], points[1] / points[2]
     ahead = points[2] > 0
-    inside = ahead & (u >= -1e-6) & (u <= width - 1 + 1e-6) & (v >= -1e-6) & (v <= height - 1 + 1e-6)
+    # inside the source image's extent: pixel centres 0..w-1 cover [-0.5, w - 0.5]
+    inside = ahead & (u >= -0.5) & (u <= width - 0.5) & (v >= -0.5) & (v <= height - 0.5)
     u, v = np.where(ahead, u, -10.0), np.where(ahead, v, -10.0)
     grid = np.stack([(2.0 * u + 1.0) / width - 1.0, (2.0 * v + 1.0) / height - 1.0], axis=-1)
     grid = torch.as_tensor(grid.reshape(1, height, width, 2), device=device, dtype=dtype)
@@ -73,10 +74,14 @@ def rotation_grid(R: np.ndarray, K_s: np.ndarray, height: int, width: int, devic
 
 
 def warp(field: Tensor, grid: Tensor) -> Tensor:
-    """Sample ``field`` [..., h, w] bilinearly at ``grid`` [1, h', w', 2] -> [..., h', w'] (0 outside)."""
+    """Sample ``field`` [..., h, w] bilinearly at ``grid`` [1, h', w', 2] -> [..., h', w'].
+
+    Points within half a pixel outside the outermost pixel centres take the edge value (border
+    padding); points further out are outside the view and masked by the caller.
+    """
     lead = field.shape[:-2]
     flat = field.reshape(1, -1, *field.shape[-2:])
-    out = F.grid_sample(flat, grid.to(flat.dtype), mode="bilinear", padding_mode="zeros", align_corners=False)
+    out = F.grid_sample(flat, grid.to(flat.dtype), mode="bilinear", padding_mode="border", align_corners=False)
     return out.reshape(*lead, *out.shape[-2:])
 
 

@@ -305,13 +305,17 @@ def _rts_step(m: Tensor, P: Tensor, ms_next: Tensor, Ps_next: Tensor, A: Tensor,
 
     The gain G = P Aᵀ (A P Aᵀ + Q)⁻¹ is taken along the pixel's track in frame t's grid; the next
     frame's correction (smoothed − predicted) is sampled back along the track (``bwd``), zero where
-    the track leaves the view.
+    the track leaves the view and zero at pixels of t + 1 that restarted from the prior (their
+    prediction did not come from frame t, so their correction says nothing about it).
     """
     m_pred, P_pred = _predict(m, P, A, Q, pinf, fwd)
     PAt = torch.einsum("ijhw,kj->ikhw", P, A)
     P_ahead = torch.einsum("ij,jkhw->ikhw", A, PAt) + Q[:, :, None, None]
     G = torch.einsum("ijhw,jkhw->ikhw", PAt, _small_inverse(P_ahead))
     dm, dP = ms_next - m_pred, Ps_next - P_pred
+    if fwd is not None:  # pixels of t + 1 that restarted from the prior did not come from frame t
+        restarted = ~fwd[1]
+        dm, dP = dm.masked_fill(restarted, 0.0), dP.masked_fill(restarted, 0.0)
     if bwd is not None:
         grid, inside = bwd
         dm = warp(dm, grid) * inside
