@@ -8,8 +8,6 @@ warp; the DynamicStereo TEPE formula written out per pixel.
 
 from __future__ import annotations
 
-import time
-
 import cv2
 import numpy as np
 import pytest
@@ -345,27 +343,3 @@ def test_evaluate_sequence_leaves_its_inputs_untouched(rng, small_chunks):
     metrics.evaluate_sequence(pred, left, right, gt)
     for original, copy in zip((pred, left, right, gt), copies, strict=True):
         np.testing.assert_array_equal(original, copy)
-
-
-# ----------------------------------------------------------------------------------------------------
-# runtime
-
-
-def test_stage_timer_accumulates_seconds_per_stage(device):
-    timer = metrics.StageTimer(device)
-    for _ in range(2):
-        with timer.stage("encoder"):
-            time.sleep(0.01)
-    with timer.stage("decoder", device=torch.zeros(1, device=device)):
-        pass
-    assert timer.seconds["encoder"] >= 0.02 and timer.calls == {"encoder": 2, "decoder": 1}
-    assert 0 <= timer.seconds["decoder"] < timer.seconds["encoder"]
-
-
-def test_frames_per_second():
-    fps = metrics.frames_per_second({"encoder": 2.0, "fusion": 0.0, "decoder": 3.0}, 10)
-    assert fps == pytest.approx({"encoder": 5.0, "fusion": float("inf"), "decoder": 10 / 3, "total": 2.0})
-    with pytest.raises(ValueError, match="n_frames"):
-        metrics.frames_per_second({"encoder": 1.0}, 0)
-    with pytest.raises(ValueError, match="'encoder'"):
-        metrics.frames_per_second({"encoder": -1.0}, 3)

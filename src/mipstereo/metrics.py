@@ -1,4 +1,4 @@
-"""Evaluation metrics of the paper, plus temporal consistency and runtime.
+"""Evaluation metrics of the paper, plus temporal consistency.
 
 Every metric takes numpy arrays, torch tensors (any device) or :class:`~mipstereo.data.sequence.LazyFrames`
 and returns plain Python floats (or a numpy array per frame). Definitions (full text in docs/metrics.md):
@@ -12,7 +12,6 @@ and returns plain Python floats (or a numpy array per frame). Definitions (full 
   the left view with the predicted disparity and compare it with the left image, on BT.601 luma 0--255.
 * ``tepe`` -- temporal end-point error as DynamicStereo defines it; ``flicker`` -- frame-to-frame change
   of the prediction on static-looking pixels, for data without ground truth.
-* :class:`StageTimer` and :func:`frames_per_second` -- runtime per stage.
 
 Work runs on the device of the prediction, a few frames at a time, so a sequence of any length (lazily
 loaded or not) costs memory for a handful of frames only. Arithmetic is float64 when a disparity input
@@ -23,14 +22,15 @@ about 5 ms on two CPU cores (benchmarks/metrics_overhead.py).
 
 from __future__ import annotations
 
-import time
 from collections.abc import Iterator
-from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+# Re-exported until fusion.py (the lead's) imports them from mipstereo.timing, their home.
+from mipstereo.timing import StageTimer, frames_per_second
 
 __all__ = [
     "valid_mask",
@@ -589,74 +589,3 @@ def evaluate_sequence(
             result["tepe"] = _ratio(counts["tepe_sum"], counts["tepe_count"], "pooled")
         result["flicker"] = _ratio(counts["flicker_sum"], counts["flicker_count"], "pooled")
     return result
-
-
-# ----------------------------------------------------------------------------------------------------
-# runtime
-
-
-class StageTimer:
-    """Accumulates wall-clock seconds per named stage ("encoder", "fusion", "decoder", ...).
-
-    CUDA runs asynchronously, so when the stage's device is a CUDA device the timer synchronises it
-    before starting and before stopping the clock; on CPU nothing is synchronised.
-
-    Example:
-        >>> timer = StageTimer()
-        >>> with timer.stage("encoder"):
-        ...     _ = sum(range(1000))
-        >>> sorted(timer.seconds)
-        ['encoder']
-    """
-
-    def __init__(self, device: torch.device | str | None = None) -> None:
-        self.device = None if device is None else torch.device(device)
-        self.seconds: dict[str, float] = {}
-        self.calls: dict[str, int] = {}
-
-    @contextmanager
-    def stage(self, name: str, device: torch.device | str | torch.Tensor | None = None) -> Iterator[None]:
-        """Time the ``with`` block as stage ``name``; ``device`` (or a tensor on it) overrides the default."""
-        if isinstance(device, torch.Tensor):
-            device = device.device
-        device = self.device if device is None else torch.device(device)
-        sync = device is not None and device.type == "cuda"
-        if sync:
-            torch.cuda.synchronize(device)
-        start = time.perf_counter()
-        try:
-            yield
-        finally:
-            if sync:
-                torch.cuda.synchronize(device)
-            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
-            self.calls[name] = self.calls.get(name, 0) + 1
-
-    def reset(self) -> None:
-        self.seconds.clear()
-        self.calls.clear()
-
-
-def frames_per_second(stage_seconds: dict[str, float], n_frames: int) -> dict[str, float]:
-    """Frames/s of each stage alone and of all stages together (key ``"total"``).
-
-    Args:
-        stage_seconds: seconds spent per stage over ``n_frames`` frames (e.g. ``StageTimer.seconds``).
-        n_frames: number of frames processed, > 0.
-    Returns:
-        ``{stage: n_frames / seconds, ..., "total": n_frames / sum(seconds)}``; inf for 0 s.
-    """
-    if n_frames <= 0:
-        raise ValueError(f"n_frames must be positive, got {n_frames}")
-    if "total" in stage_seconds:
-        raise ValueError("'total' is reserved for the sum of all stages; rename that stage")
-    for name, seconds in stage_seconds.items():
-        if not np.isfinite(seconds) or seconds < 0:
-            raise ValueError(f"stage {name!r} has {seconds!r} s; expected a finite number >= 0")
-
-    def rate(seconds: float) -> float:
-        return n_frames / seconds if seconds > 0 else float("inf")
-
-    fps = {name: rate(seconds) for name, seconds in stage_seconds.items()}
-    fps["total"] = rate(sum(stage_seconds.values()))
-    return fps
