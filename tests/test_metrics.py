@@ -189,6 +189,16 @@ def test_luma_matches_opencv_rgb2gray(rng):
     np.testing.assert_allclose(metrics.luma(rgb), cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), atol=1e-3)
 
 
+def test_luma_tensor_on_channels_first_matches_opencv(rng):
+    """Training's colour jitter takes luma of [F, 3, h, w] in [0, 1]: the same BT.601 weights as OpenCV."""
+    rgb = rng.uniform(0, 1, (2, 5, 7, 3)).astype(np.float32)
+    grey = metrics.luma_tensor(torch.from_numpy(rgb).permute(0, 3, 1, 2), channel_dim=-3).numpy()
+    expected = np.stack([cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY) for frame in rgb])
+    np.testing.assert_allclose(grey, expected, atol=1e-5)
+    with pytest.raises(ValueError, match="3 \\(RGB\\) or 1"):
+        metrics.luma_tensor(torch.zeros(2, 4, 5))
+
+
 def test_ssim_matches_skimage_on_fully_valid_images(rng, dtype):
     as_dtype = NP_DTYPES[dtype]  # the disparity's dtype sets the arithmetic (float32 or float64)
     left = _smooth_image(rng, (12, 17)).astype(as_dtype)

@@ -38,6 +38,7 @@ __all__ = [
     "epe",
     "warp_right_to_left",
     "luma",
+    "luma_tensor",
     "photometric_ssim",
     "photometric_psnr",
     "tepe",
@@ -263,11 +264,17 @@ def _ssim_map(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return num.div_(den)
 
 
-def _luma(image: torch.Tensor) -> torch.Tensor:
-    """[n, H, W, C] with C = 3 (RGB) or 1 (grey) -> [n, H, W]: BT.601 luma, or the grey channel."""
-    if image.shape[-1] == 1:
-        return image[..., 0]
-    return image @ torch.tensor(LUMA_WEIGHTS, dtype=image.dtype, device=image.device)
+def luma_tensor(images: torch.Tensor, channel_dim: int = -1) -> torch.Tensor:
+    """BT.601 luma along ``channel_dim``, which is dropped: [..., 3 (RGB) or 1 (grey), ...] -> [..., ...].
+
+    The one luma of the project (metrics, training's colour jitter, :func:`luma`); any value range.
+    """
+    if images.shape[channel_dim] == 1:
+        return images.select(channel_dim, 0)
+    if images.shape[channel_dim] != 3:
+        raise ValueError(f"luma needs 3 (RGB) or 1 (grey) channels on axis {channel_dim}, got {tuple(images.shape)}")
+    weights = torch.tensor(LUMA_WEIGHTS, dtype=images.dtype, device=images.device)
+    return images.movedim(channel_dim, -1) @ weights
 
 
 def luma(image: Any) -> np.ndarray:
@@ -275,10 +282,10 @@ def luma(image: Any) -> np.ndarray:
 
     The grey scale every photometric metric here is computed on.
     """
-    a = np.asarray(image)
+    a = np.asarray(image, dtype=np.float64)
     if a.ndim >= 3 and a.shape[-1] == 3:
-        return a.astype(np.float64) @ np.asarray(LUMA_WEIGHTS)
-    return a.astype(np.float64)
+        return luma_tensor(torch.from_numpy(a)).numpy()
+    return a
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -333,9 +340,9 @@ def _sequence_counts(
             cur.update(_gt_frame_stats(cur["p"], gt[a:b], None if valid is None else valid[a:b], out, a,
                                        keep=pairs))
         if left is not None:
-            cur["luma"] = _luma(_image_tensor(left[a:b], device, dtype, "left", a))
+            cur["luma"] = luma_tensor(_image_tensor(left[a:b], device, dtype, "left", a))
         if photometric:
-            right_luma = _luma(_image_tensor(right[a:b], device, dtype, "right", a))
+            right_luma = luma_tensor(_image_tensor(right[a:b], device, dtype, "right", a))
             _photometric_frame_stats(cur["luma"], right_luma, cur["p"], ssim, out, a)
         if pairs:
             if carry:  # the pair (a - 1, a) straddles two chunks

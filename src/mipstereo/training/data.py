@@ -55,6 +55,7 @@ import numpy as np
 import torch
 
 from mipstereo.data.sequence import Sequence
+from mipstereo.metrics import luma_tensor
 from mipstereo.training.config import TRAIN_SEED_START, VALIDATION_SEED_START, TrainConfig
 
 __all__ = ["Batch", "Scene", "SampleStream", "scene_seed", "validation_sequences", "load_folder_sequences"]
@@ -290,12 +291,6 @@ class SampleStream:
         return tuple(float(1.0 + rng.uniform(-r, r)) for r in (d.gamma, d.brightness, d.contrast, d.saturation))
 
 
-def _luma(images: torch.Tensor) -> torch.Tensor:
-    """Rec. 601 luma of RGB [..., 3, h, w] -> [..., 1, h, w]."""
-    weights = images.new_tensor([0.299, 0.587, 0.114]).view(3, 1, 1)
-    return (images * weights).sum(-3, keepdim=True)
-
-
 def _colour_jitter(images: torch.Tensor, params: tuple[float, float, float, float]) -> torch.Tensor:
     """Gamma, gain, contrast (around mid-grey) and saturation on RGB in [0, 1] [F, 3, h, w].
 
@@ -306,7 +301,7 @@ def _colour_jitter(images: torch.Tensor, params: tuple[float, float, float, floa
     gamma, gain, contrast, saturation = params
     x = images.clamp(0.0, 1.0).pow(gamma) * gain
     x = (x - 0.5) * contrast + 0.5
-    grey = _luma(x)
+    grey = luma_tensor(x, channel_dim=-3).unsqueeze(-3)
     x = grey + (x - grey) * saturation
     return x.clamp_(0.0, 1.0)
 
