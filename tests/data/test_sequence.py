@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mipstereo.data import Calibration, GyroStream, LazyFrames, Poses, Sequence
+from mipstereo.data import Calibration, GyroStream, LazyFrames, Poses, Sequence, sequence
 from mipstereo.motion import relative_rotations
 
 N, H, W = 10, 4, 5
@@ -98,3 +98,15 @@ def test_lazy_frames_report_a_frame_of_the_wrong_shape():
     frames = LazyFrames(lambda i: np.zeros((2, 2)), 3, (2, 3), np.float32)
     with pytest.raises(ValueError, match=r"frame 1 has shape \(2, 2\), expected \(2, 3\)"):
         frames[1]
+
+
+@pytest.mark.parametrize(("t", "message"), [
+    ([0.2, 0.3, 0.5], r"imu\.csv: samples cover 0\.200\.\.0\.500 s but the frames span 0\.000\.\.0\.400 s"),
+    ([0.0, 0.2], r"imu\.csv: samples cover 0\.000\.\.0\.200 s"),
+    ([], r"imu\.csv: samples cover nothing"),
+])
+def test_a_stream_that_stops_short_of_the_frames_names_its_file(t, message):
+    frames = np.arange(5) * 0.1
+    sequence.check_stream_covers(np.array([-0.05, 0.45]), frames, "imu.csv")  # within one frame: fine
+    with pytest.raises(ValueError, match=message):
+        sequence.check_stream_covers(np.array(t), frames, "imu.csv")

@@ -32,7 +32,7 @@ import numpy as np
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
-from mipstereo.data.sequence import Calibration, GyroStream, LazyFrames, Poses, Sequence
+from mipstereo.data.sequence import Calibration, GyroStream, LazyFrames, Poses, Sequence, check_stream_covers
 
 __all__ = [
     "OXTS_FIELDS",
@@ -348,14 +348,6 @@ def _extract_oxts(oxts_dir: Path) -> tuple[np.ndarray, np.ndarray]:
     return ns[keep], values
 
 
-def _check_covers(t_gyro: np.ndarray, times: np.ndarray, source: Path) -> None:
-    """The gyro stream must reach within one frame interval of the first and last frame."""
-    slack = float(np.median(np.diff(times))) if len(times) > 1 else 0.1
-    if t_gyro[0] > times[0] + slack or t_gyro[-1] < times[-1] - slack:
-        raise ValueError(f"{source}: OXTS stream covers {t_gyro[0]:.3f}..{t_gyro[-1]:.3f} s but the frames "
-                         f"span {times[0]:.3f}..{times[-1]:.3f} s (seconds since the first image)")
-
-
 def _poses_from_oxts(packets: np.ndarray, T_cam2_imu: np.ndarray) -> Poses:
     """Rectified-cam2-to-world poses from OXTS packets [N, 30], as pykitti builds ``T_w_imu``.
 
@@ -459,7 +451,7 @@ def load(drive_dir: Path | str, depth_dir: Path | str | None = None, *, oxts: st
     else:
         gyro_ns, gyro_packets, source = sync_ns, sync_packets, drive_dir / "oxts"
     t_gyro = (gyro_ns - t0_ns) / 1e9
-    _check_covers(t_gyro, times, source)
+    check_stream_covers(t_gyro, times, source, what="OXTS stream")
     omega_cam = gyro_packets[:, _WX:_WX + 3] @ kcal.R_cam2_imu.T
     poses = _poses_from_oxts(sync_packets, kcal.T_cam2_imu)
 
