@@ -26,17 +26,15 @@ from mipstereo import models
 from mipstereo.data import synthetic
 from mipstereo.data.synthetic.textures import texture_atlas
 from mipstereo.models import pad_to_multiple
+from mipstereo.sources import parse_size
 
 
 def parse_sizes(text: str) -> list[tuple[int, int]]:
-    sizes = []
-    for item in text.split(","):
-        try:
-            h, w = (int(v) for v in item.lower().split("x"))
-        except ValueError:
-            raise SystemExit(f"--sizes: expected HxW[,HxW...], e.g. 256x512,375x1242; got {text!r}") from None
-        sizes.append((h, w))
-    return sizes
+    """'256x512,375x1242' -> [(256, 512), (375, 1242)] through the library's one HxW parser."""
+    try:
+        return [parse_size(item) for item in text.split(",")]
+    except ValueError as error:
+        raise SystemExit(f"--sizes: {error}") from None
 
 
 def seconds_per_frame(preset: str, size: tuple[int, int], frames: int, repeats: int, clean: bool

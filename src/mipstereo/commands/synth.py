@@ -5,15 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-
-def parse_size(text: str) -> tuple[int, int]:
-    """argparse type for HxW: :func:`mipstereo.sources.parse_size` with argparse's error type."""
-    from mipstereo.sources import parse_size as parse
-
-    try:
-        return parse(text)
-    except ValueError as error:
-        raise argparse.ArgumentTypeError(str(error)) from None
+from mipstereo.commands.common import size_argument
 
 
 def _positive(text: str) -> int:
@@ -32,7 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", choices=sorted(PRESETS), default="handheld",
                         help="kind of sequence (default: handheld)")
     parser.add_argument("--frames", type=_positive, default=100, help="number of frames (default: 100)")
-    parser.add_argument("--size", type=parse_size, default=(256, 512), metavar="HxW",
+    parser.add_argument("--size", type=size_argument, default=(256, 512), metavar="HxW",
                         help="image size in pixels (default: 256x512)")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of the scene, path, noise and corruptions (default: 0)")
