@@ -13,8 +13,8 @@ import torch
 from mipstereo import models
 from mipstereo.cli import main
 from mipstereo.data import folder, synthetic
+from mipstereo.data.disparity_png import read_disparity_png
 from mipstereo.fusion import SequenceEstimator
-from mipstereo.infer import read_disparity_png
 
 
 @pytest.fixture(scope="module")
@@ -39,8 +39,10 @@ def test_infer_writes_outputs_that_read_back(setup, tmp_path, mode):
     expected = SequenceEstimator(models.load(ckpt), prior="gyro", mode=mode).run(seq).disparity
     for i in range(len(seq)):
         d = read_disparity_png(out / "disparity" / f"{i:06d}.png")
-        # Rounding to the 1/256 px grid; non-positive estimates are written as 0 = invalid.
-        assert np.abs(d - np.maximum(expected[i], 0)).max() <= 1 / 512 + 1e-6
+        # Rounding to the 1/256 px grid; non-positive estimates are written as 0 = invalid, tiny positive
+        # ones as 1/256 px.
+        target = np.where(expected[i] > 0, np.maximum(expected[i], 1 / 256), 0)
+        assert np.abs(d - target).max() <= 1 / 512 + 1e-6
         depth_mm = cv2.imread(str(out / "depth" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
         assert depth_mm.dtype == np.uint16
         valid = d > 0.5

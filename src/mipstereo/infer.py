@@ -33,10 +33,11 @@ from tqdm.auto import tqdm
 
 from mipstereo import viz
 from mipstereo.atomic import atomic_path
+from mipstereo.data.disparity_png import write_disparity_png
 from mipstereo.data.sequence import Sequence
 from mipstereo.fusion import SequenceEstimator
 
-__all__ = ["InferConfig", "infer", "write_disparity_png", "read_disparity_png"]
+__all__ = ["InferConfig", "infer"]
 
 
 @dataclass
@@ -59,24 +60,6 @@ class InferConfig:
 def _atomic_write(path: Path, write) -> None:
     with atomic_path(path) as tmp:
         write(str(tmp))
-
-
-def write_disparity_png(path: Path, disparity_px: np.ndarray) -> None:
-    """uint16 PNG of disparity * 256 (KITTI), 0 where invalid (<= 0 or not finite), clipped at 255.996 px."""
-    d = np.nan_to_num(np.asarray(disparity_px, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
-    encoded = np.clip(np.round(d * 256.0), 0, 65535).astype(np.uint16)
-    encoded[d <= 0] = 0
-    _atomic_write(path, lambda tmp: _imwrite(tmp, encoded))
-
-
-def read_disparity_png(path: Path) -> np.ndarray:
-    """Disparity in px from a KITTI-convention uint16 PNG (0 = invalid)."""
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise FileNotFoundError(f"cannot read disparity PNG: {path}")
-    if raw.dtype != np.uint16 or raw.ndim != 2:
-        raise ValueError(f"{path}: expected a single-channel uint16 PNG, got {raw.dtype} with shape {raw.shape}")
-    return raw.astype(np.float32) / 256.0
 
 
 def _imwrite(path: str, image: np.ndarray) -> None:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mipstereo.data import Calibration, GyroStream, LazyFrames, Poses, Sequence, folder
+from mipstereo.data import Calibration, GyroStream, LazyFrames, Poses, Sequence, disparity_png, folder
 from mipstereo.motion import relative_rotations
 
 N, H, W = 4, 6, 8
@@ -121,9 +121,25 @@ def test_round_trip_gives_identical_arrays(tmp_path, rng):
 
 def test_disparity_encoding_rules():
     d = np.array([[np.nan, -1.0, 0.0, 1e-4], [np.inf, 1.5 / 256, 300.0, 255.99609375]])
-    code = folder.encode_disparity(d)
+    code = disparity_png.encode_disparity(d)
     assert code.dtype == np.uint16
     np.testing.assert_array_equal(code, [[0, 0, 0, 1], [0, 2, 65535, 65535]])
+
+
+def test_a_tiny_disparity_encodes_the_same_in_synth_and_infer(tmp_path):
+    """Ground truth saved by folder.save and estimates written by infer go through one codec: a tiny valid
+    disparity (1e-4 px) is code 1 in both files, read back with imageio, not with the codec."""
+    d = np.full((4, 6), 1e-4)
+    d[0, 0], d[0, 1] = 0.0, 3.0
+    seq = Sequence(left=np.zeros((1, 4, 6, 3), np.uint8), right=np.zeros((1, 4, 6, 3), np.uint8),
+                   times=np.zeros(1), calib=Calibration(fx=10.0, fy=10.0, cx=3.0, cy=2.0, baseline_m=0.1,
+                                                        width=6, height=4), disparity=d[None])
+    folder.save(seq, tmp_path / "seq")
+    disparity_png.write_disparity_png(tmp_path / "infer.png", d)
+    expected = np.full((4, 6), 1, np.uint16)
+    expected[0, 0], expected[0, 1] = 0, 768
+    for file in (tmp_path / "seq" / "disparity" / "000000.png", tmp_path / "infer.png"):
+        np.testing.assert_array_equal(iio.imread(file), expected)
 
 
 def test_save_refuses_non_empty_folder_and_overwrites_on_request(tmp_path, rng):

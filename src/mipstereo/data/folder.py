@@ -34,6 +34,7 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
+from mipstereo.data.disparity_png import decode_disparity, encode_disparity
 from mipstereo.data.sequence import CALIBRATION_KEYS, Calibration, GyroStream, LazyFrames, Poses, Sequence
 from mipstereo.motion import (
     angular_velocity_from_quaternions,
@@ -42,7 +43,7 @@ from mipstereo.motion import (
 )
 from mipstereo.motion.quaternions import NORM_TOLERANCE
 
-__all__ = ["load", "save", "DISPARITY_SCALE"]
+__all__ = ["load", "save"]
 
 CALIB_FILE = "calib.yaml"
 FRAMES_FILE = "frames.csv"
@@ -52,9 +53,6 @@ FRAME_COLUMNS = ("index", "timestamp_s", "left", "right")
 IMU_COLUMNS = ("timestamp_s", "wx", "wy", "wz")
 ACCEL_COLUMNS = ("ax", "ay", "az")
 POSE_COLUMNS = ("timestamp_s", "tx", "ty", "tz", "qw", "qx", "qy", "qz")
-# KITTI's disparity PNG convention: uint16 value = round(disparity_px * 256), 0 = no ground truth.
-DISPARITY_SCALE = 256.0
-MAX_DISPARITY_PX = 65535 / DISPARITY_SCALE
 # poses.csv timestamps are written with full precision, so a mismatch beyond rounding means the
 # rows do not belong to the frames.
 POSE_TIME_TOLERANCE_S = 1e-6
@@ -246,11 +244,9 @@ def _disparity_reader(calib: Calibration) -> _Reader:
         if file is None:  # an empty disparity cell: no ground truth for this frame
             return np.zeros((calib.height, calib.width), dtype=np.float32)
         raw, where = _decode(file, what, note), f"{what} {file} {note}"
-        if raw.dtype != np.uint16 or raw.ndim != 2:
-            raise ValueError(f"{where} is {raw.dtype} with shape {raw.shape}; expected a single-channel "
-                             f"uint16 PNG (disparity_px * 256, 0 = invalid)")
+        disparity = decode_disparity(raw, where)
         _check_size(raw, calib, where)
-        return raw.astype(np.float32) / np.float32(DISPARITY_SCALE)
+        return disparity
 
     return read
 
@@ -449,14 +445,6 @@ def _write_folder(seq: Sequence, root: Path, progress: bool) -> None:
     if seq.poses is not None:
         q = rotations_to_quaternions(seq.poses.R)
         _write_numeric_csv(root / POSES_FILE, POSE_COLUMNS, np.column_stack([seq.times, seq.poses.p, q]))
-
-
-def encode_disparity(disparity_px: np.ndarray) -> np.ndarray:
-    """KITTI-style uint16 code [H, W] of a disparity map [H, W] px (see :func:`save` for the rules)."""
-    d = np.asarray(disparity_px, dtype=np.float64)
-    valid = np.isfinite(d) & (d > 0)
-    code = np.round(np.clip(np.where(valid, d, 0.0), 0.0, MAX_DISPARITY_PX) * DISPARITY_SCALE)
-    return np.where(valid, np.maximum(code, 1), 0).astype(np.uint16)
 
 
 def _mask_extras(seq: Sequence) -> dict[str, np.ndarray | LazyFrames]:
