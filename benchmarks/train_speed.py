@@ -71,7 +71,7 @@ def _rate(rows: list[dict[str, str]], stage: str) -> float:
 
 def _validation_and_checkpoint_seconds(config_path: Path, model_path: Path) -> tuple[float, float, int]:
     from mipstereo import models
-    from mipstereo.training import checkpoints, load_config
+    from mipstereo.training import load_config, run_state
     from mipstereo.training.data import validation_sequences
     from mipstereo.training.loop import TrainingModule, _initial_priors, _validate
 
@@ -88,7 +88,7 @@ def _validation_and_checkpoint_seconds(config_path: Path, model_path: Path) -> t
     optimizer.step()  # so the optimiser state has its moments, as in a real checkpoint
     with tempfile.TemporaryDirectory() as folder:
         start = time.perf_counter()
-        checkpoints.write_checkpoint(Path(folder), module.network, {}, {}, {
+        run_state.write_checkpoint(Path(folder), module.network, {}, {}, {
             "step": 1, "optimizer": optimizer.state_dict(), "scheduler": {}, "gp_state": module.priors.state_dict(),
             "rng": {}, "log": [], "config": {}})
         checkpoint = time.perf_counter() - start

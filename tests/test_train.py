@@ -24,7 +24,7 @@ from mipstereo import gp, models
 from mipstereo.data import folder
 from mipstereo.models import CheckpointError
 from mipstereo.training import TRAIN_SEED_START, VALIDATION_SEED_START, TrainingModule, load_config, train
-from mipstereo.training import checkpoints as ckpt
+from mipstereo.training import run_state as ckpt
 from mipstereo.training.config import config_from_dict, config_to_dict, dump_toml
 from mipstereo.training.data import SampleStream, scene_seed
 from mipstereo.training.loop import _initial_priors

@@ -63,7 +63,7 @@ from tqdm.auto import tqdm
 
 from mipstereo import gp, models
 from mipstereo.atomic import atomic_write_text
-from mipstereo.training import checkpoints
+from mipstereo.training import run_state as checkpoints
 from mipstereo.training.config import (
     TEST_SEEDS,
     TRAIN_SEED_START,

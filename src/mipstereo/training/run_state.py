@@ -1,4 +1,6 @@
-"""Training checkpoints: a model checkpoint and a training-state file per step, rotated, verified on resume.
+"""Training run state, saved per step, rotated and verified on resume (model files: mipstereo.models.checkpoint).
+
+Each step writes a model checkpoint and a training-state file.
 
 Layout under ``RUNDIR/checkpoints/``::
 
