@@ -86,7 +86,7 @@ def test_other_formats_are_named(tmp_path):
     path = tmp_path / "official.tar"
     torch.save({"state_dict": tiny_dispnetc().state_dict()}, path)
     with pytest.raises(
-        CheckpointError, match=r"not a mipstereo checkpoint.*load\('psmnet', checkpoint=path\)"
+        CheckpointError, match=r"not a mipstereo checkpoint.*--model psmnet --checkpoint FILE"
     ):
         load_checkpoint(path)
     torch.save({"format": "mipstereo-checkpoint", "version": 99}, path)

@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
+import tomllib
 import torch
 from models_testing import PSMNET_SIZE, PSMNET_TINY, randomise, stereo_pair, tiny_dispnetc, tiny_psmnet
 
 import mipstereo.models as models
-from mipstereo.models import CheckpointError, DispNetC, PSMNet, build, load, registry, save_checkpoint
+import mipstereo.models.weights as weights_module
+from mipstereo.models import CheckpointError, DispNetC, PSMNet, build, load, save_checkpoint
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 def official_file(model: PSMNet, path, drop_num_batches: bool = True, **extra):
@@ -36,7 +42,9 @@ def test_official_psmnet_checkpoint_loads_and_reproduces_outputs(tmp_path):
     path = official_file(model, tmp_path / "pretrained_model_KITTI2015.tar", epoch=300, train_loss=0.25)
     loaded = load("psmnet", checkpoint=path, **PSMNET_TINY)
     assert isinstance(loaded, PSMNet) and not loaded.training
-    assert loaded.priors == {} and loaded.metadata == {"source": str(path), "epoch": 300, "train_loss": 0.25}
+    weights = models.weights_of(loaded)
+    assert weights.priors == {} and weights.metadata == {"source": str(path), "epoch": 300, "train_loss": 0.25}
+    assert weights.architecture == "psmnet" and weights.trained_size is None
     left, right = stereo_pair(PSMNET_SIZE, batch=1)
     with torch.no_grad():
         assert torch.equal(loaded(left, right), model(left, right))
@@ -68,7 +76,10 @@ def test_our_checkpoint_loads_by_path_and_with_its_architecture_name(tmp_path):
     )
     left, right = stereo_pair((64, 128), batch=1)
     for loaded in (load(path), load(str(path)), load("dispnetc", checkpoint=path)):
-        assert loaded.priors == {"time": {"lengthscale": 2.0}} and loaded.metadata == {"note": "test"}
+        weights = models.weights_of(loaded)
+        assert weights.priors == {"time": {"lengthscale": 2.0}} and weights.metadata == {"note": "test"}
+        assert models.trained_priors(loaded) == weights.priors
+        assert loaded.priors == weights.priors  # kept until every caller uses trained_priors
         with torch.no_grad():
             assert torch.equal(loaded(left, right), model(left, right))
     with pytest.raises(CheckpointError, match="holds a 'dispnetc' model, not 'psmnet'"):
@@ -78,7 +89,7 @@ def test_our_checkpoint_loads_by_path_and_with_its_architecture_name(tmp_path):
 
 
 def test_unknown_names_and_missing_files_get_helpful_errors(tmp_path):
-    with pytest.raises(ValueError, match=r"needs weights: pass checkpoint=.*build\('dispnetc'\)"):
+    with pytest.raises(ValueError, match=r"needs weights: pass --checkpoint FILE.*build\('dispnetc'\)"):
         load("dispnetc")
     with pytest.raises(
         ValueError, match="unknown model 'dispnetc-huge'.*dispnetc-small-synthetic.*dispnetc, psmnet"
@@ -95,14 +106,13 @@ def test_unknown_names_and_missing_files_get_helpful_errors(tmp_path):
 def test_bundled_weights_load_by_name(tmp_path, monkeypatch):
     model = randomise(tiny_dispnetc()).eval()
     save_checkpoint(tmp_path / "tiny.pt", model, metadata={"epochs": 1})
-    monkeypatch.setattr(registry, "WEIGHTS_DIR", tmp_path)
-    monkeypatch.setitem(
-        registry.BUNDLED_WEIGHTS,
-        "dispnetc-tiny",
-        registry.BundledWeights(file="tiny.pt", description="a test model"),
-    )
+    monkeypatch.setattr(weights_module, "WEIGHTS_DIR", tmp_path)
+    entry = models.BundledWeights(file="tiny.pt", description="a test model", metrics={"val/epe_px": 1.5})
+    monkeypatch.setitem(models.BUNDLED_WEIGHTS, "dispnetc-tiny", entry)
     loaded = load("dispnetc-tiny")
-    assert loaded.metadata == {"bundled": "dispnetc-tiny", "description": "a test model", "epochs": 1}
+    weights = models.weights_of(loaded)
+    assert weights.metadata == {"bundled": "dispnetc-tiny", "description": "a test model", "epochs": 1}
+    assert weights.bundled is entry and weights.metrics == {"val/epe_px": 1.5} and weights.source == "dispnetc-tiny"
     assert models.available_models()["bundled"] == ["dispnetc-small-synthetic", "dispnetc-tiny"]
     left, right = stereo_pair((64, 128), batch=1)
     with torch.no_grad():
@@ -110,13 +120,19 @@ def test_bundled_weights_load_by_name(tmp_path, monkeypatch):
 
 
 def test_the_bundled_model_loads_with_its_priors_and_model_card():
-    """The shipped weights: the architecture in their card, a prior per kind, a card beside them."""
-    model = load("dispnetc-small-synthetic")
+    """The shipped weights: the architecture in their card, the priors stored in the file, the trained input
+    size of the config that trained it (read with tomllib), a card beside them."""
+    assert models.DEFAULT_MODEL == "dispnetc-small-synthetic" and models.DEFAULT_MODEL in models.BUNDLED_WEIGHTS
+    model = load(models.DEFAULT_MODEL)
     assert isinstance(model, DispNetC) and model.config == {"width": 0.25, "max_displacement": 16}
-    assert sorted(model.priors) == ["gyro", "pose", "time", "time*gyro"]
-    for prior in model.priors.values():
-        assert prior["noise_var"] > 0
-    card = registry.WEIGHTS_DIR / "dispnetc-small-synthetic.md"
+    weights = models.weights_of(model)
+    entry = models.BUNDLED_WEIGHTS[models.DEFAULT_MODEL]
+    raw = torch.load(entry.path, weights_only=True)
+    assert sorted(weights.priors) == ["gyro", "pose", "time", "time*gyro"] and weights.priors == raw["priors"]
+    assert models.trained_priors(model) == raw["priors"]
+    config = tomllib.loads((REPO / "configs" / "dispnetc-small-synthetic.toml").read_text())
+    assert weights.trained_size == tuple(config["data"]["crop_size"]) == (128, 256)
+    card = entry.path.with_name(entry.card)
     assert "mipstereo train --config configs/dispnetc-small-synthetic.toml" in card.read_text()
     left, right = stereo_pair((64, 128), batch=1)
     with torch.no_grad():

@@ -9,10 +9,9 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     import torch
 
-DEFAULT_MODEL = "dispnetc-small-synthetic"
-
-
 def add_model_arguments(parser: argparse.ArgumentParser) -> None:
+    from mipstereo.models.weights import DEFAULT_MODEL
+
     parser.add_argument("--model", default=DEFAULT_MODEL,
                         help=f"a bundled model name, a mipstereo checkpoint, or 'psmnet' with --checkpoint "
                              f"(default: {DEFAULT_MODEL})")
@@ -41,24 +40,49 @@ def parse_priors(text: str) -> list[str]:
 
 
 def pick_device(name: str | None) -> torch.device:
+    """The torch device ``--device`` names (default: cuda if available); a clear error for anything else."""
     import torch
 
     if name is None:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(name)
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise ValueError(f"--device {name!r} is not a device; expected cpu, cuda or cuda:N") from None
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"--device {name!r}: mipstereo runs on cpu or cuda, not {device.type}")
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"--device {name}: CUDA is not available on this machine")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        raise ValueError(f"--device {name}: this machine has {torch.cuda.device_count()} CUDA device(s)")
     return device
 
 
 def load_model_and_priors(args: argparse.Namespace) -> tuple[torch.nn.Module, dict[str, dict]]:
-    """The network on the chosen device, and per-prior GP hyperparameters (model's, then prior file's)."""
+    """The network on the chosen device, and per-prior GP hyperparameters (model's, then prior file's).
+
+    Every prior is checked here (``GPPrior.from_dict``), so a bad one is named with its file before any work.
+    """
     from mipstereo import models
 
+    device = pick_device(args.device)  # first: a bad --device fails before the model is read
     model = models.load(args.model, checkpoint=args.checkpoint)
-    priors = dict(model.priors)
+    weights = models.weights_of(model)
+    source = weights.bundled.path if weights is not None and weights.bundled is not None else args.model
+    priors = _checked_priors(models.trained_priors(model), f"{source}")
     if args.prior_file is not None:
         from mipstereo.gp import load_prior_file
 
         priors = {**priors, **load_prior_file(args.prior_file)}
-    return model.to(pick_device(args.device)).eval(), priors
+    return model.to(device).eval(), priors
+
+
+def _checked_priors(priors: dict[str, dict], source: str) -> dict[str, dict]:
+    from mipstereo.gp import GPPrior
+
+    for name, values in priors.items():
+        try:
+            GPPrior.from_dict(values)
+        except (TypeError, ValueError, KeyError) as error:
+            raise ValueError(f"{source}: the checkpoint's prior {name!r} is not valid: {error}") from None
+    return priors

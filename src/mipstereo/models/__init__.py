@@ -1,13 +1,15 @@
 """Stereo networks with an encoder--decoder split, ready for latent-space fusion.
 
 ``build(name, **config)`` makes a randomly initialised network, ``load(name_or_path,
-checkpoint=None)`` a trained one; every network follows the protocol of
+checkpoint=None)`` a trained one (:data:`DEFAULT_MODEL` is the bundled one every command uses;
+``weights_of(model)`` / ``trained_priors(model)`` say what a loaded one is and its GP
+priors); every network follows the protocol of
 :mod:`mipstereo.models.protocol` (RGB in [0, 1] [B, 3, H, W] -> disparity in px [B, H, W], plus
 ``encode``/``decode``). This package does not import :mod:`mipstereo.gp`: priors travel as plain
 dicts.
 """
 
-from mipstereo.models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from mipstereo.models.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
 from mipstereo.models.dispnetc import DISPNETC_MULTISCALE_WEIGHTS, DispNetC, correlation1d
 from mipstereo.models.protocol import (
     FusableStereoNetwork,
@@ -22,14 +24,24 @@ from mipstereo.models.psmnet import (
     concat_cost_volume,
     disparity_regression,
 )
-from mipstereo.models.registry import BUNDLED_WEIGHTS, BundledWeights, available_models, build, load
+from mipstereo.models.registry import available_models, build, load, load_checkpoint
+from mipstereo.models.weights import (
+    BUNDLED_WEIGHTS,
+    DEFAULT_MODEL,
+    BundledWeights,
+    ModelWeights,
+    trained_priors,
+    weights_of,
+)
 
 __all__ = [
     "BUNDLED_WEIGHTS",
+    "DEFAULT_MODEL",
     "DISPNETC_MULTISCALE_WEIGHTS",
     "PSMNET_MULTISCALE_WEIGHTS",
     "BundledWeights",
     "CheckpointError",
+    "ModelWeights",
     "DispNetC",
     "FusableStereoNetwork",
     "PSMNet",
@@ -44,5 +56,8 @@ __all__ = [
     "load",
     "load_checkpoint",
     "pad_to_multiple",
+    "read_checkpoint",
     "save_checkpoint",
+    "trained_priors",
+    "weights_of",
 ]

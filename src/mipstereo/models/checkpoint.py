@@ -1,5 +1,8 @@
 """The checkpoint format of mipstereo's own models: weights, architecture, GP hyperparameters, metadata.
 
+This module only reads and writes the validated dict below; :mod:`mipstereo.models.registry`
+builds networks from it (so neither imports the other's job).
+
 A checkpoint is one file written by ``torch.save`` holding only tensors and plain Python types, so
 that it loads with ``torch.load(..., weights_only=True)`` and no code inside a file ever runs::
 
@@ -34,8 +37,8 @@ __all__ = [
     "CHECKPOINT_FORMAT",
     "CHECKPOINT_VERSION",
     "CheckpointError",
-    "load_checkpoint",
     "load_state_dict_checked",
+    "read_checkpoint",
     "read_weights_file",
     "save_checkpoint",
 ]
@@ -86,24 +89,20 @@ def save_checkpoint(
     return path
 
 
-def load_checkpoint(
-    path: str | os.PathLike[str], map_location: str | torch.device = "cpu"
-) -> tuple[nn.Module, dict[str, dict[str, Any]], dict[str, Any]]:
-    """Load a file written by :func:`save_checkpoint` -> (model in eval mode, priors, metadata).
+def read_checkpoint(path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """The validated content of a file written by :func:`save_checkpoint` (the dict in the module docstring).
 
-    Raises FileNotFoundError for a missing file and :class:`CheckpointError` for a corrupt, unsafe
-    or foreign file, or weights that do not fit the architecture (listing every missing and
-    unexpected key and shape mismatch).
+    Only the entries' types are checked here; :func:`mipstereo.models.load` builds the network and
+    checks that the weights fit it. Raises FileNotFoundError for a missing file and
+    :class:`CheckpointError` for a corrupt, unsafe or foreign file.
     """
-    # imported here because the registry itself loads checkpoints through this module
-    from mipstereo.models.registry import build
-
     path = Path(path)
     checkpoint = read_weights_file(path, map_location)
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
         hint = ""
         if isinstance(checkpoint, dict) and "state_dict" in checkpoint:
-            hint = "; an official PSMNet file loads with mipstereo.models.load('psmnet', checkpoint=path)"
+            hint = ("; an official PSMNet file loads with --model psmnet --checkpoint FILE "
+                    "(mipstereo.models.load('psmnet', checkpoint=FILE))")
         found = checkpoint.get("format") if isinstance(checkpoint, dict) else type(checkpoint).__name__
         raise CheckpointError(
             f"{path}: not a mipstereo checkpoint (format {found!r}, expected {CHECKPOINT_FORMAT!r}){hint}"
@@ -124,16 +123,11 @@ def load_checkpoint(
             raise CheckpointError(
                 f"{path}: entry {key!r} must be a {kind.__name__}, got {type(checkpoint.get(key)).__name__}"
             )
-    try:
-        model = build(checkpoint["model"], **checkpoint["config"])
-    except (TypeError, ValueError) as error:
-        raise CheckpointError(
-            f"{path}: cannot rebuild model {checkpoint['model']!r} "
-            f"from its config {checkpoint['config']}: {error}"
-        ) from error
-    load_state_dict_checked(model, checkpoint["state_dict"], source=str(path))
-    model.to(map_location).eval()
-    return model, checkpoint["priors"], checkpoint["metadata"]
+    for name, values in checkpoint["priors"].items():
+        if not isinstance(values, dict):
+            raise CheckpointError(f"{path}: prior {name!r} must be a dict of hyperparameters, "
+                                  f"got {type(values).__name__}")
+    return checkpoint
 
 
 def read_weights_file(path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> Any:

@@ -10,15 +10,16 @@ checkpoint=None)`` makes a trained one from
     optionally ``epoch`` and ``train_loss``), loaded strictly into ``build(name, **config)``;
 (c) the name of a bundled model in ``mipstereo/weights/`` (:data:`BUNDLED_WEIGHTS`).
 
-Loaded models are in eval mode and carry ``priors`` (GP hyperparameters, prior name -> plain
-dict; empty when the file has none) and ``metadata`` (plain dict) attributes.
+Loaded models are in eval mode; what each is (source, GP priors, metadata, trained input size) is
+its :class:`~mipstereo.models.weights.ModelWeights`, found with ``weights_of(model)`` (the GP
+hyperparameters alone: ``trained_priors(model)``). ``model.priors`` and ``model.metadata`` are
+still set as well, for code that has not moved to ``weights_of`` yet.
 """
 
 from __future__ import annotations
 
 import os
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -28,53 +29,23 @@ from torch import nn
 from mipstereo.models.checkpoint import (
     CHECKPOINT_FORMAT,
     CheckpointError,
-    load_checkpoint,
     load_state_dict_checked,
+    read_checkpoint,
     read_weights_file,
 )
 from mipstereo.models.dispnetc import DispNetC
 from mipstereo.models.psmnet import PSMNet
+from mipstereo.models.weights import BUNDLED_WEIGHTS, BundledWeights, ModelWeights, remember_weights
 
 __all__ = [
     "ARCHITECTURES",
-    "BUNDLED_WEIGHTS",
-    "WEIGHTS_DIR",
-    "BundledWeights",
     "available_models",
     "build",
     "load",
+    "load_checkpoint",
 ]
 
 ARCHITECTURES: dict[str, Callable[..., nn.Module]] = {"dispnetc": DispNetC, "psmnet": PSMNet}
-
-WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
-
-
-@dataclass(frozen=True)
-class BundledWeights:
-    """A trained model shipped with the package.
-
-    file: checkpoint file name in :data:`WEIGHTS_DIR` (mipstereo format);
-    description: one line, shown in listings; recipe: how it was trained (data, epochs, command);
-    metrics: measured figures (e.g. ``{"synthetic-val/epe_px": 1.2}``).
-    """
-
-    file: str
-    description: str
-    recipe: str = ""
-    metrics: dict[str, float] = field(default_factory=dict)
-
-
-# name -> bundled model; filled in as trained models are added to src/mipstereo/weights/
-BUNDLED_WEIGHTS: dict[str, BundledWeights] = {
-    "dispnetc-small-synthetic": BundledWeights(
-        file="dispnetc-small-synthetic.pt",
-        description="DispNetC width 0.25 (2.8 M parameters) with jointly trained time, gyro, time*gyro and pose "
-                    "priors, trained on synthetic handheld + driving sequences at 128x256",
-        recipe="mipstereo train --config configs/dispnetc-small-synthetic.toml (1500 per-frame + 750 joint "
-               "steps, 26 min on a shared 2-core CPU); model card: dispnetc-small-synthetic.md",
-    ),
-}
 
 _OFFICIAL_PREFIX = "module."  # nn.DataParallel's wrapper name in the official checkpoints
 
@@ -97,55 +68,86 @@ def load(
     map_location: str | torch.device = "cpu",
     **config: Any,
 ) -> nn.Module:
-    """A trained network in eval mode, with ``priors`` and ``metadata`` attributes (see module doc).
+    """A trained network in eval mode; ``weights_of(model)`` says what it is (see module doc).
 
     config: architecture keyword arguments for a bare state_dict file (case b), e.g.
     ``load("psmnet", checkpoint="pretrained_model_KITTI2015.tar", maxdisp=192)``; mipstereo
     checkpoints carry their own config, so ``config`` must be empty for them.
     """
     if checkpoint is not None:
-        model, priors, metadata = _load_architecture_weights(
-            str(name_or_path), Path(checkpoint), map_location, config
-        )
+        model, weights = _load_architecture_weights(str(name_or_path), Path(checkpoint), map_location, config)
     else:
         if config:
             raise ValueError(
                 f"load({name_or_path!r}): architecture options {sorted(config)} apply only with "
                 "checkpoint= a bare state_dict file"
             )
-        model, priors, metadata = _load_named_or_path(name_or_path, map_location)
-    model.priors = priors
-    model.metadata = metadata
+        model, weights = _load_named_or_path(name_or_path, map_location)
+    remember_weights(model, weights)
+    # Kept until every caller reads weights_of(model) / trained_priors(model).
+    model.priors = weights.priors
+    model.metadata = weights.metadata
     return model
+
+
+def load_checkpoint(
+    path: str | os.PathLike[str], map_location: str | torch.device = "cpu"
+) -> tuple[nn.Module, dict[str, dict[str, Any]], dict[str, Any]]:
+    """A mipstereo checkpoint -> (network in eval mode, priors, metadata).
+
+    Raises FileNotFoundError for a missing file and :class:`CheckpointError` for a corrupt, unsafe
+    or foreign file, or weights that do not fit the architecture (listing every missing and
+    unexpected key and shape mismatch).
+    """
+    content = read_checkpoint(path, map_location)
+    return _build_from_checkpoint(content, Path(path), map_location), content["priors"], content["metadata"]
+
+
+def _build_from_checkpoint(content: dict[str, Any], path: Path, map_location: str | torch.device) -> nn.Module:
+    try:
+        model = build(content["model"], **content["config"])
+    except (TypeError, ValueError) as error:
+        raise CheckpointError(
+            f"{path}: cannot rebuild model {content['model']!r} from its config {content['config']}: {error}"
+        ) from error
+    load_state_dict_checked(model, content["state_dict"], source=str(path))
+    return model.to(map_location).eval()
+
+
+def _weights(source: str, content: dict[str, Any], bundled: BundledWeights | None = None) -> ModelWeights:
+    return ModelWeights(source=source, architecture=content["model"], config=dict(content["config"]),
+                        priors=dict(content["priors"]), metadata=dict(content["metadata"]), bundled=bundled)
 
 
 def _load_named_or_path(
     name_or_path: str | os.PathLike[str], map_location: str | torch.device
-) -> tuple[nn.Module, dict, dict]:
+) -> tuple[nn.Module, ModelWeights]:
     name = str(name_or_path)
     if name in BUNDLED_WEIGHTS:
         entry = BUNDLED_WEIGHTS[name]
-        model, priors, metadata = load_checkpoint(WEIGHTS_DIR / entry.file, map_location)
-        return model, priors, {"bundled": name, "description": entry.description, **metadata}
+        content = read_checkpoint(entry.path, map_location)
+        content["metadata"] = {"bundled": name, "description": entry.description, **content["metadata"]}
+        return _build_from_checkpoint(content, entry.path, map_location), _weights(name, content, entry)
     if name in ARCHITECTURES:
         raise ValueError(
-            f"load({name!r}) needs weights: pass checkpoint=<file>, or use build({name!r}) for a "
-            f"randomly initialised network; bundled models: {_bundled_listing()}"
+            f"model {name!r} needs weights: pass --checkpoint FILE (checkpoint= in Python), or build({name!r}) "
+            f"for a randomly initialised network; bundled models: {_bundled_listing()}"
         )
     path = Path(name_or_path)
     if path.exists():
-        return load_checkpoint(path, map_location)
+        content = read_checkpoint(path, map_location)
+        return _build_from_checkpoint(content, path, map_location), _weights(str(path), content)
     if os.sep in name or "/" in name or path.suffix:
         raise FileNotFoundError(f"checkpoint not found: {path}")
     raise ValueError(
         f"unknown model {name!r}: not a bundled model ({_bundled_listing()}), not an architecture "
-        f"({', '.join(sorted(ARCHITECTURES))}, which need checkpoint=) and not an existing file"
+        f"({', '.join(sorted(ARCHITECTURES))}, which need --checkpoint) and not an existing file"
     )
 
 
 def _load_architecture_weights(
     name: str, path: Path, map_location: str | torch.device, config: dict[str, Any]
-) -> tuple[nn.Module, dict, dict]:
+) -> tuple[nn.Module, ModelWeights]:
     if name not in ARCHITECTURES:
         raise ValueError(
             f"load(..., checkpoint=) needs an architecture name, one of "
@@ -157,10 +159,10 @@ def _load_architecture_weights(
             raise ValueError(
                 f"{path} is a mipstereo checkpoint with its own config; drop the options {sorted(config)}"
             )
-        model, priors, metadata = load_checkpoint(path, map_location)
-        if model.name != name:
-            raise CheckpointError(f"{path} holds a {model.name!r} model, not {name!r}")
-        return model, priors, metadata
+        checked = read_checkpoint(path, map_location)
+        if checked["model"] != name:
+            raise CheckpointError(f"{path} holds a {checked['model']!r} model, not {name!r}")
+        return _build_from_checkpoint(checked, path, map_location), _weights(str(path), checked)
     state_dict = _bare_state_dict(content, path)
     model = build(name, **config)
     load_state_dict_checked(model, state_dict, source=str(path), allowed_missing=("num_batches_tracked",))
@@ -168,7 +170,9 @@ def _load_architecture_weights(
     for key in ("epoch", "train_loss"):
         if isinstance(content, dict) and isinstance(content.get(key), int | float):
             metadata[key] = float(content[key]) if key == "train_loss" else int(content[key])
-    return model.to(map_location).eval(), {}, metadata
+    weights = ModelWeights(source=str(path), architecture=name, config=dict(getattr(model, "config", config)),
+                           priors={}, metadata=metadata)
+    return model.to(map_location).eval(), weights
 
 
 def _bare_state_dict(content: object, path: Path) -> dict[str, torch.Tensor]:

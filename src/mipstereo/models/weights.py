@@ -1,0 +1,115 @@
+"""What a trained network is: the bundled weights registry and the record every loaded model keeps.
+
+In the spirit of torchvision's weights enums, a :class:`BundledWeights` entry names the file, the
+recipe that trained it, its model card and its measured metrics; :data:`DEFAULT_MODEL` is the one
+every command uses by default. A loaded model's :class:`ModelWeights` (its source, architecture,
+GP priors, metadata and the input size it was trained at) is found with :func:`weights_of`, and its
+trained GP hyperparameters with :func:`trained_priors`, instead of attributes set on the module.
+"""
+
+from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from torch import nn
+
+__all__ = ["BUNDLED_WEIGHTS", "DEFAULT_MODEL", "WEIGHTS_DIR", "BundledWeights", "ModelWeights",
+           "remember_weights", "trained_priors", "weights_of"]
+
+WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
+
+
+@dataclass(frozen=True)
+class BundledWeights:
+    """A trained model shipped with the package.
+
+    file: checkpoint file name in :data:`WEIGHTS_DIR` (mipstereo format); description: one line, shown
+    in listings; recipe: how it was trained (command, steps, machine); card: its model card in
+    :data:`WEIGHTS_DIR` (Markdown); metrics: measured figures, ``"split/metric_unit": value``.
+    """
+
+    file: str
+    description: str
+    recipe: str = ""
+    card: str = ""
+    metrics: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def path(self) -> Path:
+        return WEIGHTS_DIR / self.file
+
+
+# name -> bundled model; filled in as trained models are added to src/mipstereo/weights/
+BUNDLED_WEIGHTS: dict[str, BundledWeights] = {
+    "dispnetc-small-synthetic": BundledWeights(
+        file="dispnetc-small-synthetic.pt",
+        description="DispNetC width 0.25 (2.8 M parameters) with jointly trained time, gyro, time*gyro and pose "
+                    "priors, trained on synthetic handheld + driving sequences at 128x256",
+        recipe="mipstereo train --config configs/dispnetc-small-synthetic.toml (1500 per-frame + 750 joint "
+               "steps, 26 min on a shared 2-core CPU)",
+        card="dispnetc-small-synthetic.md",
+        # mipstereo demo, held-out seed 0, handheld + driving, 40 frames at 128x256, prior none (model card)
+        metrics={"synthetic-heldout-128x256/d1_all_pct": 4.48, "synthetic-heldout-128x256/epe_px": 0.804},
+    ),
+}
+
+# The model every command uses unless told otherwise.
+DEFAULT_MODEL = "dispnetc-small-synthetic"
+
+
+@dataclass(frozen=True)
+class ModelWeights:
+    """A loaded network's record: where it came from and what it was trained with.
+
+    source: the bundled name or the file it was loaded from; architecture: registry name
+    (``"dispnetc"``); config: constructor keyword arguments; priors: GP hyperparameters, prior name
+    -> ``GPPrior.to_dict()`` (empty when the file has none); metadata: the checkpoint's free-form
+    metadata (training recipe, provenance); bundled: the registry entry for a bundled model.
+    """
+
+    source: str
+    architecture: str
+    config: dict[str, Any]
+    priors: dict[str, dict[str, Any]]
+    metadata: dict[str, Any]
+    bundled: BundledWeights | None = None
+
+    @property
+    def trained_size(self) -> tuple[int, int] | None:
+        """(H, W) px of the crops the network was trained on, from the checkpoint's training config; None if unknown."""
+        data = self.metadata.get("config", {}).get("data", {}) if isinstance(self.metadata.get("config"), dict) \
+            else {}
+        size = data.get("crop_size") if isinstance(data, dict) else None
+        if isinstance(size, list | tuple) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size):
+            return int(size[0]), int(size[1])
+        return None
+
+    @property
+    def metrics(self) -> dict[str, float]:
+        """Measured figures: the registry's for a bundled model, else the checkpoint metadata's ``metrics``."""
+        if self.bundled is not None:
+            return dict(self.bundled.metrics)
+        given = self.metadata.get("metrics")
+        return dict(given) if isinstance(given, dict) else {}
+
+
+_LOADED: weakref.WeakKeyDictionary[nn.Module, ModelWeights] = weakref.WeakKeyDictionary()
+
+
+def remember_weights(model: nn.Module, weights: ModelWeights) -> None:
+    """Record ``weights`` as what ``model`` is (done by :func:`mipstereo.models.load`)."""
+    _LOADED[model] = weights
+
+
+def weights_of(model: nn.Module) -> ModelWeights | None:
+    """The record of a model made by :func:`mipstereo.models.load`; None for one built or copied otherwise."""
+    return _LOADED.get(model)
+
+
+def trained_priors(model: nn.Module) -> dict[str, dict[str, Any]]:
+    """The GP hyperparameters trained with ``model`` (prior name -> plain dict); empty when it has none."""
+    weights = weights_of(model)
+    return dict(weights.priors) if weights is not None else {}
