@@ -42,8 +42,8 @@ def _synthetic(spec: str) -> SequenceSource:
     if not parts or len(parts) > 4:
         raise ValueError(f"synthetic source must look like synthetic:PRESET[:SEED[:FRAMES[:HxW]]], got {spec!r}")
     preset = parts[0]
-    seed = int(parts[1]) if len(parts) > 1 else 0
-    frames = int(parts[2]) if len(parts) > 2 else 40
+    seed = _spec_int(spec, "SEED", parts[1], 0) if len(parts) > 1 else 0
+    frames = _spec_int(spec, "FRAMES", parts[2], 1) if len(parts) > 2 else 40
     size = parse_size(parts[3]) if len(parts) > 3 else (128, 256)
 
     def load() -> Sequence:
@@ -52,6 +52,18 @@ def _synthetic(spec: str) -> SequenceSource:
         return synthetic.render(preset, frames, size=size, seed=seed)
 
     return f"{preset}-s{seed}", load
+
+
+def _spec_int(spec: str, field: str, text: str, minimum: int) -> int:
+    """One integer field of a synthetic:PRESET[:SEED[:FRAMES[:HxW]]] spec, >= ``minimum``."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = None
+    if value is None or value < minimum:
+        raise ValueError(f"{spec}: {field} must be an integer >= {minimum}, got {text!r} "
+                         "(synthetic:PRESET[:SEED[:FRAMES[:HxW]]])")
+    return value
 
 
 def resolve_sources(specs: list[str], kitti_depth_root: str | None = None) -> list[SequenceSource]:
@@ -67,6 +79,9 @@ def resolve_sources(specs: list[str], kitti_depth_root: str | None = None) -> li
         path = Path(spec)
         if not path.exists():
             raise FileNotFoundError(f"no such sequence or data set: {spec}")
+        if not path.is_dir():
+            raise ValueError(f"{spec} is a file; a sequence is a folder (with frames.csv), a KITTI drive, "
+                             "a EuRoC mav0, a folder of those, or synthetic:PRESET[:SEED[:FRAMES[:HxW]]]")
         sources.extend(_resolve_path(path, kitti_depth_root))
     return sources
 

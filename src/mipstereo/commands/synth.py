@@ -8,14 +8,18 @@ from pathlib import Path
 from mipstereo.commands.common import size_argument
 
 
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
+def _at_least(minimum: int):
+    """argparse type: an integer >= ``minimum`` (argparse names the flag in its error)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}")
+        return value
+
+    return parse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -23,10 +27,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--preset", choices=sorted(PRESETS), default="handheld",
                         help="kind of sequence (default: handheld)")
-    parser.add_argument("--frames", type=_positive, default=100, help="number of frames (default: 100)")
+    parser.add_argument("--frames", type=_at_least(1), default=100, help="number of frames (default: 100)")
     parser.add_argument("--size", type=size_argument, default=(256, 512), metavar="HxW",
                         help="image size in pixels (default: 256x512)")
-    parser.add_argument("--seed", type=int, default=0,
+    parser.add_argument("--seed", type=_at_least(0), default=0,
                         help="seed of the scene, path, noise and corruptions (default: 0)")
     parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder to write")
     parser.add_argument("--force", action="store_true", help="replace DIR if it is not empty")
@@ -48,5 +52,7 @@ def run(args: argparse.Namespace) -> int:
     folder.save(seq, out, overwrite=args.force, progress=True)
     if args.preview:
         contact_sheet(seq, out / "preview.png")
-    print(f"wrote {len(seq)} frames of {seq.name} ({args.size[0]}x{args.size[1]}) to {out}")
+    # Results (evaluate, infer) name a folder sequence by its folder, not by the preset and seed.
+    print(f"wrote {len(seq)} frames ({args.preset}, seed {args.seed}, {args.size[0]}x{args.size[1]}) to {out}; "
+          f"results call this sequence {out.resolve().name!r}")
     return 0

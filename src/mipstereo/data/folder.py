@@ -53,6 +53,8 @@ FRAME_COLUMNS = ("index", "timestamp_s", "left", "right")
 IMU_COLUMNS = ("timestamp_s", "wx", "wy", "wz")
 ACCEL_COLUMNS = ("ax", "ay", "az")
 POSE_COLUMNS = ("timestamp_s", "tx", "ty", "tz", "qw", "qx", "qy", "qz")
+# Far above any MEMS gyro's range (2000 deg/s = 35 rad/s), far below what overflows the integration.
+MAX_GYRO_RATE_RAD_S = 1000.0
 # poses.csv timestamps are written with full precision, so a mismatch beyond rounding means the
 # rows do not belong to the frames.
 POSE_TIME_TOLERANCE_S = 1e-6
@@ -126,7 +128,7 @@ def _read_calib(file: Path) -> Calibration:
                          f"(expected {', '.join(CALIBRATION_KEYS)})")
     values: dict[str, float | int] = {}
     for key in CALIBRATION_KEYS:
-        value = data[key]
+        value = _yaml_number(data[key])
         integer = key in ("width", "height")
         number = isinstance(value, (int, float)) and not isinstance(value, bool)
         if not number or (integer and not float(value).is_integer()):
@@ -138,10 +140,20 @@ def _read_calib(file: Path) -> Calibration:
         raise ValueError(f"{file}: {error}") from error
 
 
+def _yaml_number(value: object) -> object:
+    """A YAML scalar as a number where it spells one: YAML 1.1 (PyYAML) reads 7.04e1 and 12e-2 as strings."""
+    if isinstance(value, str):
+        number = _parse_float(value.strip())
+        if number is not None:
+            return number
+    return value
+
+
 def _read_frames(file: Path) -> _FrameTable:
     if not file.is_file():
         raise FileNotFoundError(f"frame table missing: {file}")
-    with open(file, newline="") as handle:
+    # utf-8-sig: a byte-order mark (spreadsheet exports) is not part of the first column's name
+    with open(file, newline="", encoding="utf-8-sig") as handle:
         reader = csv.reader(handle)
         header = [name.strip() for name in next(reader, [])]
         if tuple(header[:4]) != FRAME_COLUMNS:
@@ -177,6 +189,8 @@ def _read_frames(file: Path) -> _FrameTable:
                 paths[name].append(cell)
             times.append(t)
             lines.append(line)
+    if not times:
+        raise ValueError(f"{file}: no frame rows after the header; a sequence needs at least one frame")
     return _FrameTable(np.asarray(times, dtype=np.float64), paths, lines)
 
 
@@ -271,6 +285,11 @@ def _read_imu(file: Path) -> GyroStream:
         k = int(np.argmax(steps <= 0)) + 1
         raise ValueError(f"{file} line {line_of(k)}: timestamp {float(t[k])!r} s is not after "
                          f"{float(t[k - 1])!r} s on line {line_of(k - 1)}; timestamps must increase strictly")
+    too_fast = np.abs(data[:, 1:4]) > MAX_GYRO_RATE_RAD_S
+    if too_fast.any():
+        k, axis = (int(v) for v in np.argwhere(too_fast)[0])
+        raise ValueError(f"{file} line {line_of(k)}: {IMU_COLUMNS[1 + axis]} = {float(data[k, 1 + axis])!r} rad/s "
+                         f"is not a plausible angular rate (at most {MAX_GYRO_RATE_RAD_S:g} rad/s)")
     # Accelerometer columns, when present, are validated above but not kept: the priors use rates only.
     return GyroStream(t.copy(), data[:, 1:4].copy())
 
@@ -317,7 +336,7 @@ def _read_numeric_csv(file: Path, required: tuple[str, ...],
     NumPy's parser reads the file (a long IMU log has millions of rows); only when it fails does a
     row-by-row pass run, to name the offending line.
     """
-    with open(file, newline="") as handle:
+    with open(file, newline="", encoding="utf-8-sig") as handle:
         header = [name.strip() for name in next(csv.reader(handle), [])]
     if tuple(header) not in (required, required + optional):
         allowed = ",".join(required) + (f"[,{','.join(optional)}]" if optional else "")
