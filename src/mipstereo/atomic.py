@@ -10,13 +10,21 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
 import torch
 
-__all__ = ["atomic_path", "atomic_write_text", "atomic_torch_save", "fsync_folder"]
+__all__ = ["atomic_path", "atomic_write_text", "atomic_torch_save", "fsync_folder", "remove_stale_temporaries"]
+
+# The temporary names atomic_path hands out: .STEM.PID.HEX8SUFFIX (see _temporary_name).
+_TEMPORARY = re.compile(r"^\.(?P<stem>.*)\.(?P<pid>\d+)\.[0-9a-f]{8}(\.[^.]*)?$")
+
+
+def _temporary_name(path: Path) -> Path:
+    return path.with_name(f".{path.stem}.{os.getpid()}.{uuid.uuid4().hex[:8]}{path.suffix or '.tmp'}")
 
 
 @contextlib.contextmanager
@@ -30,7 +38,7 @@ def atomic_path(path: str | os.PathLike, durable: bool = False) -> Iterator[Path
     path = Path(path)
     if not path.parent.is_dir():
         raise FileNotFoundError(f"cannot write {path}: folder {path.parent} does not exist")
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.{uuid.uuid4().hex[:8]}{path.suffix or '.tmp'}")
+    tmp = _temporary_name(path)
     try:
         yield tmp
         if durable:
@@ -71,3 +79,19 @@ def fsync_folder(folder: Path) -> None:
         pass
     finally:
         os.close(descriptor)
+
+
+def remove_stale_temporaries(folder: str | os.PathLike) -> list[Path]:
+    """Delete the temporary files :func:`atomic_path` left in ``folder`` when a process was killed mid-write.
+
+    A SIGKILL skips the clean-up, leaving a hidden (often 0-byte) ``.NAME.PID.HEX.png`` that a glob
+    for ``*.png`` would find. Files of this process are kept. Returns the files removed.
+    """
+    removed = []
+    for child in Path(folder).iterdir():
+        match = _TEMPORARY.match(child.name)
+        if match and child.is_file() and int(match["pid"]) != os.getpid():
+            with contextlib.suppress(FileNotFoundError):
+                child.unlink()
+                removed.append(child)
+    return removed

@@ -42,11 +42,25 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args._run(args) or 0)
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        _error_line("interrupted")
         return 130
-    except (FileNotFoundError, FileExistsError, ImportError, ValueError) as error:
-        print(f"mipstereo {args.command}: error: {error}", file=sys.stderr)
+    except (OSError, ImportError, ValueError) as error:
+        _error_line(f"mipstereo {args.command}: error: {_describe(error)}")
         return 2
+
+
+def _describe(error: BaseException) -> str:
+    """One line for a person: an OSError as "what: file" instead of "[Errno 17] File exists: 'x'"."""
+    if isinstance(error, OSError) and error.strerror and str(error).startswith("[Errno"):
+        return error.strerror + (f": {error.filename}" if error.filename is not None else "")
+    return str(error)
+
+
+def _error_line(text: str) -> None:
+    """Print on a line of its own even while a progress bar is drawn (tqdm.write moves the bars aside)."""
+    from tqdm.auto import tqdm
+
+    tqdm.write(text, file=sys.stderr)
 
 
 if __name__ == "__main__":

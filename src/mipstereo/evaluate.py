@@ -132,6 +132,9 @@ def _sgbm(seq: Sequence, max_disparity: int = 128) -> tuple[np.ndarray, float]:
 
     # OpenCV needs a multiple of 16 below the image width.
     num = max(16, min(int(math.ceil(max_disparity / 16) * 16), (seq.calib.width // 2) // 16 * 16))
+    if seq.calib.width < num + 5:  # OpenCV fails on images not wider than its search range and window
+        raise ValueError(f"sequence {seq.name!r}: sgbm needs images at least {num + 5} px wide, "
+                         f"this one is {seq.calib.height}x{seq.calib.width}")
     matcher = cv2.StereoSGBM_create(minDisparity=0, numDisparities=num, blockSize=5, P1=8 * 3 * 25,
                                     P2=32 * 3 * 25, uniquenessRatio=10, speckleWindowSize=100,
                                     speckleRange=2, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)

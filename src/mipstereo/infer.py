@@ -6,21 +6,16 @@
     depth/000000.png       uint16 depth in mm, 0 = invalid   (or depth/000000.npy float32 metres)
     preview/000000.png     colour-mapped disparity
     video.mp4              left image | disparity, side by side
-    run.json               what produced it (model, prior, mode, frames done)
+    run.json               what produced it (model, prior, mode, frames done, colour range)
 
-and, with ``rerun=FILE.rrd``, a Rerun recording (see :mod:`mipstereo.recording`) of every frame, the
-gyroscope stream and back-projected 3-D points; on resume it again holds every frame.
-
-Each file is written under a temporary name and renamed, so an interrupted run leaves only whole
-files. Causal modes (``filter``, or prior ``none``) stream: frames are written as they are
-estimated, in constant memory. ``resume=True`` continues after the last frame written; the
-filter's state at that frame is rebuilt by running the network over the frames before it again
-(their files are not rewritten), so the continued outputs equal an uninterrupted run's.
+and, with ``rerun=FILE.rrd``, a Rerun recording (see :mod:`mipstereo.recording`). The layout, the
+colour scale, resume and what a failed run leaves are described in docs/infer.md.
 """
 
 from __future__ import annotations
 
 import json
+import shutil
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
@@ -32,12 +27,12 @@ import torch
 from tqdm.auto import tqdm
 
 from mipstereo import viz
-from mipstereo.atomic import atomic_path
-from mipstereo.data.disparity_png import write_disparity_png
+from mipstereo.atomic import atomic_path, remove_stale_temporaries
+from mipstereo.data.disparity_png import read_disparity_png, write_disparity_png
 from mipstereo.data.sequence import Sequence
 from mipstereo.fusion import SequenceEstimator
 
-__all__ = ["InferConfig", "infer"]
+__all__ = ["InferConfig", "colour_range_px", "infer"]
 
 
 @dataclass
@@ -68,13 +63,33 @@ def _imwrite(path: str, image: np.ndarray) -> None:
         raise OSError(f"could not write {path}")
 
 
-class _Writer:
-    """Writes one frame's outputs; the video is built at the end from the previews on disk."""
+# The colour scale is fixed for the whole run (no flicker) and taken from the predictions, not the
+# ground truth: the 99.5th percentile of frame 0's valid disparities, with 25 % headroom for nearer
+# surfaces later on. Frame 0 is estimated again on resume, so a resumed run keeps the same scale.
+_COLOUR_PERCENTILE = 99.5
+_COLOUR_HEADROOM = 1.25
 
-    def __init__(self, out: Path, seq: Sequence, config: InferConfig, vmax: float):
-        self.out, self.seq, self.config, self.vmax = out, seq, config, vmax
-        for sub in ["disparity"] + (["depth"] if config.depth else []) + (["preview"] if config.previews
-                                                                         or config.video else []):
+
+def colour_range_px(disparity_px: np.ndarray, width_px: int) -> float:
+    """The disparity [px] drawn brightest in previews, from one predicted frame [H, W] (see above).
+
+    Without a valid pixel, 40 % of half the image width (a close surface) stands in.
+    """
+    d = np.asarray(disparity_px, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        valid = d[np.isfinite(d) & (d > 0)]
+    if valid.size == 0:
+        return 0.4 * width_px / 2
+    return float(np.percentile(valid, _COLOUR_PERCENTILE)) * _COLOUR_HEADROOM
+
+
+class _Writer:
+    """Writes one frame's outputs; the video is built at the end from the disparity PNGs on disk."""
+
+    def __init__(self, out: Path, seq: Sequence, config: InferConfig):
+        self.out, self.seq, self.config = out, seq, config
+        self.vmax: float | None = None
+        for sub in ["disparity"] + (["depth"] if config.depth else []) + (["preview"] if config.previews else []):
             (out / sub).mkdir(parents=True, exist_ok=True)
 
     def write(self, i: int, disparity: np.ndarray) -> None:
@@ -86,14 +101,15 @@ class _Writer:
         elif self.config.depth == "npy":
             depth = self.seq.calib.depth_from_disparity(disparity).astype(np.float32)
             _atomic_write(self.out / "depth" / f"{name}.npy", lambda t: np.save(t, depth))
-        if self.config.previews or self.config.video:
+        if self.config.previews:
             color = viz.disparity_to_color(disparity, vmax=self.vmax)
             _atomic_write(self.out / "preview" / f"{name}.png", lambda t: _imwrite(t, color))
 
     def video(self) -> Path:
         def frames():
             for i in range(len(self.seq)):
-                color = cv2.cvtColor(cv2.imread(str(self.out / "preview" / f"{i:06d}.png")), cv2.COLOR_BGR2RGB)
+                disparity = read_disparity_png(self.out / "disparity" / f"{i:06d}.png")
+                color = viz.disparity_to_color(disparity, vmax=self.vmax)
                 yield np.concatenate([np.asarray(self.seq.left[i]), color], axis=1)
 
         path = self.out / "video.mp4"
@@ -103,13 +119,18 @@ class _Writer:
 
 def _check_out(out: Path, config: InferConfig, run_info: dict) -> int:
     """Frames already done (for resume), after refusing to clobber an unrelated non-empty folder."""
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"--out {out} is a file; give a folder (new or empty) for the outputs")
     if not out.exists() or not any(out.iterdir()):
         return 0
     run_file = out / "run.json"
     if config.resume:
         if not run_file.is_file():
             raise FileExistsError(f"{out} holds no run to resume (no run.json); use a new --out or --force")
-        previous = json.loads(run_file.read_text())
+        try:
+            previous = json.loads(run_file.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as error:
+            raise ValueError(f"{run_file}: not a run record ({error}); use a new --out or --force") from None
         same = {k: previous.get(k) for k in run_info} == run_info
         if not same:
             raise ValueError(f"{run_file} was written by another configuration "
@@ -125,74 +146,91 @@ def infer(model: torch.nn.Module, seq: Sequence, out: Path, config: InferConfig,
           gp_prior: dict | None = None, model_name: str = "", progress: bool = True) -> dict:
     """Estimate every frame of ``seq`` and write the files described in the module docstring.
 
-    Returns the contents of ``run.json``.
+    A run that fails before its first frame is written removes the folders and run.json it made, so
+    the same command can simply be run again. Returns the contents of ``run.json``.
     """
     out = Path(out)
     run_info = {"sequence": seq.name, "n_frames": len(seq), "model": model_name, "prior": config.prior,
                 "mode": config.mode, "lag": config.lag}
     done = _check_out(out, config, run_info)
-    vmax = _disparity_range(seq, model)
+    # Made first, so a bad prior, mode or lag fails before OUT is touched.
+    estimator = SequenceEstimator(model, prior=config.prior, mode=config.mode, gp_prior=gp_prior,
+                                  lag=config.lag, batch_size=config.batch_size)
+    was_empty = not out.exists() or not any(out.iterdir())
+    created = not out.exists()
+    record = {**run_info, "config": asdict(config), "frames_done": done}
+    try:
+        _run(estimator, seq, out, config, record, progress)
+    except BaseException:
+        if record["frames_done"] == 0 and was_empty:
+            _remove_what_we_made(out, created)
+        raise
+    return record
+
+
+def _run(estimator: SequenceEstimator, seq: Sequence, out: Path, config: InferConfig, record: dict,
+         progress: bool) -> None:
+    done = record["frames_done"]
     # Opened first, so a missing rerun-sdk fails before OUT is touched.
-    with _open_recording(config, seq, vmax) as recording:
+    with _open_recording(config, seq) as recording:
         out.mkdir(parents=True, exist_ok=True)
-        estimator = SequenceEstimator(model, prior=config.prior, mode=config.mode, gp_prior=gp_prior,
-                                      lag=config.lag, batch_size=config.batch_size)
-        writer = _Writer(out, seq, config, vmax)
-        record = {**run_info, "config": asdict(config), "frames_done": done}
+        for folder in [out, *(p for p in out.iterdir() if p.is_dir())]:
+            remove_stale_temporaries(folder)  # left by a run killed while writing a file
+        writer = _Writer(out, seq, config)
 
         def mark(frames_done: int) -> None:
             record["frames_done"] = frames_done
             text = json.dumps(record, indent=1, default=str)  # default=str: the Path of config.rerun
             _atomic_write(out / "run.json", lambda t: Path(t).write_text(text))
 
-        mark(done)
-        bar = tqdm(total=len(seq), initial=done, desc=f"infer {seq.name}", unit="frame", disable=not progress)
-        # Frames before ``done`` are recorded too (their files are not rewritten): the .rrd is new each run.
-        if estimator.is_causal:
-            for frame in estimator.iter_frames(seq):
-                recording(frame.index, frame.disparity, frame.variance)
-                if frame.index >= done:
-                    writer.write(frame.index, frame.disparity)
-                    mark(frame.index + 1)
-                    bar.update(1)
-        else:
-            result = estimator.run(seq)
-            for i in range(len(seq)):
-                recording(i, result.disparity[i], float(result.variance[i]))
-                if i >= done:
-                    writer.write(i, result.disparity[i])
-                    mark(i + 1)
-                    bar.update(1)
-        bar.close()
+        def emit(i: int, disparity: np.ndarray, variance: float) -> None:
+            if writer.vmax is None:
+                writer.vmax = record["colour_range_px"] = colour_range_px(disparity, seq.calib.width)
+            recording(i, disparity, variance, writer.vmax)
+            if i >= done:
+                writer.write(i, disparity)
+                mark(i + 1)
+                bar.update(1)
+
+        with tqdm(total=len(seq), initial=done, desc=f"infer {seq.name}", unit="frame",
+                  disable=not progress) as bar:
+            # Frames before ``done`` are estimated (and recorded: the .rrd is new each run), not rewritten.
+            if estimator.is_causal:
+                for frame in estimator.iter_frames(seq):
+                    emit(frame.index, frame.disparity, frame.variance)
+            else:
+                result = estimator.run(seq)
+                for i in range(len(seq)):
+                    emit(i, result.disparity[i], float(result.variance[i]))
     if config.video:
         record["video"] = str(writer.video().name)
         mark(len(seq))
-    return record
+
+
+def _remove_what_we_made(out: Path, created: bool) -> None:
+    """Undo a run that wrote no frame: OUT itself if this run made it, else what it put in the empty OUT."""
+    if created:
+        shutil.rmtree(out, ignore_errors=True)
+    elif out.is_dir():
+        for child in out.iterdir():
+            shutil.rmtree(child, ignore_errors=True) if child.is_dir() else child.unlink(missing_ok=True)
 
 
 @contextmanager
-def _open_recording(config: InferConfig, seq: Sequence,
-                    vmax: float) -> Iterator[Callable[[int, np.ndarray, float], None]]:
-    """``record(i, disparity, variance)`` into ``config.rerun`` (with the gyro stream), or a no-op."""
+def _open_recording(config: InferConfig,
+                    seq: Sequence) -> Iterator[Callable[[int, np.ndarray, float, float], None]]:
+    """``record(i, disparity, variance, vmax_px)`` into ``config.rerun`` (with the gyro stream), or a no-op."""
     if config.rerun is None:
-        yield lambda i, disparity, variance: None
+        yield lambda i, disparity, variance, vmax: None
         return
     from mipstereo.recording import RerunRecorder
 
-    with RerunRecorder(config.rerun, seq.calib, poses=seq.poses, vmax_px=vmax) as recorder:
+    with RerunRecorder(config.rerun, seq.calib, poses=seq.poses) as recorder:
         if seq.gyro is not None:
             recorder.log_gyro(seq.gyro.t, seq.gyro.omega)
-        def record(i: int, disparity: np.ndarray, variance: float) -> None:
+
+        def record(i: int, disparity: np.ndarray, variance: float, vmax: float) -> None:
+            recorder.vmax_px = vmax
             recorder.log_frame(i, float(seq.times[i]), np.asarray(seq.left[i]), disparity, variance)
 
         yield record
-
-
-def _disparity_range(seq: Sequence, model: torch.nn.Module) -> float:
-    """A fixed colour scale for the whole sequence, so previews do not flicker."""
-    if seq.disparity is not None:
-        gt = np.asarray(seq.disparity[:1])
-        finite = gt[np.isfinite(gt) & (gt > 0)]
-        if finite.size:
-            return float(np.percentile(finite, 99.5))
-    return float(getattr(model, "max_disparity", 0) or 0.4 * seq.calib.width / 2)

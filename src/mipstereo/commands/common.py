@@ -19,7 +19,7 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prior-file", type=Path, default=None,
                         help="hyperparameters from `mipstereo fit-prior` (override the model's)")
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1, ... (default: cuda if available)")
-    parser.add_argument("--batch-size", type=int, default=4, help="frames per network batch")
+    parser.add_argument("--batch-size", type=int, default=4, help="frames per network batch (default: %(default)s)")
 
 
 def size_argument(text: str) -> tuple[int, int]:

@@ -29,6 +29,8 @@ def run(args: argparse.Namespace) -> int:
     from mipstereo.sources import resolve_sources
 
     names = parse_priors(args.priors)
+    if args.out is not None and args.out.exists() and not args.out.is_dir():
+        raise FileExistsError(f"--out {args.out} is a file; give a folder for the results")
     model, gp_priors = load_model_and_priors(args)
     modes = tuple(m.strip() for m in args.mode.split(",") if m.strip())
     config = EvaluateConfig(priors=tuple(p for p in names if p not in BASELINES), modes=modes,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from mipstereo.commands.common import add_model_arguments, load_model_and_priors
@@ -12,12 +13,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("source", metavar="SEQ",
                         help="a folder-format sequence, a KITTI drive, a EuRoC mav0, or synthetic:PRESET[:SEED...]")
     add_model_arguments(parser)
-    parser.add_argument("--prior", default="gyro", help="none, time, gyro, time*gyro, pose, pose-full")
-    parser.add_argument("--mode", default="filter", choices=["filter", "smoother", "fixed-lag", "dense"])
-    parser.add_argument("--lag", type=int, default=None, help="look-ahead frames for --mode fixed-lag")
+    parser.add_argument("--prior", default="gyro",
+                        help="none, time, gyro, time*gyro, pose, pose-full (default: %(default)s)")
+    parser.add_argument("--mode", default="filter", choices=["filter", "smoother", "fixed-lag", "dense"],
+                        help="filter is causal and streams (default: %(default)s)")
+    parser.add_argument("--lag", type=int, default=None, help="look-ahead frames for --mode fixed-lag (required there)")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--depth", choices=["png", "npy"], default=None,
-                        help="also write depth: png = uint16 millimetres, npy = float32 metres")
+                        help="also write depth: png = uint16 millimetres, npy = float32 metres (default: no depth)")
     parser.add_argument("--no-previews", action="store_true", help="skip the colour PNGs")
     parser.add_argument("--no-video", action="store_true", help="skip video.mp4")
     parser.add_argument("--rerun", type=Path, default=None, metavar="FILE.rrd",
@@ -30,6 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from mipstereo.infer import InferConfig, infer
+    from mipstereo.models import input_size_warning
     from mipstereo.sources import resolve_sources
 
     sources = resolve_sources([args.source], kitti_depth_root=args.kitti_depth)
@@ -40,6 +44,10 @@ def run(args: argparse.Namespace) -> int:
                          resume=args.resume, force=args.force, rerun=args.rerun)
     model, gp_priors = load_model_and_priors(args)
     _, load = sources[0]
-    record = infer(model, load(), args.out, config, gp_prior=gp_priors.get(args.prior), model_name=args.model)
+    seq = load()
+    warning = input_size_warning(model, seq.size)
+    if warning:
+        print(f"mipstereo infer: warning: {warning}", file=sys.stderr)
+    record = infer(model, seq, args.out, config, gp_prior=gp_priors.get(args.prior), model_name=args.model)
     print(f"wrote {record['frames_done']} frames to {args.out}")
     return 0

@@ -30,6 +30,7 @@ from mipstereo.models.weights import (
     DEFAULT_MODEL,
     BundledWeights,
     ModelWeights,
+    input_size_warning,
     trained_priors,
     weights_of,
 )
@@ -53,6 +54,7 @@ __all__ = [
     "correlation1d",
     "crop_padding",
     "disparity_regression",
+    "input_size_warning",
     "load",
     "load_checkpoint",
     "pad_to_multiple",

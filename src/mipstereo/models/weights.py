@@ -17,7 +17,7 @@ from typing import Any
 from torch import nn
 
 __all__ = ["BUNDLED_WEIGHTS", "DEFAULT_MODEL", "WEIGHTS_DIR", "BundledWeights", "ModelWeights",
-           "remember_weights", "trained_priors", "weights_of"]
+           "input_size_warning", "remember_weights", "trained_priors", "weights_of"]
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 
@@ -55,6 +55,10 @@ BUNDLED_WEIGHTS: dict[str, BundledWeights] = {
         metrics={"synthetic-heldout-128x256/d1_all_pct": 4.48, "synthetic-heldout-128x256/epe_px": 0.804},
     ),
 }
+
+# An input whose height or width differs from the trained size by more than this factor gets a warning:
+# the bundled model scores D1-all 0.6 % at its 128x256, 84 % at 64x128 and 95 % at 256x512 (issue 14).
+SIZE_WARNING_FACTOR = 1.5
 
 # The model every command uses unless told otherwise.
 DEFAULT_MODEL = "dispnetc-small-synthetic"
@@ -113,3 +117,20 @@ def trained_priors(model: nn.Module) -> dict[str, dict[str, Any]]:
     """The GP hyperparameters trained with ``model`` (prior name -> plain dict); empty when it has none."""
     weights = weights_of(model)
     return dict(weights.priors) if weights is not None else {}
+
+
+def input_size_warning(model: nn.Module, size_hw: tuple[int, int]) -> str | None:
+    """A one-line warning when ``size_hw`` (H, W px) is far from the size ``model`` was trained at, else None.
+
+    The trained size is read from the checkpoint's metadata (:attr:`ModelWeights.trained_size`).
+    """
+    weights = weights_of(model)
+    trained = weights.trained_size if weights is not None else None
+    if trained is None:
+        return None
+    factor = max(max(a / b, b / a) for a, b in zip(size_hw, trained, strict=True))
+    if factor <= SIZE_WARNING_FACTOR:
+        return None
+    return (f"model {weights.source!r} was trained on {trained[0]}x{trained[1]} inputs and this sequence is "
+            f"{size_hw[0]}x{size_hw[1]}; disparities may be much worse far from the trained size (see the "
+            f"model card)")
