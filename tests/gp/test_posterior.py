@@ -8,6 +8,7 @@ import itertools
 
 import numpy as np
 import pytest
+import scipy.linalg
 import scipy.stats
 import torch
 from sklearn.gaussian_process import GaussianProcessRegressor
@@ -57,8 +58,21 @@ def test_smoother_equals_dense(magnitude, lengthscale, noise_var, n, rng):
     mean, var = posterior(y, t, kernel, noise_var)
     assert rel_err(mean, mean_dense) < 1e-8
     assert rel_err(var, var_dense) < 1e-8
-    via_method = posterior(y, t, kernel, noise_var, method="dense")
-    assert rel_err(via_method[0], mean_dense) < 1e-14
+    # method="dense" against a solve written here with SciPy, not against dense_posterior (the same code)
+    dense_mean, dense_var = posterior(y, t, kernel, noise_var, method="dense")
+    ref_mean, ref_var = _scipy_latent_posterior(t.numpy(), y.numpy(), magnitude, lengthscale, noise_var)
+    assert rel_err(dense_mean, torch.from_numpy(ref_mean)) < 1e-8
+    assert rel_err(dense_var, torch.from_numpy(ref_var)) < 1e-8
+
+
+def _scipy_latent_posterior(t, y, magnitude, lengthscale, noise_var):
+    """E[z | y] [N, D] and Var[z_i | y] [N] for y = z + noise, z ~ GP(0, Matérn-3/2), by a float64 Cholesky solve."""
+    r = np.sqrt(3.0) * np.abs(t[:, None] - t[None, :]) / lengthscale
+    k = magnitude * (1.0 + r) * np.exp(-r)
+    factor = scipy.linalg.cho_factor(k + noise_var * np.eye(len(t)))
+    mean = k @ scipy.linalg.cho_solve(factor, y)
+    var = np.diag(k) - np.einsum("ij,ji->i", k, scipy.linalg.cho_solve(factor, k))
+    return mean, var
 
 
 def _sklearn_latent_posterior(t, y, magnitude, lengthscale, noise_var):
@@ -220,9 +234,11 @@ def test_streaming_filter_errors():
         stream.update(torch.zeros(3, dtype=F64), float("inf"))
     with pytest.raises(ValueError, match="2 finite"):
         StreamingFilter(Product(Matern32(), Matern32()), 0.5).update(torch.zeros(3), 1.0)
-    # A rejected frame leaves the filter where it was.
-    ok = stream.update(torch.ones(3, dtype=F64), 2.0)
-    assert torch.isfinite(ok).all()
+    # The rejected frames left the filter where it was: it now equals a filter that never saw them.
+    after = stream.update(torch.ones(3, dtype=F64), 2.0)
+    clean = StreamingFilter(Matern32(), 0.5)
+    clean.update(torch.zeros(3, dtype=F64), 1.0)
+    torch.testing.assert_close(after, clean.update(torch.ones(3, dtype=F64), 2.0), rtol=0, atol=0)
 
 
 def test_log_marginal_likelihood_equals_dense_normal(rng):
