@@ -133,7 +133,9 @@ def test_repository_configs_load():
     assert files, f"no configs in {root}"
     for path in files:
         config = load_config(path)
-        assert config.total_steps > 0, path
+        raw = tomllib.loads(path.read_text())  # the file itself, read without mipstereo
+        assert (config.stage1.steps, config.stage2.steps) == (raw["stage1"]["steps"], raw["stage2"]["steps"]), path
+        assert config.total_steps == raw["stage1"]["steps"] + raw["stage2"]["steps"] > 0, path
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -294,11 +296,28 @@ def test_stage2_step_trains_the_drawn_priors_hyperparameters_only(config_file, t
     after = module.priors.state_dict()
     for key, value in after.items():
         assert torch.equal(value, before[key]) != key.startswith("gyro."), key
-    # the fused decode differs from the per-frame one: the GP really sits between encoder and decoder
+    # the GP really sits between encoder and decoder: the loss equals decoding the dense posterior mean of
+    # the codes, solved here with NumPy from the prior's hyperparameters (eq. gp-regression)
     with torch.no_grad():
         fused = module(batch.left, batch.right, batch.disparity, batch.inputs["gyro"], "gyro")
+        b, frames = batch.left.shape[:2]
+        latent, skips = module.network.encode(batch.left.flatten(0, 1), batch.right.flatten(0, 1))
+        hyper = module.priors["gyro"].to_dict()
+        codes = latent.reshape(b, frames, -1).double().numpy()
+        posterior_means = []
+        for i in range(b):
+            x = np.asarray(batch.inputs["gyro"][i], dtype=np.float64)
+            r = np.sqrt(3) * np.abs(x[:, None] - x[None, :]) / hyper["lengthscale"]
+            cov = hyper["magnitude"] * (1 + r) * np.exp(-r)
+            posterior_means.append(cov @ np.linalg.solve(cov + hyper["noise_var"] * np.eye(frames), codes[i]))
+        mean = torch.from_numpy(np.stack(posterior_means)).to(latent.dtype).reshape(latent.shape)
+        outputs = module.network.decode(mean, skips, multiscale=True)
+        weights = module.weights or (1.0,) * len(outputs)
+        expected = multiscale_loss(outputs, batch.disparity.flatten(0, 1), weights, module.loss_kind,
+                                   module.max_disparity).mean()
         plain = module(batch.left, batch.right, batch.disparity, None, "none")
-    assert float(fused) != float(plain)
+    np.testing.assert_allclose(float(fused), float(expected), rtol=1e-4)
+    assert abs(float(fused) - float(plain)) > 1e-4 * abs(float(plain))  # the fusion changed the outcome
 
 
 def test_fusion_in_training_is_the_gp_posterior_mean():
