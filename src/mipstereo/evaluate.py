@@ -226,7 +226,7 @@ def _figures(seq: Sequence, outputs: dict, latents: dict, out: Path, config: Eva
         if not _has_motion_for(seq, prior):
             continue
         x = prior_inputs(seq, prior)
-        distance = x if prior == "pose-full" else np.abs(x[:, None] - x[None, :])
+        distance = x if prior == "pose-full" else gp.pairwise_distance(torch.as_tensor(x, dtype=torch.float64)).numpy()
         given = config.gp_priors.get(prior)
         prior_module = gp.GPPrior.from_dict(given) if given is not None else default_prior(prior)
         with torch.no_grad():
