@@ -264,3 +264,10 @@ def test_infer_help_shows_its_defaults(capsys):
     text = "".join(capsys.readouterr().out.split())  # argparse wraps lines, also at hyphens
     for default in ("(default:gyro)", "(default:filter)", f"(default:{models.DEFAULT_MODEL})", "(default:4)"):
         assert default in text
+
+
+def test_evaluate_warns_far_from_the_trained_size(tmp_path, capsys):
+    seq = folder.save(synthetic.render("handheld", 2, size=(64, 128), seed=0), tmp_path / "small")
+    assert main(["evaluate", str(seq), "--device", "cpu", "--priors", "none", "--no-figures"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: small: model 'dispnetc-small-synthetic' was trained on 128x256 inputs" in err

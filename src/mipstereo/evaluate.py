@@ -40,6 +40,7 @@ from mipstereo import gp, metrics, viz
 from mipstereo.atomic import atomic_path, atomic_write_text
 from mipstereo.data.sequence import Sequence
 from mipstereo.fusion import MODES, PRIORS, SequenceEstimator, default_prior, prior_inputs
+from mipstereo.models import input_size_warning
 from mipstereo.sources import SequenceSource
 
 __all__ = ["EvaluateConfig", "BASELINES", "RESULT_FIELDS", "evaluate", "format_table", "write_results"]
@@ -302,6 +303,8 @@ def evaluate(model: torch.nn.Module, sources: list[SequenceSource], config: Eval
         except Exception as error:  # a broken sequence is reported and skipped; the rest still run
             failures.append((name, f"{type(error).__name__}: {error}"))
             continue
+        if (warning := input_size_warning(model, seq.size)) is not None:
+            tqdm.write(f"warning: {name}: {warning}", file=sys.stderr)
         wants_figures = out_dir is not None and config.figures and k < config.figure_sequences and rank == 0
         figures_dir = out_dir / "figures" / seq.name if wants_figures else None
         seq_rows, seq_pooled = evaluate_sequence(model, seq, config, figures_dir, on_outputs)
