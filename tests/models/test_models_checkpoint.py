@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import ast
 import os
 import pickle
+from pathlib import Path
 
 import pytest
 import torch
@@ -137,3 +139,20 @@ def test_malicious_pickle_is_refused_and_nothing_runs(writer, tmp_path):
     # the payload really is live: unpickling it without weights_only would have run the command
     pickle.loads(pickle.dumps(RunsShell(marker)))
     assert marker.exists()
+
+
+def test_a_prior_that_is_not_a_dict_is_named(tmp_path):
+    path = save_checkpoint(tmp_path / "model.pt", tiny_dispnetc())
+    raw = torch.load(path, weights_only=True)
+    raw["priors"] = {"gyro": 3.0}
+    torch.save(raw, path)
+    with pytest.raises(CheckpointError, match=r"model\.pt: prior 'gyro' must be a dict of hyperparameters, got float"):
+        checkpoint_module.read_checkpoint(path)
+
+
+def test_the_checkpoint_format_does_not_import_the_model_registry():
+    """checkpoint.py reads and writes a validated dict; building networks is the registry's job (no import circle)."""
+    tree = ast.parse(Path(checkpoint_module.__file__).read_text())
+    imported = {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)}
+    imported |= {alias.name for node in ast.walk(tree) if isinstance(node, ast.Import) for alias in node.names}
+    assert not [name for name in imported if name and name.startswith("mipstereo.models")], imported
