@@ -271,3 +271,15 @@ def test_evaluate_warns_far_from_the_trained_size(tmp_path, capsys):
     assert main(["evaluate", str(seq), "--device", "cpu", "--priors", "none", "--no-figures"]) == 0
     err = capsys.readouterr().err
     assert "warning: small: model 'dispnetc-small-synthetic' was trained on 128x256 inputs" in err
+
+
+@pytest.mark.parametrize("command", ["infer", "evaluate", "synth"])
+def test_out_below_a_file_is_refused_before_any_work(tiny, tmp_path, capsys, command):
+    blocker = tmp_path / "afile"
+    blocker.write_text("mine")
+    out = blocker / "sub"
+    argv = {"infer": infer_args(tiny, tiny[1], out),
+            "evaluate": ["evaluate", str(tiny[1]), "--model", str(tiny[0]), "--out", str(out)],
+            "synth": ["synth", "--frames", "2", "--size", "16x16", "--out", str(out)]}[command]
+    line = fails(capsys, argv, f"--out {out} cannot be made: {blocker} is a file")
+    assert "Errno" not in line and blocker.read_text() == "mine"

@@ -22,6 +22,14 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, default=4, help="frames per network batch (default: %(default)s)")
 
 
+def check_out_folder(out: Path) -> None:
+    """Refuse ``--out`` at once (before any work) when it, or the nearest existing path above it, is a file."""
+    existing = next((p for p in (out, *out.parents) if p.exists()), None)
+    if existing is not None and not existing.is_dir():
+        where = "is a file" if existing == out else f"cannot be made: {existing} is a file"
+        raise FileExistsError(f"--out {out} {where}; give a folder (new or empty) for the outputs")
+
+
 def size_argument(text: str) -> tuple[int, int]:
     """argparse type for HxW: :func:`mipstereo.sources.parse_size` with argparse's error type."""
     from mipstereo.sources import parse_size

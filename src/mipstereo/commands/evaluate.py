@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from mipstereo.commands.common import add_model_arguments, load_model_and_priors, parse_priors
+from mipstereo.commands.common import add_model_arguments, check_out_folder, load_model_and_priors, parse_priors
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -29,8 +29,8 @@ def run(args: argparse.Namespace) -> int:
     from mipstereo.sources import resolve_sources
 
     names = parse_priors(args.priors)
-    if args.out is not None and args.out.exists() and not args.out.is_dir():
-        raise FileExistsError(f"--out {args.out} is a file; give a folder for the results")
+    if args.out is not None:
+        check_out_folder(args.out)
     model, gp_priors = load_model_and_priors(args)
     modes = tuple(m.strip() for m in args.mode.split(",") if m.strip())
     config = EvaluateConfig(priors=tuple(p for p in names if p not in BASELINES), modes=modes,

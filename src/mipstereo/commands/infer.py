@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from mipstereo.commands.common import add_model_arguments, load_model_and_priors
+from mipstereo.commands.common import add_model_arguments, check_out_folder, load_model_and_priors
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,6 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from mipstereo.models import input_size_warning
     from mipstereo.sources import resolve_sources
 
+    check_out_folder(args.out)
     sources = resolve_sources([args.source], kitti_depth_root=args.kitti_depth)
     if len(sources) != 1:
         raise ValueError(f"{args.source} holds {len(sources)} sequences; infer takes one (pick a sub-folder)")

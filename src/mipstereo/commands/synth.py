@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from mipstereo.commands.common import size_argument
+from mipstereo.commands.common import check_out_folder, size_argument
 
 
 def _at_least(minimum: int):
@@ -43,8 +43,7 @@ def run(args: argparse.Namespace) -> int:
     from mipstereo.data.synthetic.preview import contact_sheet
 
     out: Path = args.out
-    if out.exists() and not out.is_dir():
-        raise FileExistsError(f"--out {out} exists and is not a folder")
+    check_out_folder(out)
     if out.is_dir() and any(out.iterdir()) and not args.force:
         raise FileExistsError(f"--out {out} is not empty; pass --force to replace it")
     seq = synthetic.render(args.preset, args.frames, size=args.size, seed=args.seed, clean=args.clean,
