@@ -283,3 +283,11 @@ def test_out_below_a_file_is_refused_before_any_work(tiny, tmp_path, capsys, com
             "synth": ["synth", "--frames", "2", "--size", "16x16", "--out", str(out)]}[command]
     line = fails(capsys, argv, f"--out {out} cannot be made: {blocker} is a file")
     assert "Errno" not in line and blocker.read_text() == "mine"
+
+
+def test_synth_says_what_results_call_the_sequence(tmp_path, capsys):
+    out = tmp_path / "my-walk"
+    assert main(["synth", "--frames", "2", "--size", "32x64", "--seed", "5", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "(handheld, seed 5, 32x64)" in printed and "results call this sequence 'my-walk'" in printed
+    assert folder.load(out).name == "my-walk"  # the name evaluate and infer report
