@@ -8,8 +8,6 @@ warp; the DynamicStereo TEPE formula written out per pixel.
 
 from __future__ import annotations
 
-import time
-
 import cv2
 import numpy as np
 import pytest
@@ -191,6 +189,16 @@ def test_luma_matches_opencv_rgb2gray(rng):
     np.testing.assert_allclose(metrics.luma(rgb), cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), atol=1e-3)
 
 
+def test_luma_tensor_on_channels_first_matches_opencv(rng):
+    """Training's colour jitter takes luma of [F, 3, h, w] in [0, 1]: the same BT.601 weights as OpenCV."""
+    rgb = rng.uniform(0, 1, (2, 5, 7, 3)).astype(np.float32)
+    grey = metrics.luma_tensor(torch.from_numpy(rgb).permute(0, 3, 1, 2), channel_dim=-3).numpy()
+    expected = np.stack([cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY) for frame in rgb])
+    np.testing.assert_allclose(grey, expected, atol=1e-5)
+    with pytest.raises(ValueError, match="3 \\(RGB\\) or 1"):
+        metrics.luma_tensor(torch.zeros(2, 4, 5))
+
+
 def test_ssim_matches_skimage_on_fully_valid_images(rng, dtype):
     as_dtype = NP_DTYPES[dtype]  # the disparity's dtype sets the arithmetic (float32 or float64)
     left = _smooth_image(rng, (12, 17)).astype(as_dtype)
@@ -345,27 +353,3 @@ def test_evaluate_sequence_leaves_its_inputs_untouched(rng, small_chunks):
     metrics.evaluate_sequence(pred, left, right, gt)
     for original, copy in zip((pred, left, right, gt), copies, strict=True):
         np.testing.assert_array_equal(original, copy)
-
-
-# ----------------------------------------------------------------------------------------------------
-# runtime
-
-
-def test_stage_timer_accumulates_seconds_per_stage(device):
-    timer = metrics.StageTimer(device)
-    for _ in range(2):
-        with timer.stage("encoder"):
-            time.sleep(0.01)
-    with timer.stage("decoder", device=torch.zeros(1, device=device)):
-        pass
-    assert timer.seconds["encoder"] >= 0.02 and timer.calls == {"encoder": 2, "decoder": 1}
-    assert 0 <= timer.seconds["decoder"] < timer.seconds["encoder"]
-
-
-def test_frames_per_second():
-    fps = metrics.frames_per_second({"encoder": 2.0, "fusion": 0.0, "decoder": 3.0}, 10)
-    assert fps == pytest.approx({"encoder": 5.0, "fusion": float("inf"), "decoder": 10 / 3, "total": 2.0})
-    with pytest.raises(ValueError, match="n_frames"):
-        metrics.frames_per_second({"encoder": 1.0}, 0)
-    with pytest.raises(ValueError, match="'encoder'"):
-        metrics.frames_per_second({"encoder": -1.0}, 3)

@@ -40,6 +40,7 @@ from mipstereo import gp, metrics, viz
 from mipstereo.atomic import atomic_path, atomic_write_text
 from mipstereo.data.sequence import Sequence
 from mipstereo.fusion import MODES, PRIORS, SequenceEstimator, default_prior, prior_inputs
+from mipstereo.models import input_size_warning
 from mipstereo.sources import SequenceSource
 
 __all__ = ["EvaluateConfig", "BASELINES", "RESULT_FIELDS", "evaluate", "format_table", "write_results"]
@@ -132,6 +133,9 @@ def _sgbm(seq: Sequence, max_disparity: int = 128) -> tuple[np.ndarray, float]:
 
     # OpenCV needs a multiple of 16 below the image width.
     num = max(16, min(int(math.ceil(max_disparity / 16) * 16), (seq.calib.width // 2) // 16 * 16))
+    if seq.calib.width < num + 5:  # OpenCV fails on images not wider than its search range and window
+        raise ValueError(f"sequence {seq.name!r}: sgbm needs images at least {num + 5} px wide, "
+                         f"this one is {seq.calib.height}x{seq.calib.width}")
     matcher = cv2.StereoSGBM_create(minDisparity=0, numDisparities=num, blockSize=5, P1=8 * 3 * 25,
                                     P2=32 * 3 * 25, uniquenessRatio=10, speckleWindowSize=100,
                                     speckleRange=2, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
@@ -223,7 +227,7 @@ def _figures(seq: Sequence, outputs: dict, latents: dict, out: Path, config: Eva
         if not _has_motion_for(seq, prior):
             continue
         x = prior_inputs(seq, prior)
-        distance = x if prior == "pose-full" else np.abs(x[:, None] - x[None, :])
+        distance = x if prior == "pose-full" else gp.pairwise_distance(torch.as_tensor(x, dtype=torch.float64)).numpy()
         given = config.gp_priors.get(prior)
         prior_module = gp.GPPrior.from_dict(given) if given is not None else default_prior(prior)
         with torch.no_grad():
@@ -299,6 +303,8 @@ def evaluate(model: torch.nn.Module, sources: list[SequenceSource], config: Eval
         except Exception as error:  # a broken sequence is reported and skipped; the rest still run
             failures.append((name, f"{type(error).__name__}: {error}"))
             continue
+        if (warning := input_size_warning(model, seq.size)) is not None:
+            tqdm.write(f"warning: {name}: {warning}", file=sys.stderr)
         wants_figures = out_dir is not None and config.figures and k < config.figure_sequences and rank == 0
         figures_dir = out_dir / "figures" / seq.name if wants_figures else None
         seq_rows, seq_pooled = evaluate_sequence(model, seq, config, figures_dir, on_outputs)

@@ -1,4 +1,4 @@
-"""Evaluation metrics of the paper, plus temporal consistency and runtime.
+"""Evaluation metrics of the paper, plus temporal consistency.
 
 Every metric takes numpy arrays, torch tensors (any device) or :class:`~mipstereo.data.sequence.LazyFrames`
 and returns plain Python floats (or a numpy array per frame). Definitions (full text in docs/metrics.md):
@@ -12,7 +12,6 @@ and returns plain Python floats (or a numpy array per frame). Definitions (full 
   the left view with the predicted disparity and compare it with the left image, on BT.601 luma 0--255.
 * ``tepe`` -- temporal end-point error as DynamicStereo defines it; ``flicker`` -- frame-to-frame change
   of the prediction on static-looking pixels, for data without ground truth.
-* :class:`StageTimer` and :func:`frames_per_second` -- runtime per stage.
 
 Work runs on the device of the prediction, a few frames at a time, so a sequence of any length (lazily
 loaded or not) costs memory for a handful of frames only. Arithmetic is float64 when a disparity input
@@ -23,14 +22,14 @@ about 5 ms on two CPU cores (benchmarks/metrics_overhead.py).
 
 from __future__ import annotations
 
-import time
 from collections.abc import Iterator
-from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+# Re-exported until fusion.py (the lead's) imports them from mipstereo.timing, their home.
 
 __all__ = [
     "valid_mask",
@@ -38,13 +37,12 @@ __all__ = [
     "epe",
     "warp_right_to_left",
     "luma",
+    "luma_tensor",
     "photometric_ssim",
     "photometric_psnr",
     "tepe",
     "flicker",
     "evaluate_sequence",
-    "StageTimer",
-    "frames_per_second",
     "D1_ABS_THRESHOLD_PX",
     "D1_REL_THRESHOLD",
     "SSIM_C1",
@@ -263,11 +261,17 @@ def _ssim_map(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return num.div_(den)
 
 
-def _luma(image: torch.Tensor) -> torch.Tensor:
-    """[n, H, W, C] with C = 3 (RGB) or 1 (grey) -> [n, H, W]: BT.601 luma, or the grey channel."""
-    if image.shape[-1] == 1:
-        return image[..., 0]
-    return image @ torch.tensor(LUMA_WEIGHTS, dtype=image.dtype, device=image.device)
+def luma_tensor(images: torch.Tensor, channel_dim: int = -1) -> torch.Tensor:
+    """BT.601 luma along ``channel_dim``, which is dropped: [..., 3 (RGB) or 1 (grey), ...] -> [..., ...].
+
+    The one luma of the project (metrics, training's colour jitter, :func:`luma`); any value range.
+    """
+    if images.shape[channel_dim] == 1:
+        return images.select(channel_dim, 0)
+    if images.shape[channel_dim] != 3:
+        raise ValueError(f"luma needs 3 (RGB) or 1 (grey) channels on axis {channel_dim}, got {tuple(images.shape)}")
+    weights = torch.tensor(LUMA_WEIGHTS, dtype=images.dtype, device=images.device)
+    return images.movedim(channel_dim, -1) @ weights
 
 
 def luma(image: Any) -> np.ndarray:
@@ -275,10 +279,10 @@ def luma(image: Any) -> np.ndarray:
 
     The grey scale every photometric metric here is computed on.
     """
-    a = np.asarray(image)
+    a = np.asarray(image, dtype=np.float64)
     if a.ndim >= 3 and a.shape[-1] == 3:
-        return a.astype(np.float64) @ np.asarray(LUMA_WEIGHTS)
-    return a.astype(np.float64)
+        return luma_tensor(torch.from_numpy(a)).numpy()
+    return a
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -333,9 +337,9 @@ def _sequence_counts(
             cur.update(_gt_frame_stats(cur["p"], gt[a:b], None if valid is None else valid[a:b], out, a,
                                        keep=pairs))
         if left is not None:
-            cur["luma"] = _luma(_image_tensor(left[a:b], device, dtype, "left", a))
+            cur["luma"] = luma_tensor(_image_tensor(left[a:b], device, dtype, "left", a))
         if photometric:
-            right_luma = _luma(_image_tensor(right[a:b], device, dtype, "right", a))
+            right_luma = luma_tensor(_image_tensor(right[a:b], device, dtype, "right", a))
             _photometric_frame_stats(cur["luma"], right_luma, cur["p"], ssim, out, a)
         if pairs:
             if carry:  # the pair (a - 1, a) straddles two chunks
@@ -589,74 +593,3 @@ def evaluate_sequence(
             result["tepe"] = _ratio(counts["tepe_sum"], counts["tepe_count"], "pooled")
         result["flicker"] = _ratio(counts["flicker_sum"], counts["flicker_count"], "pooled")
     return result
-
-
-# ----------------------------------------------------------------------------------------------------
-# runtime
-
-
-class StageTimer:
-    """Accumulates wall-clock seconds per named stage ("encoder", "fusion", "decoder", ...).
-
-    CUDA runs asynchronously, so when the stage's device is a CUDA device the timer synchronises it
-    before starting and before stopping the clock; on CPU nothing is synchronised.
-
-    Example:
-        >>> timer = StageTimer()
-        >>> with timer.stage("encoder"):
-        ...     _ = sum(range(1000))
-        >>> sorted(timer.seconds)
-        ['encoder']
-    """
-
-    def __init__(self, device: torch.device | str | None = None) -> None:
-        self.device = None if device is None else torch.device(device)
-        self.seconds: dict[str, float] = {}
-        self.calls: dict[str, int] = {}
-
-    @contextmanager
-    def stage(self, name: str, device: torch.device | str | torch.Tensor | None = None) -> Iterator[None]:
-        """Time the ``with`` block as stage ``name``; ``device`` (or a tensor on it) overrides the default."""
-        if isinstance(device, torch.Tensor):
-            device = device.device
-        device = self.device if device is None else torch.device(device)
-        sync = device is not None and device.type == "cuda"
-        if sync:
-            torch.cuda.synchronize(device)
-        start = time.perf_counter()
-        try:
-            yield
-        finally:
-            if sync:
-                torch.cuda.synchronize(device)
-            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
-            self.calls[name] = self.calls.get(name, 0) + 1
-
-    def reset(self) -> None:
-        self.seconds.clear()
-        self.calls.clear()
-
-
-def frames_per_second(stage_seconds: dict[str, float], n_frames: int) -> dict[str, float]:
-    """Frames/s of each stage alone and of all stages together (key ``"total"``).
-
-    Args:
-        stage_seconds: seconds spent per stage over ``n_frames`` frames (e.g. ``StageTimer.seconds``).
-        n_frames: number of frames processed, > 0.
-    Returns:
-        ``{stage: n_frames / seconds, ..., "total": n_frames / sum(seconds)}``; inf for 0 s.
-    """
-    if n_frames <= 0:
-        raise ValueError(f"n_frames must be positive, got {n_frames}")
-    if "total" in stage_seconds:
-        raise ValueError("'total' is reserved for the sum of all stages; rename that stage")
-    for name, seconds in stage_seconds.items():
-        if not np.isfinite(seconds) or seconds < 0:
-            raise ValueError(f"stage {name!r} has {seconds!r} s; expected a finite number >= 0")
-
-    def rate(seconds: float) -> float:
-        return n_frames / seconds if seconds > 0 else float("inf")
-
-    fps = {name: rate(seconds) for name, seconds in stage_seconds.items()}
-    fps["total"] = rate(sum(stage_seconds.values()))
-    return fps

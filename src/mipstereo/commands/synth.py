@@ -5,25 +5,21 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-
-def parse_size(text: str) -> tuple[int, int]:
-    """argparse type for HxW: :func:`mipstereo.sources.parse_size` with argparse's error type."""
-    from mipstereo.sources import parse_size as parse
-
-    try:
-        return parse(text)
-    except ValueError as error:
-        raise argparse.ArgumentTypeError(str(error)) from None
+from mipstereo.commands.common import check_out_folder, size_argument
 
 
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
+def _at_least(minimum: int):
+    """argparse type: an integer >= ``minimum`` (argparse names the flag in its error)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}")
+        return value
+
+    return parse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -31,10 +27,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--preset", choices=sorted(PRESETS), default="handheld",
                         help="kind of sequence (default: handheld)")
-    parser.add_argument("--frames", type=_positive, default=100, help="number of frames (default: 100)")
-    parser.add_argument("--size", type=parse_size, default=(256, 512), metavar="HxW",
+    parser.add_argument("--frames", type=_at_least(1), default=100, help="number of frames (default: 100)")
+    parser.add_argument("--size", type=size_argument, default=(256, 512), metavar="HxW",
                         help="image size in pixels (default: 256x512)")
-    parser.add_argument("--seed", type=int, default=0,
+    parser.add_argument("--seed", type=_at_least(0), default=0,
                         help="seed of the scene, path, noise and corruptions (default: 0)")
     parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder to write")
     parser.add_argument("--force", action="store_true", help="replace DIR if it is not empty")
@@ -47,8 +43,7 @@ def run(args: argparse.Namespace) -> int:
     from mipstereo.data.synthetic.preview import contact_sheet
 
     out: Path = args.out
-    if out.exists() and not out.is_dir():
-        raise FileExistsError(f"--out {out} exists and is not a folder")
+    check_out_folder(out)
     if out.is_dir() and any(out.iterdir()) and not args.force:
         raise FileExistsError(f"--out {out} is not empty; pass --force to replace it")
     seq = synthetic.render(args.preset, args.frames, size=args.size, seed=args.seed, clean=args.clean,
@@ -56,5 +51,7 @@ def run(args: argparse.Namespace) -> int:
     folder.save(seq, out, overwrite=args.force, progress=True)
     if args.preview:
         contact_sheet(seq, out / "preview.png")
-    print(f"wrote {len(seq)} frames of {seq.name} ({args.size[0]}x{args.size[1]}) to {out}")
+    # Results (evaluate, infer) name a folder sequence by its folder, not by the preset and seed.
+    print(f"wrote {len(seq)} frames ({args.preset}, seed {args.seed}, {args.size[0]}x{args.size[1]}) to {out}; "
+          f"results call this sequence {out.resolve().name!r}")
     return 0

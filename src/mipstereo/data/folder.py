@@ -34,6 +34,7 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
+from mipstereo.data.disparity_png import decode_disparity, encode_disparity
 from mipstereo.data.sequence import CALIBRATION_KEYS, Calibration, GyroStream, LazyFrames, Poses, Sequence
 from mipstereo.motion import (
     angular_velocity_from_quaternions,
@@ -42,7 +43,7 @@ from mipstereo.motion import (
 )
 from mipstereo.motion.quaternions import NORM_TOLERANCE
 
-__all__ = ["load", "save", "DISPARITY_SCALE"]
+__all__ = ["load", "save"]
 
 CALIB_FILE = "calib.yaml"
 FRAMES_FILE = "frames.csv"
@@ -52,9 +53,8 @@ FRAME_COLUMNS = ("index", "timestamp_s", "left", "right")
 IMU_COLUMNS = ("timestamp_s", "wx", "wy", "wz")
 ACCEL_COLUMNS = ("ax", "ay", "az")
 POSE_COLUMNS = ("timestamp_s", "tx", "ty", "tz", "qw", "qx", "qy", "qz")
-# KITTI's disparity PNG convention: uint16 value = round(disparity_px * 256), 0 = no ground truth.
-DISPARITY_SCALE = 256.0
-MAX_DISPARITY_PX = 65535 / DISPARITY_SCALE
+# Far above any MEMS gyro's range (2000 deg/s = 35 rad/s), far below what overflows the integration.
+MAX_GYRO_RATE_RAD_S = 1000.0
 # poses.csv timestamps are written with full precision, so a mismatch beyond rounding means the
 # rows do not belong to the frames.
 POSE_TIME_TOLERANCE_S = 1e-6
@@ -128,7 +128,7 @@ def _read_calib(file: Path) -> Calibration:
                          f"(expected {', '.join(CALIBRATION_KEYS)})")
     values: dict[str, float | int] = {}
     for key in CALIBRATION_KEYS:
-        value = data[key]
+        value = _yaml_number(data[key])
         integer = key in ("width", "height")
         number = isinstance(value, (int, float)) and not isinstance(value, bool)
         if not number or (integer and not float(value).is_integer()):
@@ -140,10 +140,20 @@ def _read_calib(file: Path) -> Calibration:
         raise ValueError(f"{file}: {error}") from error
 
 
+def _yaml_number(value: object) -> object:
+    """A YAML scalar as a number where it spells one: YAML 1.1 (PyYAML) reads 7.04e1 and 12e-2 as strings."""
+    if isinstance(value, str):
+        number = _parse_float(value.strip())
+        if number is not None:
+            return number
+    return value
+
+
 def _read_frames(file: Path) -> _FrameTable:
     if not file.is_file():
         raise FileNotFoundError(f"frame table missing: {file}")
-    with open(file, newline="") as handle:
+    # utf-8-sig: a byte-order mark (spreadsheet exports) is not part of the first column's name
+    with open(file, newline="", encoding="utf-8-sig") as handle:
         reader = csv.reader(handle)
         header = [name.strip() for name in next(reader, [])]
         if tuple(header[:4]) != FRAME_COLUMNS:
@@ -179,6 +189,8 @@ def _read_frames(file: Path) -> _FrameTable:
                 paths[name].append(cell)
             times.append(t)
             lines.append(line)
+    if not times:
+        raise ValueError(f"{file}: no frame rows after the header; a sequence needs at least one frame")
     return _FrameTable(np.asarray(times, dtype=np.float64), paths, lines)
 
 
@@ -246,11 +258,9 @@ def _disparity_reader(calib: Calibration) -> _Reader:
         if file is None:  # an empty disparity cell: no ground truth for this frame
             return np.zeros((calib.height, calib.width), dtype=np.float32)
         raw, where = _decode(file, what, note), f"{what} {file} {note}"
-        if raw.dtype != np.uint16 or raw.ndim != 2:
-            raise ValueError(f"{where} is {raw.dtype} with shape {raw.shape}; expected a single-channel "
-                             f"uint16 PNG (disparity_px * 256, 0 = invalid)")
+        disparity = decode_disparity(raw, where)
         _check_size(raw, calib, where)
-        return raw.astype(np.float32) / np.float32(DISPARITY_SCALE)
+        return disparity
 
     return read
 
@@ -275,6 +285,11 @@ def _read_imu(file: Path) -> GyroStream:
         k = int(np.argmax(steps <= 0)) + 1
         raise ValueError(f"{file} line {line_of(k)}: timestamp {float(t[k])!r} s is not after "
                          f"{float(t[k - 1])!r} s on line {line_of(k - 1)}; timestamps must increase strictly")
+    too_fast = np.abs(data[:, 1:4]) > MAX_GYRO_RATE_RAD_S
+    if too_fast.any():
+        k, axis = (int(v) for v in np.argwhere(too_fast)[0])
+        raise ValueError(f"{file} line {line_of(k)}: {IMU_COLUMNS[1 + axis]} = {float(data[k, 1 + axis])!r} rad/s "
+                         f"is not a plausible angular rate (at most {MAX_GYRO_RATE_RAD_S:g} rad/s)")
     # Accelerometer columns, when present, are validated above but not kept: the priors use rates only.
     return GyroStream(t.copy(), data[:, 1:4].copy())
 
@@ -321,7 +336,7 @@ def _read_numeric_csv(file: Path, required: tuple[str, ...],
     NumPy's parser reads the file (a long IMU log has millions of rows); only when it fails does a
     row-by-row pass run, to name the offending line.
     """
-    with open(file, newline="") as handle:
+    with open(file, newline="", encoding="utf-8-sig") as handle:
         header = [name.strip() for name in next(csv.reader(handle), [])]
     if tuple(header) not in (required, required + optional):
         allowed = ",".join(required) + (f"[,{','.join(optional)}]" if optional else "")
@@ -449,14 +464,6 @@ def _write_folder(seq: Sequence, root: Path, progress: bool) -> None:
     if seq.poses is not None:
         q = rotations_to_quaternions(seq.poses.R)
         _write_numeric_csv(root / POSES_FILE, POSE_COLUMNS, np.column_stack([seq.times, seq.poses.p, q]))
-
-
-def encode_disparity(disparity_px: np.ndarray) -> np.ndarray:
-    """KITTI-style uint16 code [H, W] of a disparity map [H, W] px (see :func:`save` for the rules)."""
-    d = np.asarray(disparity_px, dtype=np.float64)
-    valid = np.isfinite(d) & (d > 0)
-    code = np.round(np.clip(np.where(valid, d, 0.0), 0.0, MAX_DISPARITY_PX) * DISPARITY_SCALE)
-    return np.where(valid, np.maximum(code, 1), 0).astype(np.uint16)
 
 
 def _mask_extras(seq: Sequence) -> dict[str, np.ndarray | LazyFrames]:

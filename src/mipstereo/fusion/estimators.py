@@ -39,8 +39,9 @@ from mipstereo.fusion.engine import (
 )
 from mipstereo.fusion.parameters import FusionParameters
 from mipstereo.fusion.priors import PRIORS, GyroBuffer, PriorKind, frame_rotations, get_prior
-from mipstereo.metrics import StageTimer
 from mipstereo.models.protocol import crop_padding, pad_to_multiple
+from mipstereo.models.weights import trained_priors
+from mipstereo.timing import StageTimer
 
 __all__ = ["EncodedSequence", "FusionResult", "SequenceEstimator", "StreamedFrame", "StreamingEstimator",
            "network_levels"]
@@ -188,8 +189,8 @@ class SequenceEstimator:
         gp_prior: the kernel hyperparameters and noise variance: a :class:`mipstereo.gp.GPPrior`, its
             ``to_dict()`` form (which may carry per-level priors and noise heads, see
             :mod:`mipstereo.fusion.parameters`), a :class:`FusionParameters`, or None: then the model's
-            own (``model.priors[prior]``, set by :func:`mipstereo.models.load` for checkpoints
-            trained with priors), else the published values. A level without its own prior uses the
+            own (:func:`mipstereo.models.trained_priors`, for checkpoints trained with priors), else
+            the published values. A level without its own prior uses the
             latent's.
         lag: frames of look-ahead for ``mode="fixed-lag"``.
         batch_size: frames per encoder/decoder batch.
@@ -237,7 +238,7 @@ class SequenceEstimator:
 
     def _fusion_parameters(self, gp_prior) -> FusionParameters:
         if gp_prior is None:
-            gp_prior = (getattr(self.model, "priors", None) or {}).get(self.kind.name)  # trained with the network
+            gp_prior = trained_priors(self.model).get(self.kind.name)  # trained with the network
         if gp_prior is None:
             gp_prior = self.kind.default_gp_prior()
         if isinstance(gp_prior, FusionParameters):

@@ -65,7 +65,7 @@ from mipstereo import models
 from mipstereo.atomic import atomic_write_text
 from mipstereo.fusion import FusionConfig, FusionParameters, fuse_offline, network_levels
 from mipstereo.fusion.compensation import level_warps
-from mipstereo.training import checkpoints
+from mipstereo.training import run_state as checkpoints
 from mipstereo.training.config import (
     TEST_SEEDS,
     TRAIN_SEED_START,
