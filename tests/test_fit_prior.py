@@ -109,3 +109,30 @@ def test_prior_file_round_trip_and_errors(tmp_path):
     with pytest.raises(ValueError, match="metadata must be JSON-serialisable"):
         save_prior_file(tmp_path / "q.json", priors, {"x": float("nan")})
     assert not (tmp_path / "q.json").exists()
+
+
+def test_fit_prior_fits_every_level_its_own_prior(tmp_path):
+    """levels=all: each declared level gets a prior whose likelihood (SciPy, on that level's codes) beats its start."""
+    from mipstereo.fit_prior import FitPriorConfig, fit_priors
+
+    seq = shifted_sequence(4, n=8)
+    torch.manual_seed(0)
+    network = models.build("dispnetc", width=0.125, max_displacement=4)
+    fit = fit_priors(network, seq, FitPriorConfig(priors=("time",), levels="all", steps=30, progress=False,
+                                                   init="latents", max_dims=512))
+    fitted, start = fit.priors["time"], fit.initial["time"]
+    assert set(fitted["levels"]) == set(network.fusion_levels) - {"conv6b"}
+    inputs = prior_inputs(seq, "time")
+    with torch.no_grad():
+        encoded = SequenceEstimator(network, "time", levels="all").encode(seq)
+        latent, skips = encoded.store.latents.numpy(), [encoded.store.get_skips(i) for i in range(len(seq))]
+        encoded.close()
+    codes = {"conv6b": latent, **{name: np.stack([s[name].reshape(-1).numpy() for s in skips])
+                                   for name in fitted["levels"]}}
+    for name, y in codes.items():
+        level_fit = fitted if name == "conv6b" else fitted["levels"][name]
+        level_start = start if name == "conv6b" else start["levels"][name]
+        columns = np.sort(np.random.default_rng(0).choice(y.shape[1], 512, replace=False)) if y.shape[1] > 512 else ...
+        y_fit = y[:, columns].astype(np.float64)
+        assert dense_log_likelihood(y_fit, inputs, level_fit) > dense_log_likelihood(y_fit, inputs, level_start)
+    assert len({round(fitted["levels"][n]["lengthscale"], 6) for n in fitted["levels"]}) > 1

@@ -1,9 +1,12 @@
 """GP hyperparameters for a new camera from an unlabeled sequence (``mipstereo fit-prior``).
 
-Encodes the sequence once with the network, then fits γ², ℓ, σ² of each named prior by maximising
-the GP marginal likelihood of the latent codes (:func:`mipstereo.gp.fit_prior`; no ground truth
-needed). The start point (``init``): ``auto`` takes the model's own trained prior of that kind
-when it has one and otherwise scales the published values to the latents
+Encodes the sequence once with the network, then fits γ², ℓ, σ² of each named prior — for every
+fused level (``levels``: the latent, all the network declares, or a list), each level its own — by
+maximising the GP marginal likelihood of that level's codes (:func:`mipstereo.gp.fit_prior`; no
+ground truth needed). The result is in the prior-dict form of :mod:`mipstereo.fusion.parameters`
+(the latent's prior, plus ``levels``). The start point (``init``): ``auto`` takes the model's own
+trained prior of that kind (and level) when it has one and otherwise scales the published values
+to the level's codes
 (:mod:`mipstereo.training.prior_init`); ``model``, ``latents`` and ``published`` force one.
 """
 
@@ -35,6 +38,7 @@ class FitPriorConfig:
     max_dims: int = 8192  # fit on at most this many latent dimensions (a fixed random subset); all are scored
     batch_size: int = 4  # frames per network batch while encoding
     progress: bool = True  # tqdm bars
+    levels: str | tuple[str, ...] = "latent"  # the fused levels to fit ("latent", "all" or names)
 
     def __post_init__(self) -> None:
         for kind in self.priors:
@@ -64,51 +68,76 @@ class PriorFit:
 
 def fit_priors(model: nn.Module, seq: Sequence, config: FitPriorConfig,
                model_priors: dict[str, dict] | None = None) -> PriorFit:
-    """Fit each of ``config.priors`` to the latents of ``seq`` under ``model``.
+    """Fit each of ``config.priors`` to the codes of ``seq``'s fused levels under ``model``.
 
     model_priors: the model's trained hyperparameters (prior name -> dict), the ``auto``/``model`` start.
+    Scores (log marginal likelihood per value) are the latent level's.
     """
-    from mipstereo.fusion import SequenceEstimator, prior_inputs
+    from mipstereo.fusion import FusionConfig, SequenceEstimator, prior_inputs
 
     if len(seq) < 2:
         raise ValueError(f"sequence {seq.name!r} has {len(seq)} frame(s); fitting a temporal prior needs at least 2")
-    y = _latents(SequenceEstimator(model, "none", batch_size=config.batch_size), seq, config.progress)
-    subset = y
-    if y.shape[1] > config.max_dims:
-        columns = np.sort(np.random.default_rng(0).choice(y.shape[1], config.max_dims, replace=False))
-        subset = y[:, torch.from_numpy(columns)]
-    fit = PriorFit(latent_dims=int(y.shape[1]), fitted_dims=int(subset.shape[1]))
+    estimator = SequenceEstimator(model, "time", batch_size=config.batch_size, fusion=FusionConfig(config.levels))
+    levels = _level_codes(estimator, seq, config.progress)
+    fit = PriorFit(latent_dims=int(levels[estimator.levels[0]].shape[1]))
     for kind in config.priors:
         inputs = torch.as_tensor(prior_inputs(seq, kind), dtype=torch.float64)
-        start = _start(config.init, kind, model_priors or {}, y, inputs)
-        prior = gp.fit_prior(subset, inputs, start, steps=config.steps, lr=config.lr, progress=config.progress)
-        with torch.no_grad():
-            before = float(gp.log_marginal_likelihood(y, inputs, start.kernel, start.noise_var)) / y.numel()
-            after = float(gp.log_marginal_likelihood(y, inputs, prior.kernel, prior.noise_var)) / y.numel()
-        fit.priors[kind], fit.initial[kind] = prior.to_dict(), start.to_dict()
-        fit.log_marginal_likelihood[kind] = {"initial_per_value": before, "fitted_per_value": after}
+        fitted, initial = {}, {}
+        for k, (name, y) in enumerate(levels.items()):
+            subset = _subset(y, config.max_dims)
+            start = _start(config.init, kind, model_priors or {}, y, inputs, None if k == 0 else name)
+            prior = gp.fit_prior(subset, inputs, start, steps=config.steps, lr=config.lr, progress=config.progress)
+            fitted[name], initial[name] = prior.to_dict(), start.to_dict()
+            if k == 0:
+                fit.fitted_dims = int(subset.shape[1])
+                with torch.no_grad():
+                    before = float(gp.log_marginal_likelihood(y, inputs, start.kernel, start.noise_var)) / y.numel()
+                    after = float(gp.log_marginal_likelihood(y, inputs, prior.kernel, prior.noise_var)) / y.numel()
+                fit.log_marginal_likelihood[kind] = {"initial_per_value": before, "fitted_per_value": after}
+        fit.priors[kind], fit.initial[kind] = _with_levels(fitted), _with_levels(initial)
     return fit
 
 
-def _latents(estimator, seq: Sequence, progress: bool) -> torch.Tensor:
-    """The encoder's codes of every frame, float64 [N, D]."""
+def _with_levels(per_level: dict[str, dict]) -> dict:
+    """The latent's prior dict with the other levels' under ``levels`` (mipstereo.fusion.parameters)."""
+    names = list(per_level)
+    out = dict(per_level[names[0]])
+    if len(names) > 1:
+        out["levels"] = {name: per_level[name] for name in names[1:]}
+    return out
+
+
+def _subset(y: torch.Tensor, max_dims: int) -> torch.Tensor:
+    """At most ``max_dims`` columns of y [N, D] (a fixed random subset)."""
+    if y.shape[1] <= max_dims:
+        return y
+    columns = np.sort(np.random.default_rng(0).choice(y.shape[1], max_dims, replace=False))
+    return y[:, torch.from_numpy(columns)]
+
+
+def _level_codes(estimator, seq: Sequence, progress: bool) -> dict[str, torch.Tensor]:
+    """The encoder's codes of every fused level, float64 [N, D_level]."""
     with torch.no_grad():
         encoded = estimator.encode(seq, progress=progress)
     try:
-        return encoded.store.latents.to(torch.float64).clone()
+        observed = estimator._level_observations(encoded)
+        return {name: y.reshape(len(seq), -1).to(torch.float64).clone() for name, y in observed.items()}
     finally:
         encoded.close()
 
 
-def _start(init: str, kind: str, model_priors: dict[str, dict], y: torch.Tensor, inputs: torch.Tensor) -> gp.GPPrior:
-    """The starting GPPrior of ``kind`` for ``init`` (see the module docstring)."""
+def _start(init: str, kind: str, model_priors: dict[str, dict], y: torch.Tensor, inputs: torch.Tensor,
+           level: str | None = None) -> gp.GPPrior:
+    """The starting GPPrior of ``kind`` (of a skip ``level``, None for the latent) for ``init``."""
     from mipstereo.fusion import default_prior
     from mipstereo.training.config import Stage2Config
     from mipstereo.training.prior_init import prior_from_latents
 
     if init in ("auto", "model") and kind in model_priors:
-        return gp.GPPrior.from_dict(model_priors[kind])
-    if init == "model":
+        trained = model_priors[kind] if level is None else (model_priors[kind].get("levels") or {}).get(level)
+        if trained is not None:
+            return gp.GPPrior.from_dict(trained)
+    if init == "model" and level is None:
         raise ValueError(f"--init model: the model has no trained {kind!r} prior (it has: "
                          f"{', '.join(model_priors) or 'none'}); use --init latents")
     if init == "published":

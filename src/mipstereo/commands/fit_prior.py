@@ -30,6 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-dims", type=int, default=8192,
                         help="fit on at most this many latent dimensions (a fixed random subset; all are scored; "
                              "default: 8192)")
+    parser.add_argument("--levels", default="latent",
+                        help="the fused levels to fit, each its own prior: latent (the paper), all, or names "
+                             "comma-separated (default: %(default)s)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -39,7 +42,8 @@ def run(args: argparse.Namespace) -> int:
     from mipstereo.sources import resolve_sources
 
     config = FitPriorConfig(priors=tuple(parse_priors(args.prior)), init=args.init, steps=args.steps, lr=args.lr,
-                            max_dims=args.max_dims, batch_size=args.batch_size, progress=not args.no_progress)
+                            max_dims=args.max_dims, batch_size=args.batch_size, progress=not args.no_progress,
+                            levels=args.levels)
     sources = resolve_sources([args.sequence])
     if len(sources) != 1:
         raise ValueError(f"{args.sequence} holds {len(sources)} sequences ({', '.join(n for n, _ in sources[:5])}"
@@ -56,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
         "command": shlex.join(["mipstereo", *sys.argv[1:]]),
         "sequence": name, "source": args.sequence, "frames": len(seq),
         "model": str(args.model), "latent_dims": fit.latent_dims, "fitted_dims": fit.fitted_dims,
-        "steps": args.steps, "lr": args.lr, "init": args.init, "initial": fit.initial,
+        "steps": args.steps, "lr": args.lr, "init": args.init, "levels": args.levels, "initial": fit.initial,
         "log_marginal_likelihood": fit.log_marginal_likelihood,
     }
     save_prior_file(out, fit.priors, metadata)
