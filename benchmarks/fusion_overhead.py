@@ -1,13 +1,17 @@
-"""What the GP prior costs on top of the network: frames/s without prior, with filter, with smoother.
+"""What fusion costs on top of the network: frames/s without prior and with each fusion configuration.
 
-Side by side in one run, on one rendered sequence held in memory, for DispNetC at paper width and
-a small width (and PSMNet on a short sequence), then the peak memory of ``filter`` mode for two
-sequence lengths, each measured in a fresh process that reads the frames lazily from disk (so the
-input does not count). Targets (issue 4): filter >= 0.97x and smoother >= 0.95x the no-prior
-throughput; filter's peak memory independent of N (within 10 %).
+Side by side in one run, on one rendered sequence held in memory, for DispNetC at paper width and a
+small width (and PSMNet on a short sequence), at each size: no prior; the latent only (the paper) in
+filter and smoother mode; every level, without and with rotation compensation, in both modes. Then
+the peak memory of ``filter`` mode (all levels, compensated) for two sequence lengths, each in a
+fresh process that reads the frames lazily from disk (so the input does not count).
 
-    python benchmarks/fusion_overhead.py                       # the full table (minutes on a CPU)
-    python benchmarks/fusion_overhead.py --frames 20 --size 64x128 --widths 0.25 --no-psmnet   # quick
+Targets (issue 11): latent-only filter >= 0.97x and smoother >= 0.95x the no-prior throughput; all
+levels with rotation compensation, filter >= 0.85x on CPU; filter's peak memory independent of N
+(within 10 %).
+
+    python benchmarks/fusion_overhead.py                       # the full table (many minutes on a CPU)
+    python benchmarks/fusion_overhead.py --frames 20 --sizes 64x128 --widths 0.25 --no-psmnet   # quick
 """
 
 from __future__ import annotations
@@ -35,12 +39,22 @@ def machine() -> str:
            f"threads), {gpu}"
 
 
-CONFIGS = (("none", "filter"), ("gyro", "filter"), ("gyro", "smoother"))
+# (label, prior, mode, fusion configuration)
+CONFIGS = (
+    ("none", "none", "filter", {}),
+    ("latent filter", "gyro", "filter", {}),
+    ("latent smoother", "gyro", "smoother", {}),
+    ("all filter", "gyro", "filter", {"levels": "all"}),
+    ("all smoother", "gyro", "smoother", {"levels": "all"}),
+    ("all+rot filter", "gyro", "filter", {"levels": "all", "compensate": "rotation"}),
+    ("all+rot smoother", "gyro", "smoother", {"levels": "all", "compensate": "rotation"}),
+)
 
 
 def throughputs(model, seq, batch_size: int, device: str, repeats: int) -> list[tuple[float, float]]:
     """(best frames/s, fusion s/frame of that run) per config; configs interleaved so load drifts hit all."""
-    estimators = [SequenceEstimator(model, prior=p, mode=m, batch_size=batch_size, device=device) for p, m in CONFIGS]
+    estimators = [SequenceEstimator(model, prior=p, mode=m, batch_size=batch_size, device=device, **f)
+                  for _, p, m, f in CONFIGS]
     for est in estimators:
         est.run(seq[:batch_size])  # warm-up: allocator, kernels, caches
     best = [(0.0, 0.0)] * len(CONFIGS)
@@ -61,7 +75,7 @@ def peak_rss_mb(args: argparse.Namespace, seq_dir: str, width: float) -> float:
         "from mipstereo.fusion import SequenceEstimator;"
         f"torch.manual_seed(0); m = models.build('dispnetc', width={width});"
         f"est = SequenceEstimator(m, prior='gyro', mode='filter', batch_size={args.batch_size},"
-        f" device='{args.device}');"
+        f" device='{args.device}', levels='all', compensate='rotation');"
         f"seq = folder.load('{seq_dir}');"
         "[None for _ in est.iter_frames(seq)];"  # stream: each frame's output is dropped once produced
         # VmHWM, not ru_maxrss: Linux carries ru_maxrss over from the (large) parent across exec.
@@ -74,36 +88,44 @@ def peak_rss_mb(args: argparse.Namespace, seq_dir: str, width: float) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=100)
-    parser.add_argument("--size", default="128x256", help="HxW of the rendered sequence")
+    parser.add_argument("--frames", type=int, default=40)
+    parser.add_argument("--sizes", default="128x256,256x512", help="HxW of the rendered sequences, comma-separated")
     parser.add_argument("--widths", default="1.0,0.25", help="DispNetC width multipliers")
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--memory-frames", default="20,200", help="sequence lengths for the filter memory check")
     parser.add_argument("--no-psmnet", action="store_true")
-    parser.add_argument("--repeats", type=int, default=3, help="runs per configuration; the best is reported")
+    parser.add_argument("--psmnet-width", type=float, default=0.25, help="PSMNet width (1.0 = official)")
+    parser.add_argument("--psmnet-maxdisp", type=int, default=64, help="PSMNet disparity levels (192 = official)")
+    parser.add_argument("--psmnet-frames", type=int, default=10, help="frames of the PSMNet sequence")
+    parser.add_argument("--repeats", type=int, default=2, help="runs per configuration; the best is reported")
     args = parser.parse_args()
-    size = parse_size(args.size)
+    sizes = [parse_size(s) for s in args.sizes.split(",")]
     widths = [float(w) for w in args.widths.split(",")]
-    seq = synthetic.render("handheld", args.frames, size=size, seed=0)
     print(f"# fusion overhead — {machine()}")
-    print(f"# handheld sequence, {args.frames} frames at {size[0]}x{size[1]}, batch {args.batch_size}, "
-          f"device {args.device}, prior gyro, best of {args.repeats} interleaved runs\n")
-    print("| network | frames | none fps | filter fps | smoother fps | filter / none | smoother / none | "
-          "fusion ms/frame (smoother) |")
-    print("|---|---|---|---|---|---|---|---|")
-    nets = [(f"dispnetc w={w}", models.build("dispnetc", width=w), seq) for w in widths]
-    if not args.no_psmnet:
-        short = seq[: min(10, len(seq))]
-        nets.append(("psmnet w=0.25 maxdisp=64", models.build("psmnet", maxdisp=64, width=0.25,
-                                                               spp_pool_sizes=[8, 4, 2, 1]), short))
-    for name, model, s in nets:
-        torch.manual_seed(0)
-        (none, _), (filt, _), (smooth, fusion_s) = throughputs(model, s, args.batch_size, args.device, args.repeats)
-        print(f"| {name} | {len(s)} | {none:.2f} | {filt:.2f} | {smooth:.2f} | {filt / none:.3f} | "
-              f"{smooth / none:.3f} | {1000 * fusion_s:.2f} |", flush=True)
+    print(f"# handheld sequences of {args.frames} frames, batch {args.batch_size}, device {args.device}, prior gyro, "
+          f"best of {args.repeats} interleaved runs; ratios are fps / no-prior fps\n")
+    labels = [label for label, *_ in CONFIGS]
+    print("| network | size | frames | none fps | " + " | ".join(f"{k} ×" for k in labels[1:]) + " |")
+    print("|---|---|---|---|" + "---|" * (len(labels) - 1))
+    for size in sizes:
+        seq = synthetic.render("handheld", args.frames, size=size, seed=0)
+        nets = [(f"dispnetc w={w}", models.build("dispnetc", width=w), seq) for w in widths]
+        if not args.no_psmnet:
+            short = seq[: min(args.psmnet_frames, len(seq))]
+            pools = [64, 32, 16, 8] if min(size) >= 4 * 64 else [8, 4, 2, 1]  # smallest side >= 4x the largest pool
+            psmnet = models.build("psmnet", maxdisp=args.psmnet_maxdisp, width=args.psmnet_width, spp_pool_sizes=pools)
+            nets.append((f"psmnet w={args.psmnet_width} maxdisp={args.psmnet_maxdisp}", psmnet, short))
+        for name, model, s in nets:
+            torch.manual_seed(0)
+            rates = throughputs(model, s, args.batch_size, args.device, args.repeats)
+            none = rates[0][0]
+            cells = " | ".join(f"{fps / none:.3f}" for fps, _ in rates[1:])
+            print(f"| {name} | {size[0]}x{size[1]} | {len(s)} | {none:.2f} | {cells} |", flush=True)
     lengths = [int(n) for n in args.memory_frames.split(",")]
-    print(f"\n| filter mode, dispnetc w={widths[-1]} | " + " | ".join(f"N={n}" for n in lengths) + " | ratio |")
+    size = sizes[0]
+    print(f"\n| filter mode, all levels + rotation, dispnetc w={widths[-1]}, {size[0]}x{size[1]} | "
+          + " | ".join(f"N={n}" for n in lengths) + " | ratio |")
     print("|---|" + "---|" * (len(lengths) + 1))
     with tempfile.TemporaryDirectory() as tmp:
         peaks = []

@@ -242,3 +242,19 @@ def test_product_kernel_general_path_equals_shared_path():
         general = engine._general_path(y, A, Q, prior, "smoother", None, "fixed", None, None)
     torch.testing.assert_close(general.mean, shared.mean, atol=1e-10, rtol=0)
     torch.testing.assert_close(general.variance, shared.variance, atol=1e-10, rtol=0)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_general_path_equals_cpu(levels, inputs):
+    K = np.array([[20.0, 0, 11.5], [0, 20.0, 7.5], [0, 0, 1]])
+    y = levels["fine"]
+    turns = [_rotation_about_optical_axis(0.05 * (t + 1)) for t in range(8)]
+    cpu_warps = {"fine": _warps(turns, level_intrinsics(K, 4), *y.shape[-2:])}
+    gpu = torch.device("cuda")
+    gpu_warps = {"fine": LevelWarps([None if w is None else (w[0].to(gpu), w[1].to(gpu)) for w in cpu_warps["fine"].forward],
+                                    [None if w is None else (w[0].to(gpu), w[1].to(gpu)) for w in cpu_warps["fine"].backward])}
+    with torch.no_grad():
+        cpu = fuse_offline({"fine": y}, inputs, {"fine": make_prior()}, "smoother", noise="robust", warps=cpu_warps)
+        cuda = fuse_offline({"fine": y.to(gpu)}, inputs.to(gpu), {"fine": make_prior().to(gpu)}, "smoother",
+                            noise="robust", warps=gpu_warps)
+    torch.testing.assert_close(cuda["fine"].mean.cpu(), cpu["fine"].mean, atol=1e-9, rtol=0)
