@@ -251,8 +251,11 @@ def test_cuda_general_path_equals_cpu(levels, inputs):
     turns = [_rotation_about_optical_axis(0.05 * (t + 1)) for t in range(8)]
     cpu_warps = {"fine": _warps(turns, level_intrinsics(K, 4), *y.shape[-2:])}
     gpu = torch.device("cuda")
-    gpu_warps = {"fine": LevelWarps([None if w is None else (w[0].to(gpu), w[1].to(gpu)) for w in cpu_warps["fine"].forward],
-                                    [None if w is None else (w[0].to(gpu), w[1].to(gpu)) for w in cpu_warps["fine"].backward])}
+
+    def moved(warps: list) -> list:
+        return [None if w is None else (w[0].to(gpu), w[1].to(gpu)) for w in warps]
+
+    gpu_warps = {"fine": LevelWarps(moved(cpu_warps["fine"].forward), moved(cpu_warps["fine"].backward))}
     with torch.no_grad():
         cpu = fuse_offline({"fine": y}, inputs, {"fine": make_prior()}, "smoother", noise="robust", warps=cpu_warps)
         cuda = fuse_offline({"fine": y.to(gpu)}, inputs.to(gpu), {"fine": make_prior().to(gpu)}, "smoother",
