@@ -30,7 +30,7 @@ from mipstereo import viz
 from mipstereo.atomic import atomic_path, remove_stale_temporaries
 from mipstereo.data.disparity_png import read_disparity_png, write_disparity_png
 from mipstereo.data.sequence import Sequence
-from mipstereo.fusion import SequenceEstimator
+from mipstereo.fusion import DEFAULT_FUSION, FusionConfig, SequenceEstimator
 
 __all__ = ["InferConfig", "colour_range_px", "infer"]
 
@@ -42,6 +42,9 @@ class InferConfig:
     prior: str = "gyro"  # the gyroscope kernel: the paper's main result, needs only a gyro
     mode: str = "filter"  # causal and streaming: what a live system would run
     lag: int | None = None  # look-ahead frames for mode "fixed-lag"
+    levels: str = DEFAULT_FUSION.as_dict()["levels"]  # the fused levels: "latent", "all" or names
+    compensate: str = DEFAULT_FUSION.compensate  # "rotation": follow the camera's turns between frames
+    noise: str = DEFAULT_FUSION.noise  # "robust"/"learned": distrust faulty frames
     depth: str | None = None  # "png" (uint16 mm), "npy" (float32 m) or None
     previews: bool = True  # colour PNGs a person can look at
     video: bool = True  # an MP4 of left | disparity
@@ -151,11 +154,13 @@ def infer(model: torch.nn.Module, seq: Sequence, out: Path, config: InferConfig,
     """
     out = Path(out)
     run_info = {"sequence": seq.name, "n_frames": len(seq), "model": model_name, "prior": config.prior,
-                "mode": config.mode, "lag": config.lag}
+                "mode": config.mode, "lag": config.lag, "levels": config.levels, "compensate": config.compensate,
+                "noise": config.noise}
     done = _check_out(out, config, run_info)
     # Made first, so a bad prior, mode or lag fails before OUT is touched.
     estimator = SequenceEstimator(model, prior=config.prior, mode=config.mode, gp_prior=gp_prior,
-                                  lag=config.lag, batch_size=config.batch_size)
+                                  lag=config.lag, batch_size=config.batch_size,
+                                  fusion=FusionConfig(config.levels, config.compensate, config.noise))
     was_empty = not out.exists() or not any(out.iterdir())
     created = not out.exists()
     record = {**run_info, "config": asdict(config), "frames_done": done}

@@ -22,6 +22,29 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, default=4, help="frames per network batch (default: %(default)s)")
 
 
+def add_fusion_arguments(parser: argparse.ArgumentParser) -> None:
+    """--levels, --compensate, --noise: the fusion configuration (mipstereo.fusion.FusionConfig)."""
+    from mipstereo.fusion import COMPENSATIONS, DEFAULT_FUSION, NOISE_MODELS
+
+    default = DEFAULT_FUSION.as_dict()
+    parser.add_argument("--levels", default=default["levels"],
+                        help="the network levels fused: latent (the paper's bottleneck), all, or names "
+                             "comma-separated (default: %(default)s)")
+    parser.add_argument("--compensate", choices=COMPENSATIONS, default=default["compensate"],
+                        help="warp each level's state by the camera rotation between frames (gyro, else poses) "
+                             "(default: %(default)s)")
+    parser.add_argument("--noise", choices=NOISE_MODELS, default=default["noise"],
+                        help="per-frame noise: fixed, robust (distrust frames whose innovation is far above the "
+                             "others'), learned (the model's trained noise heads) (default: %(default)s)")
+
+
+def fusion_config(args: argparse.Namespace):
+    """The FusionConfig of the parsed --levels/--compensate/--noise."""
+    from mipstereo.fusion import FusionConfig
+
+    return FusionConfig(args.levels, args.compensate, args.noise)
+
+
 def check_out_folder(out: Path) -> None:
     """Refuse ``--out`` at once (before any work) when it, or the nearest existing path above it, is a file."""
     existing = next((p for p in (out, *out.parents) if p.exists()), None)

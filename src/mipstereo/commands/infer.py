@@ -6,7 +6,13 @@ import argparse
 import sys
 from pathlib import Path
 
-from mipstereo.commands.common import add_model_arguments, check_out_folder, load_model_and_priors
+from mipstereo.commands.common import (
+    add_fusion_arguments,
+    add_model_arguments,
+    check_out_folder,
+    fusion_config,
+    load_model_and_priors,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -18,6 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", default="filter", choices=["filter", "smoother", "fixed-lag", "dense"],
                         help="filter is causal and streams (default: %(default)s)")
     parser.add_argument("--lag", type=int, default=None, help="look-ahead frames for --mode fixed-lag (required there)")
+    add_fusion_arguments(parser)
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--depth", choices=["png", "npy"], default=None,
                         help="also write depth: png = uint16 millimetres, npy = float32 metres (default: no depth)")
@@ -40,7 +47,8 @@ def run(args: argparse.Namespace) -> int:
     sources = resolve_sources([args.source], kitti_depth_root=args.kitti_depth)
     if len(sources) != 1:
         raise ValueError(f"{args.source} holds {len(sources)} sequences; infer takes one (pick a sub-folder)")
-    config = InferConfig(prior=args.prior, mode=args.mode, lag=args.lag, depth=args.depth,
+    config = InferConfig(prior=args.prior, mode=args.mode, lag=args.lag, **fusion_config(args).as_dict(),
+                         depth=args.depth,
                          previews=not args.no_previews, video=not args.no_video, batch_size=args.batch_size,
                          resume=args.resume, force=args.force, rerun=args.rerun)
     model, gp_priors = load_model_and_priors(args)

@@ -7,7 +7,15 @@ compensation), :mod:`.parameters` (per-level priors and noise heads), :mod:`.est
 docs/fusion.md.
 """
 
-from mipstereo.fusion.engine import COMPENSATIONS, MODES, NOISE_MODELS, FusionConfig, NoiseHead, fuse_offline
+from mipstereo.fusion.engine import (
+    COMPENSATIONS,
+    DEFAULT_FUSION,
+    MODES,
+    NOISE_MODELS,
+    FusionConfig,
+    NoiseHead,
+    fuse_offline,
+)
 from mipstereo.fusion.estimators import (
     EncodedSequence,
     FusionResult,
@@ -19,7 +27,7 @@ from mipstereo.fusion.estimators import (
 from mipstereo.fusion.parameters import FusionParameters
 from mipstereo.fusion.priors import PRIORS, PriorKind, default_prior, frame_rotations, get_prior, prior_inputs
 
-__all__ = ["PRIORS", "MODES", "COMPENSATIONS", "NOISE_MODELS", "FusionConfig", "FusionParameters", "NoiseHead",
-           "PriorKind", "EncodedSequence", "FusionResult", "SequenceEstimator", "StreamedFrame",
+__all__ = ["PRIORS", "MODES", "DEFAULT_FUSION", "COMPENSATIONS", "NOISE_MODELS", "FusionConfig", "FusionParameters",
+           "NoiseHead", "PriorKind", "EncodedSequence", "FusionResult", "SequenceEstimator", "StreamedFrame",
            "StreamingEstimator", "default_prior", "get_prior", "prior_inputs", "frame_rotations",
            "fuse_offline", "network_levels"]

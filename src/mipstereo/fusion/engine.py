@@ -41,7 +41,7 @@ from torch import Tensor, nn
 from mipstereo import gp
 from mipstereo.fusion.compensation import LevelWarps, warp
 
-__all__ = ["MODES", "COMPENSATIONS", "NOISE_MODELS", "FusionConfig", "LevelPosterior", "LevelWarps",
+__all__ = ["MODES", "COMPENSATIONS", "NOISE_MODELS", "DEFAULT_FUSION", "FusionConfig", "LevelPosterior", "LevelWarps",
            "NoiseHead", "CausalStepper", "fuse_offline", "fuse_dense"]
 
 MODES = ("smoother", "filter", "fixed-lag", "dense")
@@ -102,6 +102,10 @@ class FusionConfig:
     def as_dict(self) -> dict[str, str]:
         levels = self.levels if isinstance(self.levels, str) else ",".join(self.levels)
         return {"levels": levels, "compensate": self.compensate, "noise": self.noise}
+
+
+# What every command fuses unless told otherwise (the README's "Which fusion" section says why).
+DEFAULT_FUSION = FusionConfig()
 
 
 class NoiseHead(nn.Module):
