@@ -8,7 +8,10 @@ A *source* is one of:
   ``kitti_depth_root/{val,train}/DRIVE`` when that exists;
 - a EuRoC ``mav0`` folder, or a folder that holds one;
 - ``kitti-val:RAW_ROOT`` — the paper's KITTI validation split (13 drives, 15 segments), ground
-  truth from ``kitti_depth_root``.
+  truth from ``kitti_depth_root``;
+- a single stereo pair in a Middlebury layout (``im0.png``/``im1.png``[/``disp0.pfm``/``calib.txt``]
+  or OpenCV's ``NAMEL.jpg``/``NAMER.jpg``[/``NAMEGT.png``]) as a one-frame sequence, at full size, or
+  ``middlebury:PAIR_DIR:SCALE`` resized by SCALE (e.g. ``middlebury:aloe:0.25``).
 
 Each source yields ``(name, load)`` pairs where ``load()`` builds the :class:`Sequence`, so that a
 sequence that fails to load can be reported and skipped while the rest still run.
@@ -61,6 +64,9 @@ def resolve_sources(specs: list[str], kitti_depth_root: str | None = None) -> li
         if spec.startswith("synthetic:"):
             sources.append(_synthetic(spec))
             continue
+        if spec.startswith("middlebury:"):
+            sources.append(_middlebury_spec(spec))
+            continue
         if spec.startswith("kitti-val:"):
             sources.extend(_kitti_val(spec[len("kitti-val:"):], kitti_depth_root))
             continue
@@ -80,11 +86,13 @@ def _resolve_path(path: Path, kitti_depth_root: str | None) -> list[SequenceSour
         if (mav0 / "cam0").is_dir() and (mav0 / "cam1").is_dir():
             name = path.name if path.name != "mav0" else path.parent.name
             return [(name, lambda p=mav0: _load_euroc(p))]
+    if _is_pair_folder(path):
+        return [(path.name, lambda p=path: _load_middlebury(p, 1.0))]
     children = sorted(p for p in path.iterdir() if p.is_dir())
     found = [src for child in children for src in _resolve_child(child, kitti_depth_root)]
     if not found:
         raise ValueError(f"{path} is not a sequence folder (no frames.csv), a KITTI drive (no image_02), "
-                         "a EuRoC mav0, or a folder of those")
+                         "a EuRoC mav0, a stereo pair (im0.png + im1.png), or a folder of those")
     return found
 
 
@@ -101,6 +109,34 @@ def _kitti_val(raw_root: str, depth_root: str | None) -> list[SequenceSource]:
     if depth_root is None:
         raise ValueError("kitti-val:RAW_ROOT needs the depth annotations root too (--kitti-depth DIR)")
     return [(segment.name, segment.load) for segment in kitti.paper_val_split(raw_root, depth_root)]
+
+
+def _middlebury_spec(spec: str) -> SequenceSource:
+    body = spec[len("middlebury:"):]
+    head, sep, tail = body.rpartition(":")
+    try:
+        folder, scale = (head, float(tail)) if sep else (body, 1.0)
+    except ValueError:
+        folder, scale = body, 1.0
+    path = Path(folder)
+    if not _is_pair_folder(path):
+        raise FileNotFoundError(f"{spec}: {path} holds no stereo pair (expected im0.png + im1.png, or "
+                                "NAMEL.jpg + NAMER.jpg); the form is middlebury:PAIR_DIR[:SCALE]")
+    if not 0 < scale <= 8:
+        raise ValueError(f"{spec}: SCALE must be in (0, 8], e.g. 0.25; got {tail!r}")
+    return f"{path.name}@{scale:g}", lambda: _load_middlebury(path, scale)
+
+
+def _is_pair_folder(path: Path) -> bool:
+    from mipstereo.data import middlebury
+
+    return middlebury.find_pair(path) is not None
+
+
+def _load_middlebury(path: Path, scale: float) -> Sequence:
+    from mipstereo.data import middlebury
+
+    return middlebury.load(path, scale=scale)
 
 
 def _load_folder(path: Path) -> Sequence:
