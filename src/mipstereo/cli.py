@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "infer": ("infer", "write disparity/depth PNGs, previews and a video for one sequence"),
     "train": ("train", "train a network and its GP priors (stage 1 per frame, stage 2 joint on mini-sequences)"),
     "fit-prior": ("fit_prior", "fit GP hyperparameters to an unlabeled sequence by marginal likelihood"),
+    "adapt": ("adapt", "fine-tune a model on your own unlabelled pairs/sequences (self-supervised)"),
 }
 
 

@@ -1,0 +1,100 @@
+"""Middlebury Aloe (a real pair) before and after `mipstereo adapt`, beside OpenCV SGBM on the same crop.
+
+For each scale the pair is loaded with :func:`mipstereo.data.middlebury.load` (images area-resized,
+GT nearest-resized and scaled), centre-cropped to a multiple of the network's ``size_multiple`` (so
+network and SGBM see the same pixels and no padding), and scored with D1-all and EPE over the known
+GT pixels. ``adapt`` runs on the crop with its GT removed, so it cannot read it. SGBM is the
+project's baseline (:func:`mipstereo.evaluate._sgbm`, 5x5 blocks, 3-way SGBM, invalid = error), once
+with its default range (128 px, capped at half the width: the unmatched left band counts as error)
+and once with the range fitted to the GT maximum (rounded up to 16 px; it knows the GT, so it is
+SGBM's best case).
+
+    PYTHONPATH=src OMP_NUM_THREADS=1 python benchmarks/real_aloe.py --model dispnetc-small-synthetic \
+        --scales 0.25,0.5 --steps 300 --threads 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mipstereo import metrics, models
+from mipstereo.adapt import AdaptConfig, adapt
+from mipstereo.data import middlebury
+from mipstereo.data.sequence import Calibration, Sequence
+from mipstereo.evaluate import _sgbm
+from mipstereo.fusion import SequenceEstimator
+
+
+def centre_crop(seq: Sequence, multiple: int) -> Sequence:
+    """The largest centred crop whose sides are multiples of ``multiple``."""
+    h, w = seq.size
+    ch, cw = h // multiple * multiple, w // multiple * multiple
+    top, left = (h - ch) // 2, (w - cw) // 2
+    window = (slice(None), slice(top, top + ch), slice(left, left + cw))
+    c = seq.calib
+    calib = Calibration(fx=c.fx, fy=c.fy, cx=c.cx - left, cy=c.cy - top, baseline_m=c.baseline_m, width=cw, height=ch)
+    return Sequence(left=np.asarray(seq.left)[window], right=np.asarray(seq.right)[window], times=seq.times,
+                    calib=calib, disparity=np.asarray(seq.disparity)[window], name=f"{seq.name}-{ch}x{cw}")
+
+
+def score(pred: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
+    return float(metrics.d1_all(pred, gt)), float(metrics.epe(pred, gt))
+
+
+def predict(model: torch.nn.Module, seq: Sequence) -> np.ndarray:
+    return SequenceEstimator(model, prior="none").run(seq).disparity
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    return f"{platform.node()} {cpu}, {os.cpu_count()} CPUs, torch {torch.__version__} ({torch.get_num_threads()} threads)"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", default="dispnetc-small-synthetic")
+    parser.add_argument("--root", type=Path, default=Path("../shared/realdata/aloe"),
+                        help="folder with aloeL.jpg, aloeR.jpg, aloeGT.png (or im0/im1/disp0)")
+    parser.add_argument("--scales", default="0.25,0.5")
+    parser.add_argument("--steps", type=int, default=AdaptConfig().steps)
+    parser.add_argument("--lr", type=float, default=AdaptConfig().lr)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    print(f"# Aloe before/after adapt — {machine()}; model {args.model}; adapt {args.steps} steps, lr {args.lr:g}")
+    print("| scale | crop | GT range px | SGBM D1 % | SGBM EPE | SGBM fit-range D1 % | SGBM fit-range EPE | model D1 % "
+          "| model EPE | adapted D1 % | adapted EPE | D1 change | adapt s |")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for scale in (float(s) for s in args.scales.split(",")):
+        model = models.load(args.model)
+        seq = centre_crop(middlebury.load(args.root, scale=scale), int(model.size_multiple))
+        gt = np.asarray(seq.disparity)
+        known = gt[gt > 0]
+        sgbm = score(_sgbm(seq)[0], gt)
+        sgbm_fit = score(_sgbm(seq, max_disparity=int(np.ceil(known.max() / 16) * 16))[0], gt)
+        before = score(predict(model, seq), gt)
+        blind = replace(seq, disparity=None)  # adapt never sees the GT
+        start = time.perf_counter()
+        with tempfile.TemporaryDirectory() as tmp:
+            adapt(model, [blind], Path(tmp) / "adapted.pt", AdaptConfig(steps=args.steps, lr=args.lr),
+                  base_name=args.model, progress=False)
+            adapted = models.load(Path(tmp) / "adapted.pt")
+        seconds = time.perf_counter() - start
+        after = score(predict(adapted, seq), gt)
+        change = 100 * (after[0] - before[0]) / before[0]
+        print(f"| {scale:g} | {seq.size[0]}x{seq.size[1]} | {known.min():.1f}-{known.max():.1f} | {sgbm[0]:.1f} | "
+              f"{sgbm[1]:.2f} | {sgbm_fit[0]:.1f} | {sgbm_fit[1]:.2f} | {before[0]:.1f} | {before[1]:.2f} | {after[0]:.1f} | {after[1]:.2f} | "
+              f"{change:+.0f} % | {seconds:.0f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()

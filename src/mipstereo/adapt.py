@@ -1,0 +1,414 @@
+"""Self-supervised fine-tuning of a stereo network on a user's own unlabelled pairs and sequences.
+
+``adapt(model, sequences, out, config)`` fine-tunes ``model`` for ``config.steps`` Adam steps and
+writes ``out`` (a mipstereo checkpoint with the model's GP priors, loadable by
+:func:`mipstereo.models.load`) and a Markdown card ``out`` with suffix ``.md`` beside it. Ground
+truth, when a sequence carries it, is never read.
+
+Loss of one sample (losses in :mod:`mipstereo.training.self_supervised`)::
+
+    mean over scales s of  photometric(d_s) on left-right consistent pixels
+                           + smoothness_weight * edge-aware smoothness(d_s)
+    + temporal_weight * mean |d_0 - d_fused|                (sequences of >= 2 frames)
+
+where d_s are the network's first ``config.scales`` multiscale outputs upsampled to the input size
+(coarse scales see large disparity errors that the full-resolution warp alone cannot pull in),
+and d_fused is the GP-fused prediction of the current network (:class:`mipstereo.fusion.
+SequenceEstimator`, smoother, the model's ``gyro`` prior when the sequence has a gyro stream,
+else ``time``), recomputed every ``config.target_every`` steps under no_grad and used as a fixed
+target: it asks each frame's estimate to agree with what its neighbours in time say.
+
+Runs are resumable: every ``config.checkpoint_every`` steps a checkpoint pair is written atomically
+into ``OUT.adapt/`` (the format of :mod:`mipstereo.training.checkpoints`); ``resume=True`` continues
+from the newest one, and a run without ``resume`` clears what a failed run left there. The frame of
+each step is drawn from a generator seeded by ``(seed, step)``, so a resumed run sees the frames an
+uninterrupted one would.
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+import platform
+import shlex
+import shutil
+import sys
+import time
+import warnings
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from tqdm.auto import tqdm
+
+from mipstereo.atomic import atomic_write_text
+from mipstereo.data.sequence import Sequence
+from mipstereo.models import save_checkpoint
+from mipstereo.models.protocol import crop_padding, pad_to_multiple
+from mipstereo.training import checkpoints
+from mipstereo.training.self_supervised import (
+    SSIM_WEIGHT,
+    flipped_right_disparity,
+    left_right_consistent,
+    photometric_error,
+    smoothness_loss,
+)
+
+__all__ = ["AdaptConfig", "adapt", "card_path", "work_folder"]
+
+
+@dataclass(frozen=True)
+class AdaptConfig:
+    """Settings of an adaptation run (the CLI's options map one to one)."""
+
+    steps: int = 300  # a few minutes on one CPU thread at 1/4-size Middlebury; enough to move a pair's D1 a lot
+    lr: float = 1e-4  # Monodepth's Adam rate; higher rates let the photometric loss collapse texture-less regions
+    pairs_per_step: int = 1  # a single pair or a short sequence is the typical input: more adds no new data
+    crop: tuple[int, int] | None = None  # random HxW crops of larger frames (None: whole frames), for memory
+    ssim_weight: float = SSIM_WEIGHT  # Monodepth's 0.85 SSIM / 0.15 L1
+    smoothness_weight: float = 1e-3  # Monodepth2's weight on the mean-normalised disparity
+    temporal_weight: float = 0.01  # small: the fused target is the network's own estimate, only smoother in time
+    target_every: int = 100  # steps between recomputing the fused targets (a full pass over each sequence)
+    scales: int = 4  # multiscale outputs in the photometric loss (full, 1/4, 1/8, 1/16 for DispNetC)
+    checkpoint_every: int = 50  # steps between resumable checkpoints
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "pairs_per_step", "target_every", "scales", "checkpoint_every"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"adapt: {name} must be >= 1, got {getattr(self, name)!r}")
+        for name in ("lr", "ssim_weight", "smoothness_weight", "temporal_weight"):
+            value = float(getattr(self, name))
+            if not np.isfinite(value) or value < 0 or (name == "lr" and value == 0):
+                raise ValueError(f"adapt: {name} must be a finite number >= 0 (lr > 0), got {value!r}")
+        if self.ssim_weight > 1:
+            raise ValueError(f"adapt: ssim_weight is a fraction in [0, 1], got {self.ssim_weight!r}")
+
+
+def work_folder(out: Path) -> Path:
+    """Where the resumable checkpoints of a run writing ``out`` live: ``OUT.adapt/``."""
+    return out.with_name(out.name + ".adapt")
+
+
+def card_path(out: Path) -> Path:
+    """The Markdown card beside the checkpoint ``out``."""
+    return out.with_suffix(".md")
+
+
+# ----------------------------------------------------------------------------------------------------
+# samples
+
+
+@dataclass
+class _Targets:
+    """GP-fused disparity [N, H, W] px per sequence index (sequences of >= 2 frames only) and its prior."""
+
+    disparity: dict[int, np.ndarray]
+    priors: dict[int, str]
+
+
+def _temporal_prior(seq: Sequence) -> str | None:
+    if len(seq) < 2:
+        return None
+    return "gyro" if seq.gyro is not None else "time"
+
+
+def _fused_targets(model: nn.Module, sequences: list[Sequence], priors: dict[str, dict], batch_size: int) -> _Targets:
+    from mipstereo.fusion import SequenceEstimator
+
+    out, used = {}, {}
+    for k, seq in enumerate(sequences):
+        prior = _temporal_prior(seq)
+        if prior is None:
+            continue
+        estimator = SequenceEstimator(model, prior=prior, mode="smoother", gp_prior=priors.get(prior),
+                                      batch_size=batch_size)
+        out[k], used[k] = estimator.run(seq).disparity.astype(np.float32), prior
+    model.train()
+    return _Targets(out, used)
+
+
+def _draw(sequences: list[Sequence], config: AdaptConfig, step: int) -> list[tuple[int, int, int, int]]:
+    """(sequence, frame, top, left) of each sample of ``step``; crops at multiples of 1 px."""
+    rng = np.random.default_rng([config.seed, step])
+    sizes = np.array([len(s) for s in sequences], dtype=np.float64)
+    samples = []
+    for _ in range(config.pairs_per_step):
+        k = int(rng.choice(len(sequences), p=sizes / sizes.sum()))
+        i = int(rng.integers(len(sequences[k])))
+        h, w = sequences[k].size
+        ch, cw = config.crop if config.crop is not None else (h, w)
+        samples.append((k, i, int(rng.integers(h - min(ch, h) + 1)), int(rng.integers(w - min(cw, w) + 1))))
+    return samples
+
+
+def _batch(sequences: list[Sequence], samples: list, config: AdaptConfig, targets: _Targets,
+           device: torch.device) -> tuple[Tensor, Tensor, Tensor | None]:
+    """left, right [B, 3, h, w] in [0, 1] and the fused target [B, h, w] px (None if some sample has none)."""
+    lefts, rights, fused = [], [], []
+    for k, i, top, left in samples:
+        seq = sequences[k]
+        h, w = seq.size
+        ch, cw = config.crop if config.crop is not None else (h, w)
+        window = (slice(top, top + min(ch, h)), slice(left, left + min(cw, w)))
+        lefts.append(np.asarray(seq.left[i])[window])
+        rights.append(np.asarray(seq.right[i])[window])
+        fused.append(targets.disparity[k][i][window] if k in targets.disparity else None)
+    if len({x.shape for x in lefts}) > 1:
+        raise ValueError("adapt: frames of different sizes in one batch; give --crop HxW or --pairs-per-step 1")
+
+    def tensor(images: list[np.ndarray]) -> Tensor:
+        return torch.from_numpy(np.stack(images)).to(device).permute(0, 3, 1, 2).float().div_(255.0)
+
+    target = None if any(f is None for f in fused) else torch.from_numpy(np.stack(fused)).to(device)
+    return tensor(lefts), tensor(rights), target
+
+
+# ----------------------------------------------------------------------------------------------------
+# the loss
+
+
+def _multiscale(model: nn.Module, left: Tensor, right: Tensor, scales: int) -> list[Tensor]:
+    """The first ``scales`` multiscale outputs, each upsampled to [B, H, W] px of the input."""
+    multiple = int(model.size_multiple)
+    left_p, pad = pad_to_multiple(left, multiple)
+    right_p, _ = pad_to_multiple(right, multiple)
+    outputs = model.decode(*model.encode(left_p, right_p), multiscale=True)[:scales]
+    size = left_p.shape[-2:]
+    full = [o if o.shape[-2:] == size else F.interpolate(o[:, None], size=size, mode="bilinear",
+                                                         align_corners=False)[:, 0] for o in outputs]
+    return [crop_padding(o, pad) for o in full]
+
+
+def _padded_forward(model: nn.Module):
+    """``model`` as a function of images of any size: pad to its multiple, run, crop back."""
+
+    def forward(left: Tensor, right: Tensor) -> Tensor:
+        left_p, pad = pad_to_multiple(left, int(model.size_multiple))
+        right_p, _ = pad_to_multiple(right, int(model.size_multiple))
+        return crop_padding(model(left_p, right_p), pad)
+
+    return forward
+
+
+def loss_terms(model: nn.Module, left: Tensor, right: Tensor, target: Tensor | None,
+               config: AdaptConfig) -> dict[str, Tensor]:
+    """The loss of one batch and its parts: ``{"loss", "photometric", "smoothness", "temporal", "masked"}``.
+
+    left, right: [B, 3, H, W] RGB in [0, 1]; target: fused disparity [B, H, W] px or None.
+    ``masked``: fraction of pixels the left-right check and the image border removed.
+    """
+    disparities = _multiscale(model, left, right, config.scales)
+    with torch.no_grad():
+        right_view = flipped_right_disparity(_padded_forward(model), left, right)
+        consistent = left_right_consistent(disparities[0].detach(), right_view)
+    photometric = left.new_zeros(())
+    smoothness = left.new_zeros(())
+    masked = left.new_zeros(())
+    for d in disparities:
+        error, inside = photometric_error(left, right, d, alpha=config.ssim_weight)
+        mask = (inside & consistent[:, 1:-1, 1:-1]).float()
+        photometric = photometric + (error * mask).sum() / mask.sum().clamp_min(1.0)
+        smoothness = smoothness + smoothness_loss(d, left).mean()
+        masked = masked + 1 - mask.mean()
+    n = len(disparities)
+    photometric, smoothness, masked = photometric / n, smoothness / n, masked / n
+    temporal = left.new_zeros(()) if target is None else (disparities[0] - target).abs().mean()
+    loss = photometric + config.smoothness_weight * smoothness + config.temporal_weight * temporal
+    return {"loss": loss, "photometric": photometric.detach(), "smoothness": smoothness.detach(),
+            "temporal": temporal.detach(), "masked": masked.detach()}
+
+
+# ----------------------------------------------------------------------------------------------------
+# the run
+
+
+def _prepare(out: Path, resume: bool, force: bool) -> Path:
+    if out.exists() and not force:
+        raise FileExistsError(f"{out} exists; pass --force to replace it or choose another --out")
+    if not out.parent.is_dir():
+        raise FileNotFoundError(f"cannot write {out}: folder {out.parent} does not exist")
+    folder = work_folder(out)
+    if not resume and folder.exists():
+        if checkpoints.list_checkpoints(folder):
+            print(f"adapt: discarding the checkpoints of an earlier run in {folder} (pass --resume to continue it)",
+                  file=sys.stderr)
+        shutil.rmtree(folder)
+    return folder
+
+
+def _resume_state(folder: Path, model: nn.Module, optimizer: torch.optim.Optimizer, config: AdaptConfig,
+                  names: list[str]) -> dict[str, Any] | None:
+    if not checkpoints.list_checkpoints(folder):
+        warnings.warn(f"adapt --resume: no checkpoint in {folder}; starting at step 0", RuntimeWarning, stacklevel=3)
+        return None
+    ckpt = checkpoints.load_latest(folder)
+    state = ckpt.state
+    for key, now in (("config", _config_dict(config)), ("sources", names)):
+        if state.get(key) != now:
+            raise ValueError(f"cannot resume {ckpt.state_path}: its {key} {state.get(key)!r} differs from this "
+                             f"run's {now!r}; run again with the same options, or without --resume")
+    model.load_state_dict(ckpt.network.state_dict())
+    optimizer.load_state_dict(state["optimizer"])
+    return state
+
+
+def _config_dict(config: AdaptConfig) -> dict[str, Any]:
+    data = asdict(config)
+    data["crop"] = None if config.crop is None else list(config.crop)
+    return data
+
+
+def adapt(model: nn.Module, sequences: list[Sequence], out: str | os.PathLike, config: AdaptConfig = AdaptConfig(),
+          *, priors: dict[str, dict] | None = None, base_name: str = "", resume: bool = False, force: bool = False,
+          progress: bool = True, command: str | None = None, network_batch: int = 4) -> Path:
+    """Fine-tune ``model`` on ``sequences`` without ground truth; write ``out`` and its card; return ``out``.
+
+    Args:
+        model: a fusable network (``encode``/``decode(multiscale=True)``, ``size_multiple``), on the device
+            to train on; it is modified in place.
+        sequences: rectified pairs/sequences (their ``disparity`` is never read).
+        out: the checkpoint to write (its folder must exist); the card goes to ``out`` with suffix ``.md``.
+        config: see :class:`AdaptConfig`.
+        priors: GP hyperparameters (prior name -> dict) stored with the result and used for the fused
+            targets; default ``model.priors``.
+        base_name: what ``model`` was loaded as, for the card.
+        resume: continue from the newest checkpoint in ``OUT.adapt/``.
+        force: replace an existing ``out``.
+        command: the command line, for the card (default: ``sys.argv``).
+        network_batch: frames per network batch when computing the fused targets.
+    """
+    out = Path(out)
+    if not sequences:
+        raise ValueError("adapt: no sequences to adapt on")
+    folder = _prepare(out, resume, force)
+    priors = dict(getattr(model, "priors", {}) if priors is None else priors)
+    names = [s.name for s in sequences]
+    device = next(model.parameters()).device
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    state = _resume_state(folder, model, optimizer, config, names) if resume else None
+    step = 0 if state is None else int(state["step"])
+    log: list[dict[str, float]] = [] if state is None else list(state["log"])
+    elapsed = 0.0 if state is None else float(state["elapsed_s"])
+    model.train()
+    targets = _Targets({}, {})
+    bar = tqdm(total=config.steps, initial=step, desc="adapt", unit="step", disable=not progress)
+    start = time.perf_counter() - elapsed
+    with bar:
+        while step < config.steps:
+            if (step % config.target_every == 0 or not targets.disparity) and config.temporal_weight > 0:
+                targets = _fused_targets(model, sequences, priors, network_batch)
+            left, right, target = _batch(sequences, _draw(sequences, config, step), config, targets, device)
+            terms = loss_terms(model, left, right, target, config)
+            optimizer.zero_grad(set_to_none=True)
+            terms["loss"].backward()
+            optimizer.step()
+            step += 1
+            log.append({"step": step, **{k: float(v.detach()) for k, v in terms.items()}})
+            bar.update(1)
+            bar.set_postfix(loss=f"{log[-1]['loss']:.4f}", masked=f"{log[-1]['masked']:.2f}")
+            if step % config.checkpoint_every == 0 and step < config.steps:
+                _save_state(folder, model, priors, optimizer, config, names, step, log, time.perf_counter() - start)
+    elapsed = time.perf_counter() - start
+    model.eval()
+    metadata = _metadata(model, config, sequences, base_name, log, elapsed, command, targets)
+    atomic_write_text(card_path(out), _card(out, metadata))
+    save_checkpoint(out, model, priors=priors, metadata=metadata)
+    shutil.rmtree(folder, ignore_errors=True)
+    return out
+
+
+def _save_state(folder: Path, model: nn.Module, priors: dict, optimizer: torch.optim.Optimizer,
+                config: AdaptConfig, names: list[str], step: int, log: list, elapsed: float) -> None:
+    state = {"step": step, "optimizer": optimizer.state_dict(), "scheduler": {"kind": "constant"},
+             "gp_state": {}, "rng": {"note": "frames are drawn from (seed, step)"}, "log": log,
+             "elapsed_s": elapsed, "config": _config_dict(config), "sources": names}
+    checkpoints.write_checkpoint(folder, model, priors, {"adapting": True}, state)
+
+
+# ----------------------------------------------------------------------------------------------------
+# provenance and the card
+
+
+def _metadata(model: nn.Module, config: AdaptConfig, sequences: list[Sequence], base_name: str, log: list,
+              elapsed: float, command: str | None, targets: _Targets) -> dict[str, Any]:
+    from mipstereo.training.loop import _git_commit
+
+    base = {k: v for k, v in (getattr(model, "metadata", None) or {}).items() if k != "adapt"}
+    device = next(model.parameters()).device
+    return {
+        **base,
+        "adapt": {
+            "adapted_from": base_name or base.get("bundled", ""),
+            "sources": [{"name": s.name, "frames": len(s), "size_hw": list(s.size),
+                         "temporal_prior": targets.priors.get(k)} for k, s in enumerate(sequences)],
+            "config": _config_dict(config),
+            "steps": len(log),
+            "loss_summary": _loss_summary(log),
+            "wall_time_s": round(elapsed, 1),
+            "command": command if command is not None else shlex.join(["mipstereo", *sys.argv[1:]]),
+            "git_commit": _git_commit(),
+            "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+            "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+                        "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+                        "device": str(device), "torch": str(torch.__version__),
+                        **({"gpu": torch.cuda.get_device_name(device)} if device.type == "cuda" else {})},
+        },
+    }
+
+
+def _loss_summary(log: list[dict[str, float]]) -> dict[str, Any]:
+    """Mean loss terms over the first and last tenth of the steps, and ten evenly spaced points."""
+    if not log:
+        return {}
+    tenth = max(1, len(log) // 10)
+    keys = ("loss", "photometric", "smoothness", "temporal", "masked")
+    first = {k: float(np.mean([r[k] for r in log[:tenth]])) for k in keys}
+    last = {k: float(np.mean([r[k] for r in log[-tenth:]])) for k in keys}
+    picks = np.unique(np.linspace(0, len(log) - 1, min(10, len(log))).round().astype(int))
+    return {"first_tenth": first, "last_tenth": last,
+            "curve": [[int(log[i]["step"]), round(float(log[i]["loss"]), 5)] for i in picks]}
+
+
+def _card(out: Path, metadata: dict[str, Any]) -> str:
+    info = metadata["adapt"]
+    summary = info["loss_summary"]
+    sources = "\n".join(f"- `{s['name']}`: {s['frames']} frame(s) at {s['size_hw'][0]}x{s['size_hw'][1]}"
+                        + (f", temporal target from the `{s['temporal_prior']}` prior" if s["temporal_prior"] else "")
+                        for s in info["sources"])
+    rows = "\n".join(f"| {k} | {summary['first_tenth'][k]:.5f} | {summary['last_tenth'][k]:.5f} |"
+                     for k in summary.get("first_tenth", {}))
+    curve = ", ".join(f"{s}: {v:.4f}" for s, v in summary.get("curve", []))
+    config = "\n".join(f"- {k} = {v!r}" for k, v in info["config"].items())
+    machine = ", ".join(f"{k} {v}" for k, v in info["machine"].items())
+    return f"""# {out.stem}: `{info['adapted_from'] or 'a model'}` adapted without ground truth
+
+`mipstereo adapt` fine-tuned the network self-supervised (photometric SSIM + L1 loss of the right image
+warped into the left, left-right consistency mask, edge-aware smoothness, and for sequences a temporal
+target from the GP-fused prediction). No ground truth was read. The GP priors are the base model's,
+unchanged.
+
+## Adapted on
+{sources}
+
+## Run
+- steps: {info['steps']}, wall time {info['wall_time_s']} s, {info['date']}
+- command: `{info['command']}`
+- commit: {info['git_commit'] or 'unknown (not a git checkout)'}
+- machine: {machine}
+
+## Settings
+{config}
+
+## Loss (means over the first and last tenth of the steps)
+| term | first | last |
+|---|---|---|
+{rows}
+
+Loss curve (step: loss): {curve}
+"""
+

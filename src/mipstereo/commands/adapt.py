@@ -1,0 +1,55 @@
+"""``mipstereo adapt SEQ... --out M2.pt``: self-supervised fine-tuning on unlabelled pairs and sequences."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from mipstereo.commands.common import add_model_arguments, load_model_and_priors
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from mipstereo.adapt import AdaptConfig
+
+    defaults = AdaptConfig()
+    parser.add_argument("sources", nargs="+", metavar="SEQ",
+                        help="what to adapt on: folder-format sequences, KITTI drives, EuRoC mav0s, stereo pairs "
+                             "(im0.png + im1.png, or middlebury:DIR:SCALE), synthetic:PRESET...; GT is never read")
+    add_model_arguments(parser)
+    parser.add_argument("--out", type=Path, required=True, help="the adapted checkpoint to write (M2.pt); "
+                        "its card goes beside it (M2.md)")
+    parser.add_argument("--steps", type=int, default=defaults.steps, help=f"Adam steps (default {defaults.steps})")
+    parser.add_argument("--lr", type=float, default=defaults.lr, help=f"learning rate (default {defaults.lr:g})")
+    parser.add_argument("--pairs-per-step", type=int, default=defaults.pairs_per_step,
+                        help=f"stereo pairs per Adam step (default {defaults.pairs_per_step})")
+    parser.add_argument("--crop", default=None, metavar="HxW", help="train on random crops of this size")
+    parser.add_argument("--smoothness-weight", type=float, default=defaults.smoothness_weight)
+    parser.add_argument("--temporal-weight", type=float, default=defaults.temporal_weight,
+                        help="weight of the GP-fused temporal target (sequences only; 0 = off)")
+    parser.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every, metavar="K",
+                        help=f"write a resumable checkpoint every K steps (default {defaults.checkpoint_every})")
+    parser.add_argument("--seed", type=int, default=defaults.seed)
+    parser.add_argument("--threads", type=int, default=None, help="CPU threads for torch (default: torch's)")
+    parser.add_argument("--resume", action="store_true", help="continue an interrupted run writing --out")
+    parser.add_argument("--force", action="store_true", help="replace an existing --out")
+    parser.add_argument("--kitti-depth", default=None, metavar="DIR", help=argparse.SUPPRESS)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from mipstereo.adapt import AdaptConfig, adapt, card_path
+    from mipstereo.sources import parse_size, resolve_sources
+
+    if args.threads is not None:
+        torch.set_num_threads(max(1, args.threads))
+    config = AdaptConfig(steps=args.steps, lr=args.lr, pairs_per_step=args.pairs_per_step,
+                         crop=None if args.crop is None else parse_size(args.crop),
+                         smoothness_weight=args.smoothness_weight, temporal_weight=args.temporal_weight,
+                         checkpoint_every=args.checkpoint_every, seed=args.seed)
+    sequences = [load() for _, load in resolve_sources(args.sources, kitti_depth_root=args.kitti_depth)]
+    model, priors = load_model_and_priors(args)
+    out = adapt(model, sequences, args.out, config, priors=priors, base_name=args.model, resume=args.resume,
+                force=args.force, network_batch=args.batch_size)
+    print(f"wrote {out} and {card_path(out)}")
+    return 0
