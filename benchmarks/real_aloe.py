@@ -56,7 +56,8 @@ def predict(model: torch.nn.Module, seq: Sequence) -> np.ndarray:
 
 def machine() -> str:
     cpu = platform.processor() or platform.machine()
-    return f"{platform.node()} {cpu}, {os.cpu_count()} CPUs, torch {torch.__version__} ({torch.get_num_threads()} threads)"
+    threads = torch.get_num_threads()
+    return f"{platform.node()} {cpu}, {os.cpu_count()} CPUs, torch {torch.__version__} ({threads} threads)"
 
 
 def main() -> None:
@@ -91,9 +92,10 @@ def main() -> None:
         seconds = time.perf_counter() - start
         after = score(predict(adapted, seq), gt)
         change = 100 * (after[0] - before[0]) / before[0]
-        print(f"| {scale:g} | {seq.size[0]}x{seq.size[1]} | {known.min():.1f}-{known.max():.1f} | {sgbm[0]:.1f} | "
-              f"{sgbm[1]:.2f} | {sgbm_fit[0]:.1f} | {sgbm_fit[1]:.2f} | {before[0]:.1f} | {before[1]:.2f} | {after[0]:.1f} | {after[1]:.2f} | "
-              f"{change:+.0f} % | {seconds:.0f} |", flush=True)
+        cells = [f"{scale:g}", f"{seq.size[0]}x{seq.size[1]}", f"{known.min():.1f}-{known.max():.1f}",
+                 *(f"{d1:.1f} | {epe:.2f}" for d1, epe in (sgbm, sgbm_fit, before, after)),
+                 f"{change:+.0f} %", f"{seconds:.0f}"]
+        print("| " + " | ".join(cells) + " |", flush=True)
 
 
 if __name__ == "__main__":
