@@ -22,7 +22,11 @@ Runs are resumable: every ``config.checkpoint_every`` steps a checkpoint pair is
 into ``OUT.adapt/`` (the format of :mod:`mipstereo.training.checkpoints`); ``resume=True`` continues
 from the newest one, and a run without ``resume`` clears what a failed run left there. The frame of
 each step is drawn from a generator seeded by ``(seed, step)``, so a resumed run sees the frames an
-uninterrupted one would.
+uninterrupted one would. (The fused targets of sequences are recomputed from the resumed network,
+so there a resumed run can differ slightly from an uninterrupted one.)
+
+Metadata of the result: ``trained_by = "mipstereo adapt"``, ``adapt`` (sources, settings, steps, loss
+summary, command, commit, machine, date, wall time) and ``base_metadata`` (the base model's).
 """
 
 from __future__ import annotations
@@ -296,11 +300,12 @@ def adapt(model: nn.Module, sequences: list[Sequence], out: str | os.PathLike, c
     elapsed = 0.0 if state is None else float(state["elapsed_s"])
     model.train()
     targets = _Targets({}, {})
+    temporal = config.temporal_weight > 0 and any(_temporal_prior(s) for s in sequences)
     bar = tqdm(total=config.steps, initial=step, desc="adapt", unit="step", disable=not progress)
     start = time.perf_counter() - elapsed
     with bar:
         while step < config.steps:
-            if (step % config.target_every == 0 or not targets.disparity) and config.temporal_weight > 0:
+            if temporal and (step % config.target_every == 0 or not targets.disparity):
                 targets = _fused_targets(model, sequences, priors, network_batch)
             left, right, target = _batch(sequences, _draw(sequences, config, step), config, targets, device)
             terms = loss_terms(model, left, right, target, config)
@@ -338,12 +343,12 @@ def _metadata(model: nn.Module, config: AdaptConfig, sequences: list[Sequence], 
               elapsed: float, command: str | None, targets: _Targets) -> dict[str, Any]:
     from mipstereo.training.loop import _git_commit
 
-    base = {k: v for k, v in (getattr(model, "metadata", None) or {}).items() if k != "adapt"}
     device = next(model.parameters()).device
     return {
-        **base,
+        "trained_by": "mipstereo adapt",
+        "base_metadata": dict(getattr(model, "metadata", None) or {}),
         "adapt": {
-            "adapted_from": base_name or base.get("bundled", ""),
+            "adapted_from": base_name or (getattr(model, "metadata", None) or {}).get("bundled", ""),
             "sources": [{"name": s.name, "frames": len(s), "size_hw": list(s.size),
                          "temporal_prior": targets.priors.get(k)} for k, s in enumerate(sequences)],
             "config": _config_dict(config),

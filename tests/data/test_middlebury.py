@@ -150,3 +150,36 @@ def test_ground_truth_of_another_size_is_refused(tmp_path, rng):
 def test_folder_without_a_pair(tmp_path):
     with pytest.raises(FileNotFoundError, match="no stereo pair"):
         middlebury.load(tmp_path)
+
+
+def test_evaluate_and_infer_take_the_pair_folder(tmp_path, one_torch_thread, capsys):
+    """The CLI scores the bundled Aloe against its GT and writes its disparity; the reference is the
+    network run directly on the padded pair and D1/EPE computed by hand from the PFM."""
+    import json
+
+    import torch
+
+    from mipstereo import models
+    from mipstereo.cli import main
+    from mipstereo.infer import read_disparity_png
+
+    model = models.load("dispnetc-small-synthetic")
+    left, right = (torch.from_numpy(cv2.cvtColor(cv2.imread(str(ALOE / f)), cv2.COLOR_BGR2RGB)).permute(2, 0, 1)[None]
+                   .float() / 255 for f in ("im0.png", "im1.png"))
+    pad = (0, 192 - 160, 0, 192 - 139)
+    with torch.no_grad():
+        direct = model(torch.nn.functional.pad(left, pad, mode="replicate"),
+                       torch.nn.functional.pad(right, pad, mode="replicate"))[0, :139, :160].numpy()
+    gt = cv2.imread(str(ALOE / "disp0.pfm"), cv2.IMREAD_UNCHANGED)
+    known = np.isfinite(gt)
+    error = np.abs(direct - gt)[known]
+    d1 = 100 * np.mean((error > 3) & (error > 0.05 * gt[known]))
+
+    assert main(["evaluate", str(ALOE), "--priors", "none", "--out", str(tmp_path / "ev"), "--no-figures"]) == 0
+    row = next(r for r in json.loads((tmp_path / "ev" / "results.json").read_text()) if r["sequence"] == "aloe-eighth")
+    assert row["sequence"] == "aloe-eighth" and row["n_frames"] == 1
+    assert row["d1_all"] == pytest.approx(d1, abs=0.05) and row["epe"] == pytest.approx(error.mean(), rel=1e-3)
+
+    assert main(["infer", str(ALOE), "--prior", "none", "--out", str(tmp_path / "inf"), "--no-video"]) == 0
+    written = read_disparity_png(tmp_path / "inf" / "disparity" / "000000.png")
+    np.testing.assert_allclose(written, np.clip(direct, 0, None), atol=1 / 256 + 1e-4)
