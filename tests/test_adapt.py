@@ -137,3 +137,21 @@ def test_bad_options_are_clear_errors(tmp_path, capsys):
     assert "no such sequence" in capsys.readouterr().err
     assert main(["adapt", str(ALOE), "--out", str(tmp_path / "no" / "m.pt"), "--steps", "1"]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_online_estimates_each_frame_before_adapting_on_it(tmp_path, one_torch_thread):
+    from mipstereo.data import synthetic
+    from mipstereo.fusion import SequenceEstimator
+
+    seq = synthetic.render("handheld", 2, size=(64, 128), seed=3)
+    plain = SequenceEstimator(models.load(BASE), prior="none").run(seq).disparity
+    out = tmp_path / "online.pt"
+    result, = adapt_module.adapt_online(models.load(BASE), [seq], AdaptConfig(), steps_per_frame=2, out=out,
+                                        progress=False)
+    # frame 0 is estimated by the untouched network; frame 1 by the network after 2 steps on frame 0
+    np.testing.assert_allclose(result.disparity[0], plain[0], atol=1e-4)
+    assert np.abs(result.disparity[1] - plain[1]).max() > 1e-3
+    assert len(result.log) == 4 and result.seconds.shape == (2,)
+    info = models.load(out).metadata["adapt"]
+    assert info["online_steps_per_frame"] == 2 and "online" in card_path(out).read_text()

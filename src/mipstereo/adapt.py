@@ -39,7 +39,7 @@ import shutil
 import sys
 import time
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -62,7 +62,7 @@ from mipstereo.training.self_supervised import (
     smoothness_loss,
 )
 
-__all__ = ["AdaptConfig", "adapt", "card_path", "work_folder"]
+__all__ = ["AdaptConfig", "OnlineResult", "adapt", "adapt_online", "card_path", "work_folder"]
 
 
 @dataclass(frozen=True)
@@ -232,6 +232,8 @@ def loss_terms(model: nn.Module, left: Tensor, right: Tensor, target: Tensor | N
 
 
 def _prepare(out: Path, resume: bool, force: bool) -> Path:
+    if out.suffix == ".md":
+        raise ValueError(f"adapt: --out {out} would be overwritten by its own card; give a .pt path")
     if out.exists() and not force:
         raise FileExistsError(f"{out} exists; pass --force to replace it or choose another --out")
     if not out.parent.is_dir():
@@ -289,6 +291,7 @@ def adapt(model: nn.Module, sequences: list[Sequence], out: str | os.PathLike, c
     out = Path(out)
     if not sequences:
         raise ValueError("adapt: no sequences to adapt on")
+
     folder = _prepare(out, resume, force)
     priors = dict(getattr(model, "priors", {}) if priors is None else priors)
     names = [s.name for s in sequences]
@@ -308,23 +311,86 @@ def adapt(model: nn.Module, sequences: list[Sequence], out: str | os.PathLike, c
             if temporal and (step % config.target_every == 0 or not targets.disparity):
                 targets = _fused_targets(model, sequences, priors, network_batch)
             left, right, target = _batch(sequences, _draw(sequences, config, step), config, targets, device)
-            terms = loss_terms(model, left, right, target, config)
-            optimizer.zero_grad(set_to_none=True)
-            terms["loss"].backward()
-            optimizer.step()
             step += 1
-            log.append({"step": step, **{k: float(v.detach()) for k, v in terms.items()}})
+            log.append({"step": step, **_step(model, optimizer, left, right, target, config)})
             bar.update(1)
             bar.set_postfix(loss=f"{log[-1]['loss']:.4f}", masked=f"{log[-1]['masked']:.2f}")
             if step % config.checkpoint_every == 0 and step < config.steps:
                 _save_state(folder, model, priors, optimizer, config, names, step, log, time.perf_counter() - start)
     elapsed = time.perf_counter() - start
     model.eval()
-    metadata = _metadata(model, config, sequences, base_name, log, elapsed, command, targets)
+    _write_result(out, model, priors, _metadata(model, config, sequences, base_name, log, elapsed, command, targets))
+    return out
+
+
+def _step(model: nn.Module, optimizer: torch.optim.Optimizer, left: Tensor, right: Tensor, target: Tensor | None,
+          config: AdaptConfig) -> dict[str, float]:
+    """One Adam step on a batch; returns the loss terms as floats."""
+    terms = loss_terms(model, left, right, target, config)
+    optimizer.zero_grad(set_to_none=True)
+    terms["loss"].backward()
+    optimizer.step()
+    return {k: float(v.detach()) for k, v in terms.items()}
+
+
+@dataclass
+class OnlineResult:
+    """What :func:`adapt_online` returns: causal disparity [N, H, W] px, seconds per frame [N], the loss log."""
+
+    disparity: np.ndarray
+    seconds: np.ndarray
+    log: list[dict[str, float]]
+
+
+def adapt_online(model: nn.Module, sequences: list[Sequence], config: AdaptConfig = AdaptConfig(),
+                 steps_per_frame: int = 1, out: str | os.PathLike | None = None, *,
+                 priors: dict[str, dict] | None = None, base_name: str = "", force: bool = False, progress: bool = True,
+                 command: str | None = None) -> list[OnlineResult]:
+    """Adapt while inferring, as MADNet does: each frame's disparity is estimated, then the network takes
+    ``steps_per_frame`` Adam steps on that frame (photometric + smoothness; no temporal target, which would
+    need future frames). Frame t's output depends on frames <= t only. Sequences are run in order, the
+    network carrying over; ``model`` is modified in place.
+
+    Returns per sequence the estimates made *before* adapting on each frame and the wall time per frame
+    (estimate + steps). With ``out``, the adapted network and its card are written there as :func:`adapt`
+    does (``config.steps`` is ignored: the steps are frames x ``steps_per_frame``).
+    """
+    if steps_per_frame < 0:
+        raise ValueError(f"steps_per_frame must be >= 0, got {steps_per_frame}")
+    if out is not None:
+        _prepare(Path(out), resume=False, force=force)
+    device = next(model.parameters()).device
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    forward = _padded_forward(model)
+    results, log, start = [], [], time.perf_counter()
+    for seq in sequences:
+        disparity = np.empty((len(seq), *seq.size), dtype=np.float32)
+        seconds = np.empty(len(seq))
+        for i in tqdm(range(len(seq)), desc=f"adapt online {seq.name}", unit="frame", disable=not progress):
+            tick = time.perf_counter()
+            left, right, _ = _batch([seq], [(0, i, 0, 0)], replace(config, crop=None), _Targets({}, {}), device)
+            model.eval()
+            with torch.no_grad():
+                disparity[i] = forward(left, right)[0].cpu().numpy()
+            model.train()
+            for _ in range(steps_per_frame):
+                log.append({"step": len(log) + 1, **_step(model, optimizer, left, right, None, config)})
+            seconds[i] = time.perf_counter() - tick
+        results.append(OnlineResult(disparity, seconds, log[len(log) - len(seq) * steps_per_frame:]))
+    model.eval()
+    if out is not None:
+        metadata = _metadata(model, config, sequences, base_name, log, time.perf_counter() - start, command,
+                             _Targets({}, {}))
+        metadata["adapt"]["online_steps_per_frame"] = steps_per_frame
+        _write_result(Path(out), model, dict(getattr(model, "priors", {}) if priors is None else priors), metadata)
+    return results
+
+
+def _write_result(out: Path, model: nn.Module, priors: dict, metadata: dict) -> None:
+    """The card, then the checkpoint (each atomically), then the resumable checkpoints go."""
     atomic_write_text(card_path(out), _card(out, metadata))
     save_checkpoint(out, model, priors=priors, metadata=metadata)
-    shutil.rmtree(folder, ignore_errors=True)
-    return out
+    shutil.rmtree(work_folder(out), ignore_errors=True)
 
 
 def _save_state(folder: Path, model: nn.Module, priors: dict, optimizer: torch.optim.Optimizer,
@@ -390,6 +456,8 @@ def _card(out: Path, metadata: dict[str, Any]) -> str:
     curve = ", ".join(f"{s}: {v:.4f}" for s, v in summary.get("curve", []))
     config = "\n".join(f"- {k} = {v!r}" for k, v in info["config"].items())
     machine = ", ".join(f"{k} {v}" for k, v in info["machine"].items())
+    online = (f"online (one causal pass, {info['online_steps_per_frame']} step(s) per frame), "
+              if "online_steps_per_frame" in info else "")
     return f"""# {out.stem}: `{info['adapted_from'] or 'a model'}` adapted without ground truth
 
 `mipstereo adapt` fine-tuned the network self-supervised (photometric SSIM + L1 loss of the right image
@@ -401,7 +469,7 @@ unchanged.
 {sources}
 
 ## Run
-- steps: {info['steps']}, wall time {info['wall_time_s']} s, {info['date']}
+- {online}steps: {info['steps']}, wall time {info['wall_time_s']} s, {info['date']}
 - command: `{info['command']}`
 - commit: {info['git_commit'] or 'unknown (not a git checkout)'}
 - machine: {machine}

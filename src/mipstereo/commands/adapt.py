@@ -30,6 +30,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"write a resumable checkpoint every K steps (default {defaults.checkpoint_every})")
     parser.add_argument("--seed", type=int, default=defaults.seed)
     parser.add_argument("--threads", type=int, default=None, help="CPU threads for torch (default: torch's)")
+    parser.add_argument("--online", action="store_true",
+                        help="adapt while inferring (MADNet-style): one pass over each sequence in order, "
+                             "--steps-per-frame steps on each incoming frame; --steps is then unused")
+    parser.add_argument("--steps-per-frame", type=int, default=1, help="Adam steps per frame with --online")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run writing --out")
     parser.add_argument("--force", action="store_true", help="replace an existing --out")
     parser.add_argument("--kitti-depth", default=None, metavar="DIR", help=argparse.SUPPRESS)
@@ -38,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from mipstereo.adapt import AdaptConfig, adapt, card_path
+    from mipstereo.adapt import AdaptConfig, adapt, adapt_online, card_path
     from mipstereo.sources import parse_size, resolve_sources
 
     if args.threads is not None:
@@ -49,7 +53,14 @@ def run(args: argparse.Namespace) -> int:
                          checkpoint_every=args.checkpoint_every, seed=args.seed)
     sequences = [load() for _, load in resolve_sources(args.sources, kitti_depth_root=args.kitti_depth)]
     model, priors = load_model_and_priors(args)
-    out = adapt(model, sequences, args.out, config, priors=priors, base_name=args.model, resume=args.resume,
-                force=args.force, network_batch=args.batch_size)
+    if args.online:
+        if args.resume:
+            raise ValueError("--online runs one causal pass and has nothing to resume; drop --resume")
+        adapt_online(model, sequences, config, args.steps_per_frame, args.out, priors=priors, base_name=args.model,
+                     force=args.force)
+        out = args.out
+    else:
+        out = adapt(model, sequences, args.out, config, priors=priors, base_name=args.model, resume=args.resume,
+                    force=args.force, network_batch=args.batch_size)
     print(f"wrote {out} and {card_path(out)}")
     return 0
