@@ -78,6 +78,9 @@ class AdaptConfig:
     temporal_weight: float = 0.01  # small: the fused target is the network's own estimate, only smoother in time
     target_every: int = 100  # steps between recomputing the fused targets (a full pass over each sequence)
     scales: int = 4  # multiscale outputs in the photometric loss (full, 1/4, 1/8, 1/16 for DispNetC)
+    # Monodepth (v1): compare each scale's output on images downsampled to that scale, whose blur widens
+    # the basin of the warp loss to errors of many pixels; False: Monodepth2's loss at full resolution
+    image_pyramid: bool = True
     checkpoint_every: int = 50  # steps between resumable checkpoints
     seed: int = 0
 
@@ -176,8 +179,9 @@ def _batch(sequences: list[Sequence], samples: list, config: AdaptConfig, target
 # the loss
 
 
-def _multiscale(model: nn.Module, left: Tensor, right: Tensor, scales: int) -> list[Tensor]:
-    """The first ``scales`` multiscale outputs, each upsampled to [B, H, W] px of the input."""
+def _multiscale(model: nn.Module, left: Tensor, right: Tensor, scales: int) -> tuple[list[Tensor], list[int]]:
+    """The first ``scales`` multiscale outputs, each upsampled to [B, H, W] px of the input, and each
+    output's downsampling factor (1, 4, 8, 16 for DispNetC)."""
     multiple = int(model.size_multiple)
     left_p, pad = pad_to_multiple(left, multiple)
     right_p, _ = pad_to_multiple(right, multiple)
@@ -185,7 +189,7 @@ def _multiscale(model: nn.Module, left: Tensor, right: Tensor, scales: int) -> l
     size = left_p.shape[-2:]
     full = [o if o.shape[-2:] == size else F.interpolate(o[:, None], size=size, mode="bilinear",
                                                          align_corners=False)[:, 0] for o in outputs]
-    return [crop_padding(o, pad) for o in full]
+    return [crop_padding(o, pad) for o in full], [max(1, round(size[-1] / o.shape[-1])) for o in outputs]
 
 
 def _padded_forward(model: nn.Module):
@@ -199,6 +203,17 @@ def _padded_forward(model: nn.Module):
     return forward
 
 
+def _downsampled(left: Tensor, right: Tensor, disparity: Tensor, consistent: Tensor,
+                 factor: int) -> tuple[tuple[Tensor, Tensor], Tensor, Tensor]:
+    """Images, disparity (in px of the smaller size) and mask area-downsampled by ``factor`` (>= 3 px a side)."""
+    height, width = left.shape[-2:]
+    size = (max(3, height // factor), max(3, width // factor))
+    images = tuple(F.interpolate(x, size=size, mode="area") for x in (left, right))
+    d = F.interpolate(disparity[:, None], size=size, mode="area")[:, 0] * (size[1] / width)
+    ok = F.interpolate(consistent[:, None].float(), size=size, mode="area")[:, 0] > 0.999  # all of the block
+    return images, d, ok
+
+
 def loss_terms(model: nn.Module, left: Tensor, right: Tensor, target: Tensor | None,
                config: AdaptConfig) -> dict[str, Tensor]:
     """The loss of one batch and its parts: ``{"loss", "photometric", "smoothness", "temporal", "masked"}``.
@@ -206,18 +221,21 @@ def loss_terms(model: nn.Module, left: Tensor, right: Tensor, target: Tensor | N
     left, right: [B, 3, H, W] RGB in [0, 1]; target: fused disparity [B, H, W] px or None.
     ``masked``: fraction of pixels the left-right check and the image border removed.
     """
-    disparities = _multiscale(model, left, right, config.scales)
+    disparities, factors = _multiscale(model, left, right, config.scales)
     with torch.no_grad():
         right_view = flipped_right_disparity(_padded_forward(model), left, right)
         consistent = left_right_consistent(disparities[0].detach(), right_view)
     photometric = left.new_zeros(())
     smoothness = left.new_zeros(())
     masked = left.new_zeros(())
-    for d in disparities:
-        error, inside = photometric_error(left, right, d, alpha=config.ssim_weight)
-        mask = (inside & consistent[:, 1:-1, 1:-1]).float()
+    for d, factor in zip(disparities, factors, strict=True):
+        images, d, ok = (left, right), d, consistent
+        if config.image_pyramid and factor > 1:
+            images, d, ok = _downsampled(left, right, d, consistent, factor)
+        error, inside = photometric_error(*images, d, alpha=config.ssim_weight)
+        mask = (inside & ok[:, 1:-1, 1:-1]).float()
         photometric = photometric + (error * mask).sum() / mask.sum().clamp_min(1.0)
-        smoothness = smoothness + smoothness_loss(d, left).mean()
+        smoothness = smoothness + smoothness_loss(d, images[0]).mean()
         masked = masked + 1 - mask.mean()
     n = len(disparities)
     photometric, smoothness, masked = photometric / n, smoothness / n, masked / n
