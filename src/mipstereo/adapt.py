@@ -69,7 +69,7 @@ __all__ = ["AdaptConfig", "OnlineResult", "adapt", "adapt_online", "card_path", 
 class AdaptConfig:
     """Settings of an adaptation run (the CLI's options map one to one)."""
 
-    steps: int = 300  # a few minutes on one CPU thread at 1/4-size Middlebury; enough to move a pair's D1 a lot
+    steps: int = 200  # 1-6 min on one CPU thread for Aloe at 1/4-1/2 size, where D1 fell ~70 % (benchmarks/RESULTS.md)
     lr: float = 1e-4  # Monodepth's Adam rate; higher rates let the photometric loss collapse texture-less regions
     pairs_per_step: int = 1  # a single pair or a short sequence is the typical input: more adds no new data
     crop: tuple[int, int] | None = None  # random HxW crops of larger frames (None: whole frames), for memory
