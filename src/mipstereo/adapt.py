@@ -140,7 +140,7 @@ def _fused_targets(model: nn.Module, sequences: list[Sequence], priors: dict[str
 
 
 def _draw(sequences: list[Sequence], config: AdaptConfig, step: int) -> list[tuple[int, int, int, int]]:
-    """(sequence, frame, top, left) of each sample of ``step``; crops at multiples of 1 px."""
+    """(sequence, frame, crop top px, crop left px) of each sample of ``step``, from a (seed, step) generator."""
     rng = np.random.default_rng([config.seed, step])
     sizes = np.array([len(s) for s in sequences], dtype=np.float64)
     samples = []
