@@ -32,7 +32,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from mipstereo.data.sequence import Calibration, GyroStream, LazyFrames, Poses, Sequence
 
 __all__ = ["EurocCamera", "StereoRectification", "read_sensor_yaml", "read_camera", "stereo_rectification",
-           "load"]
+           "rectification_from_projections", "read_imu_extrinsic", "gyro_to_rectified", "check_covers", "load"]
 
 _DISTORTION_MODELS = ("radial-tangential", "radtan")
 
@@ -230,11 +230,35 @@ def stereo_rectification(cam0: EurocCamera, cam1: EurocCamera) -> StereoRectific
     if not P2[0, 3] < 0:
         raise ValueError(f"{cam1.path}: cam1 is not to the right of cam0 (T_BS of both cameras); "
                          f"the left camera must be cam0")
-    maps = tuple(cv2.initUndistortRectifyMap(cam.K, cam.D, R, P, size, cv2.CV_32FC1)
-                 for cam, R, P in ((cam0, R1, P1), (cam1, R2, P2)))
+    return rectification_from_projections((cam0.K, cam0.D, R1, P1), (cam1.K, cam1.D, R2, P2), size)
+
+
+def rectification_from_projections(left: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+                                   right: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+                                   size: tuple[int, int]) -> StereoRectification:
+    """Remap tables and the rectified calibration from each camera's (K [3, 3], D [k], R [3, 3],
+    P [3, 4]) -- the output of ``cv2.stereoRectify``, or the K, D, R, P of a ROS CameraInfo pair.
+
+    ``size`` is (width, height) px. The baseline is ``-P2[0, 3] / P2[0, 0]`` (m).
+    """
+    (K1, D1, R1, P1), (K2, D2, R2, P2) = left, right
+    maps = tuple(cv2.initUndistortRectifyMap(K, D, R, P, size, cv2.CV_32FC1)
+                 for K, D, R, P in ((K1, D1, R1, P1), (K2, D2, R2, P2)))
     calib = Calibration(fx=float(P1[0, 0]), fy=float(P1[1, 1]), cx=float(P1[0, 2]), cy=float(P1[1, 2]),
-                        baseline_m=float(-P2[0, 3] / P2[0, 0]), width=size[0], height=size[1])
+                        baseline_m=float(-P2[0, 3] / P2[0, 0]), width=int(size[0]), height=int(size[1]))
     return StereoRectification(R1=R1, R2=R2, P1=P1, P2=P2, maps=maps, calib=calib)  # type: ignore[arg-type]
+
+
+def read_imu_extrinsic(mav0: Path) -> np.ndarray:
+    """T_BS [4, 4] of ``mav0/imu0/sensor.yaml`` (the identity when the file is absent, as in EuRoC)."""
+    imu_yaml = Path(mav0) / "imu0" / "sensor.yaml"
+    return _t_bs(read_sensor_yaml(imu_yaml), imu_yaml) if imu_yaml.is_file() else np.eye(4)
+
+
+def gyro_to_rectified(rect: StereoRectification, cam0: EurocCamera, T_BS_imu: np.ndarray) -> np.ndarray:
+    """The rotation [3, 3] taking IMU-frame rates into the rectified left-camera frame,
+    ``R1 R_BS0^T R_BS_imu``."""
+    return rect.R1 @ cam0.T_BS[:3, :3].T @ T_BS_imu[:3, :3]
 
 
 def _read_gray(path: Path, width: int, height: int) -> np.ndarray:
@@ -253,7 +277,7 @@ def _rectified_rgb(rect: StereoRectification, camera: int, path: Path) -> np.nda
     return cv2.cvtColor(rect.rectify(camera, gray), cv2.COLOR_GRAY2RGB)
 
 
-def _check_covers(t: np.ndarray, times: np.ndarray, source: Path) -> None:
+def check_covers(t: np.ndarray, times: np.ndarray, source: Path) -> None:
     """A stream must reach within one frame interval of the first and the last frame."""
     slack = float(np.median(np.diff(times))) if len(times) > 1 else 0.05
     if t[0] > times[0] + slack or t[-1] < times[-1] - slack:
@@ -341,11 +365,9 @@ def load(mav0_dir: Path | str, *, crop_to_groundtruth: bool = True) -> Sequence:
     imu_csv = mav0 / "imu0" / "data.csv"
     if imu_csv.is_file():
         imu_ns, imu = _read_float_csv(imu_csv, 7, "#timestamp [ns],w_RS_S_x [rad s^-1],...,a_RS_S_z [m s^-2]")
-        imu_yaml = mav0 / "imu0" / "sensor.yaml"
-        T_BS_imu = _t_bs(read_sensor_yaml(imu_yaml), imu_yaml) if imu_yaml.is_file() else np.eye(4)
-        R_rect_imu = rect.R1 @ cam0.T_BS[:3, :3].T @ T_BS_imu[:3, :3]
+        R_rect_imu = gyro_to_rectified(rect, cam0, read_imu_extrinsic(mav0))
         t_imu = (imu_ns - t0_ns) / 1e9
-        _check_covers(t_imu, times, imu_csv)
+        check_covers(t_imu, times, imu_csv)
         gyro = GyroStream(t_imu, imu[:, :3] @ R_rect_imu.T).crop(float(times[0]), float(times[-1]))
 
     lefts = [left_files[int(t)] for t in frame_ns]

@@ -42,7 +42,7 @@ from mipstereo.motion import (
 )
 from mipstereo.motion.quaternions import NORM_TOLERANCE
 
-__all__ = ["load", "save", "DISPARITY_SCALE"]
+__all__ = ["load", "save", "read_calibration", "DISPARITY_SCALE"]
 
 CALIB_FILE = "calib.yaml"
 FRAMES_FILE = "frames.csv"
@@ -87,7 +87,7 @@ def load(path: str | os.PathLike) -> Sequence:
     root = Path(path)
     if not root.is_dir():
         raise FileNotFoundError(f"sequence folder not found: {root}")
-    calib = _read_calib(root / CALIB_FILE)
+    calib = read_calibration(root / CALIB_FILE)
     table = _read_frames(root / FRAMES_FILE)
     _check_listed_files_exist(root, table)
     n = len(table.times)
@@ -113,7 +113,8 @@ def load(path: str | os.PathLike) -> Sequence:
                     poses=poses, name=root.resolve().name, extras=extras)
 
 
-def _read_calib(file: Path) -> Calibration:
+def read_calibration(file: Path) -> Calibration:
+    """The calibration of a calib.yaml (keys CALIBRATION_KEYS), every value checked."""
     if not file.is_file():
         raise FileNotFoundError(f"calibration missing: {file}")
     try:
