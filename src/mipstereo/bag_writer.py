@@ -20,15 +20,17 @@ from __future__ import annotations
 import os
 import shutil
 import uuid
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from types import TracebackType
 from typing import Any
 
 import numpy as np
 
-from mipstereo.data.sequence import Calibration
+from mipstereo.data.sequence import Calibration, Sequence
 
-__all__ = ["BagWriter", "DISPARITY_TOPIC", "DEPTH_TOPIC", "VARIANCE_TOPIC"]
+__all__ = ["BagWriter", "bag_output", "frame_stamps_ns", "DISPARITY_TOPIC", "DEPTH_TOPIC", "VARIANCE_TOPIC"]
 
 DISPARITY_TOPIC = "/mipstereo/disparity"
 DEPTH_TOPIC = "/mipstereo/depth"
@@ -143,3 +145,24 @@ class BagWriter:
             shutil.rmtree(self._tmp, ignore_errors=True)
         elif self._tmp.exists():
             self._tmp.unlink()
+
+
+def frame_stamps_ns(seq: Sequence) -> np.ndarray:
+    """Each frame's stamp [N] int64 ns: the recording's own (``extras["timestamps_ns"]``, as the bag and
+    EuRoC loaders keep them) or else ``times`` in ns."""
+    stamps = seq.extras.get("timestamps_ns")
+    if stamps is not None and len(stamps) == len(seq):
+        return np.asarray(stamps, dtype=np.int64)
+    return np.round(np.asarray(seq.times) * 1e9).astype(np.int64)
+
+
+@contextmanager
+def bag_output(path: Path | None, seq: Sequence) -> Iterator[Callable[[int, np.ndarray, float], None]]:
+    """``record(i, disparity_px [H, W], variance)`` writing frame ``i`` of ``seq`` into the bag ``path``
+    (stamped like the frame), or a no-op when ``path`` is None. The bag appears when the block ends."""
+    if path is None:
+        yield lambda i, disparity, variance: None
+        return
+    stamps = frame_stamps_ns(seq)
+    with BagWriter(path, seq.calib, frame_id=str(seq.extras.get("frame_id", "left_camera"))) as bag:
+        yield lambda i, disparity, variance: bag.write(int(stamps[i]), disparity, variance)

@@ -19,6 +19,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "infer": ("infer", "write disparity/depth PNGs, previews and a video for one sequence"),
     "train": ("train", "train a network and its GP priors (stage 1 per frame, stage 2 joint on mini-sequences)"),
     "fit-prior": ("fit_prior", "fit GP hyperparameters to an unlabeled sequence by marginal likelihood"),
+    "bag-info": ("bag_info", "list a ROS bag's topics and the stereo pair and IMU that discovery picks"),
+    "convert": ("convert", "write a sequence (e.g. a ROS bag) in the mipstereo folder format"),
 }
 
 

@@ -8,7 +8,9 @@
     video.mp4              left image | disparity, side by side
     run.json               what produced it (model, prior, mode, frames done)
 
-and, with ``rerun=FILE.rrd``, a Rerun recording (see :mod:`mipstereo.recording`) of every frame, the
+with ``bag_out=FILE.mcap`` (or ``.bag``, or a folder) a ROS bag of the fused disparity, depth and
+posterior variance stamped like the input frames (see :mod:`mipstereo.bag_writer`), and, with
+``rerun=FILE.rrd``, a Rerun recording (see :mod:`mipstereo.recording`) of every frame, the
 gyroscope stream and back-projected 3-D points; on resume it again holds every frame.
 
 Each file is written under a temporary name and renamed, so an interrupted run leaves only whole
@@ -33,6 +35,7 @@ from tqdm.auto import tqdm
 
 from mipstereo import viz
 from mipstereo.atomic import atomic_path
+from mipstereo.bag_writer import bag_output
 from mipstereo.data.sequence import Sequence
 from mipstereo.fusion import SequenceEstimator
 
@@ -54,6 +57,7 @@ class InferConfig:
     resume: bool = False  # continue an interrupted run in OUT
     force: bool = False  # write into a non-empty OUT that is not a run to resume
     rerun: Path | None = None  # a .rrd file for the Rerun viewer; optional: needs the rerun-sdk package
+    bag_out: Path | None = None  # a .bag/.mcap/ROS 2 folder of disparity, depth, variance (mipstereo.bag_writer)
 
 
 def _atomic_write(path: Path, write) -> None:
@@ -150,7 +154,11 @@ def infer(model: torch.nn.Module, seq: Sequence, out: Path, config: InferConfig,
     done = _check_out(out, config, run_info)
     vmax = _disparity_range(seq, model)
     # Opened first, so a missing rerun-sdk fails before OUT is touched.
-    with _open_recording(config, seq, vmax) as recording:
+    with _open_recording(config, seq, vmax) as rerun_frame, bag_output(config.bag_out, seq) as bag_frame:
+        def recording(i: int, disparity: np.ndarray, variance: float) -> None:
+            rerun_frame(i, disparity, variance)
+            bag_frame(i, disparity, variance)
+
         out.mkdir(parents=True, exist_ok=True)
         estimator = SequenceEstimator(model, prior=config.prior, mode=config.mode, gp_prior=gp_prior,
                                       lag=config.lag, batch_size=config.batch_size)

@@ -7,6 +7,9 @@ A *source* is one of:
 - a KITTI raw ``..._sync`` drive (it holds ``image_02``); ground truth is taken from
   ``kitti_depth_root/{val,train}/DRIVE`` when that exists;
 - a EuRoC ``mav0`` folder, or a folder that holds one;
+- a ROS bag: a ROS 1 ``.bag`` file, a ``.mcap`` file or a ROS 2 bag folder (``metadata.yaml``), with
+  optional topic and calibration choices as a query: ``run.bag?left=/cam0/image_raw&right=/cam1/image_raw
+  &imu=/imu0&calib=mav0`` (keys: see :data:`BAG_OPTIONS`; topics left out are discovered);
 - ``kitti-val:RAW_ROOT`` — the paper's KITTI validation split (13 drives, 15 segments), ground
   truth from ``kitti_depth_root``.
 
@@ -16,14 +19,27 @@ sequence that fails to load can be reported and skipped while the rest still run
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
 from mipstereo.data.sequence import Sequence
 
-__all__ = ["SequenceSource", "resolve_sources", "parse_size"]
+__all__ = ["SequenceSource", "resolve_sources", "parse_size", "split_bag_spec", "BAG_OPTIONS"]
 
 SequenceSource = tuple[str, Callable[[], Sequence]]
+
+# query keys of a bag source -> what they set
+BAG_OPTIONS = {
+    "left": "left image topic (sensor_msgs/Image or CompressedImage)",
+    "right": "right image topic",
+    "imu": "sensor_msgs/Imu topic, or 'none' to load without the IMU",
+    "left_info": "left sensor_msgs/CameraInfo topic",
+    "right_info": "right sensor_msgs/CameraInfo topic",
+    "disparity": "stereo_msgs/DisparityImage ground-truth topic",
+    "calib": "a EuRoC mav0 folder or a calib.yaml, for bags without CameraInfo",
+    "tolerance": "largest left/right header-stamp difference of a pair, in seconds",
+}
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -65,13 +81,69 @@ def resolve_sources(specs: list[str], kitti_depth_root: str | None = None) -> li
             sources.extend(_kitti_val(spec[len("kitti-val:"):], kitti_depth_root))
             continue
         path = Path(spec)
+        if not path.exists() and "?" in spec:
+            bag, options = split_bag_spec(spec)
+            sources.append(_bag(bag, options))
+            continue
         if not path.exists():
             raise FileNotFoundError(f"no such sequence or data set: {spec}")
         sources.extend(_resolve_path(path, kitti_depth_root))
     return sources
 
 
+def split_bag_spec(spec: str) -> tuple[Path, dict[str, str]]:
+    """'run.bag?left=/a&imu=none' -> (Path('run.bag'), {'left': '/a', 'imu': 'none'}), keys checked."""
+    from urllib.parse import parse_qsl
+
+    text, _, query = spec.partition("?")
+    path = Path(text)
+    try:
+        pairs = parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query))
+    except ValueError:
+        raise ValueError(f"{spec}: the options after '?' must look like key=value&key=value") from None
+    options = dict(pairs)
+    unknown = sorted(set(options) - set(BAG_OPTIONS))
+    if unknown:
+        raise ValueError(f"{spec}: unknown bag option {', '.join(unknown)} (expected {', '.join(BAG_OPTIONS)})")
+    if not path.exists():
+        raise FileNotFoundError(f"no such bag: {path}")
+    from mipstereo.data.rosbag import is_bag
+
+    if not is_bag(path):
+        raise ValueError(f"{path} is not a bag (expected a .bag or .mcap file, or a ROS 2 bag folder with "
+                         "metadata.yaml); only bags take ?options")
+    return path, options
+
+
+def _bag(path: Path, options: dict[str, str]) -> SequenceSource:
+    tolerance, tolerance_s = options.get("tolerance"), None
+    if tolerance is not None:
+        try:
+            tolerance_s = float(tolerance)
+        except ValueError:
+            tolerance_s = -1.0
+        if not tolerance_s > 0:
+            raise ValueError(f"{path}: tolerance={tolerance!r} must be a positive number of seconds")
+
+    def load() -> Sequence:
+        from mipstereo.data import rosbag
+
+        topics = {k: options[k] for k in ("left", "right", "left_info", "right_info", "disparity") if k in options}
+        imu = options.get("imu")
+        return rosbag.load(path, **topics, imu="" if imu == "none" else imu, calib=options.get("calib"),
+                           pair_tolerance_s=tolerance_s,
+                           report=lambda line: print(line, file=sys.stderr))
+
+    return (path.stem if path.is_file() else path.name), load
+
+
 def _resolve_path(path: Path, kitti_depth_root: str | None) -> list[SequenceSource]:
+    from mipstereo.data.rosbag import is_bag
+
+    if is_bag(path):
+        return [_bag(path, {})]
+    if path.is_file():
+        raise ValueError(f"{path} is a file but not a bag (.bag, .mcap); a sequence is a folder or a bag")
     if (path / "frames.csv").is_file():
         return [(path.name, lambda p=path: _load_folder(p))]
     if (path / "image_02").is_dir():
@@ -84,7 +156,7 @@ def _resolve_path(path: Path, kitti_depth_root: str | None) -> list[SequenceSour
     found = [src for child in children for src in _resolve_child(child, kitti_depth_root)]
     if not found:
         raise ValueError(f"{path} is not a sequence folder (no frames.csv), a KITTI drive (no image_02), "
-                         "a EuRoC mav0, or a folder of those")
+                         "a EuRoC mav0, a ROS 2 bag (no metadata.yaml), or a folder of those")
     return found
 
 

@@ -10,7 +10,8 @@ from mipstereo.commands.common import add_model_arguments, load_model_and_priors
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("source", metavar="SEQ",
-                        help="a folder-format sequence, a KITTI drive, a EuRoC mav0, or synthetic:PRESET[:SEED...]")
+                        help="a folder-format sequence, a KITTI drive, a EuRoC mav0, a ROS bag (.bag, .mcap, "
+                             "ROS 2 folder; options as 'BAG?left=TOPIC&calib=DIR'), or synthetic:PRESET[:SEED...]")
     add_model_arguments(parser)
     parser.add_argument("--prior", default="gyro", help="none, time, gyro, time*gyro, pose, pose-full")
     parser.add_argument("--mode", default="filter", choices=["filter", "smoother", "fixed-lag", "dense"])
@@ -23,6 +24,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rerun", type=Path, default=None, metavar="FILE.rrd",
                         help="also write a Rerun recording (images, disparity, depth, 3-D points, gyro); "
                              "needs pip install 'mipstereo[rerun]'")
+    parser.add_argument("--bag-out", type=Path, default=None, metavar="OUT.mcap",
+                        help="also write a ROS bag (.mcap, .bag, or a ROS 2 bag folder) of the fused disparity "
+                             "(stereo_msgs/DisparityImage), depth (32FC1) and posterior variance, stamped like "
+                             "the input frames")
     parser.add_argument("--kitti-depth", default=None, metavar="DIR", help="root of data_depth_annotated")
     parser.add_argument("--force", action="store_true", help="write into a non-empty --out")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
@@ -37,7 +42,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"{args.source} holds {len(sources)} sequences; infer takes one (pick a sub-folder)")
     config = InferConfig(prior=args.prior, mode=args.mode, lag=args.lag, depth=args.depth,
                          previews=not args.no_previews, video=not args.no_video, batch_size=args.batch_size,
-                         resume=args.resume, force=args.force, rerun=args.rerun)
+                         resume=args.resume, force=args.force, rerun=args.rerun,
+                         bag_out=args.bag_out)
     model, gp_priors = load_model_and_priors(args)
     _, load = sources[0]
     record = infer(model, load(), args.out, config, gp_prior=gp_priors.get(args.prior), model_name=args.model)

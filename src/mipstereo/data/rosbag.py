@@ -184,7 +184,7 @@ def discover(topics: list[TopicInfo], given: BagTopics = BagTopics()) -> BagTopi
 def _find_pair(images: list[str], left: str | None, right: str | None) -> tuple[str, str] | None:
     for a, b in _PAIR_NAMES:
         for topic in images:
-            if left is not None and topic != left or right is not None and topic.replace(a, b) != right:
+            if left is not None and topic != left or right is not None and _swap(topic, a, b) != right:
                 continue
             if a in topic.lower() and (other := _swap(topic, a, b)) in images:
                 return topic, other
