@@ -181,3 +181,36 @@ def _tf(ts, kind: str, R_imu_cam: np.ndarray):
     stamped = ts.types["geometry_msgs/msg/TransformStamped"](header=_header(ts, kind, T0_NS, "cam_left"),
                                                              child_frame_id="imu_link", transform=transform)
     return ts.types["tf2_msgs/msg/TFMessage"](transforms=[stamped])
+
+
+def write_euroc_bag(path: Path, fake) -> Path:
+    """A ROS 1 bag laid out as EuRoC publishes theirs (/cam0/image_raw, /cam1/image_raw mono8 raw images,
+    /imu0; no CameraInfo) from a fake mav0 tree (tests/data/fake_trees.make_euroc)."""
+    ts = _ts("ros1")
+    messages = []
+    for index in (0, 1):
+        cam_dir = fake.mav0 / f"cam{index}"
+        for line in (cam_dir / "data.csv").read_text().splitlines()[1:]:
+            ns, name = (int(line.split(",")[0]), line.split(",")[1])
+            gray = cv2.imread(str(cam_dir / "data" / name), cv2.IMREAD_GRAYSCALE)
+            header = _header(ts, "ros1", ns, f"cam{index}")
+            message = ts.types[IMAGE](header=header, height=gray.shape[0], width=gray.shape[1], encoding="mono8",
+                                      is_bigendian=0, step=gray.shape[1], data=gray.ravel())
+            messages.append((ns + 2_000_000, f"/cam{index}/image_raw", IMAGE, message))
+    vector = ts.types["geometry_msgs/msg/Vector3"]
+    quat = ts.types["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)
+    for ns, omega in zip(fake.imu_ns, fake.imu_omega, strict=True):
+        message = ts.types["sensor_msgs/msg/Imu"](
+            header=_header(ts, "ros1", int(ns), "imu4"), orientation=quat, orientation_covariance=np.zeros(9),
+            angular_velocity=vector(x=float(omega[0]), y=float(omega[1]), z=float(omega[2])),
+            angular_velocity_covariance=np.zeros(9), linear_acceleration=vector(x=9.81, y=0.0, z=0.0),
+            linear_acceleration_covariance=np.zeros(9))
+        messages.append((int(ns) + 500_000, "/imu0", "sensor_msgs/msg/Imu", message))
+    messages.sort(key=lambda m: m[0])
+    with Writer1(path) as writer:
+        connections = {}
+        for time_ns, topic, msgtype, message in messages:
+            if topic not in connections:
+                connections[topic] = writer.add_connection(topic, msgtype, typestore=ts)
+            writer.write(connections[topic], time_ns, ts.serialize_ros1(message, msgtype))
+    return path

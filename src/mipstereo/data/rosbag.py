@@ -65,6 +65,8 @@ _ENCODINGS: dict[str, tuple[str, int, int | None]] = {
     "bayer_rggb16": ("uint16", 1, cv2.COLOR_BayerBG2RGB), "bayer_bggr16": ("uint16", 1, cv2.COLOR_BayerRG2RGB),
     "bayer_gbrg16": ("uint16", 1, cv2.COLOR_BayerGR2RGB), "bayer_grbg16": ("uint16", 1, cv2.COLOR_BayerGB2RGB),
 }
+_REPAIR = {".bag": "`rosbag reindex` rebuilds a ROS 1 bag's index", ".mcap": "`mcap recover` rewrites an MCAP file",
+           "": "`ros2 bag reindex` rebuilds a ROS 2 bag's metadata.yaml"}
 _PAIR_NAMES = (("left", "right"), ("cam0", "cam1"), ("infra1", "infra2"), ("image_0", "image_1"),
                ("camera_0", "camera_1"))
 
@@ -81,12 +83,9 @@ def is_bag(path: Path) -> bool:
 
 
 def _reader_errors() -> tuple[type[BaseException], ...]:
-    from rosbags.highlevel import AnyReaderError
-    from rosbags.rosbag1 import ReaderError as Reader1Error
-    from rosbags.rosbag2 import ReaderError as Reader2Error
-    from rosbags.serde import SerdeError
-
-    return (AnyReaderError, Reader1Error, Reader2Error, SerdeError, EOFError, OSError, KeyError, AssertionError)
+    """What reading a damaged bag can raise: rosbags' errors, and whatever its parsers meet in broken
+    bytes (struct, int overflow, zstd/lz4, sqlite). Only calls into rosbags are guarded with these."""
+    return (Exception,)
 
 
 def _open_reader(path: Path) -> Any:
@@ -104,8 +103,8 @@ def _open_reader(path: Path) -> Any:
         reader = AnyReader([path], default_typestore=get_typestore(store))
         reader.open()
     except _reader_errors() as error:
-        raise ValueError(f"{path}: cannot read the bag ({_one_line(error)}); if the recording was cut short, "
-                         f"a ROS 1 bag needs `rosbag reindex` and a ROS 2 bag `ros2 bag reindex`") from None
+        raise ValueError(f"{path}: cannot open the bag, it is truncated or damaged ({_one_line(error)}); "
+                         f"repair it first ({_REPAIR.get(path.suffix, _REPAIR[''])})") from None
     return reader
 
 
@@ -483,7 +482,7 @@ def _pair(left: np.ndarray, right: np.ndarray, tolerance_ns: float) -> tuple[np.
     ri = k[li]
     # a right frame claimed twice keeps its nearest left frame
     order = np.lexsort((gap[li], ri))
-    first = np.r_[True, np.diff(ri[order]) != 0]
+    first = np.diff(ri[order], prepend=-1) != 0
     keep = np.sort(order[first])
     return li[keep], ri[keep]
 
