@@ -214,3 +214,20 @@ def write_euroc_bag(path: Path, fake) -> Path:
                 connections[topic] = writer.add_connection(topic, msgtype, typestore=ts)
             writer.write(connections[topic], time_ns, ts.serialize_ros1(message, msgtype))
     return path
+
+
+def relabel_encoding(src: Path, dst: Path, encoding: str) -> Path:
+    """Copy the ROS 2 bag ``src`` to ``dst`` (MCAP) with every Image's encoding label replaced."""
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([src]) as reader, Writer2(dst, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        out = {}
+        for connection, time_ns, raw in reader.messages():
+            if connection.topic not in out:
+                out[connection.topic] = writer.add_connection(connection.topic, connection.msgtype,
+                                                              typestore=reader.typestore)
+            message = reader.deserialize(raw, connection.msgtype)
+            if connection.msgtype == IMAGE:
+                message.encoding = encoding
+            writer.write(out[connection.topic], time_ns, reader.typestore.serialize_cdr(message, connection.msgtype))
+    return dst

@@ -11,7 +11,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from bag_fixtures import T0_NS, BagSpec, encode_frame, write_bag, write_euroc_bag
+from bag_fixtures import T0_NS, BagSpec, encode_frame, relabel_encoding, write_bag, write_euroc_bag
 from fake_trees import make_euroc
 from scipy.spatial.transform import Rotation
 
@@ -165,24 +165,40 @@ def test_frames_are_read_lazily(tmp_path, seq, monkeypatch):
 
 
 def test_unsupported_encoding_names_the_supported_ones(tmp_path, seq):
-    path = write_bag(tmp_path / "run", seq, BagSpec(encoding="bgr8"))
-    ts_bag = tmp_path / "yuv"
-    # rewrite with an encoding we do not read: the same bytes labelled yuv422
-    from rosbags.highlevel import AnyReader
-    from rosbags.rosbag2 import StoragePlugin, Writer
-
-    with AnyReader([path]) as reader, Writer(ts_bag, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
-        out = {}
-        for c, t, raw in reader.messages():
-            if c.topic not in out:
-                out[c.topic] = writer.add_connection(c.topic, c.msgtype, typestore=reader.typestore)
-            msg = reader.deserialize(raw, c.msgtype)
-            if c.msgtype == rosbag.IMAGE_TYPE:
-                msg.encoding = "yuv422"
-            writer.write(out[c.topic], t, reader.typestore.serialize_cdr(msg, c.msgtype))
+    path = relabel_encoding(write_bag(tmp_path / "run", seq, BagSpec(encoding="bgr8")), tmp_path / "yuv", "yuv422")
     with pytest.raises(ValueError, match=r"left/image_raw frame 0: image encoding 'yuv422' is not supported "
                                          r"\(expected one of mono8.*bayer_rggb8"):
-        rosbag.load(ts_bag)
+        rosbag.load(path)
+
+
+def test_a_bag_that_breaks_part_way_is_read_up_to_the_break(tmp_path, seq, monkeypatch):
+    from rosbags.highlevel import AnyReader
+
+    path = write_bag(tmp_path / "run", seq, BagSpec(imu=False, disparity=False))
+    real = AnyReader.messages
+    calls = []
+
+    def breaking(self, connections=(), start=None, stop=None):
+        calls.append(start)
+        for k, item in enumerate(real(self, connections, start, stop)):
+            if start is None and k == 16:  # the index pass: 4 messages per frame, 4 frames read
+                raise EOFError("unexpected end of chunk")
+            yield item
+
+    monkeypatch.setattr(AnyReader, "messages", breaking)
+    lines = []
+    loaded = rosbag.load(path, report=lines.append)
+    assert len(loaded) == 4
+    assert any("stops being readable after 16 messages" in line and "unexpected end of chunk" in line
+               for line in lines)
+    assert np.array_equal(loaded.left[3], seq.left[3])
+
+
+def test_a_truncated_bag_is_a_one_line_error_with_the_repair_command(tmp_path, seq):
+    path = write_bag(tmp_path / "run.bag", seq, BagSpec(kind="ros1"))
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(ValueError, match=r"run.bag: cannot open the bag, it is truncated or damaged .*rosbag reindex"):
+        rosbag.load(path)
 
 
 def test_encode_frame_fixture_matches_opencv_bayer_layout():
