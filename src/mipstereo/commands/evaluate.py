@@ -11,7 +11,8 @@ from mipstereo.commands.common import add_model_arguments, load_model_and_priors
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("sources", nargs="+", metavar="SEQ_OR_DATASET",
-                        help="folder-format sequence(s), a folder of them, a KITTI drive, a EuRoC mav0, "
+                        help="folder-format sequence(s), a folder of them, a KITTI drive, a EuRoC mav0, a ROS bag "
+                             "(.bag, .mcap, ROS 2 folder; 'BAG?left=TOPIC&calib=DIR'), "
                              "or synthetic:PRESET[:SEED[:FRAMES[:HxW]]]")
     add_model_arguments(parser)
     parser.add_argument("--priors", default="none,time,gyro,time*gyro,pose,output-gp,output-ema,sgbm",

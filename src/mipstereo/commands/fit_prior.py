@@ -26,7 +26,8 @@ FITTABLE = ("time", "gyro", "pose", "time*gyro")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("sequence", metavar="SEQ",
-                        help="a sequence folder, KITTI drive, EuRoC mav0 or synthetic:PRESET[:SEED[:FRAMES[:HxW]]]")
+                        help="a sequence folder, KITTI drive, EuRoC mav0, ROS bag ('BAG?left=TOPIC&calib=DIR') or "
+                             "synthetic:PRESET[:SEED[:FRAMES[:HxW]]]")
     add_model_arguments(parser)
     parser.add_argument("--prior", default="gyro", help=f"prior kind(s), comma-separated: {', '.join(FITTABLE)}")
     parser.add_argument("--out", type=Path, default=None, help="prior file to write (default: SEQNAME.prior.json)")
