@@ -632,7 +632,7 @@ def _load(path: Path, reader: Any, given: BagTopics, no_imu: bool, calib: Path |
                     name=path.stem if path.is_file() else path.name,
                     extras={"timestamps_ns": frame_ns, "frame_id": str(first_left.header.frame_id),
                             "topics": topics, "unpaired": unpaired, "gyro_extrinsic": used,
-                            "rectification": geometry.rectification, "bag": bag})
+                            "rectification": geometry.rectification})
 
 
 def _geometry(path: Path, topics: BagTopics, kept: dict[str, list[Any]], calib: Path | str | None,
