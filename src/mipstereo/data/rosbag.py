@@ -262,21 +262,29 @@ class _BagFile:
 
 
 def _index(bag: _BagFile, reader: Any, topics: BagTopics,
-           report: Callable[[str], None]) -> tuple[dict[str, _TopicIndex], dict[str, list[Any]]]:
-    """One pass over the chosen topics: stamps of the image topics, and the (small) CameraInfo, Imu
-    and /tf_static messages themselves. A bag that breaks part-way is read up to the break."""
+           report: Callable[[str], None]) -> tuple[dict[str, _TopicIndex], dict[str, list[Any]], list[tuple]]:
+    """One pass over the chosen topics: stamps of the image topics, the first CameraInfo of each
+    camera, the first Imu message, the /tf_static messages, and the Imu rows (stamp ns, wx, wy, wz
+    rad/s). A bag that breaks part-way is read up to the break."""
     image_topics = {t for t in (topics.left, topics.right, topics.disparity) if t}
     kept_topics = {t for t in (topics.imu, topics.left_info, topics.right_info) if t} | {"/tf_static"}
     connections = [c for t in image_topics | kept_topics for c in bag.connections(t)]
     index = {t: _TopicIndex() for t in image_topics}
     kept: dict[str, list[Any]] = {t: [] for t in kept_topics}
     count, last_time = 0, None
+    imu_rows: list[tuple[int, float, float, float]] = []
     try:
         for connection, bag_time, raw in reader.messages(connections=connections):
             topic = connection.topic
             if topic in index:
                 message = reader.deserialize(raw, connection.msgtype)
                 index[topic].add(_stamp_ns(message), bag_time)
+            elif topic == topics.imu:  # only the numbers: a 20-minute bag holds ~240,000 Imu messages
+                message = reader.deserialize(raw, connection.msgtype)
+                w = message.angular_velocity
+                imu_rows.append((_stamp_ns(message), w.x, w.y, w.z))
+                if not kept[topic]:
+                    kept[topic].append(message)
             elif topic not in (topics.left_info, topics.right_info) or not kept[topic]:
                 kept[topic].append(reader.deserialize(raw, connection.msgtype))
             count, last_time = count + 1, bag_time
@@ -286,7 +294,7 @@ def _index(bag: _BagFile, reader: Any, topics: BagTopics,
                "using what was read before")
         if count == 0:
             raise ValueError(f"{bag.path}: no message could be read ({_one_line(error)})") from None
-    return index, kept
+    return index, kept, imu_rows
 
 
 # ------------------------------------------------------------------------------------- decoding
@@ -441,17 +449,17 @@ def _tf_rotation(tf_messages: list[Any], source: str, target: str) -> np.ndarray
     return R_root_t.T @ R_root_s if root_s == root_t else None
 
 
-def _gyro(imu_messages: list[Any], topic: str, geometry: _Geometry, camera_frame: str, tf_messages: list[Any],
+def _gyro(imu_rows: list[tuple[int, float, float, float]], imu_frame: str, topic: str, geometry: _Geometry,
+          camera_frame: str, tf_messages: list[Any],
           imu_to_camera: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, str]:
     """IMU stamps [M] ns (strictly increasing; repeats dropped), rates [M, 3] rad/s in the rectified
-    left-camera frame, and which extrinsic was used."""
-    stamps = np.array([_stamp_ns(m) for m in imu_messages], dtype=np.int64)
-    omega = np.array([[m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z] for m in imu_messages])
+    left-camera frame, and which extrinsic was used; from rows (stamp ns, wx, wy, wz)."""
+    stamps = np.array([row[0] for row in imu_rows], dtype=np.int64)
+    omega = np.array([row[1:] for row in imu_rows], dtype=np.float64).reshape(-1, 3)
     order = np.argsort(stamps, kind="stable")
     stamps, omega = stamps[order], omega[order]
     keep = np.r_[True, np.diff(stamps) > 0]
     stamps, omega = stamps[keep], omega[keep]
-    imu_frame = str(imu_messages[0].header.frame_id)
     if imu_to_camera is not None:
         R, used = np.asarray(imu_to_camera, dtype=np.float64), "the extrinsic given (imu_to_camera)"
     elif geometry.imu_to_camera is not None:
@@ -562,7 +570,7 @@ def _load(path: Path, reader: Any, given: BagTopics, no_imu: bool, calib: Path |
     if topics.imu is None:
         say(f"{path.name}: no IMU topic: the gyro priors are unavailable (use --prior time)")
     bag = _BagFile(path, reader)
-    index, kept = _index(bag, reader, topics, say)
+    index, kept, imu_rows = _index(bag, reader, topics, say)
 
     left_idx, right_idx = index[topics.left], index[topics.right]
     left_stamps, right_stamps = np.array(left_idx.stamps, np.int64), np.array(right_idx.stamps, np.int64)
@@ -604,8 +612,8 @@ def _load(path: Path, reader: Any, given: BagTopics, no_imu: bool, calib: Path |
     if topics.imu is not None:
         if not kept[topics.imu]:
             raise ValueError(f"{path}: IMU topic {topics.imu} has no readable message")
-        imu_ns, omega, used = _gyro(kept[topics.imu], topics.imu, geometry, str(first_left.header.frame_id),
-                                    kept["/tf_static"], imu_to_camera)
+        imu_ns, omega, used = _gyro(imu_rows, str(kept[topics.imu][0].header.frame_id), topics.imu, geometry,
+                                    str(first_left.header.frame_id), kept["/tf_static"], imu_to_camera)
         t_imu = (imu_ns - t0) / 1e9
         euroc.check_covers(t_imu, times, Path(f"{path}:{topics.imu}"))
         gyro = GyroStream(t_imu, omega).crop(float(times[0]), float(times[-1]))
