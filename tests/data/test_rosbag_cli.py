@@ -142,3 +142,18 @@ def test_no_camera_info_asks_for_calib(tmp_path, seq, capsys):
     (tmp_path / "calib.yaml").write_text("".join(f"{k}: {v}\n" for k, v in seq.calib.to_dict().items()))
     assert main(["convert", f"{path}?calib={tmp_path / 'calib.yaml'}", "--out", str(tmp_path / "o")]) == 0
     assert folder.load(tmp_path / "o").calib == seq.calib
+
+
+def test_a_folder_holding_a_ros2_bag_is_resolved_and_options_need_a_bag(tmp_path, seq):
+    from mipstereo.sources import resolve_sources
+
+    (tmp_path / "recordings").mkdir()
+    write_bag(tmp_path / "recordings" / "run_a", seq, BagSpec())
+    sources = resolve_sources([str(tmp_path / "recordings")])
+    assert [name for name, _ in sources] == ["run_a"]
+    assert len(sources[0][1]()) == len(seq)
+    (tmp_path / "notes.txt").write_text("x")
+    with pytest.raises(ValueError, match=r"notes.txt is not a bag .*only bags take \?options"):
+        resolve_sources([f"{tmp_path / 'notes.txt'}?left=/a"])
+    with pytest.raises(ValueError, match=r"tolerance='-1' must be a positive number of seconds"):
+        resolve_sources([f"{tmp_path / 'recordings' / 'run_a'}?tolerance=-1"])

@@ -10,8 +10,9 @@ Read with the pure-Python ``rosbags`` package; no ROS install is needed.
   ``pair_tolerance_s`` (default: a quarter of the median left frame interval); unpaired frames
   are dropped and counted. Frame times are the left header stamps, in seconds since the first pair.
 - **Calibration**: from the ``sensor_msgs/CameraInfo`` of both cameras (K, D, R, P). Raw images
-  (a topic without ``rect`` in its name whose CameraInfo has non-zero D, or R other than the
-  identity) are rectified with OpenCV from K, D, R, P, as ``image_proc`` does; the baseline is
+  (a topic without a ``rect`` part in its name, as ``image_rect`` has, whose CameraInfo has
+  non-zero D, or R other than the identity) are rectified with OpenCV from K, D, R, P, as
+  ``image_proc`` does; the baseline is
   ``-P_right[0, 3] / P_right[0, 0]``. Bags without CameraInfo (EuRoC's) take ``calib=``: a EuRoC
   ``mav0`` folder (``cam0/sensor.yaml``, ``cam1/sensor.yaml``, ``imu0/sensor.yaml``; rectified as
   :mod:`mipstereo.data.euroc` does) or a folder-format ``calib.yaml`` (images already rectified).
@@ -30,6 +31,7 @@ to where it breaks (the report says at which message and time it stopped).
 
 from __future__ import annotations
 
+import re
 import threading
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -67,6 +69,7 @@ _ENCODINGS: dict[str, tuple[str, int, int | None]] = {
 }
 _REPAIR = {".bag": "`rosbag reindex` rebuilds a ROS 1 bag's index", ".mcap": "`mcap recover` rewrites an MCAP file",
            "": "`ros2 bag reindex` rebuilds a ROS 2 bag's metadata.yaml"}
+_RECTIFIED_TOPIC = re.compile(r"(^|[/_])rect(ified)?($|[/_])")  # image_rect, image_rect_color, /rect/...
 _PAIR_NAMES = (("left", "right"), ("cam0", "cam1"), ("infra1", "infra2"), ("image_0", "image_1"),
                ("camera_0", "camera_1"))
 
@@ -392,7 +395,7 @@ def _geometry_from_info(left: Any, right: Any, topics: BagTopics, rectified: boo
     if rectified is None:
         raw = (np.any(D1 != 0) or np.any(D2 != 0) or not np.allclose(R1, np.eye(3))
                or not np.allclose(R2, np.eye(3)))
-        rectified = "rect" in (topics.left or "") or not raw
+        rectified = bool(_RECTIFIED_TOPIC.search(topics.left or "")) or not raw
     if rectified:
         calib = Calibration(fx=float(P1[0, 0]), fy=float(P1[1, 1]), cx=float(P1[0, 2]), cy=float(P1[1, 2]),
                             baseline_m=float(-P2[0, 3] / P2[0, 0]), width=size[0], height=size[1])
