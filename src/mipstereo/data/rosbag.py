@@ -576,34 +576,14 @@ def _load(path: Path, reader: Any, given: BagTopics, no_imu: bool, calib: Path |
     index, kept, imu_rows = _index(bag, reader, topics, say)
 
     left_idx, right_idx = index[topics.left], index[topics.right]
-    left_stamps, right_stamps = np.array(left_idx.stamps, np.int64), np.array(right_idx.stamps, np.int64)
-    for role, stamps, topic in (("left", left_stamps, topics.left), ("right", right_stamps, topics.right)):
-        if stamps.size == 0:
-            raise ValueError(f"{path}: {role} topic {topic} has no messages")
-    lo, ro = np.argsort(left_stamps, kind="stable"), np.argsort(right_stamps, kind="stable")
-    if tolerance_s is None:
-        tolerance_s = 0.25 * float(np.median(np.diff(left_stamps[lo]))) / 1e9 if len(lo) > 1 else 1e-3
-    li, ri = _pair(left_stamps[lo], right_stamps[ro], tolerance_s * 1e9)
-    if li.size == 0:
-        raise ValueError(f"{path}: no left/right pair within {tolerance_s * 1e3:.3g} ms: {topics.left} stamps span "
-                         f"{left_stamps.min() / 1e9:.6f}..{left_stamps.max() / 1e9:.6f} s and {topics.right} "
-                         f"{right_stamps.min() / 1e9:.6f}..{right_stamps.max() / 1e9:.6f} s (header stamps); "
-                         "give a larger pair tolerance (tolerance=SECONDS)")
-    left_rows, right_rows = lo[li], ro[ri]
-    unpaired = {"left": int(len(left_stamps) - li.size), "right": int(len(right_stamps) - ri.size)}
-    if unpaired["left"] or unpaired["right"]:
-        say(f"{path.name}: {li.size} stereo pairs; dropped {unpaired['left']} unpaired left and "
-            f"{unpaired['right']} unpaired right frames (tolerance {tolerance_s * 1e3:.3g} ms)")
-    frame_ns = left_stamps[left_rows]
-    if np.any(np.diff(frame_ns) == 0):
-        repeated = int(frame_ns[np.argmax(np.diff(frame_ns) == 0)])
-        raise ValueError(f"{path}: {topics.left} repeats the header stamp {repeated} ns; each frame needs its own")
+    left_rows, right_rows, unpaired, tolerance_s = _pair_frames(path, topics, left_idx, right_idx, tolerance_s, say)
+    frame_ns = np.array(left_idx.stamps, np.int64)[left_rows]
 
     first_left = bag.message(topics.left, left_idx.bag_times[left_rows[0]], left_idx.ordinals[left_rows[0]])
     geometry = _geometry(path, topics, kept, calib, rectified)
     size = (geometry.calib.height, geometry.calib.width)
     image = decode_image(first_left, f"{path}: {topics.left} frame 0")
-    raw_size = (geometry.rectification.maps[0][0].shape if geometry.rectification is not None else size)
+    raw_size = size  # rectification keeps the image size (as euroc.stereo_rectification and image_proc do)
     if image.shape[:2] != tuple(raw_size):
         raise ValueError(f"{path}: {topics.left} frame 0 is {image.shape[1]}x{image.shape[0]}, but the calibration "
                          f"({geometry.source}) is for {raw_size[1]}x{raw_size[0]}")
@@ -644,6 +624,36 @@ def _load(path: Path, reader: Any, given: BagTopics, no_imu: bool, calib: Path |
                     extras={"timestamps_ns": frame_ns, "frame_id": str(first_left.header.frame_id),
                             "topics": topics, "unpaired": unpaired, "gyro_extrinsic": used,
                             "rectification": geometry.rectification})
+
+
+def _pair_frames(path: Path, topics: BagTopics, left_idx: _TopicIndex, right_idx: _TopicIndex,
+                 tolerance_s: float | None, say: Callable[[str], None],
+                 ) -> tuple[np.ndarray, np.ndarray, dict[str, int], float]:
+    """Rows of the paired left and right messages [N] in stamp order, the unpaired counts and the
+    tolerance used (s)."""
+    left_stamps, right_stamps = np.array(left_idx.stamps, np.int64), np.array(right_idx.stamps, np.int64)
+    for role, stamps, topic in (("left", left_stamps, topics.left), ("right", right_stamps, topics.right)):
+        if stamps.size == 0:
+            raise ValueError(f"{path}: {role} topic {topic} has no messages")
+    lo, ro = np.argsort(left_stamps, kind="stable"), np.argsort(right_stamps, kind="stable")
+    if tolerance_s is None:
+        tolerance_s = 0.25 * float(np.median(np.diff(left_stamps[lo]))) / 1e9 if len(lo) > 1 else 1e-3
+    li, ri = _pair(left_stamps[lo], right_stamps[ro], tolerance_s * 1e9)
+    if li.size == 0:
+        raise ValueError(f"{path}: no left/right pair within {tolerance_s * 1e3:.3g} ms: {topics.left} stamps span "
+                         f"{left_stamps.min() / 1e9:.6f}..{left_stamps.max() / 1e9:.6f} s and {topics.right} "
+                         f"{right_stamps.min() / 1e9:.6f}..{right_stamps.max() / 1e9:.6f} s (header stamps); "
+                         "give a larger pair tolerance (tolerance=SECONDS)")
+    left_rows, right_rows = lo[li], ro[ri]
+    unpaired = {"left": int(len(left_stamps) - li.size), "right": int(len(right_stamps) - ri.size)}
+    if unpaired["left"] or unpaired["right"]:
+        say(f"{path.name}: {li.size} stereo pairs; dropped {unpaired['left']} unpaired left and "
+            f"{unpaired['right']} unpaired right frames (tolerance {tolerance_s * 1e3:.3g} ms)")
+    frame_ns = left_stamps[left_rows]
+    if np.any(np.diff(frame_ns) == 0):
+        repeated = int(frame_ns[np.argmax(np.diff(frame_ns) == 0)])
+        raise ValueError(f"{path}: {topics.left} repeats the header stamp {repeated} ns; each frame needs its own")
+    return left_rows, right_rows, unpaired, tolerance_s
 
 
 def _geometry(path: Path, topics: BagTopics, kept: dict[str, list[Any]], calib: Path | str | None,
