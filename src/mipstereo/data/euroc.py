@@ -29,10 +29,10 @@ import numpy as np
 import yaml
 from scipy.spatial.transform import Rotation, Slerp
 
-from mipstereo.data.sequence import Calibration, GyroStream, LazyFrames, Poses, Sequence
+from mipstereo.data.sequence import Calibration, GyroStream, LazyFrames, Poses, Sequence, check_stream_covers
 
 __all__ = ["EurocCamera", "StereoRectification", "read_sensor_yaml", "read_camera", "stereo_rectification",
-           "rectification_from_projections", "read_imu_extrinsic", "gyro_to_rectified", "check_covers", "load"]
+           "rectification_from_projections", "read_imu_extrinsic", "gyro_to_rectified", "load"]
 
 _DISTORTION_MODELS = ("radial-tangential", "radtan")
 
@@ -277,14 +277,6 @@ def _rectified_rgb(rect: StereoRectification, camera: int, path: Path) -> np.nda
     return cv2.cvtColor(rect.rectify(camera, gray), cv2.COLOR_GRAY2RGB)
 
 
-def check_covers(t: np.ndarray, times: np.ndarray, source: Path) -> None:
-    """A stream must reach within one frame interval of the first and the last frame."""
-    slack = float(np.median(np.diff(times))) if len(times) > 1 else 0.05
-    if t[0] > times[0] + slack or t[-1] < times[-1] - slack:
-        raise ValueError(f"{source}: samples cover {t[0]:.3f}..{t[-1]:.3f} s but the frames span "
-                         f"{times[0]:.3f}..{times[-1]:.3f} s (seconds since the first frame)")
-
-
 _GT_HEADER = "#timestamp, p_RS_R_x [m], ..., q_RS_w [], q_RS_x [], ..., b_a_RS_S_z [m s^-2]"
 
 
@@ -367,7 +359,7 @@ def load(mav0_dir: Path | str, *, crop_to_groundtruth: bool = True) -> Sequence:
         imu_ns, imu = _read_float_csv(imu_csv, 7, "#timestamp [ns],w_RS_S_x [rad s^-1],...,a_RS_S_z [m s^-2]")
         R_rect_imu = gyro_to_rectified(rect, cam0, read_imu_extrinsic(mav0))
         t_imu = (imu_ns - t0_ns) / 1e9
-        check_covers(t_imu, times, imu_csv)
+        check_stream_covers(t_imu, times, imu_csv, slack_single_frame_s=0.05)
         gyro = GyroStream(t_imu, imu[:, :3] @ R_rect_imu.T).crop(float(times[0]), float(times[-1]))
 
     lefts = [left_files[int(t)] for t in frame_ns]

@@ -42,7 +42,7 @@ from mipstereo.motion import (
 )
 from mipstereo.motion.quaternions import NORM_TOLERANCE
 
-__all__ = ["load", "save", "read_calibration", "DISPARITY_SCALE"]
+__all__ = ["load", "save", "DISPARITY_SCALE"]
 
 CALIB_FILE = "calib.yaml"
 FRAMES_FILE = "frames.csv"
@@ -87,7 +87,7 @@ def load(path: str | os.PathLike) -> Sequence:
     root = Path(path)
     if not root.is_dir():
         raise FileNotFoundError(f"sequence folder not found: {root}")
-    calib = read_calibration(root / CALIB_FILE)
+    calib = _read_calib(root / CALIB_FILE)
     table = _read_frames(root / FRAMES_FILE)
     _check_listed_files_exist(root, table)
     n = len(table.times)
@@ -113,8 +113,7 @@ def load(path: str | os.PathLike) -> Sequence:
                     poses=poses, name=root.resolve().name, extras=extras)
 
 
-def read_calibration(file: Path) -> Calibration:
-    """The calibration of a calib.yaml (keys CALIBRATION_KEYS), every value checked."""
+def _read_calib(file: Path) -> Calibration:
     if not file.is_file():
         raise FileNotFoundError(f"calibration missing: {file}")
     try:
@@ -483,3 +482,8 @@ def _write_png(file: Path, image: np.ndarray) -> None:
 def _write_numeric_csv(file: Path, header: tuple[str, ...], data: np.ndarray) -> None:
     # %.17g round-trips every float64 exactly.
     np.savetxt(file, data, fmt="%.17g", delimiter=",", header=",".join(header), comments="")
+
+
+def read_calibration(file: str | os.PathLike) -> Calibration:
+    """The calibration of a ``calib.yaml`` (keys ``CALIBRATION_KEYS``), every value checked as :func:`load` does."""
+    return _read_calib(Path(file))

@@ -42,7 +42,7 @@ import cv2
 import numpy as np
 
 from mipstereo.data import euroc
-from mipstereo.data.sequence import Calibration, GyroStream, LazyFrames, Sequence
+from mipstereo.data.sequence import Calibration, GyroStream, LazyFrames, Sequence, check_stream_covers
 
 __all__ = ["BagTopics", "TopicInfo", "is_bag", "list_topics", "discover", "load", "decode_image",
            "IMAGE_TYPE", "COMPRESSED_TYPE", "CAMERA_INFO_TYPE", "IMU_TYPE", "DISPARITY_TYPE"]
@@ -598,7 +598,7 @@ def _load(path: Path, reader: Any, given: BagTopics, no_imu: bool, calib: Path |
         imu_ns, omega, used = _gyro(imu_rows, str(kept[topics.imu][0].header.frame_id), topics.imu, geometry,
                                     str(first_left.header.frame_id), kept["/tf_static"], imu_to_camera)
         t_imu = (imu_ns - t0) / 1e9
-        euroc.check_covers(t_imu, times, Path(f"{path}:{topics.imu}"))
+        check_stream_covers(t_imu, times, f"{path}: {topics.imu}", what="IMU stamps")
         gyro = GyroStream(t_imu, omega).crop(float(times[0]), float(times[-1]))
         say(f"{path.name}: gyro rotated into the camera frame by {used}")
 

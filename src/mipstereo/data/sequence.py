@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Calibration", "GyroStream", "Poses", "LazyFrames", "Sequence"]
+__all__ = ["Calibration", "GyroStream", "Poses", "LazyFrames", "Sequence", "check_stream_covers"]
 
 CALIBRATION_KEYS = ("fx", "fy", "cx", "cy", "baseline_m", "width", "height")
 
@@ -92,6 +92,23 @@ class GyroStream:
         lo = max(int(np.searchsorted(self.t, t_start, side="right")) - 1, 0)
         hi = min(int(np.searchsorted(self.t, t_end, side="left")) + 1, len(self))
         return GyroStream(self.t[lo:hi].copy(), self.omega[lo:hi].copy())
+
+
+def check_stream_covers(t_s: np.ndarray, frame_times_s: np.ndarray, source: object, what: str = "samples",
+                        slack_single_frame_s: float = 0.1) -> None:
+    """Raise ValueError unless a sensor stream reaches within one frame interval of the first and last frame.
+
+    t_s: sample times [M] s; frame_times_s: frame times [N] s (same clock); source: the file or folder
+    named in the message; what: how the message calls the stream ("samples", "OXTS stream").
+    The slack is the median frame interval (``slack_single_frame_s`` for a single frame).
+    """
+    times = np.asarray(frame_times_s, dtype=np.float64)
+    t = np.asarray(t_s, dtype=np.float64)
+    slack = float(np.median(np.diff(times))) if len(times) > 1 else slack_single_frame_s
+    if len(t) == 0 or t[0] > times[0] + slack or t[-1] < times[-1] - slack:
+        covered = f"{t[0]:.3f}..{t[-1]:.3f} s" if len(t) else "nothing"
+        raise ValueError(f"{source}: {what} cover {covered} but the frames span "
+                         f"{times[0]:.3f}..{times[-1]:.3f} s (seconds since the first frame)")
 
 
 @dataclass(frozen=True)
