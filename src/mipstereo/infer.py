@@ -8,8 +8,10 @@
     video.mp4              left image | disparity, side by side
     run.json               what produced it (model, prior, mode, frames done, colour range)
 
-and, with ``rerun=FILE.rrd``, a Rerun recording (see :mod:`mipstereo.recording`). The layout, the
-colour scale, resume and what a failed run leaves are described in docs/infer.md.
+with ``bag_out=FILE.mcap`` (or ``.bag``, or a folder) a ROS bag of the fused disparity, depth and
+posterior variance stamped like the input frames (see :mod:`mipstereo.bag_writer`), and, with
+``rerun=FILE.rrd``, a Rerun recording (see :mod:`mipstereo.recording`). The layout, the colour
+scale, resume and what a failed run leaves are described in docs/infer.md.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from tqdm.auto import tqdm
 
 from mipstereo import viz
 from mipstereo.atomic import atomic_path, remove_stale_temporaries
+from mipstereo.bag_writer import bag_output
 from mipstereo.data.disparity_png import read_disparity_png, write_disparity_png
 from mipstereo.data.sequence import Sequence
 from mipstereo.fusion import DEFAULT_FUSION, FusionConfig, SequenceEstimator
@@ -53,6 +56,7 @@ class InferConfig:
     resume: bool = False  # continue an interrupted run in OUT
     force: bool = False  # write into a non-empty OUT that is not a run to resume
     rerun: Path | None = None  # a .rrd file for the Rerun viewer; optional: needs the rerun-sdk package
+    bag_out: Path | None = None  # a .bag/.mcap/ROS 2 folder of disparity, depth, variance (mipstereo.bag_writer)
 
 
 def _atomic_write(path: Path, write) -> None:
@@ -177,7 +181,11 @@ def _run(estimator: SequenceEstimator, seq: Sequence, out: Path, config: InferCo
          progress: bool) -> None:
     done = record["frames_done"]
     # Opened first, so a missing rerun-sdk fails before OUT is touched.
-    with _open_recording(config, seq) as recording:
+    with _open_recording(config, seq) as rerun_frame, bag_output(config.bag_out, seq) as bag_frame:
+        def recording(i: int, disparity: np.ndarray, variance: float, vmax: float) -> None:
+            rerun_frame(i, disparity, variance, vmax)
+            bag_frame(i, disparity, variance)
+
         out.mkdir(parents=True, exist_ok=True)
         for folder in [out, *(p for p in out.iterdir() if p.is_dir())]:
             remove_stale_temporaries(folder)  # left by a run killed while writing a file

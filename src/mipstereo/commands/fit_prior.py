@@ -17,7 +17,8 @@ from mipstereo.fit_prior import FITTABLE, INITS
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("sequence", metavar="SEQ",
-                        help="a sequence folder, KITTI drive, EuRoC mav0 or synthetic:PRESET[:SEED[:FRAMES[:HxW]]]")
+                        help="a sequence folder, KITTI drive, EuRoC mav0, ROS bag ('BAG?left=TOPIC&calib=DIR') or "
+                             "synthetic:PRESET[:SEED[:FRAMES[:HxW]]]")
     add_model_arguments(parser)
     parser.add_argument("--prior", default="gyro",
                         help=f"prior kind(s), comma-separated: {', '.join(FITTABLE)} (default: %(default)s)")

@@ -489,3 +489,8 @@ def _write_png(file: Path, image: np.ndarray) -> None:
 def _write_numeric_csv(file: Path, header: tuple[str, ...], data: np.ndarray) -> None:
     # %.17g round-trips every float64 exactly.
     np.savetxt(file, data, fmt="%.17g", delimiter=",", header=",".join(header), comments="")
+
+
+def read_calibration(file: str | os.PathLike) -> Calibration:
+    """The calibration of a ``calib.yaml`` (keys ``CALIBRATION_KEYS``), every value checked as :func:`load` does."""
+    return _read_calib(Path(file))
