@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("demo", "run the main job on the built-in synthetic default"),
     "synth": ("synth", "render a synthetic stereo + IMU sequence in the folder format"),
     "evaluate": ("evaluate", "run every prior on sequences and print the paper's ablation table"),
+    "bench": ("bench", "the stress suite: every prior and baseline under named conditions (faults, low light, ...)"),
     "infer": ("infer", "write disparity/depth PNGs, previews and a video for one sequence"),
     "train": ("train", "train a network and its GP priors (stage 1 per frame, stage 2 joint on mini-sequences)"),
     "fit-prior": ("fit_prior", "fit GP hyperparameters to an unlabeled sequence by marginal likelihood"),

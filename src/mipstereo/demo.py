@@ -1,67 +1,54 @@
-"""The main job on the embedded default: the paper's ablation on held-out synthetic sequences.
+"""The main job on the embedded default: a short run of the stress suite on the bundled model.
 
-Renders a hand-held and a driving sequence from the test seeds (never used in training), runs the
-bundled model with no prior and with each prior in ``smoother`` and ``filter`` modes, adds the
-output-smoothing baselines and SGBM, and writes under ``out/``:
+Every condition of suite ``v1`` (:mod:`mipstereo.bench`) once, on one short held-out sequence each
+(test seed 0, which the suite itself does not use; presets taken in turn), with every prior x mode
+and the baselines. Writes under ``out/``:
 
-    results.json, results.csv   the evaluate schema (docs/results-schema.md)
-    table.md                    the printed table
-    figures/...                 distances/covariances, latent correlation, per-frame errors, frames
-    video.mp4                   left | ground truth | no prior | gyro prior, for the hand-held sequence
+    results.json, failures.json   the bench schema (docs/results-schema.md)
+    summary.md, tables/           the headline table and one table per condition
+    figures/                      per condition: EPE bars with intervals, per-frame EPE with faulty frames shaded
+    video.mp4                     left | ground truth | no prior | gyro smoother, for the `faults` sequence
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from mipstereo import viz
-from mipstereo.atomic import atomic_write_text
+from mipstereo.bench import SUITES, SequenceSpec, aggregate, headline_table, run_suite, shorter, write_outputs
 from mipstereo.data.sequence import Sequence
-from mipstereo.evaluate import BASELINES, EvaluateConfig, evaluate, format_table, write_results
-from mipstereo.sources import SequenceSource
 
 __all__ = ["DemoConfig", "run_demo"]
 
 
 @dataclass
 class DemoConfig:
-    """What ``mipstereo demo`` runs; defaults sized to finish in a few minutes on a 2-core CPU."""
+    """What ``mipstereo demo`` runs; defaults sized to finish within 2 minutes on a 2-core CPU."""
 
     model: str = "dispnetc-small-synthetic"  # the bundled model, trained by configs/dispnetc-small-synthetic.toml
-    presets: tuple[str, ...] = ("handheld", "driving")  # the paper's two regimes: ZED-like and KITTI-like
-    seed: int = 0  # test seeds 0-999 are disjoint from the training seeds (>= 1,000,000)
-    frames: int = 40  # 4 s at 10 fps: long enough for the prior's length-scale to matter
+    suite: str = "v1"  # its conditions, once each
+    seed: int = 0  # a test seed (0-999, disjoint from training's >= 1,000,000) that suite v1 does not use
+    frames: int = 16  # per sequence: 1.6 s at 10 fps, what fits 2 minutes for 8 conditions
     size: tuple[int, int] = (128, 256)  # what the bundled model was trained at
-    priors: tuple[str, ...] = ("none", "time", "gyro", "time*gyro", "pose")  # Table 1's rows
-    modes: tuple[str, ...] = ("smoother", "filter")  # offline and causal
-    baselines: tuple[str, ...] = BASELINES
     video: bool = True
     figures: bool = True
+    video_condition: str = "faults"  # where the prior has something to repair
 
 
-def _sources(config: DemoConfig) -> list[SequenceSource]:
-    from mipstereo.data import synthetic
-
-    def loader(preset: str):
-        return lambda: synthetic.render(preset, config.frames, size=config.size, seed=config.seed)
-
-    return [(f"{p}-s{config.seed}", loader(p)) for p in config.presets]
-
-
-def _video_writer(out: Path, fps: float = 10.0):
-    """An evaluate hook that writes left | GT | no prior | gyro for the first sequence it sees."""
+def _video_writer(out: Path, condition: str, fps: float = 10.0):
+    """A bench hook that writes left | GT | no prior | gyro smoother for the first ``condition`` sequence."""
     written: list[Path] = []
 
-    def hook(seq: Sequence, outputs: dict[str, np.ndarray]) -> None:
-        if written:
+    def hook(spec: SequenceSpec, seq: Sequence, outputs: dict[str, np.ndarray]) -> None:
+        if written or spec.condition.name != condition:
             return
         gt = None if seq.disparity is None else np.asarray(seq.disparity)
         vmax = float(np.nanpercentile(gt[gt > 0], 99.5)) if gt is not None else float(np.nanmax(outputs["none"]))
-        fused = next((k for k in ("gyro|smoother", "gyro|filter", "time|smoother") if k in outputs), "none")
+        fused = next((k for k in ("gyro/smoother", "gyro/filter", "time/smoother") if k in outputs), "none")
 
         def frames():
             for i in range(len(seq)):
@@ -78,19 +65,17 @@ def _video_writer(out: Path, fps: float = 10.0):
 
 
 def run_demo(config: DemoConfig, out: Path, progress: bool = True) -> dict:
-    """Run the demo; returns {"rows", "failures", "table", "seconds", "video"}."""
+    """Run the demo; returns {"rows", "aggregated", "failures", "table", "seconds", "video", "meta"}."""
     from mipstereo import models
 
     start = time.perf_counter()
     model = models.load(config.model)
+    suite = replace(shorter(SUITES[config.suite], config.seed, config.frames), size=config.size)
+    hook, video = _video_writer(out, config.video_condition) if config.video else (None, [])
+    result = run_suite(model, suite, quick=True, gp_priors=dict(model.priors), progress=progress, on_outputs=hook)
     out.mkdir(parents=True, exist_ok=True)
-    eval_config = EvaluateConfig(priors=config.priors, modes=config.modes, baselines=config.baselines,
-                                 figures=config.figures, figure_sequences=len(config.presets), progress=progress,
-                                 gp_priors=dict(model.priors))
-    hook, video = _video_writer(out) if config.video else (None, [])
-    rows, failures = evaluate(model, _sources(config), eval_config, out_dir=out, on_outputs=hook)
-    table = format_table(rows)
-    write_results(rows, out)
-    atomic_write_text(out / "table.md", table + "\n")
-    return {"rows": rows, "failures": failures, "table": table, "seconds": time.perf_counter() - start,
-            "video": video[0] if video else None}
+    write_outputs(result, out, figures=config.figures)
+    aggregated = aggregate(result.rows)
+    return {"rows": result.rows, "aggregated": aggregated, "failures": result.failures,
+            "table": headline_table(aggregated), "seconds": time.perf_counter() - start,
+            "video": video[0] if video else None, "meta": result.meta}

@@ -4,18 +4,24 @@ For each sequence the encoder runs once; the stored latents are then fused and d
 requested prior (Table 1 of the paper), and three baselines that the paper did not run are added:
 
 - ``output-gp``: the same GP applied to the *output* disparity maps of the network (no prior in
-  the latents), with hyperparameters fitted by marginal likelihood to those outputs;
+  the latents), with hyperparameters fitted by marginal likelihood to those outputs: to the whole
+  sequence for ``smoother``, to the past frames only for ``filter`` (:mod:`mipstereo.baselines`);
 - ``output-ema``: an exponential moving average of the output disparities (weight ``ema_alpha``
   on the new frame);
 - ``sgbm``: OpenCV's semi-global block matching per frame.
 
 Results are rows of the documented schema (``docs/results-schema.md``)::
 
-    {"sequence", "prior", "mode", "d1_all", "epe", "ssim", "psnr", "tepe", "fps", ...}
+    {"sequence", "prior", "mode", "levels", "compensate", "noise", "d1_all", "epe", "ssim", "psnr", ...}
 
 with null where a metric needs ground truth that is absent. D1-all and EPE are pooled over all
 valid ground-truth pixels of a sequence (and, in the ``ALL`` rows, of all sequences), as the
 KITTI protocol and the paper's tables do.
+
+The network is warmed up once on the first sequence before anything is timed, so every row's fps
+is measured the same way. A sequence that fails (to load, or later: a truncated image, a gyro that
+stops early) and a requested prior a sequence cannot run are reported as failures
+(``failures.json``, ``docs/results-schema.md``); the other sequences' rows are still written.
 
 Launched with ``torchrun``, each rank evaluates its share of the sequences and rank 0 merges.
 """
@@ -36,18 +42,22 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from mipstereo import gp, metrics, viz
+from mipstereo import baselines, gp, metrics, viz
 from mipstereo.atomic import atomic_path, atomic_write_text
 from mipstereo.data.sequence import Sequence
 from mipstereo.fusion import MODES, PRIORS, SequenceEstimator, default_prior, prior_inputs
 from mipstereo.sources import SequenceSource
 
-__all__ = ["EvaluateConfig", "BASELINES", "RESULT_FIELDS", "evaluate", "format_table", "write_results"]
+__all__ = ["EvaluateConfig", "BASELINES", "PAPER_FUSION", "RESULT_FIELDS", "SequenceEvaluation", "evaluate",
+           "evaluate_sequence", "format_table", "method_key", "row_key", "warm_up", "write_failures",
+           "write_results"]
 
 BASELINES = ("output-gp", "output-ema", "sgbm")
+# The fusion configuration of the paper: the latent code only, no motion compensation, a fixed noise.
+PAPER_FUSION = {"levels": "latent", "compensate": "none", "noise": "fixed"}
 OutputsHook = Callable[[Sequence, dict[str, np.ndarray]], None]
-RESULT_FIELDS = ("sequence", "prior", "mode", "d1_all", "epe", "ssim", "psnr", "tepe", "flicker", "fps",
-                 "fps_encoder", "fps_fusion", "fps_decoder", "n_frames")
+RESULT_FIELDS = ("sequence", "prior", "mode", "levels", "compensate", "noise", "d1_all", "epe", "ssim", "psnr",
+                 "tepe", "flicker", "fps", "fps_encoder", "fps_fusion", "fps_decoder", "n_frames")
 
 
 @dataclass
@@ -58,6 +68,8 @@ class EvaluateConfig:
     modes: tuple[str, ...] = ("smoother",)  # offline exact posterior, as the paper; add "filter" for causal
     lag: int = 3  # look-ahead frames for mode "fixed-lag": 0.3 s at 10 fps
     baselines: tuple[str, ...] = BASELINES  # what else a user would try instead of the prior
+    # Fusion configurations, each passed as SequenceEstimator(..., **fusion); {} is the paper's.
+    fusions: tuple[dict, ...] = ({},)
     batch_size: int = 4  # frames per encoder/decoder batch
     ema_alpha: float = 0.5  # output-ema: weight of the newest frame
     figures: bool = True  # write the paper's figures
@@ -73,14 +85,35 @@ class EvaluateConfig:
         bad_modes = [m for m in self.modes if m not in MODES]
         if bad_modes or not self.modes:
             raise ValueError(f"unknown mode(s) {bad_modes or self.modes}; expected any of {', '.join(MODES)}")
+        if not self.fusions:
+            raise ValueError("fusions must hold at least one configuration ({} is the paper's)")
 
 
-def _row(sequence: str, prior: str, mode: str, scores: dict, seconds: dict[str, float], n: int) -> dict:
+def fusion_fields(fusion: dict | None) -> dict[str, str]:
+    """The ``levels``, ``compensate`` and ``noise`` columns of a row: the paper's values where ``fusion``
+    leaves them out, "-" for rows without latent fusion (``fusion`` None: no prior, baselines)."""
+    if fusion is None:
+        return dict.fromkeys(PAPER_FUSION, "-")
+    merged = {**PAPER_FUSION, **fusion}
+    return {k: "+".join(v) if isinstance(v, (list, tuple)) else str(v) for k, v in merged.items()
+            if k in PAPER_FUSION}
+
+
+def method_key(prior: str, mode: str, fusion: dict | None = None) -> str:
+    """The name of a row's method: "prior/mode" ("prior" alone for mode "-": ``none``, ``sgbm``), plus
+    "/key=value" for each fusion option that differs from the paper's."""
+    extra = [f"{k}={v}" for k, v in fusion_fields(fusion).items()
+             if fusion is not None and v != PAPER_FUSION[k]]
+    return "/".join([prior, *([mode] if mode != "-" else []), *extra])
+
+
+def _row(sequence: str, prior: str, mode: str, fusion: dict | None, scores: dict, seconds: dict[str, float],
+         n: int) -> dict:
     def fps(s: float | None) -> float | None:
         return None if s is None or s <= 0 else n / s
 
     total = sum(v for v in seconds.values() if v is not None)
-    row = {"sequence": sequence, "prior": prior, "mode": mode}
+    row = {"sequence": sequence, "prior": prior, "mode": mode, **fusion_fields(fusion)}
     for key in ("d1_all", "epe", "ssim", "psnr", "tepe", "flicker"):
         value = scores.get(key)
         row[key] = None if value is None or not math.isfinite(value) else float(value)
@@ -100,47 +133,9 @@ def _pixel_counts(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
             "abs_error": metrics.epe(pred, gt) * n_valid}
 
 
-def _output_gp(seq: Sequence, disparity: np.ndarray, causal: bool = False) -> tuple[np.ndarray, float]:
-    """GP smoothing of the output maps, hyperparameters fitted to them by marginal likelihood."""
-    prior = "gyro" if seq.gyro is not None else "time"
-    x = torch.as_tensor(prior_inputs(seq, prior), dtype=torch.float64)
-    start = time.perf_counter()
-    y = torch.as_tensor(disparity.reshape(len(seq), -1), dtype=torch.float64)
-    mu, sd = y.mean(), y.std().clamp_min(1e-6)
-    z = (y - mu) / sd
-    scale = float(x[-1] - x[0]) / max(len(seq) - 1, 1) if len(seq) > 1 else 1.0
-    init = gp.GPPrior.from_dict({"kernel": "matern32", "magnitude": 1.0,
-                                 "lengthscale": max(3 * scale, 1e-3), "noise_var": 0.1})
-    # The hyperparameters are shared by all pixels: a sub-sample of 1024 pixels fixes them well.
-    fitted = gp.fit_prior(z[:, :: max(1, z.shape[1] // 1024)], x, init, steps=40, lr=0.1)
-    with torch.no_grad():
-        method = "filter" if causal else "smoother"
-        mean, _ = gp.posterior(z, x, fitted.kernel.double(), fitted.noise_var.double(), method=method)
-    return (mean * sd + mu).reshape(disparity.shape).numpy().astype(np.float32), time.perf_counter() - start
-
-
-def _output_ema(disparity: np.ndarray, alpha: float) -> np.ndarray:
-    out = np.empty_like(disparity)
-    out[0] = disparity[0]
-    for i in range(1, len(disparity)):
-        out[i] = alpha * disparity[i] + (1 - alpha) * out[i - 1]
-    return out
-
-
-def _sgbm(seq: Sequence, max_disparity: int = 128) -> tuple[np.ndarray, float]:
-    import cv2
-
-    # OpenCV needs a multiple of 16 below the image width.
-    num = max(16, min(int(math.ceil(max_disparity / 16) * 16), (seq.calib.width // 2) // 16 * 16))
-    matcher = cv2.StereoSGBM_create(minDisparity=0, numDisparities=num, blockSize=5, P1=8 * 3 * 25,
-                                    P2=32 * 3 * 25, uniquenessRatio=10, speckleWindowSize=100,
-                                    speckleRange=2, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
-    out = np.empty((len(seq), *seq.size), dtype=np.float32)
-    start = time.perf_counter()
-    for i in range(len(seq)):
-        d = matcher.compute(seq.left[i], seq.right[i]).astype(np.float32) / 16.0
-        out[i] = np.where(d > 0, d, 0.0)  # invalid matches count as errors, like a missing estimate
-    return out, time.perf_counter() - start
+def _output_gp_inputs(seq: Sequence) -> np.ndarray:
+    """The output GP's kernel input [N]: the gyro distance where there is a gyro, else time (s)."""
+    return prior_inputs(seq, "gyro" if seq.gyro is not None else "time")
 
 
 def _score(seq: Sequence, pred: np.ndarray) -> dict:
@@ -150,70 +145,122 @@ def _score(seq: Sequence, pred: np.ndarray) -> dict:
     return metrics.evaluate_sequence(pred, left=left, right=right, gt=gt)
 
 
+def warm_up(model: torch.nn.Module, seq: Sequence, batch_size: int, repeats: int = 3) -> None:
+    """Run the network on ``seq`` (every batch shape it has) ``repeats`` times before anything is
+    timed, so that no timed row pays the first calls (allocator, kernel selection, caches) and every
+    row is timed the same way."""
+    est = SequenceEstimator(model, prior="none", batch_size=batch_size)
+    frames = seq[: min(len(seq), 2 * batch_size - 1)]  # a full batch and a partial one
+    for _ in range(repeats):
+        encoded = est.encode(frames)
+        try:
+            est.decode_encoded(frames, encoded)
+        finally:
+            encoded.close()
+
+
+@dataclass
+class SequenceEvaluation:
+    """What :func:`evaluate_sequence` returns.
+
+    Attributes:
+        rows: one row of the results schema per method.
+        pooled: "method key" -> pixel sums for pooling D1/EPE over sequences (empty without GT).
+        skipped: one message per requested prior the sequence could not run (e.g. no gyroscope).
+        outputs: "method key" (:func:`method_key`; "none" for the network alone) -> disparity [N, H, W] px.
+    """
+
+    rows: list[dict]
+    pooled: dict[str, dict[str, float]]
+    skipped: list[str]
+    outputs: dict[str, np.ndarray]
+
+
 def evaluate_sequence(model: torch.nn.Module, seq: Sequence, config: EvaluateConfig,
                       figures_dir: Path | None = None, on_outputs: OutputsHook | None = None,
-                      ) -> tuple[list[dict], dict]:
-    """All rows for one sequence, and the pixel counts for pooling ("prior|mode" -> sums).
+                      name: str | None = None) -> SequenceEvaluation:
+    """Every requested prior x mode x fusion configuration and baseline on one sequence (encoded once).
 
-    ``on_outputs(seq, outputs)``, when given, receives the disparity maps [N, H, W] keyed
-    "prior|mode" (and "none"), e.g. to write a video without running the network again.
+    ``name`` is the rows' ``sequence`` (default: ``seq.name``). ``on_outputs(seq, outputs)``, when
+    given, receives the disparity maps (see :class:`SequenceEvaluation`), e.g. to write a video.
     """
-    rows, outputs, latents = [], {}, {}
+    name = name or seq.name
+    rows, outputs, latents, keys = [], {}, {}, []
     n = len(seq)
-    latent_priors = [p for p in config.priors if p in PRIORS and (p == "none" or _has_motion_for(seq, p))]
+    skipped = [f"prior {p!r} skipped: {_missing_motion(seq, p)}" for p in config.priors if _missing_motion(seq, p)]
+    latent_priors = [p for p in config.priors if p != "none" and not _missing_motion(seq, p)]
     base = SequenceEstimator(model, prior="none", batch_size=config.batch_size)
     encoded = base.encode(seq, progress=False)
     try:
+        # The first decode after encoding runs measurably slower (caches filled by the encoder): it is
+        # done once untimed, so that the `none` row is timed like every other row.
+        base.decode_encoded(seq, encoded)
         none = base.decode_encoded(seq, encoded)  # the network alone: the baselines smooth its output
         network_seconds = {"encoder": none.seconds["encoder"], "decoder": none.seconds["decoder"]}
         outputs["none"] = none.disparity
-        if "none" in latent_priors:
-            rows.append(_row(seq.name, "none", "-", _score(seq, none.disparity), none.seconds, n))
-        for mode in config.modes:
-            for prior in latent_priors:
-                if prior == "none":
-                    continue
-                est = SequenceEstimator(model, prior=prior, mode=mode, gp_prior=config.gp_priors.get(prior),
-                                        lag=config.lag, batch_size=config.batch_size,
-                                        keep_latents=figures_dir is not None)
-                result = est.decode_encoded(seq, encoded)
-                outputs.setdefault(prior, result.disparity)  # figures show the first mode
-                latents.setdefault(prior, (result.latents, result.fused_latents))
-                rows.append(_row(seq.name, prior, mode, _score(seq, result.disparity), result.seconds, n))
-                outputs[f"{prior}|{mode}"] = result.disparity
+        if "none" in config.priors:
+            rows.append(_row(name, "none", "-", None, _score(seq, none.disparity), none.seconds, n))
+            keys.append("none")
+        for fusion in config.fusions:
+            for mode in config.modes:
+                for prior in latent_priors:
+                    est = SequenceEstimator(model, prior=prior, mode=mode, gp_prior=config.gp_priors.get(prior),
+                                            lag=config.lag, batch_size=config.batch_size,
+                                            keep_latents=figures_dir is not None, **fusion)
+                    result = est.decode_encoded(seq, encoded)
+                    key = method_key(prior, mode, fusion)
+                    outputs[key] = result.disparity
+                    latents.setdefault(prior, (result.latents, result.fused_latents))
+                    rows.append(_row(name, prior, mode, fusion, _score(seq, result.disparity), result.seconds, n))
+                    keys.append(key)
     finally:
         encoded.close()
     for baseline in config.baselines:
         for mode in (config.modes if baseline == "output-gp" else ["-"]):
+            if baseline == "output-gp" and mode not in ("smoother", "filter"):
+                continue  # the output GP has an offline and a causal form only
+            start = time.perf_counter()
             if baseline == "output-gp":
-                pred, secs = _output_gp(seq, outputs["none"], causal=mode == "filter")
+                pred = baselines.output_gp(outputs["none"], _output_gp_inputs(seq), causal=mode == "filter")
             elif baseline == "output-ema":
-                start = time.perf_counter()
-                pred = _output_ema(outputs["none"], config.ema_alpha)
-                secs = time.perf_counter() - start
+                pred = baselines.output_ema(outputs["none"], config.ema_alpha)
             else:
-                pred, secs = _sgbm(seq)
-            outputs.setdefault(baseline, pred)
-            outputs[f"{baseline}|{mode}"] = pred
+                pred = baselines.sgbm(np.asarray(seq.left), np.asarray(seq.right))
+            secs = time.perf_counter() - start
+            key = method_key(baseline, mode)
+            outputs[key] = pred
             # Output smoothing costs the network's time plus its own; SGBM is all "encoder".
             seconds = {"encoder": secs} if baseline == "sgbm" else {**network_seconds, "fusion": secs}
-            rows.append(_row(seq.name, baseline, mode, _score(seq, pred), seconds, n))
+            rows.append(_row(name, baseline, mode, None, _score(seq, pred), seconds, n))
+            keys.append(key)
     pooled = {}
     if seq.disparity is not None:
         gt = np.asarray(seq.disparity)
-        pooled = {f"{r['prior']}|{r['mode']}": _pixel_counts(outputs.get(f"{r['prior']}|{r['mode']}",
-                                                                         outputs[r["prior"]]), gt) for r in rows}
+        pooled = {key: _pixel_counts(outputs[key], gt) for key in keys}
     if figures_dir is not None:
         _figures(seq, outputs, latents, figures_dir, config)
     if on_outputs is not None:
         on_outputs(seq, outputs)
-    return rows, pooled
+    return SequenceEvaluation(rows, pooled, skipped, outputs)
+
+
+def row_key(row: dict) -> str:
+    """:func:`method_key` of a result row."""
+    fusion = None if row.get("levels", "-") == "-" else {k: row[k] for k in PAPER_FUSION}
+    return method_key(row["prior"], row["mode"], fusion)
+
+
+def _missing_motion(seq: Sequence, prior: str) -> str:
+    """Why ``seq`` cannot run ``prior`` ("" when it can)."""
+    if prior in ("gyro", "time*gyro") and seq.gyro is None:
+        return "the sequence has no gyroscope stream (imu.csv or poses.csv)"
+    if prior in ("pose", "pose-full") and seq.poses is None:
+        return "the sequence has no camera poses (poses.csv)"
+    return ""
 
 
 def _has_motion_for(seq: Sequence, prior: str) -> bool:
-    needs_gyro = prior in ("gyro", "time*gyro")
-    needs_pose = prior in ("pose", "pose-full")
-    return not (needs_gyro and seq.gyro is None) and not (needs_pose and seq.poses is None)
+    return not _missing_motion(seq, prior)
 
 
 def _figures(seq: Sequence, outputs: dict, latents: dict, out: Path, config: EvaluateConfig) -> None:
@@ -234,49 +281,65 @@ def _figures(seq: Sequence, outputs: dict, latents: dict, out: Path, config: Eva
     if matrices:
         viz.plot_matrices(matrices, out / "distance_covariance.png", title=f"{seq.name}: distances and covariances",
                           columns=len(distances))
+    first = {p: method_key(p, config.modes[0], config.fusions[0]) for p in config.priors if p != "none"}
     fused_prior = next((p for p in ("gyro", "pose", "time") if p in latents and latents[p][1] is not None), None)
     if fused_prior is not None:
         raw, fused = latents[fused_prior]
         viz.plot_latent_correlation(raw, fused, out / "latent_correlation.png")
     gt = None if seq.disparity is None else np.asarray(seq.disparity)
     if gt is not None:
-        d1 = {p: metrics.d1_all(o, gt, reduction="per_frame") for p, o in outputs.items()}
-        ep = {p: metrics.epe(o, gt, reduction="per_frame") for p, o in outputs.items()}
-        viz.plot_per_frame(d1, out / "per_frame_d1.png", ylabel="D1-all (%)")
-        viz.plot_per_frame(ep, out / "per_frame_epe.png", ylabel="EPE (px)")
+        shown = {"none": "none", **{k: k for k in (first.get("gyro") or first.get("time"),
+                                                   method_key("output-gp", "smoother"), method_key("output-ema", "-"))
+                                    if k in outputs}}
+        bad = seq.extras.get("bad_frames")
+        for metric, label, file in ((metrics.d1_all, "D1-all (%)", "per_frame_d1.png"),
+                                    (metrics.epe, "EPE (px)", "per_frame_epe.png")):
+            curves = {name: metric(outputs[key], gt, reduction="per_frame") for name, key in shown.items()}
+            viz.plot_per_frame(curves, out / file, ylabel=label, marked=bad, title=seq.name)
     idx = np.linspace(0, len(seq) - 1, min(config.figure_frames, len(seq))).round().astype(int)
     vmax = float(np.nanmax(gt)) if gt is not None else float(np.nanmax(outputs["none"]))
     rows = {"left": [np.asarray(seq.left[i]) for i in idx]}
     if gt is not None:
         rows["ground truth"] = [viz.disparity_to_color(gt[i], vmax=vmax) for i in idx]
-    for prior, pred in outputs.items():
-        if prior in config.priors or prior == "none":
-            rows[prior] = [viz.disparity_to_color(pred[i], vmax=vmax) for i in idx]
+    rows["none"] = [viz.disparity_to_color(outputs["none"][i], vmax=vmax) for i in idx]
+    for prior, key in first.items():
+        if key in outputs:
+            rows[prior] = [viz.disparity_to_color(outputs[key][i], vmax=vmax) for i in idx]
     if gt is not None:
-        for prior in ("none", "gyro"):
-            if prior in outputs:
-                rows[f"error {prior}"] = [viz.error_to_color(outputs[prior][i], gt[i]) for i in idx]
+        for prior, key in (("none", "none"), ("gyro", first.get("gyro"))):
+            if key in outputs:
+                rows[f"error {prior}"] = [viz.error_to_color(outputs[key][i], gt[i]) for i in idx]
     viz.frame_strip(rows, out / "frames.png", column_titles=[f"frame {i}" for i in idx])
 
 
 def _aggregate(rows: list[dict], pooled: list[dict]) -> list[dict]:
-    """One ``ALL`` row per (prior, mode): D1/EPE pooled over pixels, other metrics frame-weighted."""
+    """One ``ALL`` row per method: D1/EPE pooled over pixels, other metrics frame-weighted."""
     out = []
-    for prior, mode in dict.fromkeys((r["prior"], r["mode"]) for r in rows):
-        mine = [r for r in rows if r["prior"] == prior and r["mode"] == mode]
+    for key in dict.fromkeys(row_key(r) for r in rows):
+        mine = [r for r in rows if row_key(r) == key]
         frames = sum(r["n_frames"] for r in mine)
-        agg = {"sequence": "ALL", "prior": prior, "mode": mode, "n_frames": frames}
-        for key in ("ssim", "psnr", "tepe", "flicker"):
-            vals = [(r[key], r["n_frames"]) for r in mine if r[key] is not None]
-            agg[key] = sum(v * w for v, w in vals) / sum(w for _, w in vals) if vals else None
-        sums = [p[f"{prior}|{mode}"] for p in pooled if f"{prior}|{mode}" in p]
+        agg = {**{k: mine[0][k] for k in ("prior", "mode", *PAPER_FUSION)}, "sequence": "ALL", "n_frames": frames}
+        for metric in ("ssim", "psnr", "tepe", "flicker"):
+            vals = [(r[metric], r["n_frames"]) for r in mine if r[metric] is not None]
+            agg[metric] = sum(v * w for v, w in vals) / sum(w for _, w in vals) if vals else None
+        sums = [p[key] for p in pooled if key in p]
         n_valid = sum(s["n_valid"] for s in sums)
         agg["d1_all"] = 100.0 * sum(s["n_outliers"] for s in sums) / n_valid if n_valid else None
         agg["epe"] = sum(s["abs_error"] for s in sums) / n_valid if n_valid else None
-        for key in ("fps", "fps_encoder", "fps_fusion", "fps_decoder"):
-            secs = [r["n_frames"] / r[key] for r in mine if r[key]]
-            agg[key] = frames / sum(secs) if secs and len(secs) == len(mine) else None
+        for metric in ("fps", "fps_encoder", "fps_fusion", "fps_decoder"):
+            secs = [r["n_frames"] / r[metric] for r in mine if r[metric]]
+            agg[metric] = frames / sum(secs) if secs and len(secs) == len(mine) else None
         out.append({k: agg.get(k) for k in RESULT_FIELDS})
+    return out
+
+
+def unique_names(sources: list[SequenceSource]) -> list[SequenceSource]:
+    """Sources with distinct names: a repeated name (two folders called ``seq``) gets "#2", "#3", ..."""
+    seen: dict[str, int] = {}
+    out = []
+    for name, load in sources:
+        seen[name] = seen.get(name, 0) + 1
+        out.append((name if seen[name] == 1 else f"{name}#{seen[name]}", load))
     return out
 
 
@@ -285,30 +348,48 @@ def evaluate(model: torch.nn.Module, sources: list[SequenceSource], config: Eval
              ) -> tuple[list[dict], list[tuple[str, str]]]:
     """Evaluate every source; returns (rows incl. ``ALL`` rows, failures as (name, message)).
 
-    Under ``torchrun`` (``WORLD_SIZE`` > 1) each rank takes sources rank, rank + world, ... and the
-    rows are gathered on rank 0, which alone returns the merged result (others return empty lists).
+    A sequence that fails to load or to evaluate is a failure and adds no rows; so is each
+    requested prior a sequence cannot run (its other rows are kept). Rows are named by the source
+    (made unique by :func:`unique_names`). Under ``torchrun`` (``WORLD_SIZE`` > 1) each rank takes
+    sources rank, rank + world, ... and the rows are gathered on rank 0, which alone returns the
+    merged result (others return empty lists).
     """
     rank, world = _distributed()
-    mine = sources[rank::world]
+    mine = unique_names(sources)[rank::world]
     rows, pooled, failures = [], [], []
+    warm = False
     bar = tqdm(mine, desc="sequences", unit="seq", disable=not config.progress or rank != 0)
     for k, (name, load) in enumerate(bar):
         bar.set_postfix_str(name)
         try:
             seq = load()
+            if not warm:
+                warm_up(model, seq, config.batch_size)
+                warm = True
+            wants_figures = out_dir is not None and config.figures and k < config.figure_sequences and rank == 0
+            figures_dir = out_dir / "figures" / _safe(name) if wants_figures else None
+            result = evaluate_sequence(model, seq, config, figures_dir, on_outputs, name=name)
         except Exception as error:  # a broken sequence is reported and skipped; the rest still run
-            failures.append((name, f"{type(error).__name__}: {error}"))
+            failures.append((name, _describe_error(error)))
             continue
-        wants_figures = out_dir is not None and config.figures and k < config.figure_sequences and rank == 0
-        figures_dir = out_dir / "figures" / seq.name if wants_figures else None
-        seq_rows, seq_pooled = evaluate_sequence(model, seq, config, figures_dir, on_outputs)
-        rows.extend(seq_rows)
-        pooled.append(seq_pooled)
+        rows.extend(result.rows)
+        pooled.append(result.pooled)
+        failures.extend((name, message) for message in result.skipped)
     if world > 1:
         rows, pooled, failures = _gather(rows, pooled, failures, rank, world)
         if rank != 0:
             return [], []
     return rows + _aggregate(rows, pooled), failures
+
+
+def _safe(name: str) -> str:
+    return name.replace("/", "_").replace("#", "_")
+
+
+def _describe_error(error: Exception) -> str:
+    """One line: the error's type and message (messages name the file and line where they can)."""
+    text = " ".join(str(error).split())
+    return f"{type(error).__name__}: {text}" if text else type(error).__name__
 
 
 def _distributed() -> tuple[int, int]:
@@ -348,7 +429,8 @@ def format_table(rows: list[dict], sequence: str = "ALL") -> str:
     for r in rows:
         if r["sequence"] != sequence:
             continue
-        lines.append(f"| {r['prior']} | {r['mode']} | {_fmt(r['d1_all'], 2)} | {_fmt(r['epe'], 3)} | "
+        mode = row_key(r).split("/", 1)[1] if "/" in row_key(r) else "-"  # fusion options after the mode
+        lines.append(f"| {r['prior']} | {mode} | {_fmt(r['d1_all'], 2)} | {_fmt(r['epe'], 3)} | "
                      f"{_fmt(r['ssim'], 4)} | {_fmt(r['psnr'], 2)} | {_fmt(r['tepe'], 3)} | {_fmt(r['fps'], 1)} | "
                      f"{_fmt(r['fps_encoder'], 1)} | {_fmt(r['fps_fusion'], 0)} |")
     return "\n".join(lines)
@@ -365,6 +447,13 @@ def write_results(rows: list[dict], out_dir: Path) -> tuple[Path, Path]:
         for r in rows:
             writer.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in RESULT_FIELDS})
     return json_path, csv_path
+
+
+def write_failures(failures: list[tuple[str, str]], out_dir: Path) -> Path:
+    """failures.json: a list of {"sequence", "error"}, empty when nothing failed (docs/results-schema.md)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return atomic_write_text(out_dir / "failures.json",
+                             json.dumps([{"sequence": n, "error": m} for n, m in failures], indent=1) + "\n")
 
 
 def print_failures(failures: list[tuple[str, str]]) -> None:

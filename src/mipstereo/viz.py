@@ -8,7 +8,8 @@ returns the path it wrote.
 * :func:`disparity_to_color`, :func:`error_to_color` -- uint8 RGB images of disparity / error maps.
 * :func:`plot_matrices` -- distance / covariance matrices per kernel (the paper's Fig. 2b/c, Fig. 3).
 * :func:`plot_latent_correlation` -- frame-to-frame latent correlation without / with the prior (Fig. 2d/e).
-* :func:`plot_per_frame` -- per-frame metric curves per prior.
+* :func:`plot_per_frame` -- per-frame metric curves of a few methods, marked frames shaded.
+* :func:`plot_bars` -- one bar per method with an interval whisker.
 * :func:`frame_strip` -- a labelled grid of images, rows x frames (Fig. 4/5).
 * :func:`write_video` -- an H.264 MP4 from uint8 frames.
 """
@@ -236,27 +237,85 @@ def plot_latent_correlation(
 
 
 def plot_per_frame(
-    curves: dict[str, Any], path: str | os.PathLike, ylabel: str, title: str | None = None
+    curves: dict[str, Any], path: str | os.PathLike, ylabel: str, title: str | None = None,
+    marked: Any | None = None, marked_label: str = "faulty frame",
 ) -> Path:
-    """One line per prior of a per-frame metric (e.g. D1-all or EPE) against the frame number.
+    """One line per method of a per-frame metric (e.g. D1-all or EPE) against the frame number.
+
+    Meant for a few methods (up to 10 get distinct colours); the legend sits outside the axes, and
+    the y axis fits the curves given (leave out a method that would flatten the others, e.g. SGBM).
 
     Args:
         curves: legend label -> values [N] (NaN leaves a gap, e.g. a frame without ground truth).
         path: PNG to write.
         ylabel: the metric and its unit, e.g. ``"D1-all (%)"``.
         title: optional figure title.
+        marked: optional bool [N]: frames to shade (e.g. the frames the renderer corrupted).
+        marked_label: the legend entry of the shading.
     """
     if not curves:
         raise ValueError("plot_per_frame needs at least one curve")
-    fig = Figure(figsize=(7.0, 3.6), layout="constrained")
+    fig = Figure(figsize=(8.0, 3.6), layout="constrained")
     ax = fig.subplots()
-    for name, values in curves.items():
+    colours = colormaps["tab10"].colors
+    top = 0.0
+    for k, (name, values) in enumerate(curves.items()):
         v = _numpy(values, f"curve {name!r}", 1).astype(np.float64)
-        ax.plot(np.arange(v.shape[0]), v, label=name, linewidth=1.2)
+        ax.plot(np.arange(v.shape[0]), v, label=name, linewidth=1.4, color=colours[k % len(colours)],
+                marker="." if v.shape[0] <= 60 else None)
+        if np.isfinite(v).any():
+            top = max(top, float(np.nanmax(v)))
+    if marked is not None:
+        flags = _numpy(marked, "marked", 1).astype(bool)
+        for k, i in enumerate(np.flatnonzero(flags)):
+            ax.axvspan(i - 0.5, i + 0.5, color="0.6", alpha=0.3, linewidth=0,
+                       label=marked_label if k == 0 else None)
+    ax.set_ylim(0.0, top * 1.08 if top > 0 else 1.0)
     ax.set_xlabel("frame #")
     ax.set_ylabel(ylabel)
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize="small")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small", frameon=False)
+    if title:
+        ax.set_title(title)
+    return _save(fig, path)
+
+
+def plot_bars(
+    values: dict[str, tuple[float | None, tuple[float, float] | None]], path: str | os.PathLike, xlabel: str,
+    title: str | None = None, clip_at: float | None = None,
+) -> Path:
+    """Horizontal bars (one per method) with interval whiskers, e.g. a mean and its 95 % interval.
+
+    Args:
+        values: method -> (value, (low, high) or None); a None value draws no bar.
+        path: PNG to write.
+        xlabel: the metric and its unit.
+        title: optional figure title.
+        clip_at: optional axis limit: bars beyond it are cut there and their value is written on them.
+    """
+    if not values:
+        raise ValueError("plot_bars needs at least one value")
+    names = list(values)
+    fig = Figure(figsize=(7.0, 0.8 + 0.28 * len(names)), layout="constrained")
+    ax = fig.subplots()
+    colours = colormaps["tab10"].colors
+    for k, name in enumerate(names):
+        value, interval = values[name]
+        if value is None:
+            continue
+        shown = value if clip_at is None else min(value, clip_at)
+        ax.barh(k, shown, color=colours[k % len(colours)], alpha=0.85)
+        if interval is not None and (clip_at is None or interval[1] <= clip_at):
+            ax.errorbar(value, k, xerr=[[value - interval[0]], [interval[1] - value]], color="black",
+                        capsize=3, linewidth=1)
+        if clip_at is not None and value > clip_at:
+            ax.text(clip_at, k, f" {value:.3g} ", va="center", ha="right", fontsize="small", color="white")
+    if clip_at is not None:
+        ax.set_xlim(0.0, clip_at)
+    ax.set_yticks(range(len(names)), names, fontsize="small")
+    ax.invert_yaxis()
+    ax.set_xlabel(xlabel)
+    ax.grid(True, axis="x", alpha=0.3)
     if title:
         ax.set_title(title)
     return _save(fig, path)

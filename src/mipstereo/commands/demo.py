@@ -28,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--size", type=_size, default=default.size, metavar="HxW",
                         help="rendered image size (default: %(default)s, what the bundled model was trained at)")
     parser.add_argument("--seed", type=int, default=default.seed, help="test seed (0-999; training uses >= 1e6)")
-    parser.add_argument("--quick", action="store_true", help="12 frames, smoother only, no SGBM: a smoke test")
+    parser.add_argument("--quick", action="store_true", help="6 frames per sequence: a smoke test")
     parser.add_argument("--force", action="store_true", help="replace a non-empty --out that is not an earlier demo's")
 
 
@@ -45,15 +45,15 @@ def run(args: argparse.Namespace) -> int:
         shutil.rmtree(args.out)
     args.out.mkdir(parents=True)
     marker.write_text("written by mipstereo demo\n")
-    config = DemoConfig(model=args.model, frames=12 if args.quick else args.frames, size=args.size, seed=args.seed)
-    if args.quick:
-        config.modes, config.baselines = ("smoother",), ("output-gp", "output-ema")
-    print(f"mipstereo demo: model {config.model}, held-out synthetic {', '.join(config.presets)} sequences "
-          f"(seed {config.seed}, {config.frames} frames at {config.size[0]}x{config.size[1]})", flush=True)
+    config = DemoConfig(model=args.model, frames=6 if args.quick else args.frames, size=args.size, seed=args.seed)
+    print(f"mipstereo demo: model {config.model}, every condition of bench suite {config.suite} once "
+          f"(held-out seed {config.seed}, {config.frames} frames at {config.size[0]}x{config.size[1]})", flush=True)
     result = run_demo(config, args.out)
+    print("\nEPE (px) per condition: the best fused configuration against no prior and against output-gp "
+          "(negative change = the prior helps; the best is picked on these same sequences)\n")
     print(result["table"])
     for name, message in result["failures"]:
         print(f"failed {name}: {message}", file=sys.stderr)
-    print(f"\nwrote {args.out}/results.json, results.csv, table.md, figures/"
-          f"{', video.mp4' if result['video'] else ''} in {result['seconds']:.0f} s")
+    print(f"\nwrote {args.out}/results.json, summary.md, tables/, figures/"
+          f"{', video.mp4' if result['video'] else ''} in {result['seconds']:.0f} s ({result['meta']['machine']})")
     return 1 if result["failures"] else 0

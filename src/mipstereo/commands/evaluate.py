@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from mipstereo.commands.common import add_model_arguments, load_model_and_priors, parse_priors
@@ -18,31 +17,53 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="comma-separated priors and baselines (default: Table 1 plus the baselines)")
     parser.add_argument("--mode", default="smoother",
                         help="smoother, filter, fixed-lag, dense; comma-separated for several (e.g. smoother,filter)")
-    parser.add_argument("--out", type=Path, default=None, help="write results.json, results.csv and figures here")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="a new or empty folder for results.json, results.csv, failures.json, figures")
     parser.add_argument("--kitti-depth", default=None, metavar="DIR",
                         help="root of data_depth_annotated (its val/ and train/ hold the drives' GT)")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
 
+def check_out_folder(out: Path | None, flag: str = "--out") -> None:
+    """Refuse, before any work, an output path that is a file or a non-empty folder (as infer and synth do)."""
+    if out is None:
+        return
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"{flag} {out} exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        raise FileExistsError(f"{flag} {out} is not empty; choose a new folder (results are never mixed "
+                              "with an earlier run's)")
+
+
 def run(args: argparse.Namespace) -> int:
-    from mipstereo.evaluate import BASELINES, EvaluateConfig, evaluate, format_table, print_failures, write_results
+    from mipstereo.evaluate import (
+        BASELINES,
+        EvaluateConfig,
+        evaluate,
+        format_table,
+        print_failures,
+        write_failures,
+        write_results,
+    )
     from mipstereo.sources import resolve_sources
 
+    check_out_folder(args.out)
     names = parse_priors(args.priors)
-    model, gp_priors = load_model_and_priors(args)
     modes = tuple(m.strip() for m in args.mode.split(",") if m.strip())
     config = EvaluateConfig(priors=tuple(p for p in names if p not in BASELINES), modes=modes,
                             baselines=tuple(p for p in names if p in BASELINES), batch_size=args.batch_size,
-                            figures=not args.no_figures, gp_priors=gp_priors)
+                            figures=not args.no_figures)
     sources = resolve_sources(args.sources, kitti_depth_root=args.kitti_depth)
+    model, config.gp_priors = load_model_and_priors(args)
     rows, failures = evaluate(model, sources, config, out_dir=args.out)
     if not rows and not failures:  # a non-zero torchrun rank: rank 0 reports
         return 0
     print_failures(failures)
     if rows:
         print(format_table(rows))
-    if args.out is not None and rows:
-        json_path, csv_path = write_results(rows, args.out)
-        (args.out / "failures.json").write_text(json.dumps([{"sequence": n, "error": m} for n, m in failures]))
-        print(f"wrote {json_path} and {csv_path}")
+    if args.out is not None:
+        written = [write_failures(failures, args.out)]
+        if rows:
+            written = [*write_results(rows, args.out), *written]
+        print(f"wrote {', '.join(str(p) for p in written)}")
     return 1 if failures else 0

@@ -15,7 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-__all__ = ["Sines", "CameraPath", "handheld_path", "driving_path", "orbit_path"]
+__all__ = ["Sines", "RotationBursts", "CameraPath", "handheld_path", "driving_path", "orbit_path",
+           "with_rotation_bursts"]
 
 
 @dataclass(frozen=True)
@@ -76,6 +77,49 @@ def euler_to_matrix(yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray) -> np.
 
 
 @dataclass(frozen=True)
+class RotationBursts:
+    """Short jerks of the hand: the view swings away and back, a[k] sin²(π (t - t0[k]) / T[k]) for
+    t in [t0[k], t0[k] + T[k]], added to (yaw, pitch, roll). Smooth (C¹) and zero outside the bursts;
+    the peak rate of burst k is π |a[k]| / T[k] rad/s.
+
+    Attributes:
+        start_s: burst starts t0 [K] s.
+        duration_s: burst lengths T [K] s.
+        amplitude_rad: swing per burst and axis a [K, 3] rad (yaw, pitch, roll).
+    """
+
+    start_s: np.ndarray
+    duration_s: np.ndarray
+    amplitude_rad: np.ndarray
+
+    @classmethod
+    def random(cls, rng: np.random.Generator, duration_s: float, every_s: float = 1.5,
+               swing_rad: tuple[float, float] = (0.12, 0.25), length_s: tuple[float, float] = (0.25, 0.45),
+               ) -> RotationBursts:
+        """About one burst per ``every_s`` over ``duration_s``, swings (mostly yaw and pitch) and
+        lengths drawn uniformly from the ranges: peak rates of about 1-3 rad/s, as a hand's jerks."""
+        count = max(1, int(round(duration_s / every_s)))
+        slots = np.linspace(0.0, max(duration_s, 1e-3), count + 1)
+        length = rng.uniform(*length_s, count)
+        start = slots[:-1] + rng.uniform(0.0, 1.0, count) * np.maximum(np.diff(slots) - length, 0.0)
+        swing = rng.uniform(*swing_rad, count) * rng.choice([-1.0, 1.0], count)
+        direction = rng.normal(0.0, 1.0, (count, 3)) * np.array([1.0, 0.6, 0.25])
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        return cls(start, length, swing[:, None] * direction)
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        """Angle offsets [T, 3] rad (yaw, pitch, roll) at times t [T] s."""
+        t = np.asarray(t, np.float64)[:, None]
+        u = (t - self.start_s[None, :]) / self.duration_s[None, :]
+        bump = np.where((u >= 0) & (u <= 1), np.sin(np.pi * np.clip(u, 0.0, 1.0)) ** 2, 0.0)  # [T, K]
+        return bump @ self.amplitude_rad
+
+    def peak_rate(self) -> float:
+        """The fastest swing's peak angular rate, rad/s (an upper bound per axis combined)."""
+        return float(np.max(np.pi * np.linalg.norm(self.amplitude_rad, axis=1) / self.duration_s))
+
+
+@dataclass(frozen=True)
 class CameraPath:
     """A camera trajectory: ``pose(t)`` gives positions [T, 3] m and rotations [T, 3, 3].
 
@@ -84,11 +128,13 @@ class CameraPath:
         angles: Sines with 3 channels (yaw, pitch, roll) rad added to the look direction.
         look: "angles" (orientation from ``angles`` alone), "tangent" (yaw follows the horizontal
             velocity, as a car does) or a target point [3] m the camera keeps looking at.
+        bursts: optional :class:`RotationBursts` added to the angles (a shaky hand), None = none.
     """
 
     position: Sines
     angles: Sines
     look: str | tuple[float, float, float] = "angles"
+    bursts: RotationBursts | None = None
 
     def pose(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions [T, 3] m and camera-to-world rotations [T, 3, 3] at times t [T] s."""
@@ -105,6 +151,9 @@ class CameraPath:
             pitch = pitch + np.arctan2(-d[:, 1], np.hypot(d[:, 0], d[:, 2]))
         elif self.look != "angles":
             raise ValueError(f"look must be 'angles', 'tangent' or a point, got {self.look!r}")
+        if self.bursts is not None:
+            swing = self.bursts(t)
+            yaw, pitch, roll = yaw + swing[:, 0], pitch + swing[:, 1], roll + swing[:, 2]
         return p, euler_to_matrix(yaw, pitch, roll)
 
 
@@ -164,3 +213,16 @@ def orbit_path(rng: np.random.Generator, target: np.ndarray, radius_m: float, he
     angles = Sines.random(rng, [0.0, 0.0, 0.0], 0.0, [(0.03, 0.08), (0.004, 0.01)],
                           [(0.05, 0.15), (1.0, 2.5)])
     return CameraPath(position, angles, tuple(float(v) for v in target))
+
+
+def with_rotation_bursts(world, every_s: float = 1.5):
+    """A world builder (rng, duration_s) -> (scene, path) like ``world`` whose path gets
+    :meth:`RotationBursts.random` bursts, drawn from the same generator after the world (so the
+    scene and the smooth path are those of ``world`` for the same seed)."""
+    from dataclasses import replace
+
+    def build(rng: np.random.Generator, duration_s: float):
+        scene, path = world(rng, duration_s)
+        return scene, replace(path, bursts=RotationBursts.random(rng, duration_s, every_s))
+
+    return build

@@ -1,0 +1,531 @@
+"""The stress suite: where a prior pays and where it hurts, condition by condition.
+
+A :class:`Suite` is data: a size, seeds, scene presets and named :class:`Condition` s (how each
+sequence is rendered), and the methods to run on every sequence: every prior x mode x fusion
+configuration of the estimator, plus the baselines ``output-gp``, ``output-ema`` and ``sgbm``.
+:func:`run_suite` renders each sequence, encodes it once and decodes every method from the stored
+encoding (:func:`mipstereo.evaluate.evaluate_sequence`), scores it, and splits D1/EPE into the
+frames the renderer corrupted (``extras["bad_frames"]``) and the others. :func:`aggregate` gives
+per (condition, method) the mean over sequences and a 95 % t-interval; :func:`write_outputs`
+writes ``results.json`` (``docs/results-schema.md``), a Markdown table per condition and the
+figures. ``mipstereo bench`` runs a suite; ``mipstereo demo`` a short one.
+
+Suite ``v1`` (seeds 101-103 for every condition, so conditions differ only in how the same scenes
+are rendered; ``long`` uses seed 150; the demo uses seed 0; all are test seeds 0-999, disjoint from
+training's >= 1,000,000):
+
+- ``clean``: no image corruption, a noise-free gyro;
+- ``default``: the presets' default corruptions (about 5 % of frames hit by glare or a dropout);
+- ``faults``: glare, row dropout or whole-frame dropout on 10 % of the frames (at least one);
+- ``low-light``: sensor noise x4 (read and shot noise standard deviations) and a 4x longer exposure;
+- ``shaky``: bursts of fast hand rotation (1-3 rad/s peaks, about one per 1.5 s) with motion blur
+  of an exposure of at least 12 ms;
+- ``exposure``: auto-exposure hunting: flicker std 0.25 (log gain) and left/right mismatch 0.08;
+- ``gyro-degraded``: gyro bias x5, white noise x5, 50 Hz instead of 200 Hz;
+- ``unseen``: ``orbit``, a scene type the bundled model was not trained on, default corruptions;
+- ``long``: one 500-frame ``handheld`` sequence (memory and drift), in the full suite only.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import subprocess
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from mipstereo import metrics, viz
+from mipstereo.atomic import atomic_write_text
+from mipstereo.data.sequence import Sequence
+from mipstereo.evaluate import (
+    BASELINES,
+    EvaluateConfig,
+    evaluate_sequence,
+    method_key,
+    row_key,
+    warm_up,
+    write_failures,
+)
+
+__all__ = ["Condition", "Suite", "SequenceSpec", "SUITES", "FUSIONS", "BenchResult", "run_suite", "aggregate",
+           "headline", "write_outputs", "METRICS"]
+
+# Every fusion configuration the estimator offers, each SequenceEstimator(..., **fusion); {} is the paper's
+# (latent level only, no motion compensation, fixed noise). The fusion engine adds its options here.
+FUSIONS: tuple[dict, ...] = ({},)
+# The scene presets every condition renders (unless it names its own). Add a new preset here.
+SUITE_PRESETS: tuple[str, ...] = ("handheld", "driving")
+METRICS = ("d1_all", "epe", "tepe", "flicker", "ssim", "psnr", "fps", "d1_faulty", "epe_faulty", "d1_clean",
+           "epe_clean")
+_FAULT_STREAM = 7  # the faults condition draws its frames from rng([seed, 7]), apart from the renderer's
+
+
+RenderOptions = Callable[[object, int, int], dict]  # (preset, n_frames, seed) -> synthetic.render keywords
+
+
+def _no_change(preset, n_frames: int, seed: int) -> dict:
+    return {}
+
+
+def _clean(preset, n_frames: int, seed: int) -> dict:
+    return {"clean": True}
+
+
+def _faults(preset, n_frames: int, seed: int) -> dict:
+    rng = np.random.default_rng([int(seed), _FAULT_STREAM])
+    count = max(1, int(round(0.1 * n_frames)))
+    frames = rng.choice(np.arange(1, n_frames) if n_frames > 1 else np.arange(1), count, replace=False)
+    corruptions = {"bad_frames": tuple(sorted(int(i) for i in frames)), "bad_kinds": ("glare", "dropout")}
+    # OCCLUDER: add the renderer's near-occluder option to `corruptions` here when it lands.
+    return {"corruptions": corruptions}
+
+
+def _low_light(preset, n_frames: int, seed: int) -> dict:
+    c = preset.corruptions
+    return {"corruptions": {"read_noise": 4 * c.read_noise, "shot_noise": 16 * c.shot_noise,  # std x4
+                            "exposure_s": 4 * c.exposure_s}}
+
+
+def _shaky(preset, n_frames: int, seed: int) -> dict:
+    from mipstereo.data.synthetic.camera_path import with_rotation_bursts
+
+    return {"world": with_rotation_bursts(preset.world),
+            "corruptions": {"exposure_s": max(preset.corruptions.exposure_s, 0.012)}}
+
+
+def _exposure(preset, n_frames: int, seed: int) -> dict:
+    return {"corruptions": {"flicker_std": 0.25, "mismatch_std": 0.08}}
+
+
+def _gyro_degraded(preset, n_frames: int, seed: int) -> dict:
+    g = preset.gyro_noise
+    return {"gyro_noise": {"bias_std": 5 * g.bias_std, "noise_density": 5 * g.noise_density}, "imu_rate_hz": 50.0}
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One named way of rendering the suite's sequences.
+
+    Attributes:
+        name: as in tables and ``results.json``.
+        about: one line for people.
+        options: (preset, n_frames, seed) -> keyword arguments of ``synthetic.render`` (``clean``,
+            ``corruptions``, ``gyro_noise``, ``imu_rate_hz``, ``world``, ...).
+        presets: scene presets; None = the suite's.
+        frames: frames per sequence; None = the suite's.
+        seeds: None = the suite's.
+        full_only: left out of ``--quick`` runs.
+    """
+
+    name: str
+    about: str
+    options: RenderOptions = _no_change
+    presets: tuple[str, ...] | None = None
+    frames: int | None = None
+    seeds: tuple[int, ...] | None = None
+    full_only: bool = False
+
+
+@dataclass(frozen=True)
+class SequenceSpec:
+    """One sequence of a suite run: ``condition`` applied to ``preset`` with ``seed``."""
+
+    condition: Condition
+    preset: str
+    seed: int
+    frames: int
+    size: tuple[int, int]
+
+    @property
+    def name(self) -> str:
+        return f"{self.preset}-s{self.seed}"
+
+    def render(self) -> Sequence:
+        from mipstereo.data import synthetic
+
+        options = dict(self.condition.options(synthetic.PRESETS[self.preset], self.frames, self.seed))
+        return synthetic.render(self.preset, self.frames, size=self.size, seed=self.seed, **options)
+
+
+@dataclass(frozen=True)
+class Suite:
+    """A versioned set of conditions and the methods run on each (see the module docstring for ``v1``).
+
+    Attributes:
+        name: the suite's name and version, e.g. "v1"; a changed suite gets a new name.
+        size: (H, W) px of every sequence: what the model under test handles (the bundled model: 128x256).
+        frames: frames per sequence (10 fps): 40 = 4 s, long enough for the prior's length-scale.
+        seeds: the sequences of a condition, per preset.
+        quick_frames: frames per sequence of ``--quick`` (one sequence per condition).
+        conditions: the conditions, in table order.
+        presets: scene presets of every condition that does not name its own.
+        priors, modes, fusions: the latent-fusion methods: every combination is run. ``dense`` is
+            left out of the modes: it is the O(N³) reference of ``smoother`` (same numbers), and
+            ``pose-full`` takes the dense path in every mode anyway.
+        baselines: output smoothing and SGBM (:mod:`mipstereo.baselines`).
+        lag: look-ahead frames of ``fixed-lag``.
+    """
+
+    name: str
+    size: tuple[int, int]
+    frames: int
+    seeds: tuple[int, ...]
+    quick_frames: int
+    conditions: tuple[Condition, ...]
+    presets: tuple[str, ...] = SUITE_PRESETS
+    priors: tuple[str, ...] = ("none", "time", "gyro", "time*gyro", "pose", "pose-full")
+    modes: tuple[str, ...] = ("smoother", "filter", "fixed-lag")
+    fusions: tuple[dict, ...] = FUSIONS
+    baselines: tuple[str, ...] = BASELINES
+    lag: int = 3
+
+    def sequences(self, quick: bool = False) -> list[SequenceSpec]:
+        """The sequences to run: every condition x preset x seed, or for ``quick`` one short sequence
+        per condition (the first seed; presets taken in turn so that each is covered)."""
+        specs = []
+        for k, cond in enumerate(c for c in self.conditions if not (quick and c.full_only)):
+            presets = cond.presets or self.presets
+            seeds = cond.seeds or self.seeds
+            if quick:
+                specs.append(SequenceSpec(cond, presets[k % len(presets)], seeds[0], self.quick_frames, self.size))
+                continue
+            specs += [SequenceSpec(cond, p, s, cond.frames or self.frames, self.size) for p in presets for s in seeds]
+        return specs
+
+    def condition_names(self) -> list[str]:
+        return [c.name for c in self.conditions]
+
+
+V1 = Suite(
+    name="v1", size=(128, 256), frames=40, seeds=(101, 102, 103), quick_frames=10,
+    conditions=(
+        Condition("clean", "no image corruption, noise-free gyro", _clean),
+        Condition("default", "the presets' default corruptions", _no_change),
+        Condition("faults", "glare / row dropout / whole-frame dropout on 10 % of frames", _faults),
+        Condition("low-light", "sensor noise x4 and a 4x longer exposure (motion blur)", _low_light),
+        Condition("shaky", "bursts of fast hand rotation with motion blur", _shaky),
+        Condition("exposure", "auto-exposure hunting: strong flicker, left/right mismatch", _exposure),
+        Condition("gyro-degraded", "gyro bias x5, noise x5, 50 Hz instead of 200 Hz", _gyro_degraded),
+        Condition("unseen", "a scene type the bundled model was not trained on (orbit)", _no_change,
+                  presets=("orbit",)),
+        Condition("long", "one 500-frame sequence (memory and drift)", _no_change, presets=("handheld",),
+                  frames=500, seeds=(150,), full_only=True),
+    ),
+)
+SUITES: dict[str, Suite] = {"v1": V1}
+
+
+SpecHook = Callable[[SequenceSpec, Sequence, dict[str, np.ndarray]], None]
+
+
+@dataclass
+class BenchResult:
+    """What :func:`run_suite` returns.
+
+    Attributes:
+        rows: one per condition x sequence x method (``docs/results-schema.md``).
+        failures: (condition/sequence, message) for sequences that failed and priors that could not run.
+        curves: (condition, sequence) -> {"bad_frames": [N] bool, "epe": {method: [N] px}}.
+        meta: suite, size, model, machine, date, commit, seconds.
+    """
+
+    rows: list[dict]
+    failures: list[tuple[str, str]]
+    curves: dict[tuple[str, str], dict]
+    meta: dict = field(default_factory=dict)
+
+
+def _split_scores(pred: np.ndarray, gt: np.ndarray | None, bad: np.ndarray) -> dict[str, float | None]:
+    """D1/EPE over the faulty frames and over the others (None where there are none, or no GT)."""
+    out: dict[str, float | None] = dict.fromkeys(("d1_faulty", "epe_faulty", "d1_clean", "epe_clean"))
+    if gt is None:
+        return out
+    for part, frames in (("faulty", bad), ("clean", ~bad)):
+        if frames.any() and metrics.valid_mask(gt[frames]).any():
+            out[f"d1_{part}"] = float(metrics.d1_all(pred[frames], gt[frames]))
+            out[f"epe_{part}"] = float(metrics.epe(pred[frames], gt[frames]))
+    return out
+
+
+def _sequence_rows(suite: Suite, spec: SequenceSpec, seq: Sequence, evaluation) -> tuple[list[dict], dict]:
+    gt = None if seq.disparity is None else np.asarray(seq.disparity)
+    bad = np.asarray(seq.extras.get("bad_frames", np.zeros(len(seq), bool)), bool)
+    rows, epe_curves = [], {}
+    for r in evaluation.rows:
+        key = row_key(r)
+        pred = evaluation.outputs[key]
+        row = {"suite": suite.name, "condition": spec.condition.name, "sequence": spec.name, "preset": spec.preset,
+               "seed": spec.seed, "method": key, **{k: v for k, v in r.items() if k != "sequence"},
+               **_split_scores(pred, gt, bad), "n_faulty": int(bad.sum())}
+        rows.append(row)
+        if gt is not None:
+            epe_curves[key] = metrics.epe(pred, gt, reduction="per_frame")
+    return rows, {"bad_frames": bad, "epe": epe_curves}
+
+
+def run_suite(model: torch.nn.Module, suite: Suite, quick: bool = False, gp_priors: dict | None = None,
+              batch_size: int = 4, progress: bool = True, on_outputs: SpecHook | None = None,
+              specs: list[SequenceSpec] | None = None) -> BenchResult:
+    """Run every method on every sequence of ``suite`` (``specs``: a chosen subset of its sequences).
+
+    ``on_outputs(spec, seq, outputs)``, when given, receives each sequence's disparity maps keyed by
+    method (e.g. to write a video).
+
+    One sequence failing (to render, or later) is recorded in ``failures`` and the others still run.
+    The network is warmed up once on the first sequence before anything is timed.
+    """
+    start = time.perf_counter()
+    config = EvaluateConfig(priors=suite.priors, modes=suite.modes, fusions=suite.fusions, lag=suite.lag,
+                            baselines=suite.baselines, batch_size=batch_size, figures=False, progress=False,
+                            gp_priors=dict(gp_priors or {}))
+    specs = suite.sequences(quick) if specs is None else specs
+    rows, failures, curves = [], [], {}
+    warm = False
+    bar = tqdm(specs, desc=f"bench {suite.name}", unit="seq", disable=not progress)
+    for spec in bar:
+        label = f"{spec.condition.name}/{spec.name}"
+        bar.set_postfix_str(label)
+        try:
+            seq = spec.render()
+            if not warm:
+                warm_up(model, seq, batch_size)
+                warm = True
+            hook = None if on_outputs is None else (lambda s, o, spec=spec: on_outputs(spec, s, o))
+            evaluation = evaluate_sequence(model, seq, config, on_outputs=hook, name=spec.name)
+            seq_rows, seq_curves = _sequence_rows(suite, spec, seq, evaluation)
+        except Exception as error:  # reported; the other sequences still run
+            failures.append((label, f"{type(error).__name__}: {' '.join(str(error).split())}"))
+            continue
+        rows += seq_rows
+        curves[(spec.condition.name, spec.name)] = seq_curves
+        failures += [(label, message) for message in evaluation.skipped]
+    meta = {"suite": suite.name, "quick": quick, "size": list(suite.size), "sequences": len(specs),
+            "seconds": time.perf_counter() - start, "machine": machine_description(model),
+            "date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "commit": _commit()}
+    return BenchResult(rows, failures, curves, meta)
+
+
+def machine_description(model: torch.nn.Module | None = None) -> str:
+    """E.g. "2-core x86_64 CPU, torch 2.13.0 (2 threads), cpu"."""
+    device = "cpu" if model is None else str(next(model.parameters()).device)
+    if device.startswith("cuda"):
+        device = f"{device} ({torch.cuda.get_device_name(torch.device(device))})"
+    return (f"{os.cpu_count()}-core {platform.machine()} {platform.system()}, torch {torch.__version__} "
+            f"({torch.get_num_threads()} threads), device {device}")
+
+
+def _commit() -> str | None:
+    try:
+        done = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5,
+                              cwd=Path(__file__).resolve().parent)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return done.stdout.strip() or None if done.returncode == 0 else None
+
+
+# ----------------------------------------------------------------------------------------- aggregate
+
+
+def t_interval(values: list[float], confidence: float = 0.95) -> tuple[float, float] | None:
+    """Student-t interval of the mean of ``values`` (scipy.stats.t); None for fewer than 2 values."""
+    from scipy import stats
+
+    if len(values) < 2:
+        return None
+    v = np.asarray(values, np.float64)
+    sem = float(stats.sem(v))
+    if sem == 0.0:
+        return (float(v.mean()), float(v.mean()))
+    low, high = stats.t.interval(confidence, len(v) - 1, loc=float(v.mean()), scale=sem)
+    return (float(low), float(high))
+
+
+def aggregate(rows: list[dict]) -> list[dict]:
+    """Per (condition, method): the mean of each metric over sequences, its 95 % t-interval
+    (``<metric>_ci95`` = [low, high], null for fewer than two sequences) and ``n_<metric>``,
+    the sequences that had it (faulty-frame metrics only exist where a sequence had faulty frames)."""
+    out = []
+    for condition, method in dict.fromkeys((r["condition"], r["method"]) for r in rows):
+        mine = [r for r in rows if r["condition"] == condition and r["method"] == method]
+        agg = {k: mine[0][k] for k in ("suite", "condition", "method", "prior", "mode", "levels", "compensate",
+                                       "noise")}
+        agg.update(sequence="ALL", n_sequences=len(mine), n_frames=sum(r["n_frames"] for r in mine),
+                   n_faulty=sum(r["n_faulty"] for r in mine))
+        for metric in METRICS:
+            values = [r[metric] for r in mine if r.get(metric) is not None and math.isfinite(r[metric])]
+            agg[metric] = float(np.mean(values)) if values else None
+            interval = t_interval(values)
+            agg[f"{metric}_ci95"] = None if interval is None else list(interval)
+            agg[f"n_{metric}"] = len(values)
+        out.append(agg)
+    return out
+
+
+def _is_fused(row: dict) -> bool:
+    return row["prior"] not in ("none", *BASELINES)
+
+
+def _paired_output_gp(mode: str) -> str:
+    """The output-GP row to compare a fused row with: the causal one for a causal mode."""
+    return method_key("output-gp", "filter" if mode == "filter" else "smoother")
+
+
+def headline(aggregated: list[dict], metric: str = "epe") -> list[dict]:
+    """Per condition: the fused method with the lowest mean ``metric`` against no prior and against the
+    output GP of the same causality, with the relative change (negative = the prior helps).
+
+    The best method is picked on the same sequences it is scored on, so its edge is optimistic.
+    """
+    out = []
+    for condition in dict.fromkeys(a["condition"] for a in aggregated):
+        mine = {a["method"]: a for a in aggregated if a["condition"] == condition}
+        fused = [a for a in mine.values() if _is_fused(a) and a[metric] is not None]
+        if not fused:
+            continue
+        best = min(fused, key=lambda a: a[metric])
+        none, ogp = mine.get("none"), mine.get(_paired_output_gp(best["mode"]))
+        row = {"condition": condition, "best": best["method"], "metric": metric, "best_value": best[metric],
+               "best_faulty": best.get(f"{metric}_faulty")}
+        for name, other in (("none", none), ("output_gp", ogp)):
+            value = None if other is None else other[metric]
+            row[name] = value
+            row[f"{name}_faulty"] = None if other is None else other.get(f"{metric}_faulty")
+            row[f"change_vs_{name}"] = None if not value else (best[metric] - value) / value
+        row["output_gp_method"] = None if ogp is None else ogp["method"]
+        out.append(row)
+    return out
+
+
+# ----------------------------------------------------------------------------------------- outputs
+
+
+def _pm(agg: dict, metric: str, digits: int) -> str:
+    value, interval = agg.get(metric), agg.get(f"{metric}_ci95")
+    if value is None:
+        return "—"
+    if interval is None:
+        return f"{value:.{digits}f}"
+    return f"{value:.{digits}f} ± {(interval[1] - interval[0]) / 2:.{digits}f}"
+
+
+_TABLE_COLUMNS = (("D1-all %", "d1_all", 2), ("EPE px", "epe", 3), ("EPE faulty", "epe_faulty", 3),
+                  ("EPE clean", "epe_clean", 3), ("D1 faulty %", "d1_faulty", 2), ("TEPE px", "tepe", 3),
+                  ("flicker px", "flicker", 3), ("SSIM", "ssim", 4), ("PSNR dB", "psnr", 2), ("fps", "fps", 1))
+
+
+def condition_table(aggregated: list[dict], condition: str) -> str:
+    """A Markdown table of one condition: mean ± half the 95 % interval over its sequences."""
+    mine = [a for a in aggregated if a["condition"] == condition]
+    lines = ["| method | " + " | ".join(c[0] for c in _TABLE_COLUMNS) + " |",
+             "|---|" + "---:|" * len(_TABLE_COLUMNS)]
+    for a in mine:
+        lines.append(f"| {a['method']} | " + " | ".join(_pm(a, key, d) for _, key, d in _TABLE_COLUMNS) + " |")
+    n = mine[0]["n_sequences"] if mine else 0
+    return f"### {condition} ({n} sequence{'s' if n != 1 else ''})\n\n" + "\n".join(lines)
+
+
+def _sign(change: float | None) -> str:
+    if change is None:
+        return "—"
+    return f"{100 * change:+.1f} %"
+
+
+def _v(value: float | None, digits: int = 3) -> str:
+    return "—" if value is None else f"{value:.{digits}f}"
+
+
+def headline_table(aggregated: list[dict]) -> str:
+    """Per condition: best fused configuration vs no prior and vs output-gp (EPE, all and faulty frames)."""
+    lines = ["| condition | best fused | EPE best | EPE none | vs none | EPE output-gp | vs output-gp | "
+             "EPE faulty best / none |",
+             "|---|---|---:|---:|---:|---:|---:|---:|"]
+    for h in headline(aggregated):
+        faulty = ("—" if h["best_faulty"] is None else f"{h['best_faulty']:.3f} / {_v(h['none_faulty'])}")
+        lines.append(f"| {h['condition']} | {h['best']} | {_v(h['best_value'])} | {_v(h['none'])} | "
+                     f"{_sign(h['change_vs_none'])} | {_v(h['output_gp'])} ({h['output_gp_method'] or '—'}) | "
+                     f"{_sign(h['change_vs_output_gp'])} | {faulty} |")
+    return "\n".join(lines)
+
+
+def gyro_table(aggregated: list[dict]) -> str:
+    """Per condition: κ_gyro smoother and filter against none and output-gp, faulty vs clean frames."""
+    methods = ("none", "gyro/smoother", "gyro/filter", "output-gp/smoother", "output-gp/filter")
+    lines = ["| condition | " + " | ".join(f"{m} EPE all / faulty / clean" for m in methods) + " |",
+             "|---|" + "---:|" * len(methods)]
+    for condition in dict.fromkeys(a["condition"] for a in aggregated):
+        mine = {a["method"]: a for a in aggregated if a["condition"] == condition}
+        cells = []
+        for m in methods:
+            a = mine.get(m)
+            cells.append("—" if a is None else f"{_v(a['epe'])} / {_v(a['epe_faulty'])} / {_v(a['epe_clean'])}")
+        lines.append(f"| {condition} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _bar_figure(aggregated: list[dict], condition: str, path: Path) -> Path:
+    mine = [a for a in aggregated if a["condition"] == condition and a["epe"] is not None]
+    values = {a["method"]: (a["epe"], a["epe_ci95"]) for a in mine}
+    network = [a["epe_ci95"][1] if a["epe_ci95"] else a["epe"] for a in mine if a["prior"] != "sgbm"]
+    clip = 1.3 * max(network) if network else None  # SGBM's bar may exceed it: cut and labelled
+    n = mine[0]["n_sequences"] if mine else 0
+    return viz.plot_bars(values, path, xlabel="EPE (px), mean over sequences, 95 % t-interval",
+                         title=f"{condition}: {n} sequence{'s' if n != 1 else ''}", clip_at=clip)
+
+
+def _curve_figure(result: BenchResult, aggregated: list[dict], condition: str, path: Path) -> Path | None:
+    keys = [k for k in result.curves if k[0] == condition]
+    if not keys:
+        return None
+    curves = result.curves[keys[0]]
+    best = next((h for h in headline(aggregated) if h["condition"] == condition), None)
+    shown = ["none"] + ([best["best"], best["output_gp_method"]] if best else []) + ["output-ema"]
+    series = {m: curves["epe"][m] for m in dict.fromkeys(s for s in shown if s) if m in curves["epe"]}
+    if not series:
+        return None
+    return viz.plot_per_frame(series, path, ylabel="EPE (px)", marked=curves["bad_frames"],
+                              title=f"{condition}: {keys[0][1]}, per-frame EPE")
+
+
+def _safe(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
+
+
+def write_outputs(result: BenchResult, out: Path, figures: bool = True) -> dict[str, Path]:
+    """results.json, failures.json, tables/<condition>.md, summary.md and figures/ under ``out``."""
+    aggregated = aggregate(result.rows)
+    written = {}
+    payload = {**result.meta, "fusions": list(FUSIONS), "rows": result.rows, "aggregated": aggregated,
+               "failures": [{"sequence": n, "error": m} for n, m in result.failures]}
+    written["results"] = atomic_write_text(out / "results.json", json.dumps(payload, indent=1) + "\n")
+    written["failures"] = write_failures(result.failures, out)
+    conditions = list(dict.fromkeys(a["condition"] for a in aggregated))
+    (out / "tables").mkdir(parents=True, exist_ok=True)
+    tables = []
+    for condition in conditions:
+        table = condition_table(aggregated, condition)
+        tables.append(table)
+        atomic_write_text(out / "tables" / f"{_safe(condition)}.md", table + "\n")
+        if figures:
+            _bar_figure(aggregated, condition, out / "figures" / f"{_safe(condition)}_epe_bars.png")
+            _curve_figure(result, aggregated, condition, out / "figures" / f"{_safe(condition)}_per_frame_epe.png")
+    summary = (f"# mipstereo bench {result.meta.get('suite')}{' --quick' if result.meta.get('quick') else ''}\n\n"
+               f"{result.meta.get('machine')}; {result.meta.get('date')}; commit {result.meta.get('commit')}; "
+               f"{result.meta.get('seconds', 0):.0f} s\n\n## Best fused configuration per condition (EPE)\n\n"
+               f"{headline_table(aggregated)}\n\n## κ_gyro against none and output-gp (EPE px: all / faulty / "
+               f"clean frames)\n\n{gyro_table(aggregated)}\n\n## Per condition\n\n" + "\n\n".join(tables) + "\n")
+    written["summary"] = atomic_write_text(out / "summary.md", summary)
+    return written
+
+
+def shorter(suite: Suite, seed: int, frames: int) -> Suite:
+    """``suite`` with one seed and ``frames`` per quick sequence (what ``mipstereo demo`` runs)."""
+    return replace(suite, seeds=(seed,), quick_frames=frames)
