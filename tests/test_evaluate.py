@@ -12,7 +12,7 @@ from PIL import Image
 
 from mipstereo import metrics, models
 from mipstereo.cli import main
-from mipstereo.evaluate import RESULT_FIELDS, _aggregate, _pixel_counts
+from mipstereo.evaluate import RESULT_FIELDS, _aggregate, _pixel_counts, fusion_fields, row_key
 
 
 @pytest.fixture(scope="module")
@@ -68,8 +68,8 @@ def test_all_rows_pool_pixels_across_sequences():
     preds = [g + rng.normal(0, 3, g.shape) for g in gts]
     rows = [{"sequence": f"s{k}", "prior": "none", "mode": "smoother", "n_frames": len(g), "ssim": 0.5,
              "psnr": 30.0, "tepe": 1.0, "flicker": 1.0, "fps": 10.0, "fps_encoder": 20.0, "fps_fusion": None,
-             "fps_decoder": 20.0} for k, g in enumerate(gts)]
-    pooled = [{"none|smoother": _pixel_counts(p, g)} for p, g in zip(preds, gts, strict=True)]
+             "fps_decoder": 20.0, **fusion_fields(None)} for k, g in enumerate(gts)]
+    pooled = [{row_key(rows[0]): _pixel_counts(p, g)} for p, g in zip(preds, gts, strict=True)]
     (agg,) = _aggregate(rows, pooled)
     all_pred, all_gt = np.concatenate(preds), np.concatenate(gts)  # one 5-frame sequence
     assert agg["d1_all"] == pytest.approx(metrics.d1_all(all_pred, all_gt))

@@ -332,3 +332,20 @@ def test_imu_with_accelerometer_columns_loads_gyro(tmp_path, rng):
     (tmp_path / "seq/imu.csv").write_text("\n".join(lines) + "\n")
     seq = folder.load(tmp_path / "seq")
     np.testing.assert_array_equal(seq.gyro.omega, omega)
+
+
+def test_bad_frames_round_trip_as_a_frames_csv_column(tmp_path, rng):
+    """The renderer's faulty-frame mask survives save/load (save used to drop it)."""
+    seq = make_sequence(rng)
+    bad = np.array([False, True, False, True])
+    seq.extras["bad_frames"] = bad
+    out = folder.save(seq, tmp_path / "faulty")
+    lines = (out / "frames.csv").read_text().splitlines()
+    assert lines[0].endswith(",bad_frame") and [line.rsplit(",", 1)[1] for line in lines[1:]] == ["0", "1", "0", "1"]
+    back = folder.load(out)
+    np.testing.assert_array_equal(back.extras["bad_frames"], bad)
+    assert back.extras["bad_frames"].dtype == np.bool_
+    np.testing.assert_array_equal(np.asarray(back.extras["occlusion"]), seq.extras["occlusion"])
+    replace_line(out / "frames.csv", 3, lines[2].rsplit(",", 1)[0] + ",yes")
+    with pytest.raises(ValueError, match=r"frames.csv line 3: bad_frame is 'yes', expected 0 or 1"):
+        folder.load(out)

@@ -3,7 +3,7 @@
 Layout (the public interface; see docs/folder-format.md)::
 
     SEQ/calib.yaml        fx, fy, cx, cy, baseline_m, width, height
-    SEQ/frames.csv        index,timestamp_s,left,right[,disparity][,MASK...]   paths relative to SEQ
+    SEQ/frames.csv        index,timestamp_s,left,right[,disparity][,MASK...][,bad_frame]   paths relative to SEQ
     SEQ/left/000000.png   SEQ/right/000000.png                 8-bit RGB (or grey) PNG
     SEQ/disparity/000000.png   uint16 PNG, disparity_px * 256, 0 = invalid (KITTI convention)
     SEQ/MASK/000000.png   optional boolean masks (e.g. ``occlusion``), 0 = False, else True
@@ -61,6 +61,9 @@ POSE_TIME_TOLERANCE_S = 1e-6
 # Duplicate frame times must carry the same orientation to within this angle to derive rates.
 DUPLICATE_POSE_TOLERANCE_RAD = 1e-9
 _MASK_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+# frames.csv column of per-frame 0/1 flags: 1 = a frame the source knows is corrupted (the renderer's
+# glare and dropouts); loaded as extras["bad_frames"] [N] bool.
+BAD_FRAME_COLUMN = "bad_frame"
 
 
 # ----------------------------------------------------------------------------------------- load
@@ -68,11 +71,13 @@ _MASK_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 @dataclass
 class _FrameTable:
-    """frames.csv parsed: times [N] s, per column the relative paths ('' = none), and line numbers."""
+    """frames.csv parsed: times [N] s, per column the relative paths ('' = none), line numbers, and
+    the ``bad_frame`` flags [N] bool when the column is there."""
 
     times: np.ndarray
     paths: dict[str, list[str]]
     lines: list[int]
+    bad_frames: np.ndarray | None = None
 
 
 def load(path: str | os.PathLike) -> Sequence:
@@ -99,6 +104,8 @@ def load(path: str | os.PathLike) -> Sequence:
         disparity = _lazy(root, table, "disparity", _disparity_reader(calib), shape, np.float32)
     extras = {name: _lazy(root, table, name, _mask_reader(calib), shape, np.bool_)
               for name in table.paths if name not in ("left", "right", "disparity")}
+    if table.bad_frames is not None:
+        extras["bad_frames"] = table.bad_frames
     if n:
         for frames in (left, right, disparity, *extras.values()):
             if frames is not None:
@@ -155,7 +162,8 @@ def _read_frames(file: Path) -> _FrameTable:
                                  f"(a unique name of letters, digits and _)")
         times: list[float] = []
         lines: list[int] = []
-        paths: dict[str, list[str]] = {name: [] for name in header[2:]}
+        paths: dict[str, list[str]] = {name: [] for name in header[2:] if name != BAD_FRAME_COLUMN}
+        flags: list[bool] = []
         for row in reader:
             if not any(cell.strip() for cell in row):
                 continue
@@ -174,12 +182,18 @@ def _read_frames(file: Path) -> _FrameTable:
                 raise ValueError(f"{file} line {line}: timestamp {t!r} s is before {times[-1]!r} s on "
                                  f"line {lines[-1]}; timestamps must not decrease")
             for name, cell in zip(header[2:], cells[2:], strict=True):
+                if name == BAD_FRAME_COLUMN:
+                    if cell not in ("0", "1"):
+                        raise ValueError(f"{file} line {line}: {BAD_FRAME_COLUMN} is {cell!r}, expected 0 or 1")
+                    flags.append(cell == "1")
+                    continue
                 if not cell and name != "disparity":
                     raise ValueError(f"{file} line {line}: empty {name} path")
                 paths[name].append(cell)
             times.append(t)
             lines.append(line)
-    return _FrameTable(np.asarray(times, dtype=np.float64), paths, lines)
+    bad = np.asarray(flags, bool) if BAD_FRAME_COLUMN in header else None
+    return _FrameTable(np.asarray(times, dtype=np.float64), paths, lines, bad)
 
 
 def _describe(column: str) -> str:
@@ -388,7 +402,8 @@ def save(seq: Sequence, path: str | os.PathLike, *, overwrite: bool = False, pro
         seq: the sequence; images must be uint8 [N, H, W, 3]. Disparity is stored as uint16 PNG at
             1/256 px (values clipped to [0, 255.996], NaN/inf/<= 0 stored as 0 = invalid, valid
             values below 1/512 px kept valid as 1/256). Extras that are boolean masks [N, H, W]
-            with a plain name (e.g. ``occlusion``) are saved as SEQ/<name>/NNNNNN.png; other
+            with a plain name (e.g. ``occlusion``) are saved as SEQ/<name>/NNNNNN.png, and
+            ``extras["bad_frames"]`` [N] bool as the ``bad_frame`` column of frames.csv; other
             extras are not written. Poses are written as quaternions (w >= 0).
         path: the folder to create.
         overwrite: replace an existing non-empty folder (otherwise FileExistsError).
@@ -425,6 +440,7 @@ def _write_folder(seq: Sequence, root: Path, progress: bool) -> None:
     n, (h, w) = len(seq), seq.size
     masks = _mask_extras(seq)
     columns = ["left", "right"] + (["disparity"] if seq.disparity is not None else []) + list(masks)
+    bad = _bad_frames(seq)
     for name in columns:
         (root / name).mkdir()
     rows = []
@@ -436,10 +452,11 @@ def _write_folder(seq: Sequence, root: Path, progress: bool) -> None:
             _write_png(root / "disparity" / file, encode_disparity(seq.disparity[i]))
         for name, frames in masks.items():
             _write_png(root / name / file, np.where(np.asarray(frames[i]), 255, 0).astype(np.uint8))
-        rows.append([str(i), repr(float(seq.times[i]))] + [f"{name}/{file}" for name in columns])
+        rows.append([str(i), repr(float(seq.times[i]))] + [f"{name}/{file}" for name in columns]
+                    + ([] if bad is None else [str(int(bad[i]))]))
     with open(root / FRAMES_FILE, "w", newline="") as handle:
         writer = csv.writer(handle, lineterminator="\n")
-        writer.writerow([*FRAME_COLUMNS, *columns[2:]])
+        writer.writerow([*FRAME_COLUMNS, *columns[2:], *([] if bad is None else [BAD_FRAME_COLUMN])])
         writer.writerows(rows)
     calib = {key: int(value) if key in ("width", "height") else float(value)
              for key, value in seq.calib.to_dict().items()}
@@ -464,7 +481,19 @@ def _mask_extras(seq: Sequence) -> dict[str, np.ndarray | LazyFrames]:
     return {name: value for name, value in seq.extras.items()
             if isinstance(value, (np.ndarray, LazyFrames)) and np.dtype(value.dtype) == np.bool_
             and tuple(value.shape) == (n, h, w) and _MASK_NAME.match(name)
-            and name not in (*FRAME_COLUMNS, "disparity")}
+            and name not in (*FRAME_COLUMNS, "disparity", BAD_FRAME_COLUMN)}
+
+
+def _bad_frames(seq: Sequence) -> np.ndarray | None:
+    """``extras["bad_frames"]`` as [N] bool, or None when absent; anything else is an error."""
+    value = seq.extras.get("bad_frames")
+    if value is None:
+        return None
+    flags = np.asarray(value)
+    if flags.shape != (len(seq),) or flags.dtype != np.bool_:
+        raise ValueError(f"extras['bad_frames'] of {seq.name!r} is {flags.dtype} {flags.shape}, "
+                         f"expected bool ({len(seq)},)")
+    return flags
 
 
 def _rgb_to_bgr(image: np.ndarray, size: tuple[int, int], what: str) -> np.ndarray:
