@@ -63,6 +63,7 @@ def test_causal_output_gp_sees_only_the_past(rng):
     fitted = baselines.fit_output_gp(d[:8], x[:8])
     np.testing.assert_allclose(out[8:], baselines.apply_output_gp(d, x, fitted, causal=True)[8:])
     assert baselines.causal_fit_frames(20) == [4, 8, 16]
+    np.testing.assert_array_equal(baselines.output_gp(d[:4], x[:4], causal=True), d[:4])  # too short to fit
 
 
 def test_sgbm_is_opencv_stereo_sgbm():

@@ -98,3 +98,66 @@ def test_torchrun_shards_sequences_and_rank0_merges(checkpoint, tmp_path):
     for a, b in zip(sorted(one, key=key), sorted(two, key=key), strict=True):
         for field in ("d1_all", "epe", "ssim", "psnr", "tepe"):
             assert a[field] == pytest.approx(b[field], rel=1e-5, abs=1e-6), (a["sequence"], a["prior"], field)
+
+
+def _saved(tmp_path, name: str, seed: int = 1, **changes):
+    """A rendered 4-frame 64x128 sequence saved in the folder format at tmp_path/name."""
+    import dataclasses
+
+    from mipstereo.data import folder, synthetic
+
+    seq = dataclasses.replace(synthetic.render("handheld", 4, size=(64, 128), seed=seed), **changes)
+    return folder.save(seq, tmp_path / name)
+
+
+def test_a_defect_in_a_later_frame_fails_that_sequence_only(checkpoint, tmp_path, capsys):
+    broken = _saved(tmp_path, "broken")
+    png = broken / "left" / "000002.png"
+    png.write_bytes(png.read_bytes()[:100])  # truncated: found only when frame 2 is read
+    out = tmp_path / "o"
+    code = main(["evaluate", str(broken), "synthetic:driving:4:4:64x128", "--model", str(checkpoint),
+                 "--priors", "none,gyro", "--no-figures", "--out", str(out)])
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "skipped broken:" in err and "000002.png" in err and "Traceback" not in err
+    rows = json.loads((out / "results.json").read_text())
+    assert {r["sequence"] for r in rows} == {"driving-s4", "ALL"}  # the good sequence's rows are kept
+    failures = json.loads((out / "failures.json").read_text())
+    assert [f["sequence"] for f in failures] == ["broken"] and "000002.png" in failures[0]["error"]
+
+
+def test_a_prior_a_sequence_cannot_run_is_reported_not_dropped(checkpoint, tmp_path, capsys):
+    plain = _saved(tmp_path, "no-motion", gyro=None, poses=None)
+    out = tmp_path / "o"
+    code = main(["evaluate", str(plain), "--model", str(checkpoint), "--priors", "none,gyro,pose",
+                 "--no-figures", "--out", str(out)])
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "prior 'gyro' skipped: the sequence has no gyroscope stream" in err
+    assert "prior 'pose' skipped: the sequence has no camera poses" in err
+    assert {r["prior"] for r in json.loads((out / "results.json").read_text())} == {"none"}
+    assert len(json.loads((out / "failures.json").read_text())) == 2
+
+
+def test_a_non_empty_out_or_a_file_is_refused_before_any_work(checkpoint, tmp_path, capsys):
+    out = tmp_path / "used"
+    out.mkdir()
+    (out / "notes.txt").write_text("keep")
+    args = ["evaluate", "synthetic:handheld:0:3:64x128", "--model", str(checkpoint), "--priors", "none"]
+    assert main([*args, "--out", str(out)]) == 2
+    assert "--out " + str(out) + " is not empty" in capsys.readouterr().err
+    assert [p.name for p in out.iterdir()] == ["notes.txt"]
+    assert main([*args, "--out", str(out / "notes.txt")]) == 2
+    assert "exists and is not a folder" in capsys.readouterr().err
+
+
+def test_two_sequences_with_the_same_folder_name_are_told_apart(checkpoint, tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    first, second = _saved(tmp_path / "a", "seq", seed=1), _saved(tmp_path / "b", "seq", seed=2)
+    out = tmp_path / "o"
+    assert main(["evaluate", str(first), str(second), "--model", str(checkpoint), "--priors", "none",
+                 "--no-figures", "--out", str(out)]) == 0
+    rows = json.loads((out / "results.json").read_text())
+    assert [r["sequence"] for r in rows] == ["seq", "seq#2", "ALL"]
+    assert rows[0]["epe"] != rows[1]["epe"] and rows[2]["n_frames"] == 8

@@ -82,7 +82,7 @@ def output_gp(disparity: np.ndarray, inputs: np.ndarray, causal: bool) -> np.nda
         return apply_output_gp(disparity, inputs, fit_output_gp(disparity, inputs), causal=False)
     out = disparity.astype(np.float32, copy=True)
     starts = causal_fit_frames(len(disparity))
-    for start, stop in zip(starts, [*starts[1:], len(disparity)], strict=True):
+    for start, stop in zip(starts, [*starts[1:], len(disparity)][: len(starts)], strict=True):
         fitted = fit_output_gp(disparity[:start], inputs[:start])  # only frames before `start`
         # The filter's mean at frame t uses frames <= t only, so running it to `stop` is causal.
         out[start:stop] = apply_output_gp(disparity[:stop], inputs[:stop], fitted, causal=True)[start:stop]
