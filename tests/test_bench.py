@@ -78,7 +78,8 @@ def test_conditions_render_what_they_claim():
     assert np.diff(degraded.gyro.t) == pytest.approx(np.full(len(degraded.gyro.t) - 1, 0.02))  # 50 Hz
     default = synthetic.PRESETS["handheld"]
     options = bench._gyro_degraded(default, 10, 101)["gyro_noise"]
-    assert options == {"bias_std": 5 * default.gyro_noise.bias_std, "noise_density": 5 * default.gyro_noise.noise_density}
+    noise = default.gyro_noise
+    assert options == {"bias_std": 5 * noise.bias_std, "noise_density": 5 * noise.noise_density}
     low = bench._low_light(default, 10, 101)["corruptions"]
     assert np.sqrt(low["shot_noise"]) == pytest.approx(4 * np.sqrt(default.corruptions.shot_noise))
     assert low["exposure_s"] == pytest.approx(4 * default.corruptions.exposure_s)
