@@ -52,6 +52,7 @@ from mipstereo.evaluate import (
     evaluate_sequence,
     method_key,
     row_key,
+    safe_filename,
     warm_up,
     write_failures,
 )
@@ -495,10 +496,6 @@ def _curve_figure(result: BenchResult, aggregated: list[dict], condition: str, p
                               title=f"{condition}: {keys[0][1]}, per-frame EPE")
 
 
-def _safe(name: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
-
-
 def write_outputs(result: BenchResult, out: Path, figures: bool = True) -> dict[str, Path]:
     """results.json, failures.json, tables/<condition>.md, summary.md and figures/ under ``out``."""
     aggregated = aggregate(result.rows)
@@ -513,10 +510,11 @@ def write_outputs(result: BenchResult, out: Path, figures: bool = True) -> dict[
     for condition in conditions:
         table = condition_table(aggregated, condition)
         tables.append(table)
-        atomic_write_text(out / "tables" / f"{_safe(condition)}.md", table + "\n")
+        atomic_write_text(out / "tables" / f"{safe_filename(condition)}.md", table + "\n")
         if figures:
-            _bar_figure(aggregated, condition, out / "figures" / f"{_safe(condition)}_epe_bars.png")
-            _curve_figure(result, aggregated, condition, out / "figures" / f"{_safe(condition)}_per_frame_epe.png")
+            stem = out / "figures" / safe_filename(condition)
+            _bar_figure(aggregated, condition, stem.with_name(stem.name + "_epe_bars.png"))
+            _curve_figure(result, aggregated, condition, stem.with_name(stem.name + "_per_frame_epe.png"))
     summary = (f"# mipstereo bench {result.meta.get('suite')}{' --quick' if result.meta.get('quick') else ''}\n\n"
                f"{result.meta.get('machine')}; {result.meta.get('date')}; commit {result.meta.get('commit')}; "
                f"{result.meta.get('seconds', 0):.0f} s\n\n## Best fused configuration per condition (EPE)\n\n"

@@ -367,7 +367,7 @@ def evaluate(model: torch.nn.Module, sources: list[SequenceSource], config: Eval
                 warm_up(model, seq, config.batch_size)
                 warm = True
             wants_figures = out_dir is not None and config.figures and k < config.figure_sequences and rank == 0
-            figures_dir = out_dir / "figures" / _safe(name) if wants_figures else None
+            figures_dir = out_dir / "figures" / safe_filename(name) if wants_figures else None
             result = evaluate_sequence(model, seq, config, figures_dir, on_outputs, name=name)
         except Exception as error:  # a broken sequence is reported and skipped; the rest still run
             failures.append((name, _describe_error(error)))
@@ -382,8 +382,9 @@ def evaluate(model: torch.nn.Module, sources: list[SequenceSource], config: Eval
     return rows + _aggregate(rows, pooled), failures
 
 
-def _safe(name: str) -> str:
-    return name.replace("/", "_").replace("#", "_")
+def safe_filename(name: str) -> str:
+    """``name`` with every character but letters, digits and ``-_.`` replaced by ``_`` (for paths)."""
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
 
 
 def _describe_error(error: Exception) -> str:
