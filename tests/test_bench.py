@@ -153,3 +153,25 @@ def test_bench_rejects_an_unknown_suite(tmp_path, capsys):
     assert main(["bench", "--suite", "v0", "--out", str(tmp_path / "o")]) == 2
     assert "--suite 'v0' is not a suite; choose one of v1" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_paired_change_against_none_is_per_sequence():
+    def row(seq: str, method: str, epe: float) -> dict:
+        prior = method.split("/")[0]
+        return {"suite": "v1", "condition": "c", "sequence": seq, "method": method, "prior": prior,
+                "mode": "smoother" if "/" in method else "-", "levels": "-", "compensate": "-", "noise": "-",
+                "n_frames": 4, "n_faulty": 0, "epe": epe,
+                **dict.fromkeys(("d1_all", "tepe", "flicker", "ssim", "psnr", "fps", "d1_faulty", "epe_faulty",
+                                 "d1_clean", "epe_clean"))}
+
+    # Scenes differ by 1-5 px, the method lowers each by 0.2-0.3 px: only the paired interval sees it.
+    base, better = [1.0, 3.0, 5.0], [0.8, 2.75, 4.7]
+    rows = [row(s, "none", b) for s, b in zip("abc", base, strict=True)]
+    rows += [row(s, "gyro/smoother", v) for s, v in zip("abc", better, strict=True)]
+    agg = {a["method"]: a for a in bench.aggregate(rows)}["gyro/smoother"]
+    diffs = [v - b for v, b in zip(better, base, strict=True)]
+    assert agg["epe_vs_none"] == pytest.approx(np.mean(diffs))
+    assert agg["epe_vs_none_ci95"] == pytest.approx(list(bench.t_interval(diffs)))
+    assert agg["epe_vs_none_ci95"][1] < 0  # the change is significant ...
+    assert agg["epe_ci95"][1] - agg["epe_ci95"][0] > 5.0  # ... while the per-method interval spans the scenes
+    assert agg["epe_faulty_vs_none"] is None

@@ -350,10 +350,19 @@ def t_interval(values: list[float], confidence: float = 0.95) -> tuple[float, fl
     return (float(low), float(high))
 
 
+PAIRED = ("epe", "d1_all", "epe_faulty", "epe_clean")  # metrics also compared with `none`, sequence by sequence
+
+
 def aggregate(rows: list[dict]) -> list[dict]:
     """Per (condition, method): the mean of each metric over sequences, its 95 % t-interval
     (``<metric>_ci95`` = [low, high], null for fewer than two sequences) and ``n_<metric>``,
-    the sequences that had it (faulty-frame metrics only exist where a sequence had faulty frames)."""
+    the sequences that had it (faulty-frame metrics only exist where a sequence had faulty frames).
+
+    For the metrics in :data:`PAIRED` also ``<metric>_vs_none``: the mean over sequences of the
+    method's value minus ``none``'s on the same sequence, and its t-interval ``<metric>_vs_none_ci95``:
+    the scenes differ far more than the methods, so a difference is judged by this paired interval.
+    """
+    none = {(r["condition"], r["sequence"]): r for r in rows if r["method"] == "none"}
     out = []
     for condition, method in dict.fromkeys((r["condition"], r["method"]) for r in rows):
         mine = [r for r in rows if r["condition"] == condition and r["method"] == method]
@@ -367,6 +376,13 @@ def aggregate(rows: list[dict]) -> list[dict]:
             interval = t_interval(values)
             agg[f"{metric}_ci95"] = None if interval is None else list(interval)
             agg[f"n_{metric}"] = len(values)
+        for metric in PAIRED:
+            diffs = [r[metric] - base[metric] for r in mine
+                     if (base := none.get((r["condition"], r["sequence"]))) is not None
+                     and r.get(metric) is not None and base.get(metric) is not None]
+            agg[f"{metric}_vs_none"] = float(np.mean(diffs)) if diffs else None
+            interval = t_interval(diffs)
+            agg[f"{metric}_vs_none_ci95"] = None if interval is None else list(interval)
         out.append(agg)
     return out
 
@@ -402,6 +418,7 @@ def headline(aggregated: list[dict], metric: str = "epe") -> list[dict]:
             row[f"{name}_faulty"] = None if other is None else other.get(f"{metric}_faulty")
             row[f"change_vs_{name}"] = None if not value else (best[metric] - value) / value
         row["output_gp_method"] = None if ogp is None else ogp["method"]
+        row["change_vs_none_ci95"] = best.get(f"{metric}_vs_none_ci95")  # px, paired over sequences
         out.append(row)
     return out
 
@@ -446,14 +463,16 @@ def _v(value: float | None, digits: int = 3) -> str:
 
 def headline_table(aggregated: list[dict]) -> str:
     """Per condition: best fused configuration vs no prior and vs output-gp (EPE, all and faulty frames)."""
-    lines = ["| condition | best fused | EPE best | EPE none | vs none | EPE output-gp | vs output-gp | "
-             "EPE faulty best / none |",
-             "|---|---|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| condition | best fused | EPE best | EPE none | vs none | 95 % CI of best − none (px) | "
+             "EPE output-gp | vs output-gp | EPE faulty best / none |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for h in headline(aggregated):
         faulty = ("—" if h["best_faulty"] is None else f"{h['best_faulty']:.3f} / {_v(h['none_faulty'])}")
+        ci = h["change_vs_none_ci95"]
+        ci_text = "—" if ci is None else f"[{ci[0]:+.3f}, {ci[1]:+.3f}]"
         lines.append(f"| {h['condition']} | {h['best']} | {_v(h['best_value'])} | {_v(h['none'])} | "
-                     f"{_sign(h['change_vs_none'])} | {_v(h['output_gp'])} ({h['output_gp_method'] or '—'}) | "
-                     f"{_sign(h['change_vs_output_gp'])} | {faulty} |")
+                     f"{_sign(h['change_vs_none'])} | {ci_text} | {_v(h['output_gp'])} "
+                     f"({h['output_gp_method'] or '—'}) | {_sign(h['change_vs_output_gp'])} | {faulty} |")
     return "\n".join(lines)
 
 
