@@ -518,6 +518,7 @@ def _curve_figure(result: BenchResult, aggregated: list[dict], condition: str, p
 def write_outputs(result: BenchResult, out: Path, figures: bool = True) -> dict[str, Path]:
     """results.json, failures.json, tables/<condition>.md, summary.md and figures/ under ``out``."""
     aggregated = aggregate(result.rows)
+    out.mkdir(parents=True, exist_ok=True)
     written = {}
     payload = {**result.meta, "fusions": list(FUSIONS), "rows": result.rows, "aggregated": aggregated,
                "failures": [{"sequence": n, "error": m} for n, m in result.failures]}
