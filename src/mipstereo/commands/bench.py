@@ -24,7 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--suite", default="v1", help=f"which suite: {', '.join(SUITES)} (default: v1)")
     parser.add_argument("--quick", action="store_true",
-                        help="every condition once, one 10-frame sequence each (no 'long'): under a minute on 2 CPU cores")
+                        help="every condition once, one 10-frame sequence each (no 'long'): under a minute "
+                             "on 2 CPU cores")
     add_model_arguments(parser)
     parser.add_argument("--out", type=Path, required=True,
                         help="a new or empty folder for results.json, tables/, summary.md, figures/")
