@@ -161,3 +161,17 @@ def test_two_sequences_with_the_same_folder_name_are_told_apart(checkpoint, tmp_
     rows = json.loads((out / "results.json").read_text())
     assert [r["sequence"] for r in rows] == ["seq", "seq#2", "ALL"]
     assert rows[0]["epe"] != rows[1]["epe"] and rows[2]["n_frames"] == 8
+
+
+def test_a_gyro_that_stops_early_skips_the_gyro_priors_only(checkpoint, tmp_path, capsys):
+    seq = _saved(tmp_path, "short-imu")
+    lines = (seq / "imu.csv").read_text().splitlines()
+    (seq / "imu.csv").write_text("\n".join(lines[: len(lines) // 2]) + "\n")  # stops before the last frame
+    out = tmp_path / "o"
+    code = main(["evaluate", str(seq), "--model", str(checkpoint), "--priors", "none,time,gyro,output-gp",
+                 "--no-figures", "--out", str(out)])
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "skipped short-imu: prior 'gyro' skipped: its gyroscope stream (imu.csv) covers [0, " in err
+    rows = json.loads((out / "results.json").read_text())
+    assert {r["prior"] for r in rows if r["sequence"] == "short-imu"} == {"none", "time", "output-gp"}

@@ -134,8 +134,8 @@ def _pixel_counts(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
 
 
 def _output_gp_inputs(seq: Sequence) -> np.ndarray:
-    """The output GP's kernel input [N]: the gyro distance where there is a gyro, else time (s)."""
-    return prior_inputs(seq, "gyro" if seq.gyro is not None else "time")
+    """The output GP's kernel input [N]: the gyro distance where a gyro covers the frames, else time (s)."""
+    return prior_inputs(seq, "time" if _gyro_gap(seq) else "gyro")
 
 
 def _score(seq: Sequence, pred: np.ndarray) -> dict:
@@ -250,10 +250,22 @@ def row_key(row: dict) -> str:
     return method_key(row["prior"], row["mode"], fusion)
 
 
+def _gyro_gap(seq: Sequence) -> str:
+    """Why the gyro of ``seq`` cannot integrate its frames ("" when it can)."""
+    if seq.gyro is None:
+        return "the sequence has no gyroscope stream (imu.csv or poses.csv)"
+    t, frames = seq.gyro.t, seq.times
+    if len(frames) and (len(t) == 0 or t[0] > frames[0] or t[-1] < frames[-1]):
+        covered = f"[{t[0]:.6g}, {t[-1]:.6g}] s" if len(t) else "nothing"
+        return (f"its gyroscope stream (imu.csv) covers {covered} but the frames span "
+                f"[{frames[0]:.6g}, {frames[-1]:.6g}] s")
+    return ""
+
+
 def _missing_motion(seq: Sequence, prior: str) -> str:
     """Why ``seq`` cannot run ``prior`` ("" when it can)."""
-    if prior in ("gyro", "time*gyro") and seq.gyro is None:
-        return "the sequence has no gyroscope stream (imu.csv or poses.csv)"
+    if prior in ("gyro", "time*gyro") and _gyro_gap(seq):
+        return _gyro_gap(seq)
     if prior in ("pose", "pose-full") and seq.poses is None:
         return "the sequence has no camera poses (poses.csv)"
     return ""
