@@ -45,12 +45,18 @@ def fusion_config(args: argparse.Namespace):
     return FusionConfig(args.levels, args.compensate, args.noise)
 
 
-def check_out_folder(out: Path) -> None:
-    """Refuse ``--out`` at once (before any work) when it, or the nearest existing path above it, is a file."""
+def check_out_folder(out: Path | None, flag: str = "--out", empty: bool = False) -> None:
+    """Refuse ``--out`` at once (before any work) when it, or the nearest existing path above it, is a file;
+    with ``empty``, also when it is a folder that already holds something (results are never mixed)."""
+    if out is None:
+        return
     existing = next((p for p in (out, *out.parents) if p.exists()), None)
     if existing is not None and not existing.is_dir():
         where = "is a file" if existing == out else f"cannot be made: {existing} is a file"
-        raise FileExistsError(f"--out {out} {where}; give a folder (new or empty) for the outputs")
+        raise FileExistsError(f"{flag} {out} {where}; give a folder (new or empty) for the outputs")
+    if empty and out.is_dir() and any(out.iterdir()):
+        raise FileExistsError(f"{flag} {out} is not empty; choose a new folder (results are never mixed "
+                              "with an earlier run's)")
 
 
 def size_argument(text: str) -> tuple[int, int]:
