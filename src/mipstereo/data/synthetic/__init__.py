@@ -6,7 +6,8 @@
 stream consistent with the motion. See :data:`PRESETS` for the kinds of sequences.
 
 Modules: ``textures`` (photographs shipped with scikit-image and procedural textures, mip-mapped),
-``scene`` (planar primitives), ``camera_path`` (trajectories), ``raycast`` (the ray caster),
+``scene`` (planar primitives), ``primitives`` and ``props`` (faceted solids, furniture and street
+objects), ``camera_path`` (trajectories), ``raycast`` (the ray caster),
 ``imu`` (gyro and its noise), ``corruptions`` (what a real camera adds), ``presets`` and
 ``generate`` (``render``).
 """

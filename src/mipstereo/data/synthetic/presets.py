@@ -1,9 +1,14 @@
 """The presets: a scene, a camera path, a camera and its sensors for each kind of sequence.
 
-* ``handheld``: a furnished room scanned by a hand-held stereo camera with a phone-grade gyro,
-  rotation dominant, 10 fps, a ZED-like rig (as the paper's own ZED sequences).
-* ``driving``: a street with facades, parked cars and poles seen from a car, forward motion with
-  gentle turns, 10 fps, a KITTI-like rig (0.54 m baseline).
+* ``handheld``: a furnished, cluttered room (cabinet, boxes, shelves of books, a table, bins and
+  floor lamps, posters and pictures; natural photographs on half of the props and on some walls)
+  scanned by a hand-held stereo camera with a phone-grade gyro, rotation dominant, 10 fps, a
+  ZED-like rig (as the paper's own ZED sequences). Everything stands 1.6 m or more (horizontally)
+  from the camera's start, so the disparities stay those of the room.
+* ``driving``: a street with facades (some natural photographs, with shop signs), parked cars,
+  poles, lamp posts, signs, bins and cabinets seen from a car, forward motion with gentle turns,
+  10 fps, a KITTI-like rig (0.54 m baseline). Roadside objects stay on the parking lane and the
+  sidewalk, as far from the camera as the parked cars.
 * ``orbit``: a camera circling a stack of crates in a courtyard and looking at it: rotation and
   translation tied together, as in an object scan.
 * ``flying``: in the spirit of FlyingThings3D, 10-40 random faceted solids and cards (boxes, UV
@@ -19,7 +24,7 @@ repetitive ones (tiles, window grids, stripes) on purpose, beside photographic t
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -42,6 +47,7 @@ from mipstereo.data.synthetic.primitives import (
     solid_planes,
     uv_sphere_faces,
 )
+from mipstereo.data.synthetic.props import Lighting, Look, car, cuboid, cylinder, shelf, sign, table
 from mipstereo.data.synthetic.scene import Plane, RigidMotion, Scene, box, polygon, rectangle, room
 from mipstereo.data.synthetic.textures import NATURAL, POSTERS, TEXTURE_SIZE
 
@@ -86,27 +92,29 @@ class Preset:
                 raise ValueError(f"preset {self.name!r}: {name} must be a positive number, got {value!r}")
 
 
-def _tint(rng: np.random.Generator, spread: float = 0.15) -> tuple[float, float, float]:
-    """A random colour tint around grey (RGB gains)."""
-    return tuple(float(v) for v in np.clip(1.0 + rng.uniform(-spread, spread, 3), 0.5, 1.4))
+def _tint(rng: np.random.Generator, spread: float = 0.15, brightness: float = 1.0) -> tuple[float, float, float]:
+    """A random colour tint around grey (RGB gains), times ``brightness`` (dark paint below 1)."""
+    return tuple(brightness * float(v) for v in np.clip(1.0 + rng.uniform(-spread, spread, 3), 0.5, 1.4))
 
 
 def _offsets(rng: np.random.Generator) -> tuple[float, float]:
     return (float(rng.uniform(0, TEXTURE_SIZE)), float(rng.uniform(0, TEXTURE_SIZE)))
 
 
-def _poster(rng: np.random.Generator, wall: Plane, name: str) -> Plane:
-    """A photograph hung on a wall, 2 cm in front of it, shown once (no tiling)."""
+def _poster(rng: np.random.Generator, wall: Plane, name: str, inward_m: float = 0.02) -> Plane:
+    """A photograph hung on a wall, ``inward_m`` in front of it, shown once (no tiling)."""
     side = float(rng.uniform(0.6, 1.1))
     a = float(rng.uniform(0.3, wall.size_m[0] - side - 0.3))
     b = float(rng.uniform(0.3, min(1.0, wall.size_m[1] - side - 0.3)))
-    inward = wall.normal * (0.02 if wall.normal @ (-wall.origin) > 0 else -0.02)
+    inward = wall.normal * (inward_m if wall.normal @ (-wall.origin) > 0 else -inward_m)
     origin = wall.origin + a * wall.u + b * wall.v + inward
     return rectangle(origin, wall.u, wall.v, (side, side), name, TEXTURE_SIZE / side)
 
 
 def handheld_world(rng: np.random.Generator, duration_s: float) -> tuple[Scene, CameraPath]:
-    """A room 4.5-6.5 m by 5-7 m with furniture, posters, a texture-less wall and a repetitive one."""
+    """A room 4.5-6.5 m by 5-7 m with furniture, posters, a texture-less wall and a repetitive one, and
+    clutter (``_room_clutter``): shelves of books, boxes, a table, bins and lamps, pictures; half of
+    the other walls and the floor are photographs."""
     del duration_s  # the camera stays near the room's centre whatever the length
     size = (float(rng.uniform(4.5, 6.5)), float(rng.uniform(2.5, 3.0)), float(rng.uniform(5.0, 7.0)))
     walls = ["front", "back", "left", "right"]
@@ -140,7 +148,93 @@ def handheld_world(rng: np.random.Generator, duration_s: float) -> tuple[Scene, 
         planes += box((x, 0.0, z), dims, yaw, (sides, top), float(rng.uniform(250, 450)), _tint(rng), rng)
     start = np.array([rng.uniform(-0.3, 0.3), -rng.uniform(1.4, 1.6), rng.uniform(-0.3, 0.3)])
     path = handheld_path(rng, start, yaw0=float(rng.uniform(-np.pi, np.pi)))
+    # The clutter is drawn after the path, so that every seed keeps the camera path it had before it.
+    for name in (walls[2], walls[3], "floor"):  # the texture-less and the brick wall stay as they are
+        if rng.random() < 0.5:
+            index = list(by_name).index(name)
+            planes[index] = replace(planes[index], texture=str(rng.choice(_TILING_NATURAL)))
+    for wall in rng.permutation(walls)[: int(rng.integers(1, 4))]:  # pictures, 1 cm before the posters
+        planes.append(_poster(rng, by_name[str(wall)], str(rng.choice(NATURAL)), inward_m=0.03))
+    planes += _room_clutter(rng, size, pieces)
     return Scene(tuple(planes)), path
+
+
+# Photographs that tile over large surfaces (posters are shown once).
+_TILING_NATURAL = tuple(name for name in NATURAL if name not in POSTERS)
+_ROOM_PROCEDURAL = ("noise", "plain", "stripes", "tiles")
+
+
+def _mixed_look(rng: np.random.Generator, texels_per_m: tuple[float, float], spread: float = 0.2) -> Look:
+    """A natural photograph half of the time, else a procedural texture; a random scale and tint."""
+    texture = rng.choice(_TILING_NATURAL) if rng.random() < 0.5 else rng.choice(_ROOM_PROCEDURAL)
+    return Look(str(texture), float(rng.uniform(*texels_per_m)), _tint(rng, spread))
+
+
+def _free_spot(rng: np.random.Generator, half_x: float, half_z: float, taken: list[tuple[float, float]],
+               radius_m: float, apart_m: float) -> tuple[float, float] | None:
+    """A floor point for a prop of footprint radius ``radius_m``: inside the walls, its footprint 1 m
+    or more from the camera's start (the room's centre; its centre 1.6 m or more, as the
+    furniture's) and ``apart_m`` from every point of ``taken`` (appended to it); None after 20 tries."""
+    margin = radius_m + 0.05
+    for _attempt in range(20):
+        x = float(rng.uniform(-half_x + margin, half_x - margin))
+        z = float(rng.uniform(-half_z + margin, half_z - margin))
+        if np.hypot(x, z) > max(1.6, 1.0 + radius_m) and all(np.hypot(x - px, z - pz) > apart_m
+                                                                for px, pz in taken):
+            taken.append((x, z))
+            return x, z
+    return None
+
+
+def _room_clutter(rng: np.random.Generator, size: tuple[float, float, float],
+                  taken: list[tuple[float, float]]) -> list[Plane]:
+    """Shelves of books against the walls, more boxes, a table, bins, stools and floor lamps
+    (cylinders and poles), half of them natural photographs; every footprint 1 m or more
+    (horizontally) from the camera's start, as the furniture's, so the disparities stay the room's."""
+    light = Lighting()
+    half_x, half_z = size[0] / 2, size[2] / 2
+    planes: list[Plane] = []
+    # The cabinet stands against the +z wall: shelves go against the others, facing the room
+    # (yaw turns local +z, the shelf's open front, to the wall's inward direction).
+    for wall in rng.permutation(["back", "left", "right"])[: int(rng.integers(1, 3))]:
+        width, height, depth = float(rng.uniform(0.8, 1.5)), float(rng.uniform(1.2, 2.0)), float(rng.uniform(0.28, 0.4))
+        half_wall = half_x if wall == "back" else half_z
+        along = float(rng.uniform(-half_wall + width / 2 + 0.3, half_wall - width / 2 - 0.3))
+        gap = depth / 2 + 0.01
+        x, z, yaw = {"back": (along, -half_z + gap, 0.0), "left": (-half_x + gap, along, np.pi / 2),
+                     "right": (half_x - gap, along, -np.pi / 2)}[str(wall)]
+        if not all(np.hypot(x - px, z - pz) > 1.0 for px, pz in taken):
+            continue
+        taken.append((x, z))
+        books = [_mixed_look(rng, (400.0, 900.0), 0.35) for _ in range(4)]
+        planes += shelf(np.array([x, 0.0, z]), (width, height, depth), yaw, int(rng.integers(3, 6)),
+                        _mixed_look(rng, (300.0, 500.0)), books, light, rng)
+    for _ in range(int(rng.integers(2, 5))):  # boxes, crates
+        dims = (float(rng.uniform(0.3, 0.9)), float(rng.uniform(0.3, 1.0)), float(rng.uniform(0.3, 0.8)))
+        spot = _free_spot(rng, half_x, half_z, taken, float(np.hypot(dims[0], dims[2])) / 2, 1.0)
+        if spot is not None:
+            planes += cuboid(np.array([spot[0], 0.0, spot[1]]), dims, float(rng.uniform(-np.pi, np.pi)),
+                             _mixed_look(rng, (250.0, 450.0)), light, rng)
+    if rng.random() < 0.7:
+        dims = (float(rng.uniform(0.8, 1.4)), float(rng.uniform(0.7, 0.8)), float(rng.uniform(0.6, 0.9)))
+        spot = _free_spot(rng, half_x, half_z, taken, float(np.hypot(dims[0], dims[2])) / 2, 1.4)
+        if spot is not None:
+            planes += table(np.array([spot[0], 0.0, spot[1]]), dims, float(rng.uniform(-np.pi, np.pi)),
+                            _mixed_look(rng, (300.0, 500.0)), Look("plain", 300.0, _tint(rng, 0.4)), light, rng)
+    for _ in range(int(rng.integers(2, 5))):  # bins and stools (12-gons), floor lamps (thin octagons)
+        lamp = rng.random() < 0.5
+        radius = float(rng.uniform(0.015, 0.035) if lamp else rng.uniform(0.15, 0.3))
+        spot = _free_spot(rng, half_x, half_z, taken, radius, 0.7)
+        if spot is None:
+            continue
+        base = np.array([spot[0], 0.0, spot[1]])
+        if lamp:
+            planes += cylinder(base, radius, float(rng.uniform(1.3, 1.9)), 8, _mixed_look(rng, (600.0, 900.0)),
+                               light, rng)
+        else:
+            planes += cylinder(base, radius, float(rng.uniform(0.4, 0.9)), 12, _mixed_look(rng, (300.0, 600.0)),
+                               light, rng)
+    return planes
 
 
 def _lengthwise(origin, u, v, size_m: tuple[float, float], axis: int, texture: str, texels_per_m: float,
@@ -163,14 +257,17 @@ def _lengthwise(origin, u, v, size_m: tuple[float, float], axis: int, texture: s
 
 
 def driving_world(rng: np.random.Generator, duration_s: float) -> tuple[Scene, CameraPath]:
-    """A straight street: road with lane marks, kerbs, sidewalks, building blocks of varying setback
-    (their side walls make occlusions), parked cars, poles, and a building closing the view."""
+    """A straight street: road with lane marks, kerbs, sidewalks (tiles or photographs), building
+    blocks of varying setback (their side walls make occlusions; a third of them photographs) with
+    shop signs, parked cars (body and cabin), poles, lamp posts, signs, bins and cabinets, and a
+    building closing the view. The camera path is drawn first: the scene never changes it."""
     speed = float(rng.uniform(6.0, 9.0))
     path = driving_path(rng, speed, height_m=1.65, lane_x_m=1.5)
     length = 1.6 * speed * duration_s + 120.0  # the path's speed stays below 1.6 x nominal
     z0, z1 = -30.0, length
     ex, ey, ez = np.eye(3)
     planes: list[Plane] = []
+    light = Lighting()
     road_half, walk = 6.5, 3.5
     planes += _lengthwise((-road_half, 0.0, z0), ex, ez, (2 * road_half, z1 - z0), 1, "gravel", 220.0,
                           (0.45, 0.45, 0.48), _offsets(rng))
@@ -182,29 +279,68 @@ def driving_world(rng: np.random.Generator, duration_s: float) -> tuple[Scene, C
         planes += _lengthwise((kerb_x, -0.15, z0), ez, ey, (z1 - z0, 0.15), 0, "noise", 300.0,
                               (0.7, 0.7, 0.7), _offsets(rng))
         walk_x0 = kerb_x if side > 0 else kerb_x - walk
-        planes += _lengthwise((walk_x0, -0.15, z0), ex, ez, (walk, z1 - z0), 1, "tiles", 256.0,
+        paving = "tiles" if rng.random() < 0.5 else str(rng.choice(["brick", "gravel", "coins"]))
+        planes += _lengthwise((walk_x0, -0.15, z0), ex, ez, (walk, z1 - z0), 1, paving, 256.0,
                               _tint(rng, 0.1), _offsets(rng))
         z = z0
         while z < z1:  # building blocks
             width = float(rng.uniform(8.0, 20.0))
             setback = road_half + walk + float(rng.uniform(0.0, 3.0))
             height = float(rng.uniform(6.0, 18.0))
-            texture = str(rng.choice(["windows", "brick", "plain", "noise", "stripes", "windows"]))
+            if rng.random() < 1 / 3:
+                texture = str(rng.choice(_TILING_NATURAL))
+            else:
+                texture = str(rng.choice(["windows", "brick", "plain", "noise", "stripes", "windows"]))
             scale = 512.0 / rng.uniform(4.0, 8.0) if texture == "windows" else float(rng.uniform(60, 150))
             planes += box((side * (setback + 6.0), 0.0, z + width / 2), (12.0, height, width), 0.0,
                           (texture, "plain"), scale, _tint(rng), rng)[:4]  # roofs are never seen
+            if rng.random() < 0.6:  # a shop sign or a billboard: a photograph shown once, 5 cm out
+                sign_w, sign_h = float(rng.uniform(1.5, min(4.0, width - 1.0))), float(rng.uniform(0.8, 2.0))
+                corner = (side * (setback - 0.05), -float(rng.uniform(2.6, 4.0)) - sign_h,
+                          z + float(rng.uniform(0.5, width - sign_w - 0.5)))
+                planes.append(rectangle(corner, ez, ey, (sign_w, sign_h), str(rng.choice(NATURAL)),
+                                        TEXTURE_SIZE / sign_w, _tint(rng, 0.1)))
             z += width + float(rng.choice([0.0, 0.0, rng.uniform(2.0, 5.0)]))
         z = z0 + float(rng.uniform(0, 10))
-        while z < z1 - 20:  # parked cars and poles
+        while z < z1 - 20:  # parked cars; yaw pi on the left: cars face the way they drive
             if rng.random() < 0.6:
-                planes += box((side * (road_half - 1.1), 0.0, z), (1.8, 1.45, 4.2), 0.0, ("plain", "plain"),
-                              200.0, _tint(rng, 0.4), rng)
-            else:
-                planes += box((side * (road_half + 0.6), -0.15, z), (0.25, 4.0, 0.25), 0.0,
-                              ("noise", "plain"), 400.0, _tint(rng, 0.1), rng)[:4]
-            z += float(rng.uniform(8.0, 20.0))
+                body = Look("plain", 200.0, _tint(rng, 0.4))
+                cabin = Look(str(rng.choice(["noise", "plain"])), 300.0, _tint(rng, 0.15, 0.35))
+                planes += car(np.array([side * (road_half - 1.1), 0.0, z]), 0.0 if side > 0 else np.pi, body,
+                              cabin, light, rng)
+            z += float(rng.uniform(5.5, 14.0))
+        z = z0 + float(rng.uniform(0, 6))
+        while z < z1 - 20:  # poles, lamp posts, signs, bins and cabinets on the sidewalk
+            planes += _street_prop(rng, side, z, road_half, walk, light)
+            z += float(rng.uniform(4.0, 12.0))
     planes.append(rectangle((-40.0, -25.0, z1), ex, ey, (80.0, 25.0), "windows", 512.0 / 6.0, _tint(rng)))
     return Scene(tuple(planes)), path
+
+
+def _street_prop(rng: np.random.Generator, side: float, z: float, road_half: float, walk: float,
+                 light: Lighting) -> list[Plane]:
+    """One object on the sidewalk of ``side`` (-1 left, +1 right) at ``z`` m: a square pole, a lamp
+    post, a sign facing the traffic, a bin or a street cabinet (natural photographs half of the time)."""
+    kind = str(rng.choice(["pole", "lamp", "sign", "bin", "cabinet"], p=[0.25, 0.2, 0.25, 0.15, 0.15]))
+    x = side * (road_half + float(rng.uniform(0.4, 0.8) if kind in ("pole", "lamp", "sign")
+                                  else rng.uniform(0.6, walk - 0.6)))
+    base = np.array([x, -0.15, z])
+    if kind == "pole":
+        return box(base, (0.25, 4.0, 0.25), 0.0, ("noise", "plain"), 400.0, _tint(rng, 0.1), rng)[:4]
+    if kind == "lamp":
+        return cylinder(base, 0.08, float(rng.uniform(4.5, 6.0)), 8, Look("noise", 400.0, _tint(rng, 0.1, 0.6)),
+                        light, rng)
+    if kind == "sign":
+        size = (float(rng.uniform(0.5, 1.0)), float(rng.uniform(0.4, 0.8)))
+        # The picture shown about once across the panel.
+        face = Look(str(rng.choice(NATURAL + _PROCEDURAL)), TEXTURE_SIZE / size[0], _tint(rng, 0.2))
+        return sign(base, 0.0, Look("plain", 300.0, _tint(rng, 0.1, 0.5)), face, light, rng,
+                    height_m=float(rng.uniform(2.2, 2.8)), face_m=size)
+    if kind == "bin":
+        return cylinder(base, float(rng.uniform(0.25, 0.4)), float(rng.uniform(0.8, 1.1)), 12,
+                        _mixed_look(rng, (300.0, 500.0)), light, rng)
+    dims = (float(rng.uniform(0.4, 0.8)), float(rng.uniform(0.8, 1.6)), float(rng.uniform(0.4, 1.2)))
+    return cuboid(base, dims, 0.0, _mixed_look(rng, (200.0, 400.0)), light, rng)
 
 
 def orbit_world(rng: np.random.Generator, duration_s: float) -> tuple[Scene, CameraPath]:
