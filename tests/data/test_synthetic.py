@@ -81,23 +81,27 @@ def warp_right_to_left(right: np.ndarray, disparity: np.ndarray) -> np.ndarray:
 
 def nearest_depth(scene: Scene, centre: np.ndarray, direction: np.ndarray) -> float:
     """Ray/rectangle intersection written from the planes' attributes alone: the smallest t > 0 with
-    centre + t * direction inside a rectangle, or inf."""
+    centre + t * direction inside a rectangle and its cuts, on a side it can be seen from, or inf."""
     origin = np.array([p.origin for p in scene.planes])
     u, v = np.array([p.u for p in scene.planes]), np.array([p.v for p in scene.planes])
     normal = np.cross(u, v)
     size = np.array([p.size_m for p in scene.planes])
+    side = np.array([p.side for p in scene.planes])
+    h = np.einsum("pi,pi->p", normal, origin - centre)
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.einsum("pi,pi->p", normal, origin - centre) / (normal @ direction)
+        t = h / (normal @ direction)
     point = centre + t[:, None] * direction - origin
     a, b = np.einsum("pi,pi->p", point, u), np.einsum("pi,pi->p", point, v)
-    inside = (t > 0) & (a >= 0) & (a <= size[:, 0]) & (b >= 0) & (b <= size[:, 1])
+    inside = (t > 0) & (a >= 0) & (a <= size[:, 0]) & (b >= 0) & (b <= size[:, 1]) & (side * h <= 0)
+    for k, plane in enumerate(scene.planes):
+        inside[k] &= all(p * a[k] + q * b[k] + r >= 0 for p, q, r in plane.cuts)
     return float(t[inside].min()) if inside.any() else np.inf
 
 
 # ----------------------------------------------------------------------------- ground truth
 
 
-@pytest.mark.parametrize("preset", ["handheld", "orbit"])
+@pytest.mark.parametrize("preset", ["handheld", "driving", "orbit"])
 def test_warping_right_with_gt_disparity_reproduces_left(preset):
     seq = render(preset, 3, size=(96, 192), seed=1, clean=True)
     for i in range(len(seq)):
