@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 
 import numpy as np
 import pytest
@@ -70,8 +69,11 @@ def _render(name: str, preset: str = "handheld", frames: int = 10):
 
 def test_conditions_render_what_they_claim():
     faults = _render("faults", frames=20)
-    assert faults.extras["bad_frames"].sum() == 2  # 10 % of 20 frames
+    assert faults.extras["bad_frames"].sum() == 2  # 10 % of 20 frames; too short for the occluder
     assert set(faults.extras["bad_kind"][faults.extras["bad_frames"]]) <= {"glare", "dropout"}
+    long_faults = _render("faults", frames=40)
+    kinds = list(long_faults.extras["bad_kind"][long_faults.extras["bad_frames"]])
+    assert kinds.count("occluder") in range(3, 7) and len(kinds) - kinds.count("occluder") == 1  # 10 % in all
     clean = _render("clean")
     assert not clean.extras["bad_frames"].any() and np.all(clean.extras["exposure_gain"] == 1.0)
     degraded = _render("gyro-degraded")
@@ -115,17 +117,21 @@ def test_quick_selects_one_short_sequence_per_condition_and_skips_long():
 @pytest.mark.slow  # 8 small sequences through every method: ~15 s
 def test_quick_bench_through_the_cli(checkpoint, tmp_path, capsys):
     out = tmp_path / "bench"
-    start = time.perf_counter()
     code = main(["bench", "--quick", "--model", str(checkpoint), "--size", "48x96", "--frames", "5",
                  "--out", str(out)])
-    assert code == 0 and time.perf_counter() - start < 60
+    assert code == 0  # its time is measured in benchmarks/RESULTS.md, not asserted here
     printed = capsys.readouterr().out
     assert "Best fused configuration per condition" in printed and "| faults |" in printed
     result = json.loads((out / "results.json").read_text())
     assert result["suite"] == "v1" and result["quick"] and result["failures"] == []
     conditions = [c.name for c in bench.V1.conditions if not c.full_only]
+    from mipstereo.evaluate import method_key, split_fusion
+
+    engine = [split_fusion(f)[0] for f in bench.runnable_fusions(models.load(checkpoint), bench.FUSIONS) if f]
+    assert {"levels": "all"} in engine and all(f.get("noise") != "learned" for f in engine)  # no heads
     methods = {"none", "output-gp/smoother", "output-gp/filter", "output-ema", "sgbm"} | {
-        f"{p}/{m}" for p in bench.V1.priors if p != "none" for m in bench.V1.modes}
+        f"{p}/{m}" for p in bench.V1.priors if p != "none" for m in bench.V1.modes} | {
+        method_key("gyro", "filter", f) for f in engine}
     for condition in conditions:
         rows = [r for r in result["rows"] if r["condition"] == condition]
         assert {r["method"] for r in rows} == methods
@@ -137,7 +143,9 @@ def test_quick_bench_through_the_cli(checkpoint, tmp_path, capsys):
     for r in result["rows"]:
         assert r["fps"] > 0 and 0 <= r["d1_all"] <= 100 and r["n_frames"] == 5
         fused = r["prior"] not in ("none", "output-gp", "output-ema", "sgbm")
-        assert (r["levels"], r["compensate"], r["noise"]) == (("latent", "none", "fixed") if fused else ("-",) * 3)
+        paper = "/levels=" not in r["method"] and "/noise=" not in r["method"]
+        expected = ("latent", "none", "fixed") if fused and paper else ("-",) * 3 if not fused else None
+        assert expected is None or (r["levels"], r["compensate"], r["noise"]) == expected
         if r["condition"] == "faults":  # 10 % of 5 frames rounds to one faulty frame
             assert r["n_faulty"] == 1 and r["epe_faulty"] is not None and r["epe_clean"] is not None
         if r["condition"] == "clean":

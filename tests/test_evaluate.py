@@ -133,8 +133,8 @@ def test_a_prior_a_sequence_cannot_run_is_reported_not_dropped(checkpoint, tmp_p
                  "--no-figures", "--out", str(out)])
     assert code == 1
     err = capsys.readouterr().err
-    assert "prior 'gyro' skipped: the sequence has no gyroscope stream" in err
-    assert "prior 'pose' skipped: the sequence has no camera poses" in err
+    assert "skipped no-motion: prior 'gyro' needs a gyroscope stream, and sequence 'no-motion' has none" in err
+    assert "skipped no-motion: prior 'pose' needs camera poses, and sequence 'no-motion' has none" in err
     assert {r["prior"] for r in json.loads((out / "results.json").read_text())} == {"none"}
     assert len(json.loads((out / "failures.json").read_text())) == 2
 
@@ -148,7 +148,7 @@ def test_a_non_empty_out_or_a_file_is_refused_before_any_work(checkpoint, tmp_pa
     assert "--out " + str(out) + " is not empty" in capsys.readouterr().err
     assert [p.name for p in out.iterdir()] == ["notes.txt"]
     assert main([*args, "--out", str(out / "notes.txt")]) == 2
-    assert "exists and is not a folder" in capsys.readouterr().err
+    assert "is a file; give a folder" in capsys.readouterr().err
 
 
 def test_two_sequences_with_the_same_folder_name_are_told_apart(checkpoint, tmp_path):
@@ -172,6 +172,6 @@ def test_a_gyro_that_stops_early_skips_the_gyro_priors_only(checkpoint, tmp_path
                  "--no-figures", "--out", str(out)])
     assert code == 1
     err = capsys.readouterr().err
-    assert "skipped short-imu: prior 'gyro' skipped: its gyroscope stream (imu.csv) covers [0, " in err
+    assert "skipped short-imu: prior 'gyro': the gyroscope stream of sequence 'short-imu' (imu.csv) covers [0, " in err
     rows = json.loads((out / "results.json").read_text())
     assert {r["prior"] for r in rows if r["sequence"] == "short-imu"} == {"none", "time", "output-gp"}

@@ -10,7 +10,8 @@
 - :func:`output_ema`: an exponential moving average of the maps.
 - :func:`sgbm`: OpenCV's semi-global block matching per frame.
 
-The GP reuses :mod:`mipstereo.gp` (``fit_prior``, ``posterior``): there is one GP in the code base.
+The GP is the fusion engine's (:func:`mipstereo.fusion.fuse_offline`, fitted with
+:func:`mipstereo.gp.fit_prior`): there is one GP and one fusion path in the code base.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import numpy as np
 import torch
 
 from mipstereo import gp
+from mipstereo.fusion.engine import fuse_offline
 
 __all__ = ["OutputGP", "fit_output_gp", "apply_output_gp", "output_gp", "output_ema", "sgbm",
            "FIRST_CAUSAL_FIT", "SGBM_BLOCK_SIZE"]
@@ -59,10 +61,9 @@ def apply_output_gp(disparity: np.ndarray, inputs: np.ndarray, fitted: OutputGP,
     y = torch.as_tensor(np.asarray(disparity, np.float64).reshape(len(disparity), -1))
     x = torch.as_tensor(np.asarray(inputs, np.float64))
     z = (y - fitted.mean_px) / fitted.std_px
-    with torch.no_grad():
-        kernel = fitted.prior.kernel.double()
-        mean, _ = gp.posterior(z, x, kernel, fitted.prior.noise_var.double(),
-                               method="filter" if causal else "smoother")
+    with torch.no_grad():  # the output maps as one more "level" of the one fusion engine
+        mean = fuse_offline({"output": z}, x, {"output": fitted.prior.double()},
+                            "filter" if causal else "smoother")["output"].mean
     return (mean * fitted.std_px + fitted.mean_px).reshape(disparity.shape).numpy().astype(np.float32)
 
 

@@ -61,12 +61,23 @@ __all__ = ["Condition", "Suite", "SequenceSpec", "SUITES", "FUSIONS", "BenchResu
            "headline", "write_outputs", "METRICS"]
 
 # Every fusion configuration the estimator offers, each SequenceEstimator(..., **fusion); {} is the paper's
-# (latent level only, no motion compensation, fixed noise). The fusion engine adds its options here.
-FUSIONS: tuple[dict, ...] = ({},)
+# (latent level only, no motion compensation, fixed noise) and runs with every prior x mode. The engine's
+# other configurations run with the Markovian priors that see rotation (gyro) or translation (time, pose)
+# in the two modes a user picks between; "learned" noise only where the model has trained noise heads.
+_ENGINE_SCOPE = {"priors": ("time", "gyro", "pose"), "modes": ("smoother", "filter")}
+FUSIONS: tuple[dict, ...] = (
+    {},
+    {"levels": "all", **_ENGINE_SCOPE},
+    {"levels": "all", "compensate": "rotation", **_ENGINE_SCOPE},
+    {"levels": "all", "noise": "robust", **_ENGINE_SCOPE},
+    {"levels": "all", "noise": "learned", **_ENGINE_SCOPE},
+    {"levels": "latent", "noise": "robust", **_ENGINE_SCOPE},
+)
 # The scene presets every condition renders (unless it names its own). Add a new preset here.
 SUITE_PRESETS: tuple[str, ...] = ("handheld", "driving")
 METRICS = ("d1_all", "epe", "tepe", "flicker", "ssim", "psnr", "fps", "d1_faulty", "epe_faulty", "d1_clean",
            "epe_clean")
+OCCLUDER_MIN_FRAMES = 30  # faults adds a near occluder to sequences at least this long
 _FAULT_STREAM = 7  # the faults condition draws its frames from rng([seed, 7]), apart from the renderer's
 
 
@@ -83,10 +94,11 @@ def _clean(preset, n_frames: int, seed: int) -> dict:
 
 def _faults(preset, n_frames: int, seed: int) -> dict:
     rng = np.random.default_rng([int(seed), _FAULT_STREAM])
-    count = max(1, int(round(0.1 * n_frames)))
+    occluder = n_frames >= OCCLUDER_MIN_FRAMES  # it spans 3-6 frames: too many of a short sequence
+    count = max(1, int(round(0.1 * n_frames)) - (4 if occluder else 0))
     frames = rng.choice(np.arange(1, n_frames) if n_frames > 1 else np.arange(1), count, replace=False)
-    corruptions = {"bad_frames": tuple(sorted(int(i) for i in frames)), "bad_kinds": ("glare", "dropout")}
-    # OCCLUDER: add the renderer's near-occluder option to `corruptions` here when it lands.
+    corruptions = {"bad_frames": tuple(sorted(int(i) for i in frames)), "bad_kinds": ("glare", "dropout"),
+                   "occluders": int(occluder)}  # a near object crossing part of the view for 3-6 frames
     return {"corruptions": corruptions}
 
 
@@ -211,7 +223,8 @@ V1 = Suite(
     conditions=(
         Condition("clean", "no image corruption, noise-free gyro", _clean),
         Condition("default", "the presets' default corruptions", _no_change),
-        Condition("faults", "glare / row dropout / whole-frame dropout on 10 % of frames", _faults),
+        Condition("faults", "glare / row dropout / whole-frame dropout on 10 % of frames, a near occluder",
+                  _faults),
         Condition("low-light", "sensor noise x4 and a 4x longer exposure (motion blur)", _low_light),
         Condition("shaky", "bursts of fast hand rotation with motion blur", _shaky),
         Condition("exposure", "auto-exposure hunting: strong flicker, left/right mismatch", _exposure),
@@ -273,6 +286,21 @@ def _sequence_rows(suite: Suite, spec: SequenceSpec, seq: Sequence, evaluation) 
     return rows, {"bad_frames": bad, "epe": epe_curves}
 
 
+def runnable_fusions(model: torch.nn.Module, fusions: tuple[dict, ...], gp_priors: dict | None = None
+                     ) -> tuple[dict, ...]:
+    """``fusions`` without the "learned"-noise entries the model cannot run (no trained noise heads for
+    one of the entry's priors)."""
+    from mipstereo.models import trained_priors
+
+    priors = {**trained_priors(model), **(gp_priors or {})}
+
+    def runnable(fusion: dict) -> bool:
+        kinds = fusion.get("priors", ("gyro",))
+        return fusion.get("noise") != "learned" or all("noise_heads" in priors.get(k, {}) for k in kinds)
+
+    return tuple(f for f in fusions if runnable(f))
+
+
 def run_suite(model: torch.nn.Module, suite: Suite, quick: bool = False, gp_priors: dict | None = None,
               batch_size: int = 4, progress: bool = True, on_outputs: SpecHook | None = None,
               specs: list[SequenceSpec] | None = None) -> BenchResult:
@@ -285,7 +313,10 @@ def run_suite(model: torch.nn.Module, suite: Suite, quick: bool = False, gp_prio
     The network is warmed up once on the first sequence before anything is timed.
     """
     start = time.perf_counter()
-    config = EvaluateConfig(priors=suite.priors, modes=suite.modes, fusions=suite.fusions, lag=suite.lag,
+    fusions = runnable_fusions(model, suite.fusions, gp_priors)
+    if quick:  # one look at each engine configuration: the causal gyro row
+        fusions = tuple({**f, "priors": ("gyro",), "modes": ("filter",)} if f else f for f in fusions)
+    config = EvaluateConfig(priors=suite.priors, modes=suite.modes, fusions=fusions, lag=suite.lag,
                             baselines=suite.baselines, batch_size=batch_size, figures=False, progress=False,
                             gp_priors=dict(gp_priors or {}))
     specs = suite.sequences(quick) if specs is None else specs
@@ -310,7 +341,8 @@ def run_suite(model: torch.nn.Module, suite: Suite, quick: bool = False, gp_prio
         curves[(spec.condition.name, spec.name)] = seq_curves
         failures += [(label, message) for message in evaluation.skipped]
     meta = {"suite": suite.name, "quick": quick, "size": list(suite.size), "sequences": len(specs),
-            "seconds": time.perf_counter() - start, "machine": machine_description(model),
+            "fusions": [dict(f) for f in fusions], "seconds": time.perf_counter() - start,
+            "machine": machine_description(model),
             "date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "commit": _commit()}
     return BenchResult(rows, failures, curves, meta)
 
@@ -520,7 +552,7 @@ def write_outputs(result: BenchResult, out: Path, figures: bool = True) -> dict[
     aggregated = aggregate(result.rows)
     out.mkdir(parents=True, exist_ok=True)
     written = {}
-    payload = {**result.meta, "fusions": list(FUSIONS), "rows": result.rows, "aggregated": aggregated,
+    payload = {**result.meta, "rows": result.rows, "aggregated": aggregated,
                "failures": [{"sequence": n, "error": m} for n, m in result.failures]}
     written["results"] = atomic_write_text(out / "results.json", json.dumps(payload, indent=1) + "\n")
     written["failures"] = write_failures(result.failures, out)

@@ -45,7 +45,7 @@ from tqdm.auto import tqdm
 from mipstereo import baselines, gp, metrics, viz
 from mipstereo.atomic import atomic_path, atomic_write_text
 from mipstereo.data.sequence import Sequence
-from mipstereo.fusion import MODES, PRIORS, SequenceEstimator, default_prior, prior_inputs
+from mipstereo.fusion import MODES, PRIORS, FusionConfig, SequenceEstimator, default_prior, get_prior, prior_inputs
 from mipstereo.models import input_size_warning
 from mipstereo.sources import SequenceSource
 
@@ -55,7 +55,7 @@ __all__ = ["EvaluateConfig", "BASELINES", "PAPER_FUSION", "RESULT_FIELDS", "Sequ
 
 BASELINES = ("output-gp", "output-ema", "sgbm")
 # The fusion configuration of the paper: the latent code only, no motion compensation, a fixed noise.
-PAPER_FUSION = {"levels": "latent", "compensate": "none", "noise": "fixed"}
+PAPER_FUSION = FusionConfig().as_dict()  # the paper's: the latent level, no compensation, fixed noise
 OutputsHook = Callable[[Sequence, dict[str, np.ndarray]], None]
 RESULT_FIELDS = ("sequence", "prior", "mode", "levels", "compensate", "noise", "d1_all", "epe", "ssim", "psnr",
                  "tepe", "flicker", "fps", "fps_encoder", "fps_fusion", "fps_decoder", "n_frames")
@@ -88,6 +88,15 @@ class EvaluateConfig:
             raise ValueError(f"unknown mode(s) {bad_modes or self.modes}; expected any of {', '.join(MODES)}")
         if not self.fusions:
             raise ValueError("fusions must hold at least one configuration ({} is the paper's)")
+
+
+def split_fusion(scoped: dict) -> tuple[dict, tuple[str, ...] | None, tuple[str, ...] | None]:
+    """A ``fusions`` entry -> (the estimator's fusion keywords, the priors and the modes it is run
+    with: None = all). An entry may limit itself with ``"priors"`` and ``"modes"`` keys, so that costly
+    configurations run only where they are meant to be compared."""
+    fusion = {k: v for k, v in scoped.items() if k not in ("priors", "modes")}
+    priors, modes = scoped.get("priors"), scoped.get("modes")
+    return fusion, (None if priors is None else tuple(priors)), (None if modes is None else tuple(modes))
 
 
 def fusion_fields(fusion: dict | None) -> dict[str, str]:
@@ -136,7 +145,7 @@ def _pixel_counts(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
 
 def _output_gp_inputs(seq: Sequence) -> np.ndarray:
     """The output GP's kernel input [N]: the gyro distance where a gyro covers the frames, else time (s)."""
-    return prior_inputs(seq, "time" if _gyro_gap(seq) else "gyro")
+    return prior_inputs(seq, "time" if get_prior("gyro").missing(seq) else "gyro")
 
 
 def _score(seq: Sequence, pred: np.ndarray) -> dict:
@@ -188,7 +197,7 @@ def evaluate_sequence(model: torch.nn.Module, seq: Sequence, config: EvaluateCon
     name = name or seq.name
     rows, outputs, latents, keys = [], {}, {}, []
     n = len(seq)
-    skipped = [f"prior {p!r} skipped: {_missing_motion(seq, p)}" for p in config.priors if _missing_motion(seq, p)]
+    skipped = [_missing_motion(seq, p) for p in config.priors if _missing_motion(seq, p)]
     latent_priors = [p for p in config.priors if p != "none" and not _missing_motion(seq, p)]
     base = SequenceEstimator(model, prior="none", batch_size=config.batch_size)
     encoded = base.encode(seq, progress=False)
@@ -202,9 +211,10 @@ def evaluate_sequence(model: torch.nn.Module, seq: Sequence, config: EvaluateCon
         if "none" in config.priors:
             rows.append(_row(name, "none", "-", None, _score(seq, none.disparity), none.seconds, n))
             keys.append("none")
-        for fusion in config.fusions:
-            for mode in config.modes:
-                for prior in latent_priors:
+        for scoped in config.fusions:
+            fusion, only_priors, only_modes = split_fusion(scoped)
+            for mode in (m for m in config.modes if only_modes is None or m in only_modes):
+                for prior in (p for p in latent_priors if only_priors is None or p in only_priors):
                     est = SequenceEstimator(model, prior=prior, mode=mode, gp_prior=config.gp_priors.get(prior),
                                             lag=config.lag, batch_size=config.batch_size,
                                             keep_latents=figures_dir is not None, **fusion)
@@ -251,36 +261,16 @@ def row_key(row: dict) -> str:
     return method_key(row["prior"], row["mode"], fusion)
 
 
-def _gyro_gap(seq: Sequence) -> str:
-    """Why the gyro of ``seq`` cannot integrate its frames ("" when it can)."""
-    if seq.gyro is None:
-        return "the sequence has no gyroscope stream (imu.csv or poses.csv)"
-    t, frames = seq.gyro.t, seq.times
-    if len(frames) and (len(t) == 0 or t[0] > frames[0] or t[-1] < frames[-1]):
-        covered = f"[{t[0]:.6g}, {t[-1]:.6g}] s" if len(t) else "nothing"
-        return (f"its gyroscope stream (imu.csv) covers {covered} but the frames span "
-                f"[{frames[0]:.6g}, {frames[-1]:.6g}] s")
-    return ""
-
-
 def _missing_motion(seq: Sequence, prior: str) -> str:
     """Why ``seq`` cannot run ``prior`` ("" when it can)."""
-    if prior in ("gyro", "time*gyro") and _gyro_gap(seq):
-        return _gyro_gap(seq)
-    if prior in ("pose", "pose-full") and seq.poses is None:
-        return "the sequence has no camera poses (poses.csv)"
-    return ""
-
-
-def _has_motion_for(seq: Sequence, prior: str) -> bool:
-    return not _missing_motion(seq, prior)
+    return get_prior(prior).missing(seq) or ""
 
 
 def _figures(seq: Sequence, outputs: dict, latents: dict, out: Path, config: EvaluateConfig) -> None:
     out.mkdir(parents=True, exist_ok=True)
     distances, covariances = {}, {}
     for prior in ("time", "gyro", "pose", "pose-full"):
-        if not _has_motion_for(seq, prior):
+        if not not _missing_motion(seq, prior):
             continue
         x = prior_inputs(seq, prior)
         distance = x if prior == "pose-full" else gp.pairwise_distance(torch.as_tensor(x, dtype=torch.float64)).numpy()
@@ -294,7 +284,8 @@ def _figures(seq: Sequence, outputs: dict, latents: dict, out: Path, config: Eva
     if matrices:
         viz.plot_matrices(matrices, out / "distance_covariance.png", title=f"{seq.name}: distances and covariances",
                           columns=len(distances))
-    first = {p: method_key(p, config.modes[0], config.fusions[0]) for p in config.priors if p != "none"}
+    first = {p: method_key(p, config.modes[0], split_fusion(config.fusions[0])[0]) for p in config.priors
+             if p != "none"}
     fused_prior = next((p for p in ("gyro", "pose", "time") if p in latents and latents[p][1] is not None), None)
     if fused_prior is not None:
         raw, fused = latents[fused_prior]

@@ -22,7 +22,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from mipstereo import gp, motion
 from mipstereo.data.sequence import Sequence
@@ -58,6 +57,12 @@ class PriorKind:
         if "gyro" in self.needs and seq.gyro is None:
             return (f"prior {self.name!r} needs a gyroscope stream, and sequence {seq.name!r} has none "
                     "(use prior 'time', or give the folder an imu.csv or poses.csv)")
+        if "gyro" in self.needs and len(seq.times):
+            t, frames = seq.gyro.t, seq.times
+            if len(t) == 0 or t[0] > frames[0] or t[-1] < frames[-1]:
+                covered = f"[{t[0]:.6g}, {t[-1]:.6g}] s" if len(t) else "nothing"
+                return (f"prior {self.name!r}: the gyroscope stream of sequence {seq.name!r} (imu.csv) covers "
+                        f"{covered} but the frames span [{frames[0]:.6g}, {frames[-1]:.6g}] s (use prior 'time')")
         if "poses" in self.needs and seq.poses is None:
             return (f"prior {self.name!r} needs camera poses, and sequence {seq.name!r} has none "
                     "(use prior 'gyro' or 'time')")
@@ -193,8 +198,3 @@ class GyroBuffer:
         self._t = np.concatenate([[t], bt[upto:]])
         self._omega = np.vstack([bw[upto - 1:upto], bw[upto:]])
         return distance, rotation
-
-
-def rotation_angle(R: np.ndarray) -> float:
-    """Angle of a rotation matrix in radians."""
-    return float(Rotation.from_matrix(R).magnitude())
