@@ -4,7 +4,7 @@ For each scale the pair is loaded with :func:`mipstereo.data.middlebury.load` (i
 GT nearest-resized and scaled), centre-cropped to a multiple of the network's ``size_multiple`` (so
 network and SGBM see the same pixels and no padding), and scored with D1-all and EPE over the known
 GT pixels. ``adapt`` runs on the crop with its GT removed, so it cannot read it. SGBM is the
-project's baseline (:func:`mipstereo.evaluate._sgbm`, 5x5 blocks, 3-way SGBM, invalid = error), once
+project's baseline (:func:`mipstereo.baselines.sgbm`, 5x5 blocks, 3-way SGBM, invalid = error), once
 with its default range (128 px, capped at half the width: the unmatched left band counts as error)
 and once with the range fitted to the GT maximum (rounded up to 16 px; it knows the GT, so it is
 SGBM's best case).
@@ -28,9 +28,9 @@ import torch
 
 from mipstereo import metrics, models
 from mipstereo.adapt import AdaptConfig, adapt
+from mipstereo.baselines import sgbm as run_sgbm
 from mipstereo.data import middlebury
 from mipstereo.data.sequence import Calibration, Sequence
-from mipstereo.evaluate import _sgbm
 from mipstereo.fusion import SequenceEstimator
 
 
@@ -80,8 +80,8 @@ def main() -> None:
         seq = centre_crop(middlebury.load(args.root, scale=scale), int(model.size_multiple))
         gt = np.asarray(seq.disparity)
         known = gt[gt > 0]
-        sgbm = score(_sgbm(seq)[0], gt)
-        sgbm_fit = score(_sgbm(seq, max_disparity=int(np.ceil(known.max() / 16) * 16))[0], gt)
+        sgbm = score(run_sgbm(seq.left, seq.right), gt)
+        sgbm_fit = score(run_sgbm(seq.left, seq.right, max_disparity=int(np.ceil(known.max() / 16) * 16)), gt)
         before = score(predict(model, seq), gt)
         blind = replace(seq, disparity=None)  # adapt never sees the GT
         start = time.perf_counter()

@@ -84,12 +84,19 @@ class ModelWeights:
     @property
     def trained_size(self) -> tuple[int, int] | None:
         """(H, W) px of the crops the network was trained on, from the checkpoint's training config; None if unknown."""
-        data = self.metadata.get("config", {}).get("data", {}) if isinstance(self.metadata.get("config"), dict) \
-            else {}
-        size = data.get("crop_size") if isinstance(data, dict) else None
-        if isinstance(size, list | tuple) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size):
-            return int(size[0]), int(size[1])
-        return None
+        sizes = self.trained_sizes
+        return sizes[0] if sizes else None
+
+    @property
+    def trained_sizes(self) -> list[tuple[int, int]]:
+        """Every (H, W) px the network was trained at: ``data.crop_size`` and ``data.extra_crop_sizes``."""
+        config = self.metadata.get("config")
+        data = config.get("data", {}) if isinstance(config, dict) else {}
+        if not isinstance(data, dict):
+            return []
+        candidates = [data.get("crop_size"), *(data.get("extra_crop_sizes") or [])]
+        return [(int(s[0]), int(s[1])) for s in candidates
+                if isinstance(s, list | tuple) and len(s) == 2 and all(isinstance(v, int) and v > 0 for v in s)]
 
     @property
     def metrics(self) -> dict[str, float]:
@@ -125,12 +132,13 @@ def input_size_warning(model: nn.Module, size_hw: tuple[int, int]) -> str | None
     The trained size is read from the checkpoint's metadata (:attr:`ModelWeights.trained_size`).
     """
     weights = weights_of(model)
-    trained = weights.trained_size if weights is not None else None
-    if trained is None:
+    trained = weights.trained_sizes if weights is not None else []
+    if not trained:
         return None
-    factor = max(max(a / b, b / a) for a, b in zip(size_hw, trained, strict=True))
+    factor = min(max(max(a / b, b / a) for a, b in zip(size_hw, size, strict=True)) for size in trained)
     if factor <= SIZE_WARNING_FACTOR:
         return None
-    return (f"model {weights.source!r} was trained on {trained[0]}x{trained[1]} inputs and this sequence is "
+    sizes = ", ".join(f"{h}x{w}" for h, w in trained)
+    return (f"model {weights.source!r} was trained on {sizes} inputs and this sequence is "
             f"{size_hw[0]}x{size_hw[1]}; disparities may be much worse far from the trained size (see the "
             f"model card)")
