@@ -19,7 +19,7 @@ else ``time``), recomputed every ``config.target_every`` steps under no_grad and
 target: it asks each frame's estimate to agree with what its neighbours in time say.
 
 Runs are resumable: every ``config.checkpoint_every`` steps a checkpoint pair is written atomically
-into ``OUT.adapt/`` (the format of :mod:`mipstereo.training.checkpoints`); ``resume=True`` continues
+into ``OUT.adapt/`` (the format of :mod:`mipstereo.training.run_state`); ``resume=True`` continues
 from the newest one, and a run without ``resume`` clears what a failed run left there. The frame of
 each step is drawn from a generator seeded by ``(seed, step)``, so a resumed run sees the frames an
 uninterrupted one would. (The fused targets of sequences are recomputed from the resumed network,
@@ -53,7 +53,7 @@ from mipstereo.atomic import atomic_write_text
 from mipstereo.data.sequence import Sequence
 from mipstereo.models import save_checkpoint
 from mipstereo.models.protocol import crop_padding, pad_to_multiple
-from mipstereo.training import checkpoints
+from mipstereo.training import run_state as checkpoints
 from mipstereo.training.self_supervised import (
     SSIM_WEIGHT,
     flipped_right_disparity,
