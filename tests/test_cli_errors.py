@@ -102,7 +102,7 @@ def test_frames_csv_with_a_header_and_no_rows(tiny, seq_copy, tmp_path, capsys):
 def test_evaluate_sgbm_on_a_sequence_too_small_for_opencv(tiny, tmp_path, capsys):
     seq = folder.save(synthetic.render("handheld", 2, size=(16, 16), seed=0), tmp_path / "s16")
     evaluate_reports(capsys, ["evaluate", str(seq), "--model", str(tiny[0]), "--priors", "none,sgbm", "--no-figures"],
-                     "'s16'", "sgbm needs images at least 21 px wide", "16x16")
+                     "s16", "sgbm needs images wider than 16 px", "got 16 px")
 
 
 # ------------------------------------------------------------------ leftovers that block the retry (item 3)

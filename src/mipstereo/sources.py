@@ -105,9 +105,6 @@ def resolve_sources(specs: list[str], kitti_depth_root: str | None = None) -> li
             continue
         if not path.exists():
             raise FileNotFoundError(f"no such sequence or data set: {spec}")
-        if not path.is_dir():
-            raise ValueError(f"{spec} is a file; a sequence is a folder (with frames.csv), a KITTI drive, "
-                             "a EuRoC mav0, a folder of those, or synthetic:PRESET[:SEED[:FRAMES[:HxW]]]")
         sources.extend(_resolve_path(path, kitti_depth_root))
     return sources
 
@@ -164,7 +161,9 @@ def _resolve_path(path: Path, kitti_depth_root: str | None) -> list[SequenceSour
     if is_bag(path):
         return [_bag(path, {})]
     if path.is_file():
-        raise ValueError(f"{path} is a file but not a bag (.bag, .mcap); a sequence is a folder or a bag")
+        raise ValueError(f"{path} is a file but not a bag (.bag, .mcap); a sequence is a folder (with frames.csv), "
+                         "a KITTI drive, a EuRoC mav0, a stereo pair, a bag, a folder of those, or "
+                         "synthetic:PRESET[:SEED[:FRAMES[:HxW]]]")
     if (path / "frames.csv").is_file():
         return [(path.name, lambda p=path: _load_folder(p))]
     if (path / "image_02").is_dir():

@@ -83,7 +83,10 @@ def test_infer_bag_out_reads_back_with_rosbags(tmp_path, seq, checkpoint, suffix
         png = read_disparity_png(out / "disparity" / f"{i:06d}.png")
         valid = d > disp.min_disparity  # the writer marks invalid pixels -1, below min_disparity = 0
         assert np.all(d[~valid] == -1) and np.all(png[~valid] == 0)
-        assert np.abs(d[valid] - png[valid]).max() <= 1 / 512 + 1e-6  # the PNG's 1/256 px grid
+        # the PNG's 1/256 px grid: nearest code, and a valid disparity below 1/512 px keeps code 1
+        coded = valid & (d >= 1 / 512)
+        assert np.abs(d[coded] - png[coded]).max() <= 1 / 512 + 1e-6
+        assert np.all(png[valid & ~coded] == 1 / 256)
         assert disp.f == pytest.approx(calib.fx) and getattr(disp, "T", getattr(disp, "t", None)) \
             == pytest.approx(calib.baseline_m)
         z = depth.data.view("<f4").reshape(depth.height, depth.width)
