@@ -21,6 +21,7 @@ import numpy as np
 from mipstereo import viz
 from mipstereo.bench import SUITES, SequenceSpec, aggregate, headline_table, run_suite, shorter, write_outputs
 from mipstereo.data.sequence import Sequence
+from mipstereo.models.weights import DEFAULT_MODEL
 
 __all__ = ["DemoConfig", "run_demo"]
 
@@ -29,11 +30,11 @@ __all__ = ["DemoConfig", "run_demo"]
 class DemoConfig:
     """What ``mipstereo demo`` runs; defaults sized to finish within 2 minutes on a 2-core CPU."""
 
-    model: str = "dispnetc-small-synthetic"  # the bundled model, trained by configs/dispnetc-small-synthetic.toml
+    model: str = DEFAULT_MODEL  # the bundled model every command uses by default
     suite: str = "v1"  # its conditions, once each
     seed: int = 0  # a test seed (0-999, disjoint from training's >= 1,000,000) that suite v1 does not use
     frames: int = 16  # per sequence: 1.6 s at 10 fps, what fits 2 minutes for 8 conditions
-    size: tuple[int, int] = (128, 256)  # what the bundled model was trained at
+    size: tuple[int, int] = (128, 256)  # a size the bundled model was trained at, small enough for 2 minutes
     video: bool = True
     figures: bool = True
     video_condition: str = "faults"  # where the prior has something to repair
@@ -72,7 +73,8 @@ def run_demo(config: DemoConfig, out: Path, progress: bool = True) -> dict:
     model = models.load(config.model)
     suite = replace(shorter(SUITES[config.suite], config.seed, config.frames), size=config.size)
     hook, video = _video_writer(out, config.video_condition) if config.video else (None, [])
-    result = run_suite(model, suite, quick=True, gp_priors=dict(model.priors), progress=progress, on_outputs=hook)
+    result = run_suite(model, suite, quick=True, gp_priors=models.trained_priors(model), progress=progress,
+                       on_outputs=hook)
     out.mkdir(parents=True, exist_ok=True)
     write_outputs(result, out, figures=config.figures)
     aggregated = aggregate(result.rows)

@@ -22,26 +22,13 @@ from matplotlib.path import Path
 from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 from skimage.metrics import peak_signal_noise_ratio
+from test_synthetic import textured, warp_right_to_left  # one copy of the photometric helpers
 
 from mipstereo import cli
 from mipstereo.data import folder
 from mipstereo.data.synthetic import Corruptions, build_world, render
 from mipstereo.data.synthetic.scene import Scene, polygon
 from mipstereo.data.synthetic.textures import NATURAL, texture_library
-
-
-def textured(image: np.ndarray) -> np.ndarray:
-    """Pixels with local contrast (the photometric check means nothing on flat paint)."""
-    grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY).astype(np.float32)
-    gradient = cv2.magnitude(cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1))
-    return cv2.blur(gradient, (5, 5)) > 8.0
-
-
-def warp_right_to_left(right: np.ndarray, disparity: np.ndarray) -> np.ndarray:
-    h, w = disparity.shape
-    xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    return cv2.remap(right, xs - disparity.astype(np.float32), ys, cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REPLICATE)
 
 
 def nearest_hit(scene: Scene, centre: np.ndarray, direction: np.ndarray) -> tuple[float, int]:

@@ -7,15 +7,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from mipstereo.commands.common import add_model_arguments, check_out_folder, load_model_and_priors
-from mipstereo.sources import parse_size
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        return parse_size(text)
-    except ValueError as error:
-        raise argparse.ArgumentTypeError(str(error)) from None
+from mipstereo.commands.common import add_model_arguments, check_out_folder, load_model_and_priors, size_argument
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,7 +20,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_model_arguments(parser)
     parser.add_argument("--out", type=Path, required=True,
                         help="a new or empty folder for results.json, tables/, summary.md, figures/")
-    parser.add_argument("--size", type=_size, default=None, metavar="HxW",
+    parser.add_argument("--size", type=size_argument, default=None, metavar="HxW",
                         help="override the suite's image size (e.g. for a model trained at another size)")
     parser.add_argument("--frames", type=int, default=None,
                         help="override the frames per sequence (of --quick's sequences with --quick)")

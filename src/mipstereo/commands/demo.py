@@ -7,14 +7,17 @@ import shutil
 import sys
 from pathlib import Path
 
-from mipstereo.sources import parse_size
+from mipstereo.commands.common import size_argument
 
 
-def _size(text: str) -> tuple[int, int]:
+def _test_seed(text: str) -> int:
     try:
-        return parse_size(text)
-    except ValueError as error:
-        raise argparse.ArgumentTypeError(str(error)) from None
+        seed = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--seed must be an integer, got {text!r}") from None
+    if not 0 <= seed <= 999:
+        raise argparse.ArgumentTypeError(f"--seed must be a test seed in 0-999 (training uses >= 1e6), got {seed}")
+    return seed
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,9 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="where results, figures and the video go (default: ./mipstereo-demo)")
     parser.add_argument("--model", default=default.model, help=f"model to run (default: {default.model})")
     parser.add_argument("--frames", type=int, default=default.frames, help="frames per sequence")
-    parser.add_argument("--size", type=_size, default=default.size, metavar="HxW",
-                        help="rendered image size (default: %(default)s, what the bundled model was trained at)")
-    parser.add_argument("--seed", type=int, default=default.seed, help="test seed (0-999; training uses >= 1e6)")
+    parser.add_argument("--size", type=size_argument, default=default.size, metavar="HxW",
+                        help="rendered image size (default: %(default)s, a size the bundled model was trained at)")
+    parser.add_argument("--seed", type=_test_seed, default=default.seed, help="test seed (0-999; training uses >= 1e6)")
     parser.add_argument("--quick", action="store_true", help="6 frames per sequence: a smoke test")
     parser.add_argument("--force", action="store_true", help="replace a non-empty --out that is not an earlier demo's")
 
