@@ -11,7 +11,7 @@ an ``nn.Module`` that provides:
     ``size_multiple`` (pad with :func:`pad_to_multiple`). The network normalises internally.
     ``latent``: a tensor ``[B, ...]``; fusion flattens it per frame to ``[B, D]``.
     ``skips``: ``dict[str, Tensor]`` of whatever else the decoder needs, each tensor batch-first
-    (``[B, ...]``). Skips are *not* fused: the estimator keeps each frame's own.
+    (``[B, ...]``). A skip is fused only when ``fusion_levels`` declares it and the user asks for it.
     A wrong shape raises ``ValueError`` saying what was expected.
 
 ``decode(latent, skips, multiscale=False) -> disparity``
@@ -36,6 +36,9 @@ Attributes:
     :func:`crop_padding`).
 ``multiscale_weights: tuple[float, ...]`` (optional)
     loss weight of each ``multiscale=True`` output, same order; equal weights if absent.
+``fusion_levels: dict[str, int]`` (optional)
+    the tensors fusion may fuse, latent first and then keys of ``skips``, each with its stride in
+    input pixels (for motion compensation); absent = the latent only (see docs/fusion.md).
 
 In eval mode the batch elements must not interact (no batch statistics), so that frames can be
 batched through the encoder and decoder. :func:`check_fusable` tests all of the above on random
