@@ -601,7 +601,7 @@ class StreamingEstimator:
 
     Example::
 
-        est = StreamingEstimator(mipstereo.models.load("dispnetc-small-synthetic"), prior="gyro")
+        est = StreamingEstimator(mipstereo.models.load(mipstereo.models.DEFAULT_MODEL), prior="gyro")
         for left, right, t, (t_gyro, omega) in camera:   # uint8 [H, W, 3], s, gyro samples since last
             disparity = est.push(left, right, t, (t_gyro, omega))   # [H, W] px
     """
