@@ -34,7 +34,7 @@ def test_build_by_name_with_config():
     with pytest.raises(ValueError, match="available: dispnetc, psmnet"):
         build("gcnet")
     assert models.available_models() == {"architectures": ["dispnetc", "psmnet"],
-                                         "bundled": ["dispnetc-small-synthetic"]}
+                                         "bundled": ["dispnetc-small-flying", "dispnetc-small-synthetic"]}
 
 
 def test_official_psmnet_checkpoint_loads_and_reproduces_outputs(tmp_path):
@@ -113,27 +113,37 @@ def test_bundled_weights_load_by_name(tmp_path, monkeypatch):
     weights = models.weights_of(loaded)
     assert weights.metadata == {"bundled": "dispnetc-tiny", "description": "a test model", "epochs": 1}
     assert weights.bundled is entry and weights.metrics == {"val/epe_px": 1.5} and weights.source == "dispnetc-tiny"
-    assert models.available_models()["bundled"] == ["dispnetc-small-synthetic", "dispnetc-tiny"]
+    assert models.available_models()["bundled"] == ["dispnetc-small-flying", "dispnetc-small-synthetic",
+                                                    "dispnetc-tiny"]
     left, right = stereo_pair((64, 128), batch=1)
     with torch.no_grad():
         assert torch.equal(loaded(left, right), model(left, right))
 
 
-def test_the_bundled_model_loads_with_its_priors_and_model_card():
+BUNDLED = {  # name -> (the config that trained it, its DispNetC max_displacement, trained sizes)
+    "dispnetc-small-flying": ("dispnetc-small-flying-b.toml", 40, [(256, 512), (128, 256)]),
+    "dispnetc-small-synthetic": ("dispnetc-small-synthetic.toml", 16, [(128, 256)]),
+}
+
+
+@pytest.mark.parametrize("name", sorted(BUNDLED))
+def test_the_bundled_models_load_with_their_priors_and_model_cards(name):
     """The shipped weights: the architecture in their card, the priors stored in the file, the trained input
-    size of the config that trained it (read with tomllib), a card beside them."""
-    assert models.DEFAULT_MODEL == "dispnetc-small-synthetic" and models.DEFAULT_MODEL in models.BUNDLED_WEIGHTS
-    model = load(models.DEFAULT_MODEL)
-    assert isinstance(model, DispNetC) and model.config == {"width": 0.25, "max_displacement": 16}
+    sizes of the config that trained them (read with tomllib), a card beside them naming the command."""
+    assert models.DEFAULT_MODEL == "dispnetc-small-flying" and models.DEFAULT_MODEL in models.BUNDLED_WEIGHTS
+    config_file, displacement, sizes = BUNDLED[name]
+    model = load(name)
+    assert isinstance(model, DispNetC) and model.config == {"width": 0.25, "max_displacement": displacement}
     weights = models.weights_of(model)
-    entry = models.BUNDLED_WEIGHTS[models.DEFAULT_MODEL]
+    entry = models.BUNDLED_WEIGHTS[name]
     raw = torch.load(entry.path, weights_only=True)
     assert sorted(weights.priors) == ["gyro", "pose", "time", "time*gyro"] and weights.priors == raw["priors"]
     assert models.trained_priors(model) == raw["priors"]
-    config = tomllib.loads((REPO / "configs" / "dispnetc-small-synthetic.toml").read_text())
-    assert weights.trained_size == tuple(config["data"]["crop_size"]) == (128, 256)
+    config = tomllib.loads((REPO / "configs" / config_file).read_text())
+    assert weights.trained_sizes == [tuple(config["data"]["crop_size"]),
+                                     *(tuple(s) for s in config["data"].get("extra_crop_sizes", []))] == sizes
     card = entry.path.with_name(entry.card)
-    assert "mipstereo train --config configs/dispnetc-small-synthetic.toml" in card.read_text()
+    assert f"mipstereo train --config configs/{config_file}" in card.read_text()
     left, right = stereo_pair((64, 128), batch=1)
     with torch.no_grad():
         assert torch.isfinite(model(left, right)).all()

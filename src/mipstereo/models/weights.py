@@ -44,6 +44,16 @@ class BundledWeights:
 
 # name -> bundled model; filled in as trained models are added to src/mipstereo/weights/
 BUNDLED_WEIGHTS: dict[str, BundledWeights] = {
+    "dispnetc-small-flying": BundledWeights(
+        file="dispnetc-small-flying.pt",
+        description="DispNetC width 0.25, 160-px correlation range (2.8 M parameters) with jointly trained per-level "
+                    "time, gyro, time*gyro and pose priors and noise heads, trained mostly on FlyingThings-like "
+                    "synthetic scenes at 256x512 and 128x256",
+        recipe="mipstereo train --config configs/dispnetc-small-flying.toml, then "
+               "mipstereo train --config configs/dispnetc-small-flying-b.toml (1300 + 200 and 1200 + 120 steps, "
+               "74 min in all on a shared 2-core CPU)",
+        card="dispnetc-small-flying.md",
+    ),
     "dispnetc-small-synthetic": BundledWeights(
         file="dispnetc-small-synthetic.pt",
         description="DispNetC width 0.25 (2.8 M parameters) with jointly trained time, gyro, time*gyro and pose "
@@ -61,7 +71,7 @@ BUNDLED_WEIGHTS: dict[str, BundledWeights] = {
 SIZE_WARNING_FACTOR = 1.5
 
 # The model every command uses unless told otherwise.
-DEFAULT_MODEL = "dispnetc-small-synthetic"
+DEFAULT_MODEL = "dispnetc-small-flying"
 
 
 @dataclass(frozen=True)
