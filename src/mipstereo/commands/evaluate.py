@@ -5,7 +5,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from mipstereo.commands.common import add_model_arguments, check_out_folder, load_model_and_priors, parse_priors
+from mipstereo.commands.common import (
+    add_fusion_arguments,
+    add_model_arguments,
+    check_out_folder,
+    fusion_config,
+    load_model_and_priors,
+    parse_priors,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -22,6 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a new or empty folder for results.json, results.csv, failures.json, figures")
     parser.add_argument("--kitti-depth", default=None, metavar="DIR",
                         help="root of data_depth_annotated (its val/ and train/ hold the drives' GT)")
+    add_fusion_arguments(parser)
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
 
@@ -40,7 +48,9 @@ def run(args: argparse.Namespace) -> int:
     check_out_folder(args.out, empty=True)
     names = parse_priors(args.priors)
     modes = tuple(m.strip() for m in args.mode.split(",") if m.strip())
-    config = EvaluateConfig(priors=tuple(p for p in names if p not in BASELINES), modes=modes,
+    fusion = fusion_config(args)
+    fusions = ({},) if fusion.is_paper else ({}, fusion.as_dict())  # the paper's rows, and the asked-for ones
+    config = EvaluateConfig(priors=tuple(p for p in names if p not in BASELINES), modes=modes, fusions=fusions,
                             baselines=tuple(p for p in names if p in BASELINES), batch_size=args.batch_size,
                             figures=not args.no_figures)
     sources = resolve_sources(args.sources, kitti_depth_root=args.kitti_depth)
