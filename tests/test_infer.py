@@ -14,7 +14,7 @@ from mipstereo import models
 from mipstereo.cli import main
 from mipstereo.data import folder, synthetic
 from mipstereo.data.disparity_png import read_disparity_png
-from mipstereo.fusion import SequenceEstimator
+from mipstereo.fusion import DEFAULT_FUSION, SequenceEstimator
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +36,7 @@ def test_infer_writes_outputs_that_read_back(setup, tmp_path, mode):
                  "--depth", "png", "--out", str(out)])
     assert code == 0
     seq = folder.load(seq_dir)
-    expected = SequenceEstimator(models.load(ckpt), prior="gyro", mode=mode).run(seq).disparity
+    expected = SequenceEstimator(models.load(ckpt), prior="gyro", mode=mode, fusion=DEFAULT_FUSION).run(seq).disparity
     for i in range(len(seq)):
         d = read_disparity_png(out / "disparity" / f"{i:06d}.png")
         # Rounding to the 1/256 px grid; non-positive estimates are written as 0 = invalid, tiny positive

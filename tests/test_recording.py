@@ -20,7 +20,7 @@ from mipstereo import models
 from mipstereo.cli import main
 from mipstereo.data import folder, synthetic
 from mipstereo.data.sequence import Calibration
-from mipstereo.fusion import SequenceEstimator
+from mipstereo.fusion import DEFAULT_FUSION, SequenceEstimator
 from mipstereo.infer import InferConfig, infer
 from mipstereo.recording import MISSING_RERUN, RerunRecorder, backproject
 
@@ -96,7 +96,7 @@ def test_infer_rerun_recording_reads_back(setup, tmp_path, mode):
     assert sorted(p.name for p in rrd.parent.iterdir()) == ["out.rrd"]  # no temporary file left
     seq = folder.load(seq_dir)
     calib = seq.calib
-    expected = SequenceEstimator(models.load(ckpt), prior="gyro", mode=mode).run(seq)
+    expected = SequenceEstimator(models.load(ckpt), prior="gyro", mode=mode, fusion=DEFAULT_FUSION).run(seq)
     chunks = _chunks(rrd)
     assert len(RrdReader(rrd).blueprints()) == 1  # the default layout: 3-D, left, disparity, gyro
 

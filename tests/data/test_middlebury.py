@@ -163,7 +163,7 @@ def test_evaluate_and_infer_take_the_pair_folder(tmp_path, one_torch_thread, cap
     from mipstereo.cli import main
     from mipstereo.infer import read_disparity_png
 
-    model = models.load("dispnetc-small-synthetic")
+    model = models.load(models.DEFAULT_MODEL)  # what the CLI runs without --model
     left, right = (torch.from_numpy(cv2.cvtColor(cv2.imread(str(ALOE / f)), cv2.COLOR_BGR2RGB)).permute(2, 0, 1)[None]
                    .float() / 255 for f in ("im0.png", "im1.png"))
     pad = (0, 192 - 160, 0, 192 - 139)

@@ -13,7 +13,7 @@ from mipstereo import models
 from mipstereo.bag_writer import DEPTH_TOPIC, DISPARITY_TOPIC, VARIANCE_TOPIC
 from mipstereo.cli import main
 from mipstereo.data import folder, rosbag, synthetic
-from mipstereo.fusion import SequenceEstimator
+from mipstereo.fusion import DEFAULT_FUSION, SequenceEstimator
 from mipstereo.infer import read_disparity_png
 
 
@@ -68,7 +68,8 @@ def test_infer_bag_out_reads_back_with_rosbags(tmp_path, seq, checkpoint, suffix
                  "--out", str(out), "--bag-out", str(bag_out), "--no-video", "--no-previews"]) == 0
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary left behind
     loaded = rosbag.load(path)
-    expected = SequenceEstimator(models.load(checkpoint), prior="gyro", mode="filter").run(loaded)
+    expected = SequenceEstimator(models.load(checkpoint), prior="gyro", mode="filter",
+                                 fusion=DEFAULT_FUSION).run(loaded)
     stamps = T0_NS + np.round(seq.times * 1e9).astype(np.int64)
     got: dict[str, list] = {DISPARITY_TOPIC: [], DEPTH_TOPIC: [], VARIANCE_TOPIC: []}
     with AnyReader([bag_out]) as reader:

@@ -105,7 +105,7 @@ class FusionConfig:
 
 
 # What every command fuses unless told otherwise (the README's "Which fusion" section says why).
-DEFAULT_FUSION = FusionConfig()
+DEFAULT_FUSION = FusionConfig(levels="all", compensate="none", noise="robust")
 
 
 class NoiseHead(nn.Module):
