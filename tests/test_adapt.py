@@ -18,7 +18,7 @@ from mipstereo.cli import main
 from mipstereo.data import LazyFrames, middlebury
 
 ALOE = Path(__file__).parent / "data" / "aloe-eighth"
-BASE = "dispnetc-small-synthetic"
+BASE = models.DEFAULT_MODEL  # what `adapt` starts from without --model
 
 
 def _weights(model: torch.nn.Module) -> torch.Tensor:
