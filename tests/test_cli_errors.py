@@ -292,3 +292,16 @@ def test_synth_says_what_results_call_the_sequence(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "(handheld, seed 5, 32x64)" in printed and "results call this sequence 'my-walk'" in printed
     assert folder.load(out).name == "my-walk"  # the name evaluate and infer report
+
+
+def test_dense_only_prior_takes_fixed_noise_by_default_and_refuses_robust(tiny, tmp_path, capsys):
+    """pose-full has no state-space form, so no robust (filter-judged) noise: the default says so and
+    fuses with fixed noise; asking for robust explicitly is a one-line error that leaves nothing behind."""
+    out = tmp_path / "dense"
+    assert main(infer_args(tiny, tiny[1], out, "--prior", "pose-full", "--no-video")) == 0
+    assert "note: prior 'pose-full' is dense-only: fusing with --noise fixed" in capsys.readouterr().err
+    assert json.loads((out / "run.json").read_text())["noise"] == "fixed"
+    again = tmp_path / "robust"
+    fails(capsys, infer_args(tiny, tiny[1], again, "--prior", "pose-full", "--noise", "robust"),
+          "prior 'pose-full' is not Markovian", "noise 'fixed' or 'learned'")
+    assert not again.exists()

@@ -99,6 +99,12 @@ def split_fusion(scoped: dict) -> tuple[dict, tuple[str, ...] | None, tuple[str,
     return fusion, (None if priors is None else tuple(priors)), (None if modes is None else tuple(modes))
 
 
+def _defined(prior: str, fusion: dict) -> bool:
+    """A dense-only prior (pose-full) has no motion compensation or robust noise: those rows are not run."""
+    kind = get_prior(prior)
+    return kind.markovian or (fusion.get("compensate", "none") == "none" and fusion.get("noise", "fixed") != "robust")
+
+
 def fusion_fields(fusion: dict | None) -> dict[str, str]:
     """The ``levels``, ``compensate`` and ``noise`` columns of a row: the paper's values where ``fusion``
     leaves them out, "-" for rows without latent fusion (``fusion`` None: no prior, baselines)."""
@@ -214,7 +220,8 @@ def evaluate_sequence(model: torch.nn.Module, seq: Sequence, config: EvaluateCon
         for scoped in config.fusions:
             fusion, only_priors, only_modes = split_fusion(scoped)
             for mode in (m for m in config.modes if only_modes is None or m in only_modes):
-                for prior in (p for p in latent_priors if only_priors is None or p in only_priors):
+                for prior in (p for p in latent_priors if (only_priors is None or p in only_priors)
+                              and _defined(p, fusion)):
                     est = SequenceEstimator(model, prior=prior, mode=mode, gp_prior=config.gp_priors.get(prior),
                                             lag=config.lag, batch_size=config.batch_size,
                                             keep_latents=figures_dir is not None, **fusion)

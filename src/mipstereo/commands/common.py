@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -30,19 +31,29 @@ def add_fusion_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--levels", default=default["levels"],
                         help="the network levels fused: latent (the paper's bottleneck), all, or names "
                              "comma-separated (default: %(default)s)")
-    parser.add_argument("--compensate", choices=COMPENSATIONS, default=default["compensate"],
+    parser.add_argument("--compensate", choices=COMPENSATIONS, default=None,
                         help="warp each level's state by the camera rotation between frames (gyro, else poses) "
-                             "(default: %(default)s)")
-    parser.add_argument("--noise", choices=NOISE_MODELS, default=default["noise"],
+                             f"(default: {default['compensate']})")
+    parser.add_argument("--noise", choices=NOISE_MODELS, default=None,
                         help="per-frame noise: fixed, robust (distrust frames whose innovation is far above the "
-                             "others'), learned (the model's trained noise heads) (default: %(default)s)")
+                             "others'), learned (the model's trained noise heads) "
+                             f"(default: {default['noise']}; fixed for the dense-only pose-full)")
 
 
-def fusion_config(args: argparse.Namespace):
-    """The FusionConfig of the parsed --levels/--compensate/--noise."""
-    from mipstereo.fusion import FusionConfig
+def fusion_config(args: argparse.Namespace, prior: str | None = None):
+    """The FusionConfig of the parsed --levels/--compensate/--noise. Left out, --compensate and --noise
+    take the default fusion's values, except for a dense-only ``prior`` (pose-full), which has neither:
+    it then fuses with fixed noise and says so."""
+    from mipstereo.fusion import DEFAULT_FUSION, FusionConfig, get_prior
 
-    return FusionConfig(args.levels, args.compensate, args.noise)
+    compensate, noise = args.compensate, args.noise
+    dense_only = prior is not None and get_prior(prior).fuses and not get_prior(prior).markovian
+    if dense_only and (compensate is None or noise is None):
+        if noise is None and DEFAULT_FUSION.noise == "robust":
+            print(f"note: prior {prior!r} is dense-only: fusing with --noise fixed", file=sys.stderr)
+        compensate = "none" if compensate is None else compensate
+        noise = "fixed" if noise is None else noise
+    return FusionConfig(args.levels, compensate or DEFAULT_FUSION.compensate, noise or DEFAULT_FUSION.noise)
 
 
 def check_out_folder(out: Path | None, flag: str = "--out", empty: bool = False) -> None:

@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     sources = resolve_sources([args.source], kitti_depth_root=args.kitti_depth)
     if len(sources) != 1:
         raise ValueError(f"{args.source} holds {len(sources)} sequences; infer takes one (pick a sub-folder)")
-    config = InferConfig(prior=args.prior, mode=args.mode, lag=args.lag, **fusion_config(args).as_dict(),
+    config = InferConfig(prior=args.prior, mode=args.mode, lag=args.lag, **fusion_config(args, args.prior).as_dict(),
                          depth=args.depth,
                          previews=not args.no_previews, video=not args.no_video, batch_size=args.batch_size,
                          resume=args.resume, force=args.force, rerun=args.rerun,

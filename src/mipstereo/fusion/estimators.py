@@ -217,8 +217,10 @@ class SequenceEstimator:
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.config = fusion if fusion is not None else FusionConfig(levels, compensate, noise)
-        if self.kind.fuses and not self.kind.markovian and self.config.compensate != "none":
-            raise ValueError(f"prior {self.kind.name!r} is not Markovian (dense only): use compensate 'none'")
+        if self.kind.fuses and not self.kind.markovian and (self.config.compensate != "none"
+                                                             or self.config.noise == "robust"):
+            raise ValueError(f"prior {self.kind.name!r} is not Markovian (dense only): it takes compensate 'none' "
+                             "and noise 'fixed' or 'learned'")
         self.model = model
         self.prior, self.mode, self.lag = self.kind.name, mode, (None if lag is None else int(lag))
         self.available_levels = network_levels(model)
