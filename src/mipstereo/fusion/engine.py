@@ -30,7 +30,6 @@ Both equal a dense float64 GP solve with the same (heteroscedastic) noise where 
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -254,8 +253,7 @@ def _shared_path(y: Tensor, inputs: Tensor, prior: gp.GPPrior, mode: str, lag: i
                  allocate: Callable | None) -> LevelPosterior:
     n = y.shape[0]
     flat = y.reshape(n, -1)
-    method = "smoother" if mode == "smoother" else mode
-    mean, var = gp.posterior(flat, inputs, prior.kernel, prior.noise_var, method=method,
+    mean, var = gp.posterior(flat, inputs, prior.kernel, prior.noise_var, method=mode,
                              lag=lag if mode == "fixed-lag" else None, allocate=allocate)
     noise = prior.noise_var.detach().to(var.dtype).expand(n)
     return LevelPosterior(mean.view(y.shape), var, noise)
@@ -409,9 +407,3 @@ def gap_transition(prior: gp.GPPrior, gap: float | np.ndarray | None, device: to
     else:
         A, Q = step(gap if np.ndim(gap) else float(gap))
     return (torch.as_tensor(A, device=device, dtype=dtype), torch.as_tensor(Q, device=device, dtype=dtype))
-
-
-def check_level_shapes(levels: Mapping[str, Tensor]) -> None:
-    for name, y in levels.items():
-        if not math.prod(y.shape[1:]):
-            raise ValueError(f"level {name!r} is empty: shape {tuple(y.shape)}")

@@ -660,7 +660,7 @@ class StreamingEstimator:
         rotation = None
         if self._t0 is None:
             self._t0 = t
-            if uses_gyro and self._gyro._t.size == 0:
+            if uses_gyro and self._gyro.empty:
                 raise ValueError(f"prior {self.prior!r} needs gyro samples at or before the first frame; pass "
                                  "gyro_since_last=(t [M] s, omega [M, 3] rad/s)")
         elif uses_gyro:

@@ -171,6 +171,11 @@ class GyroBuffer:
         self._t = np.empty(0)
         self._omega = np.empty((0, 3))
 
+    @property
+    def empty(self) -> bool:
+        """No sample buffered yet."""
+        return self._t.size == 0
+
     def add(self, t_s: np.ndarray, omega: np.ndarray) -> None:
         """Append samples: t [M] s, omega [M, 3] rad/s (left-camera frame)."""
         t_s = np.asarray(t_s, dtype=np.float64).reshape(-1)
