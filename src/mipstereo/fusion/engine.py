@@ -151,23 +151,29 @@ def _predict(m: Tensor, P: Tensor, A: Tensor, Q: Tensor, pinf: Tensor,
         m = warp(m, grid) * inside
         P = P.expand(*P.shape[:2], *inside.shape) if P.shape[-2:] != inside.shape else P
         P = torch.where(inside, warp(P, grid), pinf[:, :, None, None])
-    m = torch.einsum("ij,jchw->ichw", A, m)
-    P = torch.einsum("ij,jkhw,lk->ilhw", A, P, A) + Q[:, :, None, None]
+    m = (A @ m.reshape(A.shape[1], -1)).reshape(m.shape)  # one GEMM over every pixel and channel
+    if P.shape[-2:] == (1, 1):  # one covariance for every pixel
+        P = (A @ P[:, :, 0, 0] @ A.T + Q)[:, :, None, None]
+    else:
+        P = torch.einsum("ij,jkhw,lk->ilhw", A, P, A) + Q[:, :, None, None]
     return m, P
 
 
-def _update(m: Tensor, P: Tensor, y: Tensor, noise_var: Tensor) -> tuple[Tensor, Tensor]:
-    """Kalman update of the prediction (m, P) with observation y [C, h, w] of noise variance σ²_t."""
+def _update(m: Tensor, P: Tensor, innovation: Tensor, noise_var: Tensor) -> tuple[Tensor, Tensor]:
+    """Kalman update of the prediction (m, P) by the innovation y - H m⁻ [C, h, w] of noise variance σ²_t."""
     S = P[0, 0] + noise_var
     K = P[:, 0] / S
-    m = m + K[:, None] * (y - m[0])[None]
+    m = torch.addcmul(m, K[:, None], innovation[None])  # m + K (y - H m⁻), one pass
     P = P - K[:, None] * K[None, :] * S
     return m, P
 
 
-def _standardized_innovation(m: Tensor, P: Tensor, y: Tensor, noise_var: Tensor) -> Tensor:
+def _standardized_innovation(innovation: Tensor, P: Tensor, noise_var: Tensor) -> Tensor:
     """mean over the level of (y - H m⁻)² / S: about 1 when the frame fits the model."""
-    return ((y - m[0]) ** 2 / (P[0, 0] + noise_var)).mean()
+    S = P[0, 0] + noise_var
+    if S.numel() == 1:  # a covariance shared by every pixel (no compensation): one pass
+        return innovation.square().mean() / S.reshape(())
+    return (innovation.square() / S).mean()
 
 
 def _robust_weight(ratio: float, history: list[float]) -> float:
@@ -229,8 +235,9 @@ class CausalStepper:
             warp_t = None
         m, P = _predict(self._m, self._P, A, Q, pinf, warp_t)
         sigma2 = self.prior.noise_var.to(device=field.device, dtype=dtype)
+        innovation = field - m[0]
         if self.noise == "robust":
-            ratio = float(_standardized_innovation(m, P, field, sigma2).detach())
+            ratio = float(_standardized_innovation(innovation, P, sigma2).detach())
             sigma2 = sigma2 * _robust_weight(ratio, self._history)
             if self._frames > 0:  # frame 0 is judged against the prior, not a prediction: not a reference
                 self._history.append(ratio)
@@ -239,7 +246,7 @@ class CausalStepper:
             sigma2 = sigma2 * torch.exp(weight)
         predicted = P
         self._frames += 1
-        self._m, self._P = _update(m, P, field, sigma2)
+        self._m, self._P = _update(m, P, innovation, sigma2)
         self.variance = float(self._P[0, 0].detach().mean())
         self.noise_var = float(sigma2.detach())
         return self._m, self._P, predicted, sigma2

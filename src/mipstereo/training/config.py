@@ -100,6 +100,10 @@ class DataConfig:
     blur: float = 0.0  # probability per view of a Gaussian blur (sigma 0.4-1.6 px): lens and focus
     noise: float = 0.0  # probability per view of Gaussian sensor noise (std 1-6 grey levels)
     jpeg: float = 0.0  # probability per view of a JPEG round trip (quality 25-90): compressed streams
+    # probability that a sample is a zoomed-in view (factor log-uniform in [1, zoom_max], disparities
+    # scaled alike): larger disparities and smoother texture per pixel, as a higher-resolution camera sees
+    zoom: float = 0.0
+    zoom_max: float = 2.0
 
 
 @dataclass
@@ -337,13 +341,15 @@ def check_config(config: TrainConfig, source: str = "<config>") -> None:
     for size in data.extra_crop_sizes:
         if len(size) != 2 or min(size) < 1 or any(c > r for c, r in zip(size, data.crop_size, strict=True)):
             fail("data.extra_crop_sizes", f"entries must be [H, W] no larger than data.crop_size, got {size}")
+    if not 1.0 <= data.zoom_max <= 4.0:
+        fail("data.zoom_max", f"must be in [1, 4], got {data.zoom_max}")
     for key in ("scene_frames", "samples_per_scene"):
         if getattr(data, key) < 1:
             fail(f"data.{key}", f"must be >= 1, got {getattr(data, key)}")
     for key in ("brightness", "contrast", "saturation", "gamma"):
         if not 0.0 <= getattr(data, key) < 1.0:
             fail(f"data.{key}", f"must be in [0, 1), got {getattr(data, key)}")
-    for key in ("asymmetric", "blur", "noise", "jpeg"):
+    for key in ("asymmetric", "blur", "noise", "jpeg", "zoom"):
         if not 0.0 <= getattr(data, key) <= 1.0:
             fail(f"data.{key}", f"must be a probability in [0, 1], got {getattr(data, key)}")
     for name in ("stage1", "stage2"):

@@ -44,6 +44,9 @@ Augmentations, all keeping the stereo geometry valid:
 - image degradations that break the synthetic look, each drawn per view (so the two views differ,
   as two real cameras do): Gaussian blur (``data.blur``), sensor noise (``data.noise``) and JPEG
   compression (``data.jpeg``), each the probability that a view gets it;
+- zoom (``data.zoom``, the probability; factor log-uniform in [1, ``data.zoom_max``]): the frames
+  enlarged before the crop and the disparities multiplied alike, so a crop of the training size
+  holds the larger disparities and smoother per-pixel texture of a higher-resolution camera;
 - stage 2 only: transient faults (glare, row or whole-frame dropout, ``stage2.fault_prob`` per
   frame, drawn by the renderer's own :func:`~mipstereo.data.synthetic.corruptions.plan_corruptions`),
   so that fusion learns to distrust a bad frame; the ground truth stays the clean scene's;
@@ -257,17 +260,19 @@ class SampleStream:
 
         ``crop`` (default data.crop_size): a size smaller than data.crop_size is cut from the frames
         scaled down by crop / crop_size (the larger ratio; disparities scaled alike): a view at lower resolution.
+        A zoomed sample (``data.zoom``) multiplies that scale by its zoom factor.
         """
         scene = self._scene(stage, self._scene_id(stage, index))
         rng = np.random.default_rng([self.config.seed, stage, index, _STREAM_SAMPLE])
         frames = self._frames(rng, len(scene), stage, scene.name)
         full = tuple(self.config.data.crop_size)
         crop = full if crop is None else tuple(crop)
-        scale = max(crop[0] / full[0], crop[1] / full[1])
+        scale = max(crop[0] / full[0], crop[1] / full[1]) * self._zoom(rng)
         (y0, x0), (h, w) = self._crop(rng, scene, scale, crop), crop
         window = (slice(y0, y0 + h), slice(x0, x0 + w))
-        left = np.stack([_scaled(np.asarray(scene.left[i]), scale, cv2.INTER_AREA)[window] for i in frames])
-        right = np.stack([_scaled(np.asarray(scene.right[i]), scale, cv2.INTER_AREA)[window] for i in frames])
+        resample = cv2.INTER_AREA if scale <= 1.0 else cv2.INTER_LINEAR
+        left = np.stack([_scaled(np.asarray(scene.left[i]), scale, resample)[window] for i in frames])
+        right = np.stack([_scaled(np.asarray(scene.right[i]), scale, resample)[window] for i in frames])
         disparity = np.stack([scale * _scaled(np.asarray(scene.disparity[i], dtype=np.float32), scale,
                                               cv2.INTER_NEAREST)[window] for i in frames])
         if stage == 2 and self.config.stage2.fault_prob > 0:
@@ -350,6 +355,15 @@ class SampleStream:
         gaps = rng.integers(1, max_gap + 1, size=count - 1)
         start = rng.integers(length - int(gaps.sum()))
         return start + np.concatenate([[0], np.cumsum(gaps)])
+
+    def _zoom(self, rng: np.random.Generator) -> float:
+        """This sample's zoom factor: 1, or log-uniform in [1, data.zoom_max] with probability data.zoom
+        (no draw at all when data.zoom = 0, so configurations without zoom keep their sample stream)."""
+        d = self.config.data
+        if d.zoom <= 0.0:
+            return 1.0
+        zoomed, factor = rng.random() < d.zoom, float(np.exp(rng.uniform(0.0, np.log(d.zoom_max))))
+        return factor if zoomed else 1.0
 
     def _crop(self, rng: np.random.Generator, scene: Scene, scale: float, crop: tuple[int, int]) -> tuple[int, int]:
         height, width = np.asarray(scene.left[0]).shape[:2]
