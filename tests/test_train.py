@@ -110,6 +110,12 @@ def test_unknown_key_names_the_key_and_the_file(tmp_path):
     path.write_text("[stage2]\npriors = ['gyro', 'pose-full']\n")
     with pytest.raises(ValueError, match=r"bad\.toml: stage2\.priors has 'pose-full'"):
         load_config(path)
+    path.write_text("[data]\nzoom = 1.5\n")
+    with pytest.raises(ValueError, match=r"bad\.toml: data\.zoom must be a probability in \[0, 1\], got 1\.5"):
+        load_config(path)
+    path.write_text("[data]\nzoom_max = 0.5\n")
+    with pytest.raises(ValueError, match=r"bad\.toml: data\.zoom_max must be in \[1, 4\], got 0\.5"):
+        load_config(path)
     path.write_text("[stage1\n")
     with pytest.raises(ValueError, match=r"bad\.toml: not valid TOML"):
         load_config(path)
@@ -213,6 +219,36 @@ def test_crop_and_colour_jitter_keep_the_stereo_geometry(tmp_path):
         assert torch.equal(right[..., :-5], left[..., 5:])
         seen.add(round(float(left.mean()), 3))
     assert len(seen) > 1  # jitter and crops do change the images
+
+
+def test_zoomed_samples_scale_disparity_and_intrinsics_with_the_images(tmp_path):
+    """data.zoom: the views enlarged by z in [1, zoom_max], the GT and fx multiplied by the same z, so the
+    right view is still the left one resampled at x + d (np.interp as the reference), and not at the
+    unzoomed x + 5."""
+    root = tmp_path / "data"
+    folder.save(shifted_sequence(3, n=4, size=(80, 96), disparity=5), root / "s")
+    overrides = [f"out='{tmp_path}'", "data.asymmetric=0.0", "data.zoom=1.0", "data.zoom_max=2.0"]
+    stream = SampleStream(load_config(_write(tmp_path, toml_config(tmp_path, root)), overrides))
+    zooms = []
+    for index in range(6):
+        left, right, disparity, *_, K = stream.sample(1, index)
+        d = float(disparity[0, 0, 0])
+        assert torch.all(disparity == d) and 5.0 <= d <= 10.0
+        zooms.append(d / 5.0)
+        assert K[0, 0] == pytest.approx(60.0 * d / 5.0) and K[1, 1] == pytest.approx(60.0 * d / 5.0)
+        L, R = left[0].numpy(), right[0].numpy()
+        x = np.arange(L.shape[-1], dtype=float)
+
+        def error(shift: float) -> float:
+            inside = x + shift <= x[-1]
+            resampled = np.array([[np.interp(x[inside] + shift, x, row) for row in channel] for channel in L])
+            return float(np.abs(resampled - R[..., inside]).mean())
+
+        assert error(d) < 0.3 * error(5.0) if d > 6.0 else error(d) < 0.05
+    assert max(zooms) - min(zooms) > 0.2  # the factor is drawn per sample
+    # data.zoom = 0 draws nothing: the stream without zoom is the one it always was
+    plain = SampleStream(load_config(_write(tmp_path, toml_config(tmp_path, root)), [f"out='{tmp_path}'"]))
+    assert torch.all(plain.sample(1, 0)[2] == 5.0)
 
 
 def _write(folder_: Path, text: str) -> Path:
