@@ -8,10 +8,13 @@ fresh process that reads the frames lazily from disk (so the input does not coun
 
 Targets (issue 11): latent-only filter >= 0.97x and smoother >= 0.95x the no-prior throughput; all
 levels with rotation compensation, filter >= 0.85x on CPU; filter's peak memory independent of N
-(within 10 %).
+(within 10 %). Issue 12: the bundled model with the default fusion (``default filter``) >= 30 fps at
+256x512 on the 2-core CPU.
 
     python benchmarks/fusion_overhead.py                       # the full table (many minutes on a CPU)
     python benchmarks/fusion_overhead.py --frames 20 --sizes 64x128 --widths 0.25 --no-psmnet   # quick
+    python benchmarks/fusion_overhead.py --sizes 256x512 --widths 0.25 --models dispnetc-small-flying --no-psmnet \
+        --frames 30 --memory-frames 20,21          # real time: the bundled model with the default fusion
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ import torch
 
 from mipstereo import models
 from mipstereo.data import folder, synthetic
-from mipstereo.fusion import SequenceEstimator
+from mipstereo.fusion import DEFAULT_FUSION, SequenceEstimator
 from mipstereo.sources import parse_size
 
 
@@ -48,6 +51,7 @@ CONFIGS = (
     ("all smoother", "gyro", "smoother", {"levels": "all"}),
     ("all+rot filter", "gyro", "filter", {"levels": "all", "compensate": "rotation"}),
     ("all+rot smoother", "gyro", "smoother", {"levels": "all", "compensate": "rotation"}),
+    ("default filter", "gyro", "filter", DEFAULT_FUSION.as_dict()),  # the CLI's: all levels, robust noise
 )
 
 
@@ -94,6 +98,8 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--memory-frames", default="20,200", help="sequence lengths for the filter memory check")
+    parser.add_argument("--models", default="", help="bundled models (or checkpoints) to add, comma-separated, "
+                        "e.g. dispnetc-small-flying: the real-time figure of issue 12")
     parser.add_argument("--no-psmnet", action="store_true")
     parser.add_argument("--psmnet-width", type=float, default=0.25, help="PSMNet width (1.0 = official)")
     parser.add_argument("--psmnet-maxdisp", type=int, default=64, help="PSMNet disparity levels (192 = official)")
@@ -106,11 +112,12 @@ def main() -> None:
     print(f"# handheld sequences of {args.frames} frames, batch {args.batch_size}, device {args.device}, prior gyro, "
           f"best of {args.repeats} interleaved runs; ratios are fps / no-prior fps\n")
     labels = [label for label, *_ in CONFIGS]
-    print("| network | size | frames | none fps | " + " | ".join(f"{k} ×" for k in labels[1:]) + " |")
-    print("|---|---|---|---|" + "---|" * (len(labels) - 1))
+    print("| network | size | frames | none fps | " + " | ".join(f"{k} ×" for k in labels[1:]) + " | default filter fps |")
+    print("|---|---|---|---|" + "---|" * len(labels))
     for size in sizes:
         seq = synthetic.render("handheld", args.frames, size=size, seed=0)
         nets = [(f"dispnetc w={w}", models.build("dispnetc", width=w), seq) for w in widths]
+        nets += [(name, models.load(name), seq) for name in filter(None, args.models.split(","))]
         if not args.no_psmnet:
             short = seq[: min(args.psmnet_frames, len(seq))]
             pools = [64, 32, 16, 8] if min(size) >= 4 * 64 else [8, 4, 2, 1]  # smallest side >= 4x the largest pool
@@ -121,7 +128,7 @@ def main() -> None:
             rates = throughputs(model, s, args.batch_size, args.device, args.repeats)
             none = rates[0][0]
             cells = " | ".join(f"{fps / none:.3f}" for fps, _ in rates[1:])
-            print(f"| {name} | {size[0]}x{size[1]} | {len(s)} | {none:.2f} | {cells} |", flush=True)
+            print(f"| {name} | {size[0]}x{size[1]} | {len(s)} | {none:.2f} | {cells} | {rates[-1][0]:.2f} |", flush=True)
     lengths = [int(n) for n in args.memory_frames.split(",")]
     size = sizes[0]
     print(f"\n| filter mode, all levels + rotation, dispnetc w={widths[-1]}, {size[0]}x{size[1]} | "

@@ -105,8 +105,9 @@ class ModelWeights:
         if not isinstance(data, dict):
             return []
         candidates = [data.get("crop_size"), *(data.get("extra_crop_sizes") or [])]
-        return [(int(s[0]), int(s[1])) for s in candidates
-                if isinstance(s, list | tuple) and len(s) == 2 and all(isinstance(v, int) and v > 0 for v in s)]
+        sizes = [(int(s[0]), int(s[1])) for s in candidates
+                 if isinstance(s, list | tuple) and len(s) == 2 and all(isinstance(v, int) and v > 0 for v in s)]
+        return list(dict.fromkeys(sizes))  # a size repeated in the rotation (trained more often) once
 
     @property
     def metrics(self) -> dict[str, float]:
