@@ -112,7 +112,8 @@ def main() -> None:
     print(f"# handheld sequences of {args.frames} frames, batch {args.batch_size}, device {args.device}, prior gyro, "
           f"best of {args.repeats} interleaved runs; ratios are fps / no-prior fps\n")
     labels = [label for label, *_ in CONFIGS]
-    print("| network | size | frames | none fps | " + " | ".join(f"{k} ×" for k in labels[1:]) + " | default filter fps |")
+    ratios = " | ".join(f"{k} ×" for k in labels[1:])
+    print(f"| network | size | frames | none fps | {ratios} | default filter fps |")
     print("|---|---|---|---|" + "---|" * len(labels))
     for size in sizes:
         seq = synthetic.render("handheld", args.frames, size=size, seed=0)
@@ -128,7 +129,8 @@ def main() -> None:
             rates = throughputs(model, s, args.batch_size, args.device, args.repeats)
             none = rates[0][0]
             cells = " | ".join(f"{fps / none:.3f}" for fps, _ in rates[1:])
-            print(f"| {name} | {size[0]}x{size[1]} | {len(s)} | {none:.2f} | {cells} | {rates[-1][0]:.2f} |", flush=True)
+            default_fps = rates[-1][0]
+            print(f"| {name} | {size[0]}x{size[1]} | {len(s)} | {none:.2f} | {cells} | {default_fps:.2f} |", flush=True)
     lengths = [int(n) for n in args.memory_frames.split(",")]
     size = sizes[0]
     print(f"\n| filter mode, all levels + rotation, dispnetc w={widths[-1]}, {size[0]}x{size[1]} | "

@@ -237,18 +237,19 @@ def test_zoomed_samples_scale_disparity_and_intrinsics_with_the_images(tmp_path)
         zooms.append(d / 5.0)
         assert K[0, 0] == pytest.approx(60.0 * d / 5.0) and K[1, 1] == pytest.approx(60.0 * d / 5.0)
         L, R = left[0].numpy(), right[0].numpy()
-        x = np.arange(L.shape[-1], dtype=float)
-
-        def error(shift: float) -> float:
-            inside = x + shift <= x[-1]
-            resampled = np.array([[np.interp(x[inside] + shift, x, row) for row in channel] for channel in L])
-            return float(np.abs(resampled - R[..., inside]).mean())
-
-        assert error(d) < 0.3 * error(5.0) if d > 6.0 else error(d) < 0.05
+        assert _shift_error(L, R, d) < 0.3 * _shift_error(L, R, 5.0) if d > 6.0 else _shift_error(L, R, d) < 0.05
     assert max(zooms) - min(zooms) > 0.2  # the factor is drawn per sample
     # data.zoom = 0 draws nothing: the stream without zoom is the one it always was
     plain = SampleStream(load_config(_write(tmp_path, toml_config(tmp_path, root)), [f"out='{tmp_path}'"]))
     assert torch.all(plain.sample(1, 0)[2] == 5.0)
+
+
+def _shift_error(left: np.ndarray, right: np.ndarray, shift: float) -> float:
+    """Mean |right(x) - left(x + shift)| [C, H, W] with the left view resampled by np.interp (linear)."""
+    x = np.arange(left.shape[-1], dtype=float)
+    inside = x + shift <= x[-1]
+    resampled = np.array([[np.interp(x[inside] + shift, x, row) for row in channel] for channel in left])
+    return float(np.abs(resampled - right[..., inside]).mean())
 
 
 def _write(folder_: Path, text: str) -> Path:

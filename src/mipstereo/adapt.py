@@ -53,6 +53,7 @@ from mipstereo.atomic import atomic_write_text
 from mipstereo.data.sequence import Sequence
 from mipstereo.models import save_checkpoint
 from mipstereo.models.protocol import crop_padding, pad_to_multiple
+from mipstereo.provenance import git_commit
 from mipstereo.training import run_state as checkpoints
 from mipstereo.training.self_supervised import (
     SSIM_WEIGHT,
@@ -425,7 +426,6 @@ def _save_state(folder: Path, model: nn.Module, priors: dict, optimizer: torch.o
 
 def _metadata(model: nn.Module, config: AdaptConfig, sequences: list[Sequence], base_name: str, log: list,
               elapsed: float, command: str | None, targets: _Targets) -> dict[str, Any]:
-    from mipstereo.training.loop import _git_commit
 
     device = next(model.parameters()).device
     return {
@@ -440,7 +440,7 @@ def _metadata(model: nn.Module, config: AdaptConfig, sequences: list[Sequence], 
             "loss_summary": _loss_summary(log),
             "wall_time_s": round(elapsed, 1),
             "command": command if command is not None else shlex.join(["mipstereo", *sys.argv[1:]]),
-            "git_commit": _git_commit(),
+            "git_commit": git_commit(),
             "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
             "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                         "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),

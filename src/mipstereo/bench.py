@@ -32,7 +32,6 @@ import json
 import math
 import os
 import platform
-import subprocess
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -56,6 +55,7 @@ from mipstereo.evaluate import (
     warm_up,
     write_failures,
 )
+from mipstereo.provenance import git_commit
 
 __all__ = ["Condition", "Suite", "SequenceSpec", "SUITES", "FUSIONS", "BenchResult", "run_suite", "aggregate",
            "headline", "write_outputs", "METRICS"]
@@ -343,7 +343,7 @@ def run_suite(model: torch.nn.Module, suite: Suite, quick: bool = False, gp_prio
     meta = {"suite": suite.name, "quick": quick, "size": list(suite.size), "sequences": len(specs),
             "fusions": [dict(f) for f in fusions], "seconds": time.perf_counter() - start,
             "machine": machine_description(model),
-            "date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "commit": _commit()}
+            "date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "commit": git_commit(short=True)}
     return BenchResult(rows, failures, curves, meta)
 
 
@@ -354,15 +354,6 @@ def machine_description(model: torch.nn.Module | None = None) -> str:
         device = f"{device} ({torch.cuda.get_device_name(torch.device(device))})"
     return (f"{os.cpu_count()}-core {platform.machine()} {platform.system()}, torch {torch.__version__} "
             f"({torch.get_num_threads()} threads), device {device}")
-
-
-def _commit() -> str | None:
-    try:
-        done = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5,
-                              cwd=Path(__file__).resolve().parent)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return done.stdout.strip() or None if done.returncode == 0 else None
 
 
 # ----------------------------------------------------------------------------------------- aggregate

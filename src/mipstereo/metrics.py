@@ -209,7 +209,7 @@ def valid_mask(gt: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
         return (gt > 0) & (gt < np.inf)
 
 
-def _warp(right: torch.Tensor, disparity: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def warp_to_left(right: torch.Tensor, disparity: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """right [n, C, H, W], finite disparity [n, H, W] px -> warped [n, C, H, W] (0 where invalid) and
     the valid mask [n, H, W] as 0/1 in the disparity's dtype."""
     n, _, h, w = right.shape
@@ -225,7 +225,7 @@ def _warp(right: torch.Tensor, disparity: torch.Tensor) -> tuple[torch.Tensor, t
     return warped.mul_(valid.unsqueeze(1)), valid
 
 
-def _box3(x: torch.Tensor) -> torch.Tensor:
+def box_mean3(x: torch.Tensor) -> torch.Tensor:
     """Mean over each full 3x3 window: [..., H, W] -> [..., H - 2, W - 2].
 
     Separable sums of shifted views: several times faster on CPU than avg_pool2d.
@@ -249,10 +249,10 @@ def _ssim_map(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     Output (i, j) belongs to input pixel (i + 1, j + 1), the centre of its window.
     """
     xc, yc = x - _GREY_MID, y - _GREY_MID  # (co)variances are shift-invariant; centring keeps them precise
-    mx, my = _box3(xc), _box3(yc)  # centred means
+    mx, my = box_mean3(xc), box_mean3(yc)  # centred means
     # var_x + var_y (only their sum is used) and cov; addcmul fuses a product into each subtraction
-    var_sum = _box3(torch.addcmul(xc * xc, yc, yc)).addcmul_(mx, mx, value=-1).addcmul_(my, my, value=-1)
-    cov = _box3(xc * yc).addcmul_(mx, my, value=-1)
+    var_sum = box_mean3(torch.addcmul(xc * xc, yc, yc)).addcmul_(mx, mx, value=-1).addcmul_(my, my, value=-1)
+    cov = box_mean3(xc * yc).addcmul_(mx, my, value=-1)
     mx += _GREY_MID
     my += _GREY_MID
     c1 = torch.tensor(SSIM_C1, dtype=x.dtype, device=x.device)
@@ -376,7 +376,7 @@ def _photometric_frame_stats(
     left: torch.Tensor, right: torch.Tensor, p: torch.Tensor, ssim: bool, out: dict[str, np.ndarray], a: int
 ) -> None:
     """Squared-error and SSIM sums of frames a.. (luma [n, H, W], disparity [n, H, W]) into ``out``."""
-    warped, valid = _warp(right.unsqueeze(1), p)
+    warped, valid = warp_to_left(right.unsqueeze(1), p)
     warped = warped[:, 0]
     b = a + p.shape[0]
     diff = warped - left
@@ -471,7 +471,7 @@ def warp_right_to_left(right: Any, disparity: Any) -> tuple[Any, Any]:
     r = (r.unsqueeze(-1) if r.ndim == 3 else r).permute(0, 3, 1, 2)  # grid_sample wants [n, C, H, W]
     d = _to_tensor(disparity_b, device, dtype)
     finite = torch.isfinite(d)
-    warped, valid = _warp(r, torch.where(finite, d, 0.0))
+    warped, valid = warp_to_left(r, torch.where(finite, d, 0.0))
     valid = (valid > 0) & finite
     warped = warped.permute(0, 2, 3, 1).mul_(valid.unsqueeze(-1))
     if len(right_b.shape) == 3:

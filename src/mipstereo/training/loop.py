@@ -48,7 +48,6 @@ import math
 import os
 import platform
 import shlex
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -65,6 +64,7 @@ from mipstereo import models
 from mipstereo.atomic import atomic_write_text
 from mipstereo.fusion import FusionConfig, FusionParameters, fuse_offline, network_levels
 from mipstereo.fusion.compensation import level_warps
+from mipstereo.provenance import git_commit
 from mipstereo.training import run_state as checkpoints
 from mipstereo.training.config import (
     TEST_SEEDS,
@@ -433,15 +433,6 @@ def _validate(network: nn.Module, priors: nn.ModuleDict, sequences: list, kinds:
 # provenance
 
 
-def _git_commit() -> str | None:
-    try:
-        result = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
-                                text=True, timeout=10, check=False)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return result.stdout.strip() or None if result.returncode == 0 else None
-
-
 def _hardware(layout: _Dist, threads: int) -> dict[str, Any]:
     info: dict[str, Any] = {
         "platform": platform.platform(), "processor": platform.processor() or platform.machine(),
@@ -674,6 +665,6 @@ def _metadata(config: TrainConfig, command: str | None, run: _RunState, layout: 
         "initial_priors": run.initial_priors,
         "wall_time_s": run.elapsed_s,
         "hardware": _hardware(layout, threads),
-        "git_commit": _git_commit(),
+        "git_commit": git_commit(),
         "validation": run.validation,
     }

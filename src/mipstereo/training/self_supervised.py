@@ -24,7 +24,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from mipstereo.metrics import SSIM_C1, SSIM_C2, _box3, _warp
+from mipstereo.metrics import SSIM_C1, SSIM_C2, box_mean3, warp_to_left
 
 __all__ = ["SSIM_WEIGHT", "flipped_right_disparity", "left_right_consistent", "photometric_error",
            "smoothness_loss", "ssim_map", "warp_right"]
@@ -43,10 +43,10 @@ def ssim_map(x: Tensor, y: Tensor) -> Tensor:
     written without in-place updates of saved tensors so that autograd can run through it.
     Output (i, j) belongs to input pixel (i + 1, j + 1).
     """
-    mx, my = _box3(x), _box3(y)
-    var_x = _box3(x * x) - mx * mx
-    var_y = _box3(y * y) - my * my
-    cov = _box3(x * y) - mx * my
+    mx, my = box_mean3(x), box_mean3(y)
+    var_x = box_mean3(x * x) - mx * mx
+    var_y = box_mean3(y * y) - my * my
+    cov = box_mean3(x * y) - mx * my
     return ((2 * mx * my + _C1) * (2 * cov + _C2)) / ((mx * mx + my * my + _C1) * (var_x + var_y + _C2))
 
 
@@ -55,7 +55,7 @@ def warp_right(right: Tensor, disparity: Tensor) -> tuple[Tensor, Tensor]:
 
     Differentiable in both inputs; ``inside`` is False where x - d leaves the image.
     """
-    warped, valid = _warp(right, disparity)
+    warped, valid = warp_to_left(right, disparity)
     return warped, valid > 0
 
 
