@@ -63,7 +63,9 @@ def inputs() -> torch.Tensor:
 
 @pytest.mark.parametrize("mode", ["smoother", "filter", "fixed-lag", "dense"])
 @pytest.mark.parametrize("noise", ["fixed", "robust", "learned"])
-def test_every_level_mode_and_noise_model_equals_dense_float64_solve(levels, inputs, mode, noise):
+@pytest.mark.parametrize("autograd", [False, True], ids=["inference", "autograd"])
+def test_every_level_mode_and_noise_model_equals_dense_float64_solve(levels, inputs, mode, noise, autograd):
+    """Without autograd the causal step reuses and overwrites its temporaries; with it, it must not."""
     levels = {k: v.clone() for k, v in levels.items()}
     levels["fine"][5] += 40.0  # a faulty frame, so that the robust model inflates its noise
     priors = {name: make_prior() for name in levels}
@@ -74,10 +76,10 @@ def test_every_level_mode_and_noise_model_equals_dense_float64_solve(levels, inp
             heads[name] = NoiseHead(y.shape[1]).double()
             with torch.no_grad():
                 heads[name].linear.weight.normal_(0, 0.5, generator=torch.Generator().manual_seed(2))
-    with torch.no_grad():
+    with torch.set_grad_enabled(autograd):
         out = fuse_offline(levels, inputs, priors, mode, lag=2, noise=noise, heads=heads)
     for name, y in levels.items():
-        noise_var = out[name].noise_var.numpy()
+        noise_var = out[name].noise_var.detach().numpy()
         if noise == "fixed":
             np.testing.assert_allclose(noise_var, NOISE, rtol=1e-12)
         if noise == "robust" and name == "fine":
@@ -85,8 +87,8 @@ def test_every_level_mode_and_noise_model_equals_dense_float64_solve(levels, inp
         reference_mode = "smoother" if mode == "dense" else mode
         mean, var = dense_reference(y.reshape(9, -1).numpy(), inputs.numpy(), np.broadcast_to(noise_var, 9),
                                     reference_mode, lag=2)
-        np.testing.assert_allclose(out[name].mean.reshape(9, -1).numpy(), mean, atol=1e-6, rtol=0)
-        np.testing.assert_allclose(out[name].variance.numpy(), var, atol=1e-6, rtol=0)
+        np.testing.assert_allclose(out[name].mean.detach().reshape(9, -1).numpy(), mean, atol=1e-6, rtol=0)
+        np.testing.assert_allclose(out[name].variance.detach().numpy(), var, atol=1e-6, rtol=0)
 
 
 def test_learned_noise_is_the_heads_prediction(levels, inputs):

@@ -159,11 +159,19 @@ def _predict(m: Tensor, P: Tensor, A: Tensor, Q: Tensor, pinf: Tensor,
     return m, P
 
 
-def _update(m: Tensor, P: Tensor, innovation: Tensor, noise_var: Tensor) -> tuple[Tensor, Tensor]:
-    """Kalman update of the prediction (m, P) by the innovation y - H m⁻ [C, h, w] of noise variance σ²_t."""
+def _update(m: Tensor, P: Tensor, innovation: Tensor, noise_var: Tensor, in_place: bool = False
+            ) -> tuple[Tensor, Tensor]:
+    """Kalman update of the prediction (m, P) by the innovation y - H m⁻ [C, h, w] of noise variance σ²_t.
+
+    ``in_place`` overwrites m (a fresh prediction, not needed again): no new state-sized tensor; only
+    without autograd.
+    """
     S = P[0, 0] + noise_var
     K = P[:, 0] / S
-    m = torch.addcmul(m, K[:, None], innovation[None])  # m + K (y - H m⁻), one pass
+    if in_place:
+        m = m.addcmul_(K[:, None], innovation[None])
+    else:
+        m = torch.addcmul(m, K[:, None], innovation[None])  # m + K (y - H m⁻), one pass
     P = P - K[:, None] * K[None, :] * S
     return m, P
 
@@ -171,8 +179,9 @@ def _update(m: Tensor, P: Tensor, innovation: Tensor, noise_var: Tensor) -> tupl
 def _standardized_innovation(innovation: Tensor, P: Tensor, noise_var: Tensor) -> Tensor:
     """mean over the level of (y - H m⁻)² / S: about 1 when the frame fits the model."""
     S = P[0, 0] + noise_var
-    if S.numel() == 1:  # a covariance shared by every pixel (no compensation): one pass
-        return innovation.square().mean() / S.reshape(())
+    if S.numel() == 1:  # a covariance shared by every pixel (no compensation): one pass, no temporary
+        flat = innovation.reshape(-1)
+        return (flat @ flat) / (flat.numel() * S.reshape(()))
     return (innovation.square() / S).mean()
 
 
@@ -214,6 +223,7 @@ class CausalStepper:
         self._P: Tensor | None = None
         self._history: list[float] = []
         self._frames = 0
+        self._innovation: Tensor | None = None  # reused between frames when autograd is off
         self.variance: float | None = None
         self.noise_var: float | None = None
 
@@ -235,7 +245,8 @@ class CausalStepper:
             warp_t = None
         m, P = _predict(self._m, self._P, A, Q, pinf, warp_t)
         sigma2 = self.prior.noise_var.to(device=field.device, dtype=dtype)
-        innovation = field - m[0]
+        inference = not torch.is_grad_enabled()  # then the state-sized temporaries are reused or overwritten
+        innovation = torch.sub(field, m[0], out=self._innovation_buffer(field)) if inference else field - m[0]
         if self.noise == "robust":
             ratio = float(_standardized_innovation(innovation, P, sigma2).detach())
             sigma2 = sigma2 * _robust_weight(ratio, self._history)
@@ -246,10 +257,16 @@ class CausalStepper:
             sigma2 = sigma2 * torch.exp(weight)
         predicted = P
         self._frames += 1
-        self._m, self._P = _update(m, P, innovation, sigma2)
+        self._m, self._P = _update(m, P, innovation, sigma2, in_place=inference)
         self.variance = float(self._P[0, 0].detach().mean())
         self.noise_var = float(sigma2.detach())
         return self._m, self._P, predicted, sigma2
+
+    def _innovation_buffer(self, field: Tensor) -> Tensor:
+        buffer = self._innovation
+        if buffer is None or (buffer.shape, buffer.dtype, buffer.device) != (field.shape, field.dtype, field.device):
+            buffer = self._innovation = torch.empty_like(field)
+        return buffer
 
 
 # ----------------------------------------------------------------------------------------------------
