@@ -121,7 +121,7 @@ def test_bundled_weights_load_by_name(tmp_path, monkeypatch):
 
 
 BUNDLED = {  # name -> (the config that trained it, its DispNetC max_displacement, trained sizes)
-    "dispnetc-small-flying": ("dispnetc-small-flying-b.toml", 40, [(256, 512), (128, 256)]),
+    "dispnetc-small-flying": ("dispnetc-small-flying-c.toml", 40, [(256, 512), (128, 256), (64, 128)]),
     "dispnetc-small-synthetic": ("dispnetc-small-synthetic.toml", 16, [(128, 256)]),
 }
 
@@ -140,8 +140,8 @@ def test_the_bundled_models_load_with_their_priors_and_model_cards(name):
     assert sorted(weights.priors) == ["gyro", "pose", "time", "time*gyro"] and weights.priors == raw["priors"]
     assert models.trained_priors(model) == raw["priors"]
     config = tomllib.loads((REPO / "configs" / config_file).read_text())
-    assert weights.trained_sizes == [tuple(config["data"]["crop_size"]),
-                                     *(tuple(s) for s in config["data"].get("extra_crop_sizes", []))] == sizes
+    rotation = [tuple(config["data"]["crop_size"]), *(tuple(s) for s in config["data"].get("extra_crop_sizes", []))]
+    assert weights.trained_sizes == list(dict.fromkeys(rotation)) == sizes  # each size once, in order
     card = entry.path.with_name(entry.card)
     assert f"mipstereo train --config configs/{config_file}" in card.read_text()
     left, right = stereo_pair((64, 128), batch=1)

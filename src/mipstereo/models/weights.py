@@ -48,10 +48,9 @@ BUNDLED_WEIGHTS: dict[str, BundledWeights] = {
         file="dispnetc-small-flying.pt",
         description="DispNetC width 0.25, 160-px correlation range (2.8 M parameters) with jointly trained per-level "
                     "time, gyro, time*gyro and pose priors and noise heads, trained mostly on FlyingThings-like "
-                    "synthetic scenes at 256x512 and 128x256",
-        recipe="mipstereo train --config configs/dispnetc-small-flying.toml, then "
-               "mipstereo train --config configs/dispnetc-small-flying-b.toml (1300 + 200 and 1200 + 120 steps, "
-               "74 min in all on a shared 2-core CPU)",
+                    "synthetic scenes at 256x512, 128x256 and 64x128",
+        recipe="mipstereo train --config configs/dispnetc-small-flying.toml, then -b.toml, then -c.toml "
+               "(1300 + 200, 1200 + 120 and 4400 + 160 steps, 150 min in all on a 2-core CPU)",
         card="dispnetc-small-flying.md",
     ),
     "dispnetc-small-synthetic": BundledWeights(
