@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 import torch
+from scipy.spatial.transform import Rotation
 
 from mipstereo import gp
 from mipstereo.fusion import engine
@@ -122,6 +123,28 @@ def test_zero_motion_with_compensation_equals_no_compensation(levels, inputs, mo
         compensated = fuse_offline({"fine": y}, inputs, priors, mode, lag=3, warps=warps)["fine"]
     torch.testing.assert_close(compensated.mean, plain.mean, atol=1e-12, rtol=0)
     torch.testing.assert_close(compensated.variance, plain.variance, atol=1e-12, rtol=0)
+
+
+@pytest.mark.parametrize("mode", ["smoother", "filter"])
+@pytest.mark.parametrize("compensate", [False, True])
+@pytest.mark.parametrize("autograd", [False, True], ids=["inference", "autograd"])
+def test_channels_last_levels_fuse_like_contiguous_ones(levels, inputs, mode, compensate, autograd):
+    """CPU convolutions hand over channels-last maps; the causal step keeps its state in their layout.
+    The layout must not change a number (the contiguous result is the one checked against SciPy above)."""
+    K = np.array([[20.0, 0, 11.5], [0, 20.0, 7.5], [0, 0, 1]])
+    y = levels["fine"].clone()
+    y[5] += 40.0  # a faulty frame for the robust rule
+    channels_last = y.contiguous(memory_format=torch.channels_last)
+    assert not channels_last[0].is_contiguous()
+    turns = [Rotation.from_rotvec([0.01 * t, -0.02, 0.005 * t]).as_matrix() for t in range(8)]
+    warps = {"fine": _warps(turns, level_intrinsics(K, 4), *y.shape[-2:])} if compensate else None
+    priors = {"fine": make_prior()}
+    with torch.set_grad_enabled(autograd):
+        plain = fuse_offline({"fine": y}, inputs, priors, mode, noise="robust", warps=warps)["fine"]
+        strided = fuse_offline({"fine": channels_last}, inputs, priors, mode, noise="robust", warps=warps)["fine"]
+    torch.testing.assert_close(strided.mean, plain.mean, atol=1e-12, rtol=0)
+    torch.testing.assert_close(strided.variance, plain.variance, atol=1e-12, rtol=0)
+    torch.testing.assert_close(strided.noise_var, plain.noise_var, atol=1e-12, rtol=0)
 
 
 @pytest.mark.parametrize("mode", ["smoother", "filter", "fixed-lag"])

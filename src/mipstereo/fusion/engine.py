@@ -143,6 +143,38 @@ def _as_field(y: Tensor) -> Tensor:
     return y.reshape(-1, *y.shape[-2:]) if y.dim() > 3 else y.reshape(-1, 1, 1)
 
 
+def _memory_order(x: Tensor) -> tuple[int, ...]:
+    """x's dims from the largest stride to the smallest: ``x.permute(order)`` is contiguous for a dense x
+    (identity for a contiguous one; (1, 2, 0) for a channels-last [C, h, w] feature map)."""
+    order = tuple(sorted(range(x.dim()), key=lambda d: -x.stride(d)))
+    return order if x.permute(order).is_contiguous() else tuple(range(x.dim()))
+
+
+def _flat(x: Tensor) -> Tensor:
+    """x [...] as one flat vector in memory order: a view for a dense x, whatever its layout."""
+    return x.permute(_memory_order(x)).reshape(-1)
+
+
+def _zeros_in_layout(field: Tensor, states: int) -> Tensor:
+    """Zeros [states, *field.shape] with each state laid out in memory as ``field`` is (the convolutions
+    give channels-last maps on CPU): the elementwise updates then run over matching memory."""
+    order = _memory_order(field)
+    zeros = field.new_zeros((states, *(field.shape[d] for d in order)))
+    inverse = sorted(range(len(order)), key=order.__getitem__)
+    return zeros.permute(0, *(d + 1 for d in inverse))
+
+
+def _transition(A: Tensor, m: Tensor) -> Tensor:
+    """A [s, s] applied to the states m [s, ...]: one GEMM over every pixel and channel, in m's layout."""
+    order = _memory_order(m[0])
+    dense = m.permute(0, *(d + 1 for d in order))
+    if not dense.is_contiguous():
+        dense = dense.contiguous()
+    out = (A @ dense.reshape(A.shape[1], -1)).reshape(dense.shape)
+    inverse = sorted(range(len(order)), key=order.__getitem__)
+    return out.permute(0, *(d + 1 for d in inverse))
+
+
 def _predict(m: Tensor, P: Tensor, A: Tensor, Q: Tensor, pinf: Tensor,
              warp_t: tuple[Tensor, Tensor] | None) -> tuple[Tensor, Tensor]:
     """m [s, C, h, w], P [s, s, hp, wp] -> the prediction for the next frame (warped first)."""
@@ -151,7 +183,7 @@ def _predict(m: Tensor, P: Tensor, A: Tensor, Q: Tensor, pinf: Tensor,
         m = warp(m, grid) * inside
         P = P.expand(*P.shape[:2], *inside.shape) if P.shape[-2:] != inside.shape else P
         P = torch.where(inside, warp(P, grid), pinf[:, :, None, None])
-    m = (A @ m.reshape(A.shape[1], -1)).reshape(m.shape)  # one GEMM over every pixel and channel
+    m = _transition(A, m)
     if P.shape[-2:] == (1, 1):  # one covariance for every pixel
         P = (A @ P[:, :, 0, 0] @ A.T + Q)[:, :, None, None]
     else:
@@ -180,7 +212,7 @@ def _standardized_innovation(innovation: Tensor, P: Tensor, noise_var: Tensor) -
     """mean over the level of (y - H m⁻)² / S: about 1 when the frame fits the model."""
     S = P[0, 0] + noise_var
     if S.numel() == 1:  # a covariance shared by every pixel (no compensation): one pass, no temporary
-        flat = innovation.reshape(-1)
+        flat = _flat(innovation)
         return (flat @ flat) / (flat.numel() * S.reshape(()))
     return (innovation.square() / S).mean()
 
@@ -240,7 +272,7 @@ class CausalStepper:
         pinf = self.prior.kernel.Pinf().to(device=field.device, dtype=dtype)
         if self._m is None:
             s = A.shape[0]
-            self._m = field.new_zeros((s, *field.shape))
+            self._m = _zeros_in_layout(field, s)
             self._P = pinf[:, :, None, None].clone()
             warp_t = None
         m, P = _predict(self._m, self._P, A, Q, pinf, warp_t)
