@@ -312,7 +312,7 @@ def run_suite(model: torch.nn.Module, suite: Suite, quick: bool = False, gp_prio
     One sequence failing (to render, or later) is recorded in ``failures`` and the others still run.
     The network is warmed up once on the first sequence before anything is timed.
     """
-    start = time.perf_counter()
+    start, commit = time.perf_counter(), git_commit(short=True)  # the code that runs, not HEAD at the end
     fusions = runnable_fusions(model, suite.fusions, gp_priors)
     if quick:  # one look at each engine configuration: the causal gyro row
         fusions = tuple({**f, "priors": ("gyro",), "modes": ("filter",)} if f else f for f in fusions)
@@ -343,7 +343,7 @@ def run_suite(model: torch.nn.Module, suite: Suite, quick: bool = False, gp_prio
     meta = {"suite": suite.name, "quick": quick, "size": list(suite.size), "sequences": len(specs),
             "fusions": [dict(f) for f in fusions], "seconds": time.perf_counter() - start,
             "machine": machine_description(model),
-            "date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "commit": git_commit(short=True)}
+            "date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "commit": commit}
     return BenchResult(rows, failures, curves, meta)
 
 
