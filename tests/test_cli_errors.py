@@ -236,13 +236,14 @@ def test_frames_csv_with_a_utf8_byte_order_mark_loads(tiny, seq_copy):
 
 
 def test_previews_of_the_bundled_model_off_its_trained_size_do_not_saturate(tmp_path, capsys):
-    """Issue 14's case: at 64x128 the bundled model predicts beyond frame 0's GT range, which painted
-    8,187 of 8,192 preview pixels in the top colour. Now a warning names the trained size."""
-    seq = folder.save(synthetic.render("handheld", 2, size=(64, 128), seed=0), tmp_path / "seq")
+    """Issue 14's case: at 64x128 (then untrained) the bundled model predicted beyond frame 0's GT range,
+    which painted 8,187 of 8,192 preview pixels in the top colour. Now a warning names the trained sizes,
+    and the colour scale is not saturated, at a size the model was not trained at (64x64)."""
+    seq = folder.save(synthetic.render("handheld", 2, size=(64, 64), seed=0), tmp_path / "seq")
     out = tmp_path / "out"
     assert main(["infer", str(seq), "--device", "cpu", "--prior", "none", "--no-video", "--out", str(out)]) == 0
     err = capsys.readouterr().err
-    assert "warning: model 'dispnetc-small-flying' was trained on 256x512, 128x256 inputs" in err
+    assert "warning: model 'dispnetc-small-flying' was trained on 256x512, 128x256, 64x128 inputs" in err
     top = np.array(colormaps["plasma"](1.0, bytes=True)[:3])
     for i in range(2):
         preview = iio.imread(out / "preview" / f"{i:06d}.png")
@@ -254,7 +255,8 @@ def test_no_size_warning_near_the_trained_size():
     model = models.load(models.DEFAULT_MODEL)
     assert models.input_size_warning(model, (128, 256)) is None
     assert models.input_size_warning(model, (160, 320)) is None
-    assert "trained on 256x512, 128x256" in models.input_size_warning(model, (375, 1242))
+    assert "trained on 256x512, 128x256, 64x128" in models.input_size_warning(model, (375, 1242))
+    assert models.input_size_warning(model, (64, 128)) is None
     assert models.input_size_warning(model, (256, 512)) is None
     assert models.input_size_warning(models.build("dispnetc", width=0.0625), (16, 16)) is None  # unknown size
 
@@ -268,10 +270,10 @@ def test_infer_help_shows_its_defaults(capsys):
 
 
 def test_evaluate_warns_far_from_the_trained_size(tmp_path, capsys):
-    seq = folder.save(synthetic.render("handheld", 2, size=(64, 128), seed=0), tmp_path / "small")
+    seq = folder.save(synthetic.render("handheld", 2, size=(64, 64), seed=0), tmp_path / "small")
     assert main(["evaluate", str(seq), "--device", "cpu", "--priors", "none", "--no-figures"]) == 0
     err = capsys.readouterr().err
-    assert "warning: small: model 'dispnetc-small-flying' was trained on 256x512, 128x256 inputs" in err
+    assert "warning: small: model 'dispnetc-small-flying' was trained on 256x512, 128x256, 64x128 inputs" in err
 
 
 @pytest.mark.parametrize("command", ["infer", "evaluate", "synth"])
