@@ -155,24 +155,24 @@ def _flat(x: Tensor) -> Tensor:
     return x.permute(_memory_order(x)).reshape(-1)
 
 
+def _in_layout(dense: Tensor, order: tuple[int, ...]) -> Tensor:
+    """States [s, ...] stored densely in ``order`` (see :func:`_memory_order`) seen in logical order."""
+    inverse = sorted(range(len(order)), key=order.__getitem__)
+    return dense.permute(0, *(d + 1 for d in inverse))
+
+
 def _zeros_in_layout(field: Tensor, states: int) -> Tensor:
     """Zeros [states, *field.shape] with each state laid out in memory as ``field`` is (the convolutions
     give channels-last maps on CPU): the elementwise updates then run over matching memory."""
     order = _memory_order(field)
-    zeros = field.new_zeros((states, *(field.shape[d] for d in order)))
-    inverse = sorted(range(len(order)), key=order.__getitem__)
-    return zeros.permute(0, *(d + 1 for d in inverse))
+    return _in_layout(field.new_zeros((states, *(field.shape[d] for d in order))), order)
 
 
 def _transition(A: Tensor, m: Tensor) -> Tensor:
     """A [s, s] applied to the states m [s, ...]: one GEMM over every pixel and channel, in m's layout."""
     order = _memory_order(m[0])
-    dense = m.permute(0, *(d + 1 for d in order))
-    if not dense.is_contiguous():
-        dense = dense.contiguous()
-    out = (A @ dense.reshape(A.shape[1], -1)).reshape(dense.shape)
-    inverse = sorted(range(len(order)), key=order.__getitem__)
-    return out.permute(0, *(d + 1 for d in inverse))
+    dense = m.permute(0, *(d + 1 for d in order)).contiguous()  # a no-op when m is in its layout
+    return _in_layout((A @ dense.reshape(A.shape[1], -1)).reshape(dense.shape), order)
 
 
 def _predict(m: Tensor, P: Tensor, A: Tensor, Q: Tensor, pinf: Tensor,
