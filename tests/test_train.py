@@ -96,28 +96,19 @@ def _assert_same_curve(rows, reference, rtol: float) -> None:
 # config
 
 
-def test_unknown_key_names_the_key_and_the_file(tmp_path):
+@pytest.mark.parametrize(("text", "message"), [
+    ("seed = 1\n[stage1]\nstepz = 10\n", r"bad\.toml: unknown key 'stage1\.stepz' \(known in \[stage1\]: steps"),
+    ("sede = 1\n", r"bad\.toml: unknown key 'sede'"),
+    ("[stage1]\nsteps = 'ten'\n", r"bad\.toml: stage1\.steps must be an integer, got 'ten'"),
+    ("[stage2]\npriors = ['gyro', 'pose-full']\n", r"bad\.toml: stage2\.priors has 'pose-full'"),
+    ("[data]\nzoom = 1.5\n", r"bad\.toml: data\.zoom must be a probability in \[0, 1\], got 1\.5"),
+    ("[data]\nzoom_max = 0.5\n", r"bad\.toml: data\.zoom_max must be in \[1, 4\], got 0\.5"),
+    ("[stage1\n", r"bad\.toml: not valid TOML"),
+])
+def test_a_bad_config_names_the_file_the_key_and_what_was_expected(tmp_path, text, message):
     path = tmp_path / "bad.toml"
-    path.write_text("seed = 1\n[stage1]\nstepz = 10\n")
-    with pytest.raises(ValueError, match=r"bad\.toml: unknown key 'stage1\.stepz' \(known in \[stage1\]: steps"):
-        load_config(path)
-    path.write_text("sede = 1\n")
-    with pytest.raises(ValueError, match=r"bad\.toml: unknown key 'sede'"):
-        load_config(path)
-    path.write_text("[stage1]\nsteps = 'ten'\n")
-    with pytest.raises(ValueError, match=r"bad\.toml: stage1\.steps must be an integer, got 'ten'"):
-        load_config(path)
-    path.write_text("[stage2]\npriors = ['gyro', 'pose-full']\n")
-    with pytest.raises(ValueError, match=r"bad\.toml: stage2\.priors has 'pose-full'"):
-        load_config(path)
-    path.write_text("[data]\nzoom = 1.5\n")
-    with pytest.raises(ValueError, match=r"bad\.toml: data\.zoom must be a probability in \[0, 1\], got 1\.5"):
-        load_config(path)
-    path.write_text("[data]\nzoom_max = 0.5\n")
-    with pytest.raises(ValueError, match=r"bad\.toml: data\.zoom_max must be in \[1, 4\], got 0\.5"):
-        load_config(path)
-    path.write_text("[stage1\n")
-    with pytest.raises(ValueError, match=r"bad\.toml: not valid TOML"):
+    path.write_text(text)
+    with pytest.raises(ValueError, match=message):
         load_config(path)
 
 
