@@ -1,0 +1,69 @@
+"""Real time (issue 12): the bundled model with the CLI's default fusion against the network alone.
+
+Frames/s of ``SequenceEstimator(model, "gyro", "filter", fusion=DEFAULT_FUSION).run`` and of
+``prior="none"`` on one rendered hand-held sequence held in memory, interleaved, best of
+``--repeats``; one table row per call. To compare two versions of the engine on the same machine,
+run it alternately from each checkout:
+
+    PYTHONPATH=OLD/src python benchmarks/default_fusion_fps.py --threads 2
+    PYTHONPATH=src python benchmarks/default_fusion_fps.py --threads 2
+
+Target: >= 30 frames/s at 256x512 on the 2-core CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+from pathlib import Path
+
+import torch
+
+import mipstereo
+from mipstereo import models
+from mipstereo.data import synthetic
+from mipstereo.fusion import DEFAULT_FUSION, SequenceEstimator
+from mipstereo.sources import parse_size
+
+try:
+    from mipstereo.provenance import git_commit
+except ImportError:  # a checkout from before mipstereo.provenance: its row names its folder only
+    def git_commit(short: bool = False) -> str | None:
+        return None
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", default=models.DEFAULT_MODEL)
+    parser.add_argument("--size", default="256x512", help="HxW of the rendered sequence")
+    parser.add_argument("--frames", type=int, default=30)
+    parser.add_argument("--repeats", type=int, default=3, help="interleaved runs; the best of each is reported")
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--header", action="store_true", help="print the machine and the table header first")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    seq = synthetic.render("handheld", args.frames, size=parse_size(args.size), seed=0)
+    model = models.load(args.model)
+    estimators = {"none": SequenceEstimator(model, prior="none"),
+                  "default": SequenceEstimator(model, prior="gyro", mode="filter", fusion=DEFAULT_FUSION)}
+    for estimator in estimators.values():
+        estimator.run(seq[:4])  # warm-up
+    best = dict.fromkeys(estimators, 0.0)
+    for _ in range(args.repeats):
+        for name, estimator in estimators.items():
+            start = time.perf_counter()
+            estimator.run(seq)
+            best[name] = max(best[name], len(seq) / (time.perf_counter() - start))
+    if args.header:
+        print(f"# {platform.node()} {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+              f"torch {torch.__version__} ({args.threads} threads); {args.model}, {args.frames} frames at {args.size}")
+        print("| code | commit | none fps | default fusion fps | default / none |\n|---|---|---:|---:|---:|")
+    code = Path(mipstereo.__file__).resolve().parents[2]
+    print(f"| {code} | {git_commit(short=True)} | {best['none']:.1f} | {best['default']:.1f} | "
+          f"{best['default'] / best['none']:.3f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
