@@ -103,6 +103,8 @@ def _assert_same_curve(rows, reference, rtol: float) -> None:
     ("[stage2]\npriors = ['gyro', 'pose-full']\n", r"bad\.toml: stage2\.priors has 'pose-full'"),
     ("[data]\nzoom = 1.5\n", r"bad\.toml: data\.zoom must be a probability in \[0, 1\], got 1\.5"),
     ("[data]\nzoom_max = 0.5\n", r"bad\.toml: data\.zoom_max must be in \[1, 4\], got 0\.5"),
+    ("[stage2]\ntrain_network = false\npriors = ['none', 'gyro']\n",
+     r"bad\.toml: stage2\.priors cannot hold 'none' with stage2\.train_network = false"),
     ("[stage1\n", r"bad\.toml: not valid TOML"),
 ])
 def test_a_bad_config_names_the_file_the_key_and_what_was_expected(tmp_path, text, message):
@@ -485,6 +487,20 @@ def test_fine_tuning_starts_from_the_checkpoint_and_its_priors(reference_run, co
     assert priors["time"] == metadata["initial_priors"]["time"]  # only gyro's step ran
     with pytest.raises(ValueError, match=r"model.init .* is a dispnetc .* but \[model\] builds"):
         train(load_config(config_file, [f"out='{tmp_path / 'x'}'", f"model.init='{start}'", "model.width=0.25"]))
+
+
+def test_a_frozen_network_keeps_its_weights_while_stage2_trains_the_priors(reference_run, config_file, tmp_path):
+    start = reference_run / "model.pt"
+    overrides = [f"out='{tmp_path / 'frozen'}'", f"model.init='{start}'", "stage1.steps=0", "stage2.steps=2",
+                 "stage2.priors=['gyro']", "stage2.train_network=false", "validation.sequences=0"]
+    network, priors, _ = models.load_checkpoint(train(load_config(config_file, overrides)))
+    initial = models.load_checkpoint(start)[0].state_dict()
+    assert all(torch.equal(value, initial[key]) for key, value in network.state_dict().items())
+    assert priors["gyro"] != priors_of(start)["gyro"]  # the GP hyperparameters did learn
+    overrides[-2] = "stage2.train_network=true"
+    overrides[0] = f"out='{tmp_path / 'joint'}'"
+    joint = models.load_checkpoint(train(load_config(config_file, overrides)))[0].state_dict()
+    assert not all(torch.equal(value, initial[key]) for key, value in joint.items())
 
 
 def priors_of(path: Path) -> dict:

@@ -145,6 +145,9 @@ class Stage2Config:
     compensate: str = "none"  # or "rotation": warp every level's state by the gyro rotation between frames
     noise: str = "fixed"  # or "robust" / "learned" (a head per level predicts the frame's noise)
     fault_prob: float = 0.0  # probability per frame of an injected glare/dropout: teaches distrust of bad frames
+    # False: the network is frozen (and in eval mode) in stage 2; only the priors and noise heads learn,
+    # so the per-frame accuracy of stage 1 is kept
+    train_network: bool = True
 
     def fusion(self):
         """The :class:`mipstereo.fusion.FusionConfig` trained."""
@@ -391,6 +394,9 @@ def check_config(config: TrainConfig, source: str = "<config>") -> None:
         fail("stage2", f"fusion configuration: {error}")
     if not 0.0 <= stage2.fault_prob <= 1.0:
         fail("stage2.fault_prob", f"must be a probability in [0, 1], got {stage2.fault_prob}")
+    if not stage2.train_network and "none" in stage2.priors:
+        fail("stage2.priors", "cannot hold 'none' with stage2.train_network = false: a frozen network "
+                              "without a prior has nothing to learn")
     if stage2.init not in ("auto", "latents", "published"):
         fail("stage2.init", f"must be 'auto', 'latents' or 'published', got {stage2.init!r}")
     if config.validation.every < 0 or config.validation.sequences < 0 or config.validation.frames < 1:

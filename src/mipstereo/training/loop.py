@@ -15,6 +15,9 @@ prior, (b) it costs one stage 2 instead of one per prior on a 2-core CPU, and (c
 in the round robin the same network keeps its per-frame path trained, so the "no prior" baseline
 of an ablation uses the very network the priors use, trained as long.
 
+``stage2.train_network = false`` freezes the network in stage 2 (no gradient, eval mode): only the
+priors and the noise heads learn, so stage 2 cannot cost the per-frame accuracy stage 1 reached.
+
 Fine-tuning: ``model.init`` names a mipstereo checkpoint or bundled model whose weights (and trained
 priors) the run starts from, e.g. the bundled model on a user's own camera data with
 ``stage1.steps = 0``.
@@ -588,6 +591,8 @@ def _train(config: TrainConfig, resume: bool, command: str | None, layout: _Dist
             prior = config.stage2.priors[local % len(config.stage2.priors)] if stage == 2 else "none"
             batch: Batch = stream.batch(stage, local, layout.rank, layout.world).to(layout.device)
             lr, gp_lr = _set_learning_rates(optimizer, config, run.step)
+            frozen = stage == 2 and not config.stage2.train_network
+            module.network.requires_grad_(not frozen).train(not frozen)
             loss = model(batch.left, batch.right, batch.disparity, batch.inputs.get(prior), prior,
                          batch.rotations, batch.intrinsics)
             optimizer.zero_grad(set_to_none=True)

@@ -16,6 +16,9 @@
   photographs and procedural textures, flying in front of a far textured wall, half of them moving
   on their own (rigid motions the gyro cannot explain); disparity from a few px (the wall) up to
   about a quarter of the width; a drifting, panning camera with a wider (0.25 m) baseline.
+* ``flying-near``: ``flying`` with the wall 1.1-6 m away (log-uniform), so the background itself
+  spans 2-12 % of the width in disparity, as a close-up (a table-top scene, a Middlebury pair) has:
+  ``flying``'s wall sits at 1-2 %, so it teaches nothing about large disparities over wide areas.
 
 Every room, street and courtyard holds texture-less surfaces (plain paint, car bodies) and
 repetitive ones (tiles, window grids, stripes) on purpose, beside photographic textures.
@@ -25,6 +28,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from functools import partial
 
 import numpy as np
 
@@ -422,14 +426,17 @@ def _rigid_motion(rng: np.random.Generator, centre: np.ndarray, depth_m: float
     return pose
 
 
-def flying_world(rng: np.random.Generator, duration_s: float) -> tuple[Scene, CameraPath]:
+def flying_world(rng: np.random.Generator, duration_s: float, near_wall: bool = False
+                 ) -> tuple[Scene, CameraPath]:
     """Random faceted objects at 0.45 m to ~0.7 x the wall's depth in front of a textured wall 8-15 m
-    away (see the module docstring); the camera starts at the origin looking along +z."""
+    away, or 1.1-6 m (log-uniform) with ``near_wall`` (see the module docstring); the camera starts at
+    the origin looking along +z."""
     del duration_s  # the camera stays near the origin
     light = np.array([rng.uniform(-1, 1), -rng.uniform(0.3, 1.0), -rng.uniform(0.0, 1.0)])
     light /= np.linalg.norm(light)
     ambient = float(rng.uniform(0.3, 0.6))
-    wall_z = float(rng.uniform(8.0, 15.0))
+    wall_z = float(np.exp(rng.uniform(np.log(1.1), np.log(6.0))) if near_wall else rng.uniform(8.0, 15.0))
+    nearest = min(0.6, 0.5 * wall_z)  # objects stay in front of a near wall
     tilt = euler_to_matrix(*(np.array([v]) for v in rng.uniform(-0.3, 0.3, 2)), np.zeros(1))[0]
     wall = np.array([[-2.0, -1.3, 0.0], [2.0, -1.3, 0.0], [2.0, 1.3, 0.0], [-2.0, 1.3, 0.0]]) * wall_z
     wall = wall @ tilt.T + [0.0, 0.0, wall_z]
@@ -441,7 +448,8 @@ def flying_world(rng: np.random.Generator, duration_s: float) -> tuple[Scene, Ca
     n_objects = int(rng.integers(10, 41))
     for k in range(n_objects):
         # Depth log-uniform; the first object is near, so that the disparity range is wide.
-        depth = 0.45 + 0.35 * rng.random() if k == 0 else float(np.exp(rng.uniform(np.log(0.6), np.log(0.7 * wall_z))))
+        depth = 0.45 + 0.35 * rng.random() if k == 0 else float(
+            np.exp(rng.uniform(np.log(nearest), np.log(0.7 * wall_z))))
         centre = np.array([depth * rng.uniform(-0.8, 0.8), depth * rng.uniform(-0.45, 0.45), depth])
         radius = depth * float(rng.uniform(0.06, 0.25))
         kind = str(rng.choice(_FLYING_KINDS, p=_FLYING_KIND_P))
@@ -465,4 +473,6 @@ PRESETS: dict[str, Preset] = {
     # A wider baseline than a ZED's: at 0.55 x width focal length, 0.25 m puts ~0.5 m at a quarter of
     # the width in disparity and the wall (8-15 m) at 1-2 % of it.
     "flying": Preset("flying", flying_world, focal_ratio=0.55, baseline_m=0.25),
+    # The same rig; the wall at 1.1-6 m puts it at 2-12 % of the width.
+    "flying-near": Preset("flying-near", partial(flying_world, near_wall=True), focal_ratio=0.55, baseline_m=0.25),
 }
