@@ -166,6 +166,19 @@ def test_flying_disparity_range_is_wide():
     assert wide >= 8, f"only {wide} of 10 seeds reach W/6"
 
 
+def test_flying_near_puts_the_wall_at_a_large_disparity():
+    # disparity = fx * baseline / z = 0.55 W * 0.25 m / z: the wall at 1.1-6 m is 2.3-12.5 % of W (tilted
+    # by up to 0.3 rad, so its far edge a little less), flying's at 8-15 m 0.9-1.7 %.
+    width = 64
+    near, far = [], []
+    for seed in range(12):
+        for preset, walls in (("flying-near", near), ("flying", far)):
+            d = render(preset, 1, size=(32, width), seed=seed, clean=True).disparity[0]
+            assert d.max() <= width / 2, f"{preset} seed {seed}: disparity {d.max():.1f} px at {width} wide"
+            walls.append(np.percentile(d[d > 0], 2) / width)
+    assert max(far) < 0.025 and min(near) > 0.015 and np.median(near) > 0.035, (np.round(near, 3), np.round(far, 3))
+
+
 def test_flying_textures_include_natural_photographs_and_no_evaluation_stereo_pair():
     for seed in range(3):
         scene, _ = build_world("flying", 2, seed=seed)

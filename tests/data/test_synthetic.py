@@ -169,7 +169,7 @@ def test_box_in_front_of_wall_occludes_a_band_as_wide_as_the_disparity_jump():
 
 def test_disparities_stay_within_the_small_networks_range():
     # ``flying`` is wide-range on purpose (up to a quarter of the width; tests/data/test_flying.py).
-    for preset in sorted(set(PRESETS) - {"flying"}):
+    for preset in sorted(set(PRESETS) - {"flying", "flying-near"}):
         seq = render(preset, 12, size=(16, 64), seed=3, clean=True, fps=0.5)  # 24 s of motion
         max_at_512 = float(seq.disparity.max()) * 512 / 64
         assert 3.0 < max_at_512 <= 120.0, f"{preset}: max disparity {max_at_512:.0f} px at 512 wide"
