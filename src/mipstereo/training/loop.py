@@ -550,6 +550,7 @@ def train(config: TrainConfig, resume: bool = False, command: str | None = None)
 
 def _train(config: TrainConfig, resume: bool, command: str | None, layout: _Dist) -> Path:
     out = Path(config.out)
+    commit = git_commit()  # the code that runs, not HEAD when the run ends
     threads = _set_threads(config, layout)
     _prepare_run_folder(config, out, resume, layout)
     torch.manual_seed(config.seed)
@@ -632,7 +633,7 @@ def _train(config: TrainConfig, resume: bool, command: str | None, layout: _Dist
     final = out / "model.pt"
     if layout.main:
         priors = {kind: p.to_dict() for kind, p in module.priors.items()}
-        metadata = _metadata(config, command, run, layout, threads)
+        metadata = _metadata(config, command, run, layout, threads, commit)
         models.save_checkpoint(final, module.network, priors=priors, metadata=metadata)
     if layout.active:
         dist.barrier()
@@ -651,7 +652,8 @@ def _validate_and_log(module: TrainingModule, sequences: list, kinds: list[str],
     return scores
 
 
-def _metadata(config: TrainConfig, command: str | None, run: _RunState, layout: _Dist, threads: int) -> dict:
+def _metadata(config: TrainConfig, command: str | None, run: _RunState, layout: _Dist, threads: int,
+              commit: str | None) -> dict:
     val = config.validation
     return {
         "trained_by": "mipstereo train",
@@ -670,6 +672,6 @@ def _metadata(config: TrainConfig, command: str | None, run: _RunState, layout: 
         "initial_priors": run.initial_priors,
         "wall_time_s": run.elapsed_s,
         "hardware": _hardware(layout, threads),
-        "git_commit": git_commit(),
+        "git_commit": commit,  # of the code that ran (the last process, for a resumed run); "-dirty": uncommitted
         "validation": run.validation,
     }
