@@ -15,6 +15,7 @@ reference). ``pose-full`` is not Markovian, so it always takes the dense path (c
 from __future__ import annotations
 
 import contextlib
+import copy
 import math
 import os
 import tempfile
@@ -471,7 +472,9 @@ class SequenceEstimator:
 
     def _fuse_offline(self, seq: Sequence, encoded: EncodedSequence) -> dict[str, LevelPosterior]:
         levels = self._level_observations(encoded)
-        params = self.parameters.to("cpu")
+        # the offline engine runs on the CPU; a copy there, so that the estimator's (and a caller's)
+        # parameters stay on their device
+        params = self.parameters if self.device.type == "cpu" else copy.deepcopy(self.parameters).cpu()
         priors = {name: params.priors[name] for name in self.levels}
         heads = {name: params.heads[name] for name in self.levels if name in params.heads}
         inputs = torch.as_tensor(self.kind.inputs(seq), dtype=torch.float64)
