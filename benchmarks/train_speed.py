@@ -73,7 +73,8 @@ def _validation_and_checkpoint_seconds(config_path: Path, model_path: Path) -> t
     from mipstereo import models
     from mipstereo.training import load_config, run_state
     from mipstereo.training.data import validation_sequences
-    from mipstereo.training.loop import TrainingModule, _initial_priors, _validate
+    from mipstereo.training.loop import _initial_priors, _validate
+    from mipstereo.training.module import TrainingModule
 
     config = load_config(config_path)
     network, _, _ = models.load_checkpoint(model_path)
@@ -101,7 +102,8 @@ def _cpu_seconds_per_step(config_path: Path) -> dict[str, tuple[float, float, fl
     from mipstereo import models
     from mipstereo.training import load_config
     from mipstereo.training.data import SampleStream
-    from mipstereo.training.loop import TrainingModule, _initial_priors
+    from mipstereo.training.loop import _initial_priors
+    from mipstereo.training.module import TrainingModule
 
     config = load_config(config_path, ["data.prefetch=false"])
     torch.set_num_threads(1)

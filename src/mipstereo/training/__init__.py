@@ -3,7 +3,10 @@
 ``train(config) -> Path`` runs a :class:`TrainConfig` (read one from TOML with :func:`load_config`)
 and returns the final checkpoint. Modules: :mod:`.config` (typed dataclasses, TOML),
 :mod:`.data` (the seeded sample stream and augmentations), :mod:`.losses` (multi-scale losses on
-valid pixels), :mod:`.checkpoints` (atomic, rotated, verified) and :mod:`.loop` (the loop, DDP).
+valid pixels), :mod:`.module` (network + fusion parameters + loss: what is trained),
+:mod:`.run_state` (checkpoints: atomic, rotated, verified), :mod:`.distributed` (torchrun
+processes, devices, threads), :mod:`.log` (log.csv, TensorBoard) and :mod:`.loop` (the schedule,
+the initial hyperparameters, validation and the loop).
 """
 
 from mipstereo.training.config import (
@@ -20,7 +23,9 @@ from mipstereo.training.config import (
     dump_toml,
     load_config,
 )
-from mipstereo.training.loop import LOG_COLUMNS, TrainingModule, train
+from mipstereo.training.log import LOG_COLUMNS
+from mipstereo.training.loop import train
+from mipstereo.training.module import TrainingModule
 
 __all__ = [
     "LOG_COLUMNS",

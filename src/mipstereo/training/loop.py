@@ -45,11 +45,8 @@ shows progress; on resume only rank 0 inspects the checkpoints and tells the oth
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 import os
-import platform
 import shlex
 import sys
 import time
@@ -65,8 +62,7 @@ from tqdm.auto import tqdm
 
 from mipstereo import models
 from mipstereo.atomic import atomic_write_text
-from mipstereo.fusion import FusionConfig, FusionParameters, fuse_offline, network_levels
-from mipstereo.fusion.compensation import level_warps
+from mipstereo.fusion import FusionConfig, FusionParameters, network_levels
 from mipstereo.provenance import git_commit
 from mipstereo.training import run_state as checkpoints
 from mipstereo.training.config import (
@@ -79,132 +75,12 @@ from mipstereo.training.config import (
     dump_toml,
 )
 from mipstereo.training.data import Batch, SampleStream, validation_sequences
-from mipstereo.training.losses import multiscale_loss
+from mipstereo.training.distributed import Dist, global_mean, hardware, set_threads, setup_distributed
+from mipstereo.training.log import TrainingLog, hyper_columns
+from mipstereo.training.module import TrainingModule
 from mipstereo.training.prior_init import prior_from_latents
 
-__all__ = ["LOG_COLUMNS", "TrainingModule", "train"]
-
-LOG_COLUMNS = ("step", "stage", "prior", "data", "loss", "lr", "gp_lr", "magnitude", "lengthscale", "noise_var",
-               "d1_all", "epe", "seconds")
-
-
-# ----------------------------------------------------------------------------------------------------
-# the module DDP wraps
-
-
-class TrainingModule(nn.Module):
-    """Network + the fusion parameters of each trained prior kind; ``forward`` returns the mean loss.
-
-    Everything that needs a gradient is inside, so one DDP wrapper averages all gradients. Stage 2
-    fuses the levels of ``fusion`` with the one engine (:func:`mipstereo.fusion.fuse_offline`,
-    smoother: exact and differentiable), per mini-sequence.
-    """
-
-    def __init__(self, network: nn.Module, priors: dict[str, FusionParameters], loss_kind: str,
-                 fusion: FusionConfig | None = None):
-        super().__init__()
-        self.network = network
-        self.priors = nn.ModuleDict(priors)
-        self.loss_kind = loss_kind
-        self.fusion = fusion or FusionConfig()
-        self.strides = network_levels(network)
-        self.levels = self.fusion.level_names(list(self.strides))
-        weights = getattr(network, "multiscale_weights", None)
-        self.weights = tuple(weights) if weights is not None else None
-        self.max_disparity = getattr(network, "maxdisp", None)
-
-    def forward(self, left: Tensor, right: Tensor, disparity: Tensor, inputs: list[np.ndarray] | None,
-                prior: str, rotations: list | None = None, intrinsics: list | None = None) -> Tensor:
-        """left, right [b, F, 3, h, w]; disparity [b, F, h, w] px; inputs: per-sample kernel inputs
-        ([F] or [F, 2]) of ``prior`` (None for "none"); rotations, intrinsics: per sample, for
-        motion compensation. Returns the mean over samples of the mean over frames of the multi-scale
-        loss (0-dim)."""
-        b, frames = left.shape[:2]
-        latent, skips = self.network.encode(left.flatten(0, 1), right.flatten(0, 1))
-        if prior != "none":
-            latent, skips = self._fuse(latent, skips, inputs, self.priors[prior], b, frames, rotations, intrinsics)
-        outputs = self.network.decode(latent, skips, multiscale=True)
-        weights = self.weights or (1.0,) * len(outputs)
-        per_frame = multiscale_loss(outputs, disparity.flatten(0, 1), weights, self.loss_kind, self.max_disparity)
-        return per_frame.view(b, frames).mean(dim=1).mean()
-
-    def _fuse(self, latent: Tensor, skips: dict, inputs: list[np.ndarray], params: FusionParameters, b: int,
-              frames: int, rotations: list | None, intrinsics: list | None) -> tuple[Tensor, dict]:
-        """Each mini-sequence's levels [F, ...] -> their GP posterior mean (eq. gp-regression, smoother)."""
-        observed = {name: (latent if k == 0 else skips[name]) for k, name in enumerate(self.levels)}
-        fused: dict[str, list[Tensor]] = {name: [] for name in self.levels}
-        priors = {name: params.priors[name] for name in self.levels}
-        heads = {name: params.heads[name] for name in self.levels if name in params.heads}
-        for i in range(b):
-            levels = {name: y.view(b, frames, *y.shape[1:])[i] for name, y in observed.items()}
-            warps = None
-            if self.fusion.compensate == "rotation":
-                if not rotations or rotations[i] is None or intrinsics[i] is None:
-                    raise ValueError("stage2.compensate = 'rotation' needs training sequences with a gyro or "
-                                     "poses and calibration")
-                warps = {name: level_warps(rotations[i], intrinsics[i], self.strides[name], *y.shape[-2:],
-                                           y.device, y.dtype) for name, y in levels.items()}
-            x = torch.as_tensor(np.asarray(inputs[i]), dtype=torch.float64, device=latent.device)
-            posterior = fuse_offline(levels, x, priors, "smoother", noise=self.fusion.noise, heads=heads, warps=warps)
-            for name in self.levels:
-                fused[name].append(posterior[name].mean.to(observed[name].dtype))
-        out = {name: torch.stack(fused[name]).reshape(observed[name].shape) for name in self.levels}
-        if len(self.levels) > 1:
-            skips = {**skips, **{name: out[name] for name in self.levels[1:]}}
-        return out[self.levels[0]], skips
-
-
-# ----------------------------------------------------------------------------------------------------
-# process group, devices, threads
-
-
-@dataclass
-class _Dist:
-    rank: int = 0
-    world: int = 1
-    local_rank: int = 0
-    local_world: int = 1
-    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-    @property
-    def active(self) -> bool:
-        return self.world > 1
-
-
-def _setup_distributed(config: TrainConfig) -> tuple[_Dist, bool]:
-    """Join the torchrun process group if there is one; returns the layout and whether we created it."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    use_cuda = config.device.startswith("cuda") or (config.device == "auto" and torch.cuda.is_available())
-    if use_cuda and not torch.cuda.is_available():
-        raise ValueError(f"device {config.device!r}: CUDA is not available on this machine")
-    if use_cuda:
-        named = config.device not in ("auto", "cuda")
-        device = torch.device(config.device) if named else torch.device(f"cuda:{local_rank}")
-        torch.cuda.set_device(device)
-    else:
-        device = torch.device("cpu")
-    info = _Dist(int(os.environ.get("RANK", "0")), world, local_rank,
-                 int(os.environ.get("LOCAL_WORLD_SIZE", str(world))), device)
-    created = False
-    if world > 1 and not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
-        created = True
-    return info, created
-
-
-def _set_threads(config: TrainConfig, layout: _Dist) -> int:
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cores = os.cpu_count() or 1
-    threads = config.threads or max(1, cores // layout.local_world)
-    torch.set_num_threads(threads)
-    return threads
+__all__ = ["train"]
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -326,73 +202,6 @@ def _init_priors(module: TrainingModule, stream: SampleStream, config: TrainConf
 
 
 # ----------------------------------------------------------------------------------------------------
-# logging
-
-
-def _hyper_columns(params: FusionParameters | None) -> dict[str, str]:
-    """The latent level's hyperparameters as log columns."""
-    if params is None:
-        return {"magnitude": "", "lengthscale": "", "noise_var": ""}
-    d = params.priors[params.latent_name].to_dict()
-    if d["kernel"] == "product":
-        mags, lens = ([repr(f[k]) for f in d["factors"]] for k in ("magnitude", "lengthscale"))
-        return {"magnitude": ";".join(mags), "lengthscale": ";".join(lens), "noise_var": repr(d["noise_var"])}
-    return {"magnitude": repr(d["magnitude"]), "lengthscale": repr(d["lengthscale"]), "noise_var": repr(d["noise_var"])}
-
-
-class _Log:
-    """log.csv (rank 0): rewritten from the resumed rows at start, then appended and flushed per row."""
-
-    def __init__(self, path: Path, rows: list[dict[str, str]], tensorboard_dir: Path | None):
-        self.path, self.rows = path, list(rows)
-        text = io.StringIO()
-        writer = csv.DictWriter(text, LOG_COLUMNS)
-        writer.writeheader()
-        writer.writerows(self.rows)
-        atomic_write_text(path, text.getvalue())
-        self._stream = path.open("a", newline="")
-        self._writer = csv.DictWriter(self._stream, LOG_COLUMNS)
-        self._board = _tensorboard(tensorboard_dir)
-
-    def add(self, **values: Any) -> None:
-        row = {k: _cell(values.get(k)) for k in LOG_COLUMNS}
-        self.rows.append(row)
-        self._writer.writerow(row)
-        self._stream.flush()
-        if self._board is not None:
-            tag = f"{values['stage']}/{values['prior']}" + (f"/{values['data']}" if values.get("data") else "")
-            for key in ("loss", "d1_all", "epe", "lr"):
-                if isinstance(values.get(key), float):
-                    self._board.add_scalar(f"{key}/{tag}", values[key], int(values["step"]))
-
-    def close(self) -> None:
-        self._stream.close()
-        if self._board is not None:
-            self._board.close()
-
-
-def _cell(value: Any) -> str:
-    """CSV text: floats in full precision (repr round-trips), None as empty."""
-    if value is None:
-        return ""
-    return repr(value) if isinstance(value, float) else str(value)
-
-
-def _tensorboard(folder: Path | None):
-    if folder is None:
-        return None
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:  # tensorboard is optional (pip install mipstereo[tensorboard])
-        import warnings
-
-        warnings.warn("tensorboard = true but the tensorboard package is not installed; writing log.csv only",
-                      RuntimeWarning, stacklevel=3)
-        return None
-    return SummaryWriter(str(folder))
-
-
-# ----------------------------------------------------------------------------------------------------
 # validation
 
 
@@ -433,21 +242,6 @@ def _validate(network: nn.Module, priors: nn.ModuleDict, sequences: list, kinds:
 
 
 # ----------------------------------------------------------------------------------------------------
-# provenance
-
-
-def _hardware(layout: _Dist, threads: int) -> dict[str, Any]:
-    info: dict[str, Any] = {
-        "platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(), "threads_per_process": threads, "processes": layout.world,
-        "device": str(layout.device), "torch": str(torch.__version__), "python": platform.python_version(),
-    }
-    if layout.device.type == "cuda":
-        info["gpu"] = torch.cuda.get_device_name(layout.device)
-    return info
-
-
-# ----------------------------------------------------------------------------------------------------
 # the loop
 
 
@@ -461,7 +255,7 @@ class _RunState:
     log: list = field(default_factory=list)
 
 
-def _prepare_run_folder(config: TrainConfig, out: Path, resume: bool, layout: _Dist) -> None:
+def _prepare_run_folder(config: TrainConfig, out: Path, resume: bool, layout: Dist) -> None:
     ckpt_dir = out / "checkpoints"
     if not resume and checkpoints.list_checkpoints(ckpt_dir):
         raise FileExistsError(f"{out} already holds checkpoints of a run; pass --resume to continue it, "
@@ -482,7 +276,7 @@ def _check_resumable(config: TrainConfig, saved: dict[str, Any], where: Path) ->
 
 
 def _resume(config: TrainConfig, out: Path, module: TrainingModule, optimizer: torch.optim.Optimizer,
-            layout: _Dist) -> _RunState:
+            layout: Dist) -> _RunState:
     folder = out / "checkpoints"
     step = [None]
     if layout.main:
@@ -525,22 +319,13 @@ def _save(config: TrainConfig, out: Path, module: TrainingModule, optimizer: tor
                                  keep=config.keep_checkpoints)
 
 
-def _global_mean(value: Tensor, layout: _Dist) -> float:
-    value = value.detach()
-    if layout.active:
-        value = value.clone()
-        dist.all_reduce(value)
-        value /= layout.world
-    return float(value)
-
-
 def train(config: TrainConfig, resume: bool = False, command: str | None = None) -> Path:
     """Train ``config``'s network and priors; returns the path of the final checkpoint (RUNDIR/model.pt).
 
     resume: continue from the newest loadable checkpoint in ``config.out``/checkpoints. command: the
     command line recorded in the checkpoint's metadata (default: this process's argv).
     """
-    layout, created_group = _setup_distributed(config)
+    layout, created_group = setup_distributed(config)
     try:
         return _train(config, resume, command, layout)
     finally:
@@ -548,10 +333,10 @@ def train(config: TrainConfig, resume: bool = False, command: str | None = None)
             dist.destroy_process_group()
 
 
-def _train(config: TrainConfig, resume: bool, command: str | None, layout: _Dist) -> Path:
+def _train(config: TrainConfig, resume: bool, command: str | None, layout: Dist) -> Path:
     out = Path(config.out)
     commit = git_commit()  # the code that runs, not HEAD when the run ends
-    threads = _set_threads(config, layout)
+    threads = set_threads(config, layout)
     _prepare_run_folder(config, out, resume, layout)
     torch.manual_seed(config.seed)
     network, trained_priors = _build_network(config)
@@ -574,7 +359,8 @@ def _train(config: TrainConfig, resume: bool, command: str | None, layout: _Dist
             find_unused_parameters=len(module.priors) > 0)
     stream = SampleStream(config)
     val_sequences = validation_sequences(config) if layout.main else []
-    log = _Log(out / "log.csv", run.log, out / "tensorboard" if config.tensorboard else None) if layout.main else None
+    board = out / "tensorboard" if config.tensorboard else None
+    log = TrainingLog(out / "log.csv", run.log, board) if layout.main else None
     if log is not None:
         run.log = log.rows  # one list: what the CSV holds is what a checkpoint saves
     kinds = list(module.priors)
@@ -602,7 +388,7 @@ def _train(config: TrainConfig, resume: bool, command: str | None, layout: _Dist
             if clip > 0:
                 nn.utils.clip_grad_norm_(module.parameters(), clip)
             optimizer.step()
-            value = _global_mean(loss, layout)
+            value = global_mean(loss, layout)
             if not math.isfinite(value):
                 raise FloatingPointError(f"training diverged: loss {value} at step {run.step + 1} (stage {stage}, "
                                          f"prior {prior}); lower stage{stage}.lr")
@@ -611,7 +397,7 @@ def _train(config: TrainConfig, resume: bool, command: str | None, layout: _Dist
             if log is not None:
                 log.add(step=run.step, stage=f"stage{stage}", prior=prior, data="train", loss=value, lr=lr,
                         gp_lr=gp_lr if stage == 2 else None, seconds=run.elapsed_s,
-                        **_hyper_columns(module.priors[prior] if prior != "none" else None))
+                        **hyper_columns(module.priors[prior] if prior != "none" else None))
             bar.set_postfix(stage=stage, prior=prior, loss=f"{value:.3f}", refresh=False)
             bar.update(1)
             every = config.validation.every
@@ -641,7 +427,7 @@ def _train(config: TrainConfig, resume: bool, command: str | None, layout: _Dist
 
 
 def _validate_and_log(module: TrainingModule, sequences: list, kinds: list[str], run: _RunState,
-                      log: _Log | None, layout: _Dist) -> dict:
+                      log: TrainingLog | None, layout: Dist) -> dict:
     if not layout.main or not sequences:
         return run.validation
     scores = _validate(module.network, module.priors, sequences, ["none", *kinds], layout.device, module.fusion)
@@ -652,7 +438,7 @@ def _validate_and_log(module: TrainingModule, sequences: list, kinds: list[str],
     return scores
 
 
-def _metadata(config: TrainConfig, command: str | None, run: _RunState, layout: _Dist, threads: int,
+def _metadata(config: TrainConfig, command: str | None, run: _RunState, layout: Dist, threads: int,
               commit: str | None) -> dict:
     val = config.validation
     return {
@@ -671,7 +457,7 @@ def _metadata(config: TrainConfig, command: str | None, run: _RunState, layout: 
                          "stage2": config.stage2.steps * config.stage2.batch_size},
         "initial_priors": run.initial_priors,
         "wall_time_s": run.elapsed_s,
-        "hardware": _hardware(layout, threads),
+        "hardware": hardware(layout, threads),
         "git_commit": commit,  # of the code that ran (the last process, for a resumed run); "-dirty": uncommitted
         "validation": run.validation,
     }
