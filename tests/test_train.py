@@ -410,6 +410,17 @@ def test_run_writes_the_final_checkpoint_and_log(reference_run):
 
 
 @pytest.mark.slow
+def test_best_checkpoint_is_the_lowest_validation_d1_of_the_log(reference_run):
+    rows = [r for r in read_log(reference_run / "log.csv") if r["data"] == "all" and r["prior"] == "none"]
+    assert [r["step"] for r in rows] == ["4", "7"]
+    best_row = min(rows, key=lambda r: float(r["d1_all"]))
+    network, _, metadata = models.load_checkpoint(reference_run / "best.pt")
+    assert metadata["best_step"] == int(best_row["step"]) and metadata["best_d1_all"] == float(best_row["d1_all"])
+    if metadata["best_step"] == 7:  # the last step: the same network as model.pt
+        final = models.load_checkpoint(reference_run / "model.pt")[0].state_dict()
+        assert all(torch.equal(v, final[k]) for k, v in network.state_dict().items())
+
+
 def test_resume_after_sigkill_reproduces_the_run(reference_run, config_file, tmp_path):
     out = tmp_path / "killed"
     command = [sys.executable, "-m", "mipstereo", "train", "--config", str(config_file), "--out", str(out)]

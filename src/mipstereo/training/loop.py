@@ -18,6 +18,10 @@ of an ablation uses the very network the priors use, trained as long.
 ``stage2.train_network = false`` freezes the network in stage 2 (no gradient, eval mode): only the
 priors and the noise heads learn, so stage 2 cannot cost the per-frame accuracy stage 1 reached.
 
+Besides RUNDIR/model.pt (the model after the last step), RUNDIR/best.pt holds the model at the
+validation with the lowest D1-all (prior none, all validation sequences), with ``best_step`` and
+``best_d1_all`` in its metadata: a cosine schedule's last steps are not always its best.
+
 Fine-tuning: ``model.init`` names a mipstereo checkpoint or bundled model whose weights (and trained
 priors) the run starts from, e.g. the bundled model on a user's own camera data with
 ``stage1.steps = 0``.
@@ -63,6 +67,7 @@ from tqdm.auto import tqdm
 from mipstereo import models
 from mipstereo.atomic import atomic_write_text
 from mipstereo.fusion import FusionConfig, FusionParameters, network_levels
+from mipstereo.models.checkpoint import read_checkpoint
 from mipstereo.provenance import git_commit
 from mipstereo.training import run_state as checkpoints
 from mipstereo.training.config import (
@@ -253,6 +258,7 @@ class _RunState:
     initial_priors: dict = field(default_factory=dict)
     validation: dict = field(default_factory=dict)
     log: list = field(default_factory=list)
+    best_d1: float | None = None  # the lowest validation D1-all (prior none, all sequences) so far
 
 
 def _prepare_run_folder(config: TrainConfig, out: Path, resume: bool, layout: Dist) -> None:
@@ -292,9 +298,13 @@ def _resume(config: TrainConfig, out: Path, module: TrainingModule, optimizer: t
     torch.set_rng_state(state["rng"]["torch"])
     if torch.cuda.is_available() and state["rng"].get("cuda"):
         torch.cuda.set_rng_state_all(state["rng"]["cuda"])
+    best = state.get("best_d1")
+    if (out / "best.pt").exists():  # written after the checkpoint resumed from: its score is the one to beat
+        written = read_checkpoint(out / "best.pt")["metadata"].get("best_d1_all")
+        best = written if best is None or (written is not None and written < best) else best
     return _RunState(step=ckpt.step, elapsed_s=float(state["elapsed_s"]),
                      priors_initialised=bool(state["priors_initialised"]), initial_priors=state["initial_priors"],
-                     validation=state["validation"], log=list(state["log"]))
+                     validation=state["validation"], log=list(state["log"]), best_d1=best)
 
 
 def _save(config: TrainConfig, out: Path, module: TrainingModule, optimizer: torch.optim.Optimizer,
@@ -311,6 +321,7 @@ def _save(config: TrainConfig, out: Path, module: TrainingModule, optimizer: tor
         "priors_initialised": run.priors_initialised,
         "initial_priors": run.initial_priors,
         "validation": run.validation,
+        "best_d1": run.best_d1,
         "config": config_to_dict(config),
     }
     priors = {kind: p.to_dict() for kind, p in module.priors.items()}
@@ -404,6 +415,8 @@ def _train(config: TrainConfig, resume: bool, command: str | None, layout: Dist)
             if (every and run.step % every == 0) or run.step == total:
                 run.validation = _validate_and_log(module, val_sequences, kinds if stage == 2 else [], run, log,
                                                    layout)
+                if layout.main:
+                    _keep_best(config, command, run, module, layout, threads, commit)
             if run.step % config.checkpoint_every == 0 or run.step == total:
                 if layout.main:
                     _save(config, out, module, optimizer, run)
@@ -436,6 +449,19 @@ def _validate_and_log(module: TrainingModule, sequences: list, kinds: list[str],
             log.add(step=run.step, stage="val", prior=kind, data=group, d1_all=values["d1_all"], epe=values["epe"],
                     seconds=run.elapsed_s)
     return scores
+
+
+def _keep_best(config: TrainConfig, command: str | None, run: _RunState, module: TrainingModule, layout: Dist,
+               threads: int, commit: str | None) -> None:
+    """RUNDIR/best.pt: the model at the validation with the lowest D1-all (prior none, all validation
+    sequences) so far, so that a run whose last steps get worse still has its best network."""
+    d1 = run.validation.get("none", {}).get("all", {}).get("d1_all") if run.validation else None
+    if d1 is None or (run.best_d1 is not None and d1 >= run.best_d1):
+        return
+    run.best_d1 = d1
+    metadata = {**_metadata(config, command, run, layout, threads, commit), "best_step": run.step, "best_d1_all": d1}
+    models.save_checkpoint(Path(config.out) / "best.pt", module.network,
+                           priors={kind: p.to_dict() for kind, p in module.priors.items()}, metadata=metadata)
 
 
 def _metadata(config: TrainConfig, command: str | None, run: _RunState, layout: Dist, threads: int,
