@@ -16,8 +16,9 @@
   photographs and procedural textures, flying in front of a far textured wall, half of them moving
   on their own (rigid motions the gyro cannot explain); disparity from a few px (the wall) up to
   about a quarter of the width; a drifting, panning camera with a wider (0.25 m) baseline.
-* ``flying-near``: ``flying`` with the wall 1.1-6 m away (log-uniform), so the background itself
-  spans 2-12 % of the width in disparity, as a close-up (a table-top scene, a Middlebury pair) has:
+* ``flying-near``: ``flying`` with the wall 1.1-6 m away (log-uniform) and always a natural
+  photograph, so the background itself spans 2-12 % of the width in disparity, as a close-up (a
+  table-top scene, a Middlebury pair) has:
   ``flying``'s wall sits at 1-2 %, so it teaches nothing about large disparities over wide areas.
 
 Every room, street and courtyard holds texture-less surfaces (plain paint, car bodies) and
@@ -441,7 +442,10 @@ def flying_world(rng: np.random.Generator, duration_s: float, near_wall: bool = 
     wall = np.array([[-2.0, -1.3, 0.0], [2.0, -1.3, 0.0], [2.0, 1.3, 0.0], [-2.0, 1.3, 0.0]]) * wall_z
     wall = wall @ tilt.T + [0.0, 0.0, wall_z]
     wall_tint = np.asarray(_tint(rng, 0.3))
-    planes: list[Plane] = polygon(wall, _flying_texture(rng), TEXTURE_SIZE / (wall_z * rng.uniform(0.25, 0.8)),
+    # a near wall is always a photograph: a plain one would be a wide area at a large disparity that
+    # can only be guessed (part D of the default model learned to over-estimate such areas)
+    texture = str(rng.choice(NATURAL)) if near_wall else _flying_texture(rng)
+    planes: list[Plane] = polygon(wall, texture, TEXTURE_SIZE / (wall_z * rng.uniform(0.25, 0.8)),
                                   lambert_gain(tilt[:, 2], light, ambient, wall_tint, two_sided=True),
                                   _offsets(rng))
     motions = []
