@@ -203,7 +203,7 @@ def _init_priors(module: TrainingModule, stream: SampleStream, config: TrainConf
             for kind in from_latents:
                 start = prior_from_latents(kind, second_moment, batch.inputs[kind], config.stage2.lengthscale_spacings)
                 module.priors[kind].priors[name].load_state_dict(start.state_dict())
-    return {kind: params.to_dict() for kind, params in module.priors.items()}
+    return module.prior_dicts()
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -324,9 +324,8 @@ def _save(config: TrainConfig, out: Path, module: TrainingModule, optimizer: tor
         "best_d1": run.best_d1,
         "config": config_to_dict(config),
     }
-    priors = {kind: p.to_dict() for kind, p in module.priors.items()}
     stage = _stage_of(config, run.step - 1)[0]  # of the last completed step
-    checkpoints.write_checkpoint(out / "checkpoints", module.network, priors, {"stage": stage}, state,
+    checkpoints.write_checkpoint(out / "checkpoints", module.network, module.prior_dicts(), {"stage": stage}, state,
                                  keep=config.keep_checkpoints)
 
 
@@ -431,9 +430,8 @@ def _train(config: TrainConfig, resume: bool, command: str | None, layout: Dist)
             log.close()
     final = out / "model.pt"
     if layout.main:
-        priors = {kind: p.to_dict() for kind, p in module.priors.items()}
         metadata = _metadata(config, command, run, layout, threads, commit)
-        models.save_checkpoint(final, module.network, priors=priors, metadata=metadata)
+        models.save_checkpoint(final, module.network, priors=module.prior_dicts(), metadata=metadata)
     if layout.active:
         dist.barrier()
     return final
@@ -460,8 +458,7 @@ def _keep_best(config: TrainConfig, command: str | None, run: _RunState, module:
         return
     run.best_d1 = d1
     metadata = {**_metadata(config, command, run, layout, threads, commit), "best_step": run.step, "best_d1_all": d1}
-    models.save_checkpoint(Path(config.out) / "best.pt", module.network,
-                           priors={kind: p.to_dict() for kind, p in module.priors.items()}, metadata=metadata)
+    models.save_checkpoint(Path(config.out) / "best.pt", module.network, priors=module.prior_dicts(), metadata=metadata)
 
 
 def _metadata(config: TrainConfig, command: str | None, run: _RunState, layout: Dist, threads: int,

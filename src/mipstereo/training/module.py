@@ -35,6 +35,10 @@ class TrainingModule(nn.Module):
         self.weights = tuple(weights) if weights is not None else None
         self.max_disparity = getattr(network, "maxdisp", None)
 
+    def prior_dicts(self) -> dict[str, dict]:
+        """Every trained prior kind's fusion parameters as plain dicts, as a checkpoint stores them."""
+        return {kind: p.to_dict() for kind, p in self.priors.items()}
+
     def forward(self, left: Tensor, right: Tensor, disparity: Tensor, inputs: list[np.ndarray] | None,
                 prior: str, rotations: list | None = None, intrinsics: list | None = None) -> Tensor:
         """left, right [b, F, 3, h, w]; disparity [b, F, h, w] px; inputs: per-sample kernel inputs
