@@ -7,6 +7,7 @@ import torch
 from models_testing import DISPNETC_SIZE, DISPNETC_TINY, stereo_pair, tiny_dispnetc
 
 from mipstereo.models import DISPNETC_MULTISCALE_WEIGHTS, DispNetC, correlation1d
+from mipstereo.models.blocks import imagenet_normalize
 
 
 def naive_correlation(left: torch.Tensor, right: torch.Tensor, d: int) -> torch.Tensor:
@@ -113,6 +114,31 @@ def test_width_multiplier_scales_channels_and_config_rebuilds():
     assert {k: v.shape for k, v in rebuilt.state_dict().items()} == {
         k: v.shape for k, v in small.state_dict().items()
     }
+
+
+def test_the_correlation_skip_is_the_correlation_of_the_conv2_features_read_at_iconv2():
+    """With ``correlation_skip`` the decoder's 1/4-resolution input holds LeakyReLU(corr(conv2_L, conv2_R)),
+    checked against the naive Correlation1D loop; iconv2 reads 2d + 1 more channels, nothing else changes."""
+    torch.manual_seed(0)
+    plain, grown = DispNetC(**DISPNETC_TINY), DispNetC(**DISPNETC_TINY, correlation_skip=True)
+    d = DISPNETC_TINY["max_displacement"]
+    assert grown.config == {**plain.config, "correlation_skip": True} and "correlation_skip" not in plain.config
+    assert grown.iconv2[0].in_channels == plain.iconv2[0].in_channels + 2 * d + 1
+    assert {k for k, v in grown.state_dict().items() if v.shape != plain.state_dict()[k].shape} == {"iconv2.0.weight"}
+    left, right = stereo_pair(DISPNETC_SIZE, batch=1)
+    with torch.no_grad():
+        _, skips = grown.encode(left, right)
+        features = grown.conv2(grown.conv1(imagenet_normalize(torch.cat([left, right]))))
+        expected = torch.nn.functional.leaky_relu(naive_correlation(features[:1], features[1:], d), 0.1)
+        torch.testing.assert_close(skips["corr"], expected, atol=1e-6, rtol=1e-5)
+        assert "corr" not in grown.fusion_levels  # decoded per frame, not fused
+        latent, _ = grown.encode(left, right)
+        changed = grown.decode(latent, {**skips, "corr": torch.zeros_like(skips["corr"])})
+        assert not torch.equal(changed, grown.decode(latent, skips))  # the decoder reads it
+    with pytest.raises(ValueError, match="skip 'corr'"):
+        grown.decode(latent, {k: v for k, v in skips.items() if k != "corr"})
+    with pytest.raises(ValueError, match="correlation_skip must be true or false"):
+        DispNetC(correlation_skip=1)
 
 
 def test_bad_inputs_raise_value_errors_saying_what_was_expected():

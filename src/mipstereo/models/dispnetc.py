@@ -33,6 +33,13 @@ Conventions (ours where the table is silent):
 - the input is normalised with the ImageNet mean and std;
 - ``width`` scales every channel count (rounded, at least 8); ``width=1`` is the paper's network.
 
+``correlation_skip`` (ours, off by default, so the paper's network and earlier checkpoints are
+unchanged): the correlation volume (after its LeakyReLU) is also a skip of the decoder at 1/4
+resolution, concatenated after ``conv2`` at ``iconv2``. The contracting path blurs thin structures
+out of the matching evidence (a leaf at 40 px disparity that the correlation's peak finds is gone at
+1/64); this lets the decoder read the peak where it refines. It is not a fusion level: the fused
+levels are the same, the volume is decoded per frame.
+
 Training: ``decode(..., multiscale=True)`` returns the full-resolution output followed by pr2 ...
 pr6 (1/4 ... 1/64 resolution), all in pixels of the input resolution, with loss weights
 :data:`DISPNETC_MULTISCALE_WEIGHTS`.
@@ -57,6 +64,7 @@ DISPNETC_MULTISCALE_WEIGHTS = (0.32, 0.16, 0.08, 0.04, 0.02, 0.01)
 
 # decoder scale -> the encoder skip concatenated at that scale
 _SKIP_OF_SCALE = {5: "conv5b", 4: "conv4b", 3: "conv3b", 2: "conv2", 1: "conv1"}
+CORRELATION_SKIP = "corr"  # the extra skip of scale 2 when ``correlation_skip`` is on
 
 
 def correlation1d(left: Tensor, right: Tensor, max_displacement: int) -> Tensor:
@@ -112,6 +120,9 @@ class DispNetC(nn.Module):
     width: channel multiplier (1.0 = paper size; e.g. 0.25 trains on a CPU).
     max_displacement: d of the correlation layer in px at 1/4 resolution (D = 2d + 1 channels);
         the paper's 40 covers disparities up to 160 px at full resolution.
+    correlation_skip: also feed the correlation volume to the decoder at 1/4 resolution (see the
+        module docstring). ``config`` holds the key only when it is on, so that the configs of
+        networks without it (and of their checkpoints) stay as they were.
     """
 
     name = "dispnetc"
@@ -120,7 +131,7 @@ class DispNetC(nn.Module):
     # the tensors fusion may fuse, latent first, with their stride in input pixels
     fusion_levels = {"conv6b": 64, "conv5b": 32, "conv4b": 16, "conv3b": 8, "conv2": 4, "conv1": 2}
 
-    def __init__(self, width: float = 1.0, max_displacement: int = 40):
+    def __init__(self, width: float = 1.0, max_displacement: int = 40, correlation_skip: bool = False):
         super().__init__()
         if (
             isinstance(max_displacement, bool)
@@ -128,8 +139,13 @@ class DispNetC(nn.Module):
             or max_displacement < 0
         ):
             raise ValueError(f"dispnetc: max_displacement must be an integer >= 0, got {max_displacement!r}")
+        if not isinstance(correlation_skip, bool):
+            raise ValueError(f"dispnetc: correlation_skip must be true or false, got {correlation_skip!r}")
         self.config = {"width": float(width), "max_displacement": int(max_displacement)}
+        if correlation_skip:
+            self.config["correlation_skip"] = True
         self.max_displacement = int(max_displacement)
+        self.correlation_skip = correlation_skip
 
         def ch(n: int) -> int:
             return scale_channels(n, width)
@@ -163,10 +179,16 @@ class DispNetC(nn.Module):
         for scale, paper_channels in zip((5, 4, 3, 2, 1), (512, 256, 128, 64, 32), strict=True):
             out = ch(paper_channels)
             self.add_module(f"upconv{scale}", _upconv(previous, out))
-            self.add_module(f"iconv{scale}", _conv(out + 1 + c[_SKIP_OF_SCALE[scale]], out, 3))
+            skip = c[_SKIP_OF_SCALE[scale]] + (self.correlation_channels if scale == 2 and correlation_skip else 0)
+            self.add_module(f"iconv{scale}", _conv(out + 1 + skip, out, 3))
             self.add_module(f"pr{scale}", nn.Conv2d(out, 1, 3, padding=1))
             previous = out
         self._init_weights()
+
+    @property
+    def correlation_channels(self) -> int:
+        """D = 2d + 1, the channels of the correlation volume."""
+        return 2 * self.max_displacement + 1
 
     def _init_weights(self) -> None:
         # MSRA initialisation for leaky-ReLU networks, as FlowNet/DispNet.
@@ -179,7 +201,8 @@ class DispNetC(nn.Module):
         """Images [B, 3, H, W] in [0, 1] -> latent conv6b [B, C6, H/64, W/64] and the decoder's skips.
 
         skips: ``conv1`` [B, C1, H/2, W/2] and ``conv2`` [B, C2, H/4, W/4] of the left image,
-        ``conv3b`` (1/8), ``conv4b`` (1/16), ``conv5b`` (1/32).
+        ``conv3b`` (1/8), ``conv4b`` (1/16), ``conv5b`` (1/32); with ``correlation_skip`` also
+        ``corr`` [B, 2d + 1, H/4, W/4], the correlation volume.
         """
         check_stereo_pair(left, right, self.size_multiple, self.name)
         batch = left.shape[0]
@@ -201,6 +224,8 @@ class DispNetC(nn.Module):
             "conv4b": conv4b,
             "conv5b": conv5b,
         }
+        if self.correlation_skip:
+            skips[CORRELATION_SKIP] = corr
         return latent, skips
 
     def decode(
@@ -212,7 +237,10 @@ class DispNetC(nn.Module):
         x = latent
         for scale in (5, 4, 3, 2, 1):
             x = getattr(self, f"upconv{scale}")(x)
-            x = torch.cat([x, _upsample_disparity(predictions[-1]), skips[_SKIP_OF_SCALE[scale]]], dim=1)
+            parts = [x, _upsample_disparity(predictions[-1]), skips[_SKIP_OF_SCALE[scale]]]
+            if scale == 2 and self.correlation_skip:
+                parts.append(skips[CORRELATION_SKIP])
+            x = torch.cat(parts, dim=1)
             x = getattr(self, f"iconv{scale}")(x)
             predictions.append(getattr(self, f"pr{scale}")(x))
         disparity = _upsample_disparity(predictions[-1])[:, 0]
@@ -233,9 +261,11 @@ class DispNetC(nn.Module):
                 f"dispnetc.decode: expected latent [B, {self.channels['conv6b']}, h, w], got {got}"
             )
         batch, _, height, width = latent.shape
-        for scale, key in _SKIP_OF_SCALE.items():
-            factor = 2 ** (6 - scale)
-            expected = (batch, self.channels[key], height * factor, width * factor)
+        expected_skips = {key: (self.channels[key], 2 ** (6 - scale)) for scale, key in _SKIP_OF_SCALE.items()}
+        if self.correlation_skip:
+            expected_skips[CORRELATION_SKIP] = (self.correlation_channels, 16)
+        for key, (channels, factor) in expected_skips.items():
+            expected = (batch, channels, height * factor, width * factor)
             skip = skips.get(key) if isinstance(skips, Mapping) else None
             if skip is None or tuple(skip.shape) != expected:
                 got = tuple(skip.shape) if isinstance(skip, Tensor) else "nothing"
