@@ -27,7 +27,7 @@ from mipstereo.training import TRAIN_SEED_START, VALIDATION_SEED_START, Training
 from mipstereo.training import run_state as ckpt
 from mipstereo.training.config import config_from_dict, config_to_dict, dump_toml
 from mipstereo.training.data import SampleStream, scene_seed
-from mipstereo.training.loop import _initial_priors
+from mipstereo.training.loop import _build_network, _initial_priors
 from mipstereo.training.losses import downsample_ground_truth, multiscale_loss
 from train_fixtures import SIZE, cli, read_log, shifted_sequence, toml_config, write_sequences
 
@@ -105,6 +105,9 @@ def _assert_same_curve(rows, reference, rtol: float) -> None:
     ("[data]\nzoom_max = 0.5\n", r"bad\.toml: data\.zoom_max must be in \[1, 4\], got 0\.5"),
     ("[stage2]\ntrain_network = false\npriors = ['none', 'gyro']\n",
      r"bad\.toml: stage2\.priors cannot hold 'none' with stage2\.train_network = false"),
+    ("[model]\nname = 'psmnet'\ncorrelation_skip = true\n",
+     r"bad\.toml: model\.correlation_skip is a dispnetc option; model\.name is 'psmnet'"),
+    ("[model]\ncorrelation_skip = 1\n", r"bad\.toml: model\.correlation_skip must be true or false, got 1"),
     ("[stage1\n", r"bad\.toml: not valid TOML"),
 ])
 def test_a_bad_config_names_the_file_the_key_and_what_was_expected(tmp_path, text, message):
@@ -498,6 +501,25 @@ def test_fine_tuning_starts_from_the_checkpoint_and_its_priors(reference_run, co
     assert priors["time"] == metadata["initial_priors"]["time"]  # only gyro's step ran
     with pytest.raises(ValueError, match=r"model.init .* is a dispnetc .* but \[model\] builds"):
         train(load_config(config_file, [f"out='{tmp_path / 'x'}'", f"model.init='{start}'", "model.width=0.25"]))
+
+
+@pytest.mark.parametrize("grow", [["model.max_displacement=6"], ["model.correlation_skip=true"],
+                                  ["model.max_displacement=6", "model.correlation_skip=true"]])
+def test_a_grown_network_starts_as_the_function_of_model_init(reference_run, config_file, tmp_path, grow):
+    """A wider correlation and/or the correlation skip: the new weights start at zero, so the grown network
+    computes model.init's disparities (the checkpoint's own network is the reference) and then trains."""
+    start = reference_run / "model.pt"
+    config = load_config(config_file, [f"out='{tmp_path / 'grown'}'", f"model.init='{start}'", *grow])
+    grown, priors = _build_network(config)
+    reference = models.load_checkpoint(start)[0]
+    assert priors == priors_of(start) and grown.config != reference.config
+    generator = torch.Generator().manual_seed(1)
+    left, right = (torch.rand(2, 3, 64, 128, generator=generator) for _ in range(2))
+    with torch.no_grad():
+        torch.testing.assert_close(grown.eval()(left, right), reference.eval()(left, right), atol=1e-5, rtol=1e-5)
+    shrink = load_config(config_file, [f"out='{tmp_path / 'x'}'", "model.max_displacement=2", f"model.init='{start}'"])
+    with pytest.raises(ValueError, match="only dispnetc's max_displacement may grow"):
+        _build_network(shrink)
 
 
 def test_a_frozen_network_keeps_its_weights_while_stage2_trains_the_priors(reference_run, config_file, tmp_path):

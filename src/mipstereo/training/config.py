@@ -62,6 +62,7 @@ class ModelConfig:
     name: str = "dispnetc"  # the paper's cheaper architecture; "psmnet" works too (batch norm: see loop.py)
     width: float = 0.25  # channel multiplier: 2.8 M parameters at 0.25, trainable on a 2-core CPU
     max_displacement: int = 40  # dispnetc only: correlation range at 1/4 res, 40 -> 160 px (paper)
+    correlation_skip: bool = False  # dispnetc only: the decoder also reads the correlation at 1/4 res (ours)
     maxdisp: int = 192  # psmnet only: disparity levels, the official value
     spp_pool_sizes: list[int] = field(default_factory=lambda: [64, 32, 16, 8])  # psmnet only: official
     init: str = ""  # a mipstereo checkpoint or bundled model to fine-tune (weights and priors); "" = from scratch
@@ -69,7 +70,8 @@ class ModelConfig:
     def build_kwargs(self) -> dict[str, Any]:
         """The keyword arguments of ``models.build`` for this architecture."""
         if self.name == "dispnetc":
-            return {"width": self.width, "max_displacement": self.max_displacement}
+            return {"width": self.width, "max_displacement": self.max_displacement,
+                    "correlation_skip": self.correlation_skip}
         if self.name == "psmnet":
             return {"maxdisp": self.maxdisp, "width": self.width, "spp_pool_sizes": list(self.spp_pool_sizes)}
         return {"width": self.width}
@@ -327,6 +329,8 @@ def check_config(config: TrainConfig, source: str = "<config>") -> None:
         fail("device", f"must be auto, cpu or cuda[:N], got {config.device!r}")
     if config.threads < 0:
         fail("threads", f"must be >= 0, got {config.threads}")
+    if config.model.correlation_skip and config.model.name != "dispnetc":
+        fail("model.correlation_skip", f"is a dispnetc option; model.name is {config.model.name!r}")
     data = config.data
     if data.source not in ("synthetic", "folders"):
         fail("data.source", f"must be 'synthetic' or 'folders', got {data.source!r}")

@@ -150,23 +150,31 @@ def _build_network(config: TrainConfig) -> tuple[nn.Module, dict[str, dict]]:
     if not config.model.init:
         return network, {}
     start = models.load(config.model.init)
-    if start.name != network.name or (start.config != network.config and not _widens_correlation(start, network)):
+    if start.name != network.name or (start.config != network.config and not _grows(start, network)):
         raise ValueError(f"model.init {config.model.init!r} is a {start.name} {start.config}, but [model] builds a "
                          f"{network.name} {network.config}; make [model] match it (only dispnetc's "
-                         "max_displacement may grow)")
+                         "max_displacement may grow and its correlation_skip be switched on)")
     state = start.state_dict()
-    if start.config != network.config:
+    if start.config["max_displacement"] != network.config["max_displacement"]:
         state = widen_correlation(state, start.max_displacement, network.max_displacement)
+    if network.config.get("correlation_skip") and not start.config.get("correlation_skip"):
+        state = add_correlation_skip(state, network.correlation_channels)
     network.load_state_dict(state)
     return network, dict(getattr(start, "priors", {}) or {})
 
 
-def _widens_correlation(start: nn.Module, network: nn.Module) -> bool:
+def _grows(start: nn.Module, network: nn.Module) -> bool:
+    """Whether ``network`` is ``start`` (a dispnetc) grown: a wider correlation and/or the correlation skip."""
     if start.name != "dispnetc":
         return False
-    same = {k: v for k, v in start.config.items() if k != "max_displacement"}
-    return same == {k: v for k, v in network.config.items() if k != "max_displacement"} and (
-        network.config["max_displacement"] > start.config["max_displacement"])
+    grown = ("max_displacement", "correlation_skip")
+    same = {k: v for k, v in start.config.items() if k not in grown}
+    old, new = start.config, network.config
+    widens = new["max_displacement"] > old["max_displacement"]
+    return same == {k: v for k, v in new.items() if k not in grown} and (
+        new["max_displacement"] >= old["max_displacement"]
+        and new.get("correlation_skip", False) >= old.get("correlation_skip", False)
+        and not (widens and old.get("correlation_skip", False)))
 
 
 def widen_correlation(state: dict[str, Tensor], old: int, new: int) -> dict[str, Tensor]:
@@ -174,7 +182,8 @@ def widen_correlation(state: dict[str, Tensor], old: int, new: int) -> dict[str,
 
     ``conv3a`` reads [redir channels, correlation channels -d..d]; the channels of the displacements
     the old network had keep their weights, the new ones start at zero, so the widened network computes
-    exactly the old function until training moves them.
+    exactly the old function until training moves them. (A network with the correlation skip is not
+    widened here: its ``iconv2`` reads the volume too.)
     """
     weight = state["conv3a.0.weight"]
     redir = weight.shape[1] - (2 * old + 1)
@@ -182,6 +191,15 @@ def widen_correlation(state: dict[str, Tensor], old: int, new: int) -> dict[str,
     out[:, :redir] = weight[:, :redir]
     out[:, redir + new - old: redir + new + old + 1] = weight[:, redir:]
     return {**state, "conv3a.0.weight": out}
+
+
+def add_correlation_skip(state: dict[str, Tensor], correlation_channels: int) -> dict[str, Tensor]:
+    """DispNetC weights with the correlation skip switched on: ``iconv2`` reads ``correlation_channels``
+    more input channels (after ``conv2``), whose weights start at zero, so the grown network computes
+    exactly the old function until training moves them."""
+    weight = state["iconv2.0.weight"]
+    extra = torch.zeros(weight.shape[0], correlation_channels, *weight.shape[2:], dtype=weight.dtype)
+    return {**state, "iconv2.0.weight": torch.cat([weight, extra], dim=1)}
 
 
 @torch.no_grad()
