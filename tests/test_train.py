@@ -450,7 +450,11 @@ def test_two_process_torchrun_matches_one_process(reference_run, config_file, tm
     result = subprocess.run(command, capture_output=True, text=True, timeout=300, env=env, check=False)
     assert result.returncode == 0, result.stdout + result.stderr
     _assert_same_curve(read_log(out / "log.csv"), read_log(reference_run / "log.csv"), rtol=1e-4)
-    _assert_same_weights(out / "model.pt", reference_run / "model.pt", atol=1e-5)
+    # gloo sums the two halves' gradients in another order than one process's batch; Adam divides by
+    # sqrt(v), so where a gradient is near zero the float32 rounding moves a weight by a visible fraction
+    # of one step (lr 1e-3): 1.5e-5 seen on an AMD EPYC VM. 5e-5 is 5 % of a step; a process that skipped
+    # the reduction (half the batch) would be off by about a whole step.
+    _assert_same_weights(out / "model.pt", reference_run / "model.pt", atol=5e-5)
     assert models.load_checkpoint(out / "model.pt")[2]["hardware"]["processes"] == 2
 
 
