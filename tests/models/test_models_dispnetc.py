@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 from models_testing import DISPNETC_SIZE, DISPNETC_TINY, stereo_pair, tiny_dispnetc
+from sklearn.metrics.pairwise import cosine_similarity
 
 from mipstereo.models import DISPNETC_MULTISCALE_WEIGHTS, DispNetC, correlation1d
 from mipstereo.models.blocks import imagenet_normalize
@@ -116,9 +118,10 @@ def test_width_multiplier_scales_channels_and_config_rebuilds():
     }
 
 
-def test_the_correlation_skip_is_the_correlation_of_the_conv2_features_read_at_iconv2():
-    """With ``correlation_skip`` the decoder's 1/4-resolution input holds LeakyReLU(corr(conv2_L, conv2_R)),
-    checked against the naive Correlation1D loop; iconv2 reads 2d + 1 more channels, nothing else changes."""
+def test_the_correlation_skip_is_the_cosine_correlation_of_the_conv2_features_read_at_iconv2():
+    """With ``correlation_skip`` the decoder's 1/4-resolution input holds the cosine of the conv2 features of
+    left x and right x + k - d (scikit-learn's cosine_similarity per row, 0 outside the image); iconv2 reads
+    2d + 1 more channels, nothing else changes."""
     torch.manual_seed(0)
     plain, grown = DispNetC(**DISPNETC_TINY), DispNetC(**DISPNETC_TINY, correlation_skip=True)
     d = DISPNETC_TINY["max_displacement"]
@@ -128,9 +131,16 @@ def test_the_correlation_skip_is_the_correlation_of_the_conv2_features_read_at_i
     left, right = stereo_pair(DISPNETC_SIZE, batch=1)
     with torch.no_grad():
         _, skips = grown.encode(left, right)
-        features = grown.conv2(grown.conv1(imagenet_normalize(torch.cat([left, right]))))
-        expected = torch.nn.functional.leaky_relu(naive_correlation(features[:1], features[1:], d), 0.1)
-        torch.testing.assert_close(skips["corr"], expected, atol=1e-6, rtol=1e-5)
+        features = grown.conv2(grown.conv1(imagenet_normalize(torch.cat([left, right])))).double().numpy()
+    expected = np.zeros(skips["corr"].shape)
+    for y in range(features.shape[2]):
+        cosine = cosine_similarity(features[0, :, y].T, features[1, :, y].T)  # [x_left, x_right]
+        for k in range(2 * d + 1):
+            for x in range(features.shape[3]):
+                if 0 <= x + k - d < features.shape[3]:
+                    expected[0, k, y, x] = cosine[x, x + k - d]
+    np.testing.assert_allclose(skips["corr"].numpy(), expected, atol=1e-5)
+    with torch.no_grad():
         assert "corr" not in grown.fusion_levels  # decoded per frame, not fused
         latent, _ = grown.encode(left, right)
         changed = grown.decode(latent, {**skips, "corr": torch.zeros_like(skips["corr"])})

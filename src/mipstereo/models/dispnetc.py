@@ -34,11 +34,13 @@ Conventions (ours where the table is silent):
 - ``width`` scales every channel count (rounded, at least 8); ``width=1`` is the paper's network.
 
 ``correlation_skip`` (ours, off by default, so the paper's network and earlier checkpoints are
-unchanged): the correlation volume (after its LeakyReLU) is also a skip of the decoder at 1/4
-resolution, concatenated after ``conv2`` at ``iconv2``. The contracting path blurs thin structures
-out of the matching evidence (a leaf at 40 px disparity that the correlation's peak finds is gone at
-1/64); this lets the decoder read the peak where it refines. It is not a fusion level: the fused
-levels are the same, the volume is decoded per frame.
+unchanged): the decoder also reads, at ``iconv2`` after ``conv2``, the *cosine* correlation of the
+two ``conv2`` maps over the same displacements (features normalised to unit length per pixel, so
+each channel is a cosine in [-1, 1] whatever the texture's contrast; the raw volume that ``conv3a``
+reads is ~0.03 in size, too small for new zero-initialised weights to learn from in a fine-tune).
+The contracting path blurs thin structures out of the matching evidence (a leaf at 40 px disparity
+that the correlation's peak finds is gone at 1/64); this lets the decoder read the peak where it
+refines. It is not a fusion level: the fused levels are the same, the volume is decoded per frame.
 
 Training: ``decode(..., multiscale=True)`` returns the full-resolution output followed by pr2 ...
 pr6 (1/4 ... 1/64 resolution), all in pixels of the input resolution, with loss weights
@@ -202,7 +204,7 @@ class DispNetC(nn.Module):
 
         skips: ``conv1`` [B, C1, H/2, W/2] and ``conv2`` [B, C2, H/4, W/4] of the left image,
         ``conv3b`` (1/8), ``conv4b`` (1/16), ``conv5b`` (1/32); with ``correlation_skip`` also
-        ``corr`` [B, 2d + 1, H/4, W/4], the correlation volume.
+        ``corr`` [B, 2d + 1, H/4, W/4], the cosine correlation volume (0 outside the image).
         """
         check_stereo_pair(left, right, self.size_multiple, self.name)
         batch = left.shape[0]
@@ -225,7 +227,8 @@ class DispNetC(nn.Module):
             "conv5b": conv5b,
         }
         if self.correlation_skip:
-            skips[CORRELATION_SKIP] = corr
+            unit_left, unit_right = F.normalize(conv2_left, dim=1), F.normalize(conv2_right, dim=1)
+            skips[CORRELATION_SKIP] = correlation1d(unit_left, unit_right, self.max_displacement) * conv2.shape[1]
         return latent, skips
 
     def decode(
