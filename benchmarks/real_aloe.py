@@ -11,6 +11,9 @@ SGBM's best case).
 
     PYTHONPATH=src OMP_NUM_THREADS=1 python benchmarks/real_aloe.py --model dispnetc-small-synthetic \
         --scales 0.25,0.5 --steps 300 --threads 1
+
+``--figure PATH`` also draws, per scale, the left image, the GT and each method's disparity (one
+colour scale per row, the GT's range) above their KITTI error maps. ``--steps 0`` skips adaptation.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mipstereo import metrics, models
+from mipstereo import metrics, models, viz
 from mipstereo.adapt import AdaptConfig, adapt
 from mipstereo.baselines import sgbm as run_sgbm
 from mipstereo.data import middlebury
@@ -69,33 +72,51 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=AdaptConfig().steps)
     parser.add_argument("--lr", type=float, default=AdaptConfig().lr)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--figure", type=Path, help="also write a PNG of the disparities and error maps")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     print(f"# Aloe before/after adapt — {machine()}; model {args.model}; adapt {args.steps} steps, lr {args.lr:g}")
     print("| scale | crop | GT range px | SGBM D1 % | SGBM EPE | SGBM fit-range D1 % | SGBM fit-range EPE | model D1 % "
           "| model EPE | adapted D1 % | adapted EPE | D1 change | adapt s |")
     print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    rows: dict[str, list[np.ndarray]] = {}
     for scale in (float(s) for s in args.scales.split(",")):
         model = models.load(args.model)
         seq = centre_crop(middlebury.load(args.root, scale=scale), int(model.size_multiple))
         gt = np.asarray(seq.disparity)
         known = gt[gt > 0]
-        sgbm = score(run_sgbm(seq.left, seq.right), gt)
-        sgbm_fit = score(run_sgbm(seq.left, seq.right, max_disparity=int(np.ceil(known.max() / 16) * 16)), gt)
-        before = score(predict(model, seq), gt)
-        blind = replace(seq, disparity=None)  # adapt never sees the GT
-        start = time.perf_counter()
-        with tempfile.TemporaryDirectory() as tmp:
-            adapt(model, [blind], Path(tmp) / "adapted.pt", AdaptConfig(steps=args.steps, lr=args.lr),
-                  base_name=args.model, progress=False)
-            adapted = models.load(Path(tmp) / "adapted.pt")
-        seconds = time.perf_counter() - start
-        after = score(predict(adapted, seq), gt)
+        sgbm_fit_map = run_sgbm(seq.left, seq.right, max_disparity=int(np.ceil(known.max() / 16) * 16))
+        sgbm, sgbm_fit = score(run_sgbm(seq.left, seq.right), gt), score(sgbm_fit_map, gt)
+        model_map = predict(model, seq)
+        before = score(model_map, gt)
+        adapted_map, seconds = model_map, 0.0
+        if args.steps > 0:
+            blind = replace(seq, disparity=None)  # adapt never sees the GT
+            start = time.perf_counter()
+            with tempfile.TemporaryDirectory() as tmp:
+                adapt(model, [blind], Path(tmp) / "adapted.pt", AdaptConfig(steps=args.steps, lr=args.lr),
+                      base_name=args.model, progress=False)
+                adapted = models.load(Path(tmp) / "adapted.pt")
+            seconds = time.perf_counter() - start
+            adapted_map = predict(adapted, seq)
+        after = score(adapted_map, gt)
         change = 100 * (after[0] - before[0]) / before[0]
         cells = [f"{scale:g}", f"{seq.size[0]}x{seq.size[1]}", f"{known.min():.1f}-{known.max():.1f}",
                  *(f"{d1:.1f} | {epe:.2f}" for d1, epe in (sgbm, sgbm_fit, before, after)),
                  f"{change:+.0f} %", f"{seconds:.0f}"]
+        maps = {"SGBM (fitted range)": sgbm_fit_map[0], "model": model_map[0]}
+        if args.steps > 0:
+            maps["adapted"] = adapted_map[0]
+        top = float(known.max())
+        rows[f"1/{1 / scale:g}: disparity"] = [np.asarray(seq.left)[0], viz.disparity_to_color(gt[0], top),
+                                               *(viz.disparity_to_color(m, top) for m in maps.values())]
+        rows[f"1/{1 / scale:g}: D1 errors"] = [np.asarray(seq.left)[0], viz.disparity_to_color(gt[0], top),
+                                               *(viz.error_to_color(m, gt[0]) for m in maps.values())]
+        titles = ["left", "GT", *maps]
         print("| " + " | ".join(cells) + " |", flush=True)
+    if args.figure:
+        viz.frame_strip(rows, args.figure, column_titles=titles, title=f"Aloe, {args.model}")
+        print(f"figure: {args.figure}")
 
 
 if __name__ == "__main__":
