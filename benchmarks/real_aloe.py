@@ -80,7 +80,11 @@ def main() -> None:
           "| model EPE | adapted D1 % | adapted EPE | D1 change | adapt s |")
     print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     rows: dict[str, list[np.ndarray]] = {}
-    for scale in (float(s) for s in args.scales.split(",")):
+    titles: list[str] = []
+    scales = [float(s) for s in args.scales.split(",") if s.strip()]
+    if not scales:
+        parser.error("--scales needs at least one scale, e.g. 0.25,0.5")
+    for scale in scales:
         model = models.load(args.model)
         seq = centre_crop(middlebury.load(args.root, scale=scale), int(model.size_multiple))
         gt = np.asarray(seq.disparity)
@@ -89,7 +93,7 @@ def main() -> None:
         sgbm, sgbm_fit = score(run_sgbm(seq.left, seq.right), gt), score(sgbm_fit_map, gt)
         model_map = predict(model, seq)
         before = score(model_map, gt)
-        adapted_map, seconds = model_map, 0.0
+        adapted_map, seconds = None, 0.0
         if args.steps > 0:
             blind = replace(seq, disparity=None)  # adapt never sees the GT
             start = time.perf_counter()
@@ -99,11 +103,14 @@ def main() -> None:
                 adapted = models.load(Path(tmp) / "adapted.pt")
             seconds = time.perf_counter() - start
             adapted_map = predict(adapted, seq)
-        after = score(adapted_map, gt)
-        change = 100 * (after[0] - before[0]) / before[0]
         cells = [f"{scale:g}", f"{seq.size[0]}x{seq.size[1]}", f"{known.min():.1f}-{known.max():.1f}",
-                 *(f"{d1:.1f} | {epe:.2f}" for d1, epe in (sgbm, sgbm_fit, before, after)),
-                 f"{change:+.0f} %", f"{seconds:.0f}"]
+                 *(f"{d1:.1f} | {epe:.2f}" for d1, epe in (sgbm, sgbm_fit, before))]
+        if args.steps > 0:
+            after = score(adapted_map, gt)
+            cells += [f"{after[0]:.1f} | {after[1]:.2f}", f"{100 * (after[0] - before[0]) / before[0]:+.0f} %",
+                      f"{seconds:.0f}"]
+        else:  # nothing adapted
+            cells += ["—", "—", "—", "—"]
         maps = {"SGBM (fitted range)": sgbm_fit_map[0], "model": model_map[0]}
         if args.steps > 0:
             maps["adapted"] = adapted_map[0]

@@ -526,6 +526,28 @@ def test_a_grown_network_starts_as_the_function_of_model_init(reference_run, con
         _build_network(shrink)
 
 
+def test_growth_refuses_what_would_not_keep_the_function(tmp_path, config_file):
+    """Switching the skip off drops trained weights; widening a network with the skip would need iconv2's
+    volume channels moved too: both refused, naming what may grow."""
+    with_skip = models.save_checkpoint(tmp_path / "skip.pt", models.build("dispnetc", width=0.125, max_displacement=4,
+                                                                          correlation_skip=True))
+    for overrides in (["model.correlation_skip=false"], ["model.max_displacement=6", "model.correlation_skip=true"]):
+        config = load_config(config_file, [f"out='{tmp_path / 'x'}'", f"model.init='{with_skip}'", *overrides])
+        with pytest.raises(ValueError, match="max_displacement may grow, while correlation_skip is off"):
+            _build_network(config)
+
+
+def test_a_psmnet_fine_tune_starts_from_model_init(tmp_path, config_file):
+    """A PSMNet model.init of the same config loads its weights unchanged (psmnet has no growth path)."""
+    tiny = {"maxdisp": 32, "width": 0.25, "spp_pool_sizes": [8, 4, 2, 1]}
+    start = models.save_checkpoint(tmp_path / "psmnet.pt", models.build("psmnet", **tiny))
+    config = load_config(config_file, [f"out='{tmp_path / 'x'}'", f"model.init='{start}'", "model.name='psmnet'",
+                                       "model.maxdisp=32", "model.width=0.25", "model.spp_pool_sizes=[8, 4, 2, 1]"])
+    network, _ = _build_network(config)
+    reference = models.load_checkpoint(start)[0].state_dict()
+    assert all(torch.equal(value, reference[key]) for key, value in network.state_dict().items())
+
+
 def test_a_frozen_network_keeps_its_weights_while_stage2_trains_the_priors(reference_run, config_file, tmp_path):
     start = reference_run / "model.pt"
     overrides = [f"out='{tmp_path / 'frozen'}'", f"model.init='{start}'", "stage1.steps=0", "stage2.steps=2",

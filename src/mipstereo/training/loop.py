@@ -61,7 +61,7 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
-from torch import Tensor, nn
+from torch import nn
 from tqdm.auto import tqdm
 
 from mipstereo import models
@@ -81,6 +81,7 @@ from mipstereo.training.config import (
 )
 from mipstereo.training.data import Batch, SampleStream, validation_sequences
 from mipstereo.training.distributed import Dist, global_mean, hardware, set_threads, setup_distributed
+from mipstereo.training.growth import grown_state, grows
 from mipstereo.training.log import TrainingLog, hyper_columns
 from mipstereo.training.module import TrainingModule
 from mipstereo.training.prior_init import prior_from_latents
@@ -150,56 +151,13 @@ def _build_network(config: TrainConfig) -> tuple[nn.Module, dict[str, dict]]:
     if not config.model.init:
         return network, {}
     start = models.load(config.model.init)
-    if start.name != network.name or (start.config != network.config and not _grows(start, network)):
+    if start.name != network.name or (start.config != network.config and not grows(start, network)):
         raise ValueError(f"model.init {config.model.init!r} is a {start.name} {start.config}, but [model] builds a "
                          f"{network.name} {network.config}; make [model] match it (only dispnetc's "
-                         "max_displacement may grow and its correlation_skip be switched on)")
-    state = start.state_dict()
-    if start.config["max_displacement"] != network.config["max_displacement"]:
-        state = widen_correlation(state, start.max_displacement, network.max_displacement)
-    if network.config.get("correlation_skip") and not start.config.get("correlation_skip"):
-        state = add_correlation_skip(state, network.correlation_channels)
-    network.load_state_dict(state)
+                         "max_displacement may grow, while correlation_skip is off, and its correlation_skip "
+                         "be switched on)")
+    network.load_state_dict(grown_state(start, network))
     return network, dict(getattr(start, "priors", {}) or {})
-
-
-def _grows(start: nn.Module, network: nn.Module) -> bool:
-    """Whether ``network`` is ``start`` (a dispnetc) grown: a wider correlation and/or the correlation skip."""
-    if start.name != "dispnetc":
-        return False
-    grown = ("max_displacement", "correlation_skip")
-    same = {k: v for k, v in start.config.items() if k not in grown}
-    old, new = start.config, network.config
-    widens = new["max_displacement"] > old["max_displacement"]
-    return same == {k: v for k, v in new.items() if k not in grown} and (
-        new["max_displacement"] >= old["max_displacement"]
-        and new.get("correlation_skip", False) >= old.get("correlation_skip", False)
-        and not (widens and old.get("correlation_skip", False)))
-
-
-def widen_correlation(state: dict[str, Tensor], old: int, new: int) -> dict[str, Tensor]:
-    """DispNetC weights for a wider correlation range (max displacement ``old`` -> ``new`` px at 1/4 res).
-
-    ``conv3a`` reads [redir channels, correlation channels -d..d]; the channels of the displacements
-    the old network had keep their weights, the new ones start at zero, so the widened network computes
-    exactly the old function until training moves them. (A network with the correlation skip is not
-    widened here: its ``iconv2`` reads the volume too.)
-    """
-    weight = state["conv3a.0.weight"]
-    redir = weight.shape[1] - (2 * old + 1)
-    out = torch.zeros(weight.shape[0], redir + 2 * new + 1, *weight.shape[2:], dtype=weight.dtype)
-    out[:, :redir] = weight[:, :redir]
-    out[:, redir + new - old: redir + new + old + 1] = weight[:, redir:]
-    return {**state, "conv3a.0.weight": out}
-
-
-def add_correlation_skip(state: dict[str, Tensor], correlation_channels: int) -> dict[str, Tensor]:
-    """DispNetC weights with the correlation skip switched on: ``iconv2`` reads ``correlation_channels``
-    more input channels (after ``conv2``), whose weights start at zero, so the grown network computes
-    exactly the old function until training moves them."""
-    weight = state["iconv2.0.weight"]
-    extra = torch.zeros(weight.shape[0], correlation_channels, *weight.shape[2:], dtype=weight.dtype)
-    return {**state, "iconv2.0.weight": torch.cat([weight, extra], dim=1)}
 
 
 @torch.no_grad()
