@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("train", "train a network and its GP priors (stage 1 per frame, stage 2 joint on mini-sequences)"),
     "fit-prior": ("fit_prior", "fit GP hyperparameters to an unlabeled sequence by marginal likelihood"),
     "adapt": ("adapt", "fine-tune a model on your own unlabelled pairs/sequences (self-supervised)"),
+    "interpolate": ("interpolate", "mix a fine-tuned model's weights with its initialisation's (WiSE-FT)"),
     "bag-info": ("bag_info", "list a ROS bag's topics and the stereo pair and IMU that discovery picks"),
     "convert": ("convert", "write a sequence (e.g. a ROS bag) in the mipstereo folder format"),
 }
