@@ -34,7 +34,8 @@ def test_build_by_name_with_config():
     with pytest.raises(ValueError, match="available: dispnetc, psmnet"):
         build("gcnet")
     assert models.available_models() == {"architectures": ["dispnetc", "psmnet"],
-                                         "bundled": ["dispnetc-small-flying", "dispnetc-small-synthetic"]}
+                                         "bundled": ["dispnetc-small-flying", "dispnetc-small-flying-wise",
+                                                     "dispnetc-small-synthetic"]}
 
 
 def test_official_psmnet_checkpoint_loads_and_reproduces_outputs(tmp_path):
@@ -113,16 +114,21 @@ def test_bundled_weights_load_by_name(tmp_path, monkeypatch):
     weights = models.weights_of(loaded)
     assert weights.metadata == {"bundled": "dispnetc-tiny", "description": "a test model", "epochs": 1}
     assert weights.bundled is entry and weights.metrics == {"val/epe_px": 1.5} and weights.source == "dispnetc-tiny"
-    assert models.available_models()["bundled"] == ["dispnetc-small-flying", "dispnetc-small-synthetic",
-                                                    "dispnetc-tiny"]
+    assert models.available_models()["bundled"] == ["dispnetc-small-flying", "dispnetc-small-flying-wise",
+                                                    "dispnetc-small-synthetic", "dispnetc-tiny"]
     left, right = stereo_pair((64, 128), batch=1)
     with torch.no_grad():
         assert torch.equal(loaded(left, right), model(left, right))
 
 
-BUNDLED = {  # name -> (the config that trained it, its DispNetC max_displacement, trained sizes)
-    "dispnetc-small-flying": ("dispnetc-small-flying-c.toml", 40, [(256, 512), (128, 256), (64, 128)]),
-    "dispnetc-small-synthetic": ("dispnetc-small-synthetic.toml", 16, [(128, 256)]),
+BUNDLED = {  # name -> (the config that trained it, its DispNetC config, trained sizes)
+    "dispnetc-small-flying": ("dispnetc-small-flying-c.toml", {"width": 0.25, "max_displacement": 40},
+                              [(256, 512), (128, 256), (64, 128)]),
+    "dispnetc-small-flying-wise": ("dispnetc-small-flying-f.toml",
+                                   {"width": 0.25, "max_displacement": 40, "correlation_skip": True},
+                                   [(256, 512), (128, 256), (64, 128)]),
+    "dispnetc-small-synthetic": ("dispnetc-small-synthetic.toml", {"width": 0.25, "max_displacement": 16},
+                                 [(128, 256)]),
 }
 
 
@@ -131,9 +137,9 @@ def test_the_bundled_models_load_with_their_priors_and_model_cards(name):
     """The shipped weights: the architecture in their card, the priors stored in the file, the trained input
     sizes of the config that trained them (read with tomllib), a card beside them naming the command."""
     assert models.DEFAULT_MODEL == "dispnetc-small-flying" and models.DEFAULT_MODEL in models.BUNDLED_WEIGHTS
-    config_file, displacement, sizes = BUNDLED[name]
+    config_file, network_config, sizes = BUNDLED[name]
     model = load(name)
-    assert isinstance(model, DispNetC) and model.config == {"width": 0.25, "max_displacement": displacement}
+    assert isinstance(model, DispNetC) and model.config == network_config
     weights = models.weights_of(model)
     entry = models.BUNDLED_WEIGHTS[name]
     raw = torch.load(entry.path, weights_only=True)

@@ -53,6 +53,15 @@ BUNDLED_WEIGHTS: dict[str, BundledWeights] = {
                "(1300 + 200, 1200 + 120 and 4400 + 160 steps, 150 min in all on a 2-core CPU)",
         card="dispnetc-small-flying.md",
     ),
+    "dispnetc-small-flying-wise": BundledWeights(
+        file="dispnetc-small-flying-wise.pt",
+        description="the default model's part C and its fine-tune part F (with the cosine-correlation skip) mixed "
+                    "half and half in weight space (WiSE-FT): DispNetC width 0.25, 2.8 M parameters, part C's "
+                    "per-level priors; a candidate for the default",
+        recipe="mipstereo train --config configs/dispnetc-small-flying-f.toml (from part C), then mipstereo "
+               "interpolate PART_C.pt PART_F/best.pt --alpha 0.5",
+        card="dispnetc-small-flying-wise.md",
+    ),
     "dispnetc-small-synthetic": BundledWeights(
         file="dispnetc-small-synthetic.pt",
         description="DispNetC width 0.25 (2.8 M parameters) with jointly trained time, gyro, time*gyro and pose "
