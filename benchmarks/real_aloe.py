@@ -93,7 +93,9 @@ def main() -> None:
         sgbm, sgbm_fit = score(run_sgbm(seq.left, seq.right), gt), score(sgbm_fit_map, gt)
         model_map = predict(model, seq)
         before = score(model_map, gt)
-        adapted_map, seconds = None, 0.0
+        cells = [f"{scale:g}", f"{seq.size[0]}x{seq.size[1]}", f"{known.min():.1f}-{known.max():.1f}",
+                 *(f"{d1:.1f} | {epe:.2f}" for d1, epe in (sgbm, sgbm_fit, before))]
+        maps = {"SGBM (fitted range)": sgbm_fit_map[0], "model": model_map[0]}
         if args.steps > 0:
             blind = replace(seq, disparity=None)  # adapt never sees the GT
             start = time.perf_counter()
@@ -102,18 +104,12 @@ def main() -> None:
                       base_name=args.model, progress=False)
                 adapted = models.load(Path(tmp) / "adapted.pt")
             seconds = time.perf_counter() - start
-            adapted_map = predict(adapted, seq)
-        cells = [f"{scale:g}", f"{seq.size[0]}x{seq.size[1]}", f"{known.min():.1f}-{known.max():.1f}",
-                 *(f"{d1:.1f} | {epe:.2f}" for d1, epe in (sgbm, sgbm_fit, before))]
-        if args.steps > 0:
-            after = score(adapted_map, gt)
+            maps["adapted"] = predict(adapted, seq)[0]
+            after = score(maps["adapted"][None], gt)
             cells += [f"{after[0]:.1f} | {after[1]:.2f}", f"{100 * (after[0] - before[0]) / before[0]:+.0f} %",
                       f"{seconds:.0f}"]
         else:  # nothing adapted
             cells += ["—", "—", "—", "—"]
-        maps = {"SGBM (fitted range)": sgbm_fit_map[0], "model": model_map[0]}
-        if args.steps > 0:
-            maps["adapted"] = adapted_map[0]
         top = float(known.max())
         rows[f"1/{1 / scale:g}: disparity"] = [np.asarray(seq.left)[0], viz.disparity_to_color(gt[0], top),
                                                *(viz.disparity_to_color(m, top) for m in maps.values())]

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-__all__ = ["add_correlation_skip", "grown_state", "grows", "widen_correlation"]
+__all__ = ["add_correlation_skip", "grown_state", "grows", "loads_into", "widen_correlation"]
 
 
 def grows(start: nn.Module, network: nn.Module) -> bool:
@@ -26,6 +26,11 @@ def grows(start: nn.Module, network: nn.Module) -> bool:
         new["max_displacement"] >= old["max_displacement"]
         and new.get("correlation_skip", False) >= old.get("correlation_skip", False)
         and not (widens and old.get("correlation_skip", False)))
+
+
+def loads_into(start: nn.Module, network: nn.Module) -> bool:
+    """Whether ``start``'s weights fit ``network``: the same architecture and config, or a growth of it."""
+    return start.name == network.name and (start.config == network.config or grows(start, network))
 
 
 def widen_correlation(state: dict[str, Tensor], old: int, new: int) -> dict[str, Tensor]:
@@ -55,7 +60,7 @@ def add_correlation_skip(state: dict[str, Tensor], correlation_channels: int) ->
 
 def grown_state(start: nn.Module, network: nn.Module) -> dict[str, Tensor]:
     """``start``'s weights laid out for ``network``: the same when the configs match, else grown (see
-    :func:`grows`, which the caller checks first)."""
+    :func:`loads_into`, which the caller checks first)."""
     state = start.state_dict()
     if start.config == network.config:
         return state

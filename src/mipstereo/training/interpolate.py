@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from mipstereo import models
-from mipstereo.training.growth import grown_state, grows
+from mipstereo.training.growth import grown_state, loads_into
 
 __all__ = ["interpolate", "write_interpolated"]
 
@@ -32,8 +32,7 @@ def interpolate(init: nn.Module, tuned: nn.Module, alpha: float) -> nn.Module:
     """
     if not 0.0 <= float(alpha) <= 1.0:
         raise ValueError(f"alpha must be in [0, 1] (0 = init, 1 = tuned), got {alpha!r}")
-    same = init.name == tuned.name and init.config == tuned.config
-    if not same and not (init.name == tuned.name and grows(init, tuned)):
+    if not loads_into(init, tuned):
         raise ValueError(f"cannot interpolate a {init.name} {init.config} with a {tuned.name} {tuned.config}: "
                          "the tuned network must have init's architecture or be a dispnetc grown from it")
     start = grown_state(init, tuned)

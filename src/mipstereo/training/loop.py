@@ -81,7 +81,7 @@ from mipstereo.training.config import (
 )
 from mipstereo.training.data import Batch, SampleStream, validation_sequences
 from mipstereo.training.distributed import Dist, global_mean, hardware, set_threads, setup_distributed
-from mipstereo.training.growth import grown_state, grows
+from mipstereo.training.growth import grown_state, loads_into
 from mipstereo.training.log import TrainingLog, hyper_columns
 from mipstereo.training.module import TrainingModule
 from mipstereo.training.prior_init import prior_from_latents
@@ -151,7 +151,7 @@ def _build_network(config: TrainConfig) -> tuple[nn.Module, dict[str, dict]]:
     if not config.model.init:
         return network, {}
     start = models.load(config.model.init)
-    if start.name != network.name or (start.config != network.config and not grows(start, network)):
+    if not loads_into(start, network):
         raise ValueError(f"model.init {config.model.init!r} is a {start.name} {start.config}, but [model] builds a "
                          f"{network.name} {network.config}; make [model] match it (only dispnetc's "
                          "max_displacement may grow, while correlation_skip is off, and its correlation_skip "
