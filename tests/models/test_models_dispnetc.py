@@ -35,13 +35,14 @@ def test_correlation1d_equals_naive_loop(d, device, dtype):
     torch.testing.assert_close(got.cpu().double(), expected, atol=tolerance, rtol=tolerance)
 
 
-def test_correlation1d_gradcheck():
+@pytest.mark.parametrize("d", [2, 6])  # 6 > W: bands that leave the image carry no gradient
+def test_correlation1d_gradcheck(d):
     generator = torch.Generator().manual_seed(0)
     left, right = (
-        torch.randn(1, 2, 2, 5, generator=generator, dtype=torch.float64, requires_grad=True)
+        torch.randn(2, 2, 2, 5, generator=generator, dtype=torch.float64, requires_grad=True)
         for _ in range(2)
     )
-    assert torch.autograd.gradcheck(lambda a, b: correlation1d(a, b, 2), (left, right))
+    assert torch.autograd.gradcheck(lambda a, b: correlation1d(a, b, d), (left, right))
 
 
 def test_correlation_peaks_at_channel_d_minus_disparity():

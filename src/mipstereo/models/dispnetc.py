@@ -75,9 +75,11 @@ def correlation1d(left: Tensor, right: Tensor, max_displacement: int) -> Tensor:
     left, right: features [B, C, H, W]. Returns [B, 2d + 1, H, W] with d = ``max_displacement``:
     channel k is ``mean_c left[:, c, y, x] * right[:, c, y, x + k - d]``, 0 outside the image.
 
-    Computed as one batched matrix product per row (all W x W pairs) from which the 2d + 1 bands
-    are read through a strided view: memory O(B H W^2) instead of the O(B C H W (2d+1)) of
-    broadcasting, and no Python loop over displacements.
+    Computed as one batched matrix product per row (every x against every x' of the right map padded
+    by d zeros each side) from which the 2d + 1 bands are read through one strided view: memory
+    O(B H W (W + 2d)) instead of the O(B C H W (2d+1)) of broadcasting, no Python loop over
+    displacements, and a backward pass that is a scatter into that product (``unfold`` and
+    ``diagonal`` had one ~20x slower on a CPU, most of a training step).
     """
     if left.shape != right.shape or left.dim() != 4:
         raise ValueError(
@@ -87,14 +89,14 @@ def correlation1d(left: Tensor, right: Tensor, max_displacement: int) -> Tensor:
     d = int(max_displacement)
     if d < 0:
         raise ValueError(f"max_displacement must be >= 0, got {max_displacement!r}")
-    channels = left.shape[1]
-    # all pairs: scores[b, y, x, x'] = <left(y, x), right(y, x')> / C
-    scores = torch.einsum("bcyx,bcyz->byxz", left, right) / channels
-    # padded[..., x, x + k] = scores[..., x, x + k - d]; the diagonal of the unfolded view picks x' = x
-    padded = F.pad(scores, (d, d))
-    bands = padded.unfold(3, 2 * d + 1, 1)  # [B, H, W, W, 2d+1]: [.., x, j, k] = padded[.., x, j + k]
-    diagonal = torch.diagonal(bands, dim1=2, dim2=3)  # [B, H, 2d+1, W]
-    return diagonal.permute(0, 2, 1, 3).contiguous()
+    batch, channels, height, width = left.shape
+    # scores[b, y, x, j] = <left(y, x), right(y, j - d)> / C, zero where j - d leaves the image
+    scores = torch.matmul((left / channels).permute(0, 2, 3, 1), F.pad(right, (d, d)).permute(0, 2, 1, 3))
+    scores = scores.contiguous()  # a no-op: matmul's output
+    # channel k at (y, x) is scores[b, y, x, x + k]: step x by a row and a column at once
+    s_b, s_y, s_x, s_j = scores.stride()
+    bands = scores.as_strided((batch, 2 * d + 1, height, width), (s_b, s_j, s_y, s_x + s_j))
+    return bands.contiguous()
 
 
 def _cosine_correlation(correlation: Tensor, left: Tensor, right: Tensor, max_displacement: int) -> Tensor:
