@@ -243,7 +243,7 @@ def test_previews_of_the_bundled_model_off_its_trained_size_do_not_saturate(tmp_
     out = tmp_path / "out"
     assert main(["infer", str(seq), "--device", "cpu", "--prior", "none", "--no-video", "--out", str(out)]) == 0
     err = capsys.readouterr().err
-    assert "warning: model 'dispnetc-small-flying' was trained on 256x512, 128x256, 64x128 inputs" in err
+    assert f"warning: model '{models.DEFAULT_MODEL}' was trained on 256x512, 128x256, 64x128 inputs" in err
     top = np.array(colormaps["plasma"](1.0, bytes=True)[:3])
     for i in range(2):
         preview = iio.imread(out / "preview" / f"{i:06d}.png")
@@ -273,7 +273,7 @@ def test_evaluate_warns_far_from_the_trained_size(tmp_path, capsys):
     seq = folder.save(synthetic.render("handheld", 2, size=(64, 64), seed=0), tmp_path / "small")
     assert main(["evaluate", str(seq), "--device", "cpu", "--priors", "none", "--no-figures"]) == 0
     err = capsys.readouterr().err
-    assert "warning: small: model 'dispnetc-small-flying' was trained on 256x512, 128x256, 64x128 inputs" in err
+    assert f"warning: small: model '{models.DEFAULT_MODEL}' was trained on 256x512, 128x256, 64x128 inputs" in err
 
 
 @pytest.mark.parametrize("command", ["infer", "evaluate", "synth"])

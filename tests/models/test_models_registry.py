@@ -136,7 +136,7 @@ BUNDLED = {  # name -> (the config that trained it, its DispNetC config, trained
 def test_the_bundled_models_load_with_their_priors_and_model_cards(name):
     """The shipped weights: the architecture in their card, the priors stored in the file, the trained input
     sizes of the config that trained them (read with tomllib), a card beside them naming the command."""
-    assert models.DEFAULT_MODEL == "dispnetc-small-flying" and models.DEFAULT_MODEL in models.BUNDLED_WEIGHTS
+    assert models.DEFAULT_MODEL == "dispnetc-small-flying-wise" and models.DEFAULT_MODEL in models.BUNDLED_WEIGHTS
     config_file, network_config, sizes = BUNDLED[name]
     model = load(name)
     assert isinstance(model, DispNetC) and model.config == network_config

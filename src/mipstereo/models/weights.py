@@ -48,16 +48,17 @@ BUNDLED_WEIGHTS: dict[str, BundledWeights] = {
         file="dispnetc-small-flying.pt",
         description="DispNetC width 0.25, 160-px correlation range (2.8 M parameters) with jointly trained per-level "
                     "time, gyro, time*gyro and pose priors and noise heads, trained mostly on FlyingThings-like "
-                    "synthetic scenes at 256x512, 128x256 and 64x128",
+                    "synthetic scenes at 256x512, 128x256 and 64x128 (parts A-C; the default until "
+                    "dispnetc-small-flying-wise replaced it)",
         recipe="mipstereo train --config configs/dispnetc-small-flying.toml, then -b.toml, then -c.toml "
                "(1300 + 200, 1200 + 120 and 4400 + 160 steps, 150 min in all on a 2-core CPU)",
         card="dispnetc-small-flying.md",
     ),
     "dispnetc-small-flying-wise": BundledWeights(
         file="dispnetc-small-flying-wise.pt",
-        description="the default model's part C and its fine-tune part F (with the cosine-correlation skip) mixed "
-                    "half and half in weight space (WiSE-FT): DispNetC width 0.25, 2.8 M parameters, part C's "
-                    "per-level priors; a candidate for the default",
+        description="the default: dispnetc-small-flying (part C) and its fine-tune part F (with the cosine-"
+                    "correlation skip) mixed half and half in weight space (WiSE-FT): DispNetC width 0.25, 160-px "
+                    "range, 2.8 M parameters, part C's per-level priors and noise heads",
         recipe="mipstereo train --config configs/dispnetc-small-flying-f.toml (from part C), then mipstereo "
                "interpolate PART_C.pt PART_F/best.pt --alpha 0.5",
         card="dispnetc-small-flying-wise.md",
@@ -79,7 +80,7 @@ BUNDLED_WEIGHTS: dict[str, BundledWeights] = {
 SIZE_WARNING_FACTOR = 1.5
 
 # The model every command uses unless told otherwise.
-DEFAULT_MODEL = "dispnetc-small-flying"
+DEFAULT_MODEL = "dispnetc-small-flying-wise"
 
 
 @dataclass(frozen=True)
