@@ -5,11 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from models_testing import DISPNETC_SIZE, DISPNETC_TINY, stereo_pair, tiny_dispnetc
 from sklearn.metrics.pairwise import cosine_similarity
 
 from mipstereo.models import DISPNETC_MULTISCALE_WEIGHTS, DispNetC, correlation1d
 from mipstereo.models.blocks import imagenet_normalize
+from mipstereo.models.dispnetc import _cosine_correlation
 
 
 def naive_correlation(left: torch.Tensor, right: torch.Tensor, d: int) -> torch.Tensor:
@@ -150,6 +152,28 @@ def test_the_correlation_skip_is_the_cosine_correlation_of_the_conv2_features_re
         grown.decode(latent, {k: v for k, v in skips.items() if k != "corr"})
     with pytest.raises(ValueError, match="correlation_skip must be true or false"):
         DispNetC(correlation_skip=1)
+
+
+def test_the_cosine_volume_and_its_gradient_match_normalised_features_also_for_a_zero_feature_vector():
+    """The skip's volume (from the raw correlation and the two norms) against correlating F.normalize'd
+    features in float64, values and gradients, with one all-zero feature vector on each side."""
+    generator = torch.Generator().manual_seed(3)
+    left, right = (torch.randn(1, 4, 2, 6, generator=generator, dtype=torch.float64) for _ in range(2))
+    left[0, :, 0, 1] = 0.0
+    right[0, :, 1, 4] = 0.0
+    weights = torch.randn(1, 7, 2, 6, generator=generator, dtype=torch.float64)
+    results = []
+    for form in ("norms", "normalize"):
+        a, b = left.clone().requires_grad_(), right.clone().requires_grad_()
+        if form == "norms":
+            volume = _cosine_correlation(correlation1d(a, b, 3), a, b, 3)
+        else:
+            volume = correlation1d(F.normalize(a, dim=1), F.normalize(b, dim=1), 3) * a.shape[1]
+        (volume * weights).sum().backward()
+        results.append((volume.detach(), a.grad, b.grad))
+    for got, expected in zip(*results, strict=True):
+        assert torch.isfinite(got).all()
+        torch.testing.assert_close(got, expected, atol=1e-12, rtol=1e-12)
 
 
 def test_bad_inputs_raise_value_errors_saying_what_was_expected():

@@ -107,9 +107,10 @@ def _cosine_correlation(correlation: Tensor, left: Tensor, right: Tensor, max_di
     256x512 frame's time on a CPU).
     """
     d = max_displacement
-    # (x * x).sum(1): 20x faster on a CPU than vector_norm's reduction over channels
-    left_norm = (left * left).sum(1, keepdim=True).sqrt().clamp_min(1e-12)  # [B, 1, H, W]
-    right_norm = (right * right).sum(1).sqrt().clamp_min(1e-12)  # [B, H, W]
+    # (x * x).sum(1): 20x faster on a CPU than vector_norm's reduction over channels; clamped before the
+    # square root, so that a zero feature vector has a finite gradient (sqrt's is infinite at 0)
+    left_norm = (left * left).sum(1, keepdim=True).clamp_min(1e-24).sqrt()  # [B, 1, H, W]
+    right_norm = (right * right).sum(1).clamp_min(1e-24).sqrt()  # [B, H, W]
     # shifted[b, k, y, x] = |f_R(y, x + k - d)|, 1 outside the image (where the correlation is 0)
     shifted = F.pad(right_norm, (d, d), value=1.0).unfold(2, 2 * d + 1, 1).permute(0, 3, 1, 2)
     return correlation * (left.shape[1] / left_norm) / shifted
