@@ -3,10 +3,11 @@
 Seconds of one stage-1 training step (forward with the multiscale outputs, L1 loss, backward, Adam)
 on a batch of random pairs, and of a forward pass without gradients, best of ``--repeats`` after a
 warm-up; one table row per call. To compare two versions of the network code on the same machine,
-run it alternately from each checkout:
+run it alternately from each checkout, naming the model (the default is the checkout's own
+``DEFAULT_MODEL``, which may differ between them):
 
-    PYTHONPATH=OLD/src python benchmarks/network_step.py --threads 1
-    PYTHONPATH=src python benchmarks/network_step.py --threads 1
+    PYTHONPATH=OLD/src python benchmarks/network_step.py --threads 1 --model dispnetc-small-flying
+    PYTHONPATH=src python benchmarks/network_step.py --threads 1 --model dispnetc-small-flying
 
 The renderer must keep up with this step (``benchmarks/render_speed.py``; issue 12: >= 2x).
 """
