@@ -14,24 +14,15 @@ Target: >= 30 frames/s at 256x512 on the 2-core CPU.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import time
-from pathlib import Path
 
 import torch
 
-import mipstereo
+from checkout_rows import code_cells, machine_line
 from mipstereo import models
 from mipstereo.data import synthetic
 from mipstereo.fusion import DEFAULT_FUSION, SequenceEstimator
 from mipstereo.sources import parse_size
-
-try:
-    from mipstereo.provenance import git_commit
-except ImportError:  # a checkout from before mipstereo.provenance: its row names its folder only
-    def git_commit(short: bool = False) -> str | None:
-        return None
 
 
 def main() -> None:
@@ -57,11 +48,9 @@ def main() -> None:
             estimator.run(seq)
             best[name] = max(best[name], len(seq) / (time.perf_counter() - start))
     if args.header:
-        print(f"# {platform.node()} {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
-              f"torch {torch.__version__} ({args.threads} threads); {args.model}, {args.frames} frames at {args.size}")
+        print(machine_line(args.threads, f"{args.model}, {args.frames} frames at {args.size}"))
         print("| code | commit | none fps | default fusion fps | default / none |\n|---|---|---:|---:|---:|")
-    code = Path(mipstereo.__file__).resolve().parents[2]
-    print(f"| {code} | {git_commit(short=True)} | {best['none']:.1f} | {best['default']:.1f} | "
+    print(f"{code_cells()} {best['none']:.1f} | {best['default']:.1f} | "
           f"{best['default'] / best['none']:.3f} |", flush=True)
 
 

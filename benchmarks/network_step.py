@@ -15,22 +15,13 @@ The renderer must keep up with this step (``benchmarks/render_speed.py``; issue 
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import time
-from pathlib import Path
 
 import torch
 
-import mipstereo
+from checkout_rows import code_cells, machine_line
 from mipstereo import models
 from mipstereo.sources import parse_size
-
-try:
-    from mipstereo.provenance import git_commit
-except ImportError:  # a checkout from before mipstereo.provenance: its row names its folder only
-    def git_commit(short: bool = False) -> str | None:
-        return None
 
 
 def best_seconds(run, repeats: int) -> float:
@@ -76,12 +67,9 @@ def main() -> None:
 
     step_s, forward_s = best_seconds(train_step, args.repeats), best_seconds(forward, args.repeats)
     if args.header:
-        print(f"# {platform.node()} {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
-              f"torch {torch.__version__} ({args.threads} threads); {args.model}, batch {args.batch_size} "
-              f"at {args.size}")
+        print(machine_line(args.threads, f"{args.model}, batch {args.batch_size} at {args.size}"))
         print("| code | commit | training step s | steps/s | forward s | pairs/s |\n|---|---|---:|---:|---:|---:|")
-    code = Path(mipstereo.__file__).resolve().parents[2]
-    print(f"| {code} | {git_commit(short=True)} | {step_s:.3f} | {1 / step_s:.2f} | {forward_s:.3f} | "
+    print(f"{code_cells()} {step_s:.3f} | {1 / step_s:.2f} | {forward_s:.3f} | "
           f"{args.batch_size / forward_s:.1f} |", flush=True)
 
 
