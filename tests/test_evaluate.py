@@ -87,7 +87,7 @@ def test_torchrun_shards_sequences_and_rank0_merges(checkpoint, tmp_path):
     single = tmp_path / "single"
     assert main(["evaluate", *args, "--out", str(single)]) == 0
     env = {**__import__("os").environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29531",
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
            "-m", "mipstereo", "evaluate", *args, "--out", str(tmp_path / "multi")]
     done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]

@@ -34,7 +34,8 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -365,8 +366,14 @@ def evaluate(model: torch.nn.Module, sources: list[SequenceSource], config: Eval
     sources rank, rank + world, ... and the rows are gathered on rank 0, which alone returns the
     merged result (others return empty lists).
     """
-    rank, world = _distributed()
-    mine = unique_names(sources)[rank::world]
+    with _process_group() as (rank, world):
+        return _evaluate_share(model, unique_names(sources)[rank::world], config, out_dir, on_outputs, rank, world)
+
+
+def _evaluate_share(model: torch.nn.Module, mine: list[SequenceSource], config: EvaluateConfig,
+                    out_dir: Path | None, on_outputs: OutputsHook | None, rank: int, world: int,
+                    ) -> tuple[list[dict], list[tuple[str, str]]]:
+    """This rank's share of :func:`evaluate`: (named) sources ``mine``; rank 0 gathers and merges."""
     rows, pooled, failures = [], [], []
     warm = False
     bar = tqdm(mine, desc="sequences", unit="seq", disable=not config.progress or rank != 0)
@@ -406,15 +413,27 @@ def _describe_error(error: Exception) -> str:
     return f"{type(error).__name__}: {text}" if text else type(error).__name__
 
 
-def _distributed() -> tuple[int, int]:
+@contextmanager
+def _process_group() -> Iterator[tuple[int, int]]:
+    """(rank, world) of the torchrun process group, joined here if needed and then destroyed.
+
+    A process that exits with a gloo group still alive can abort in the group's threads at
+    interpreter shutdown ("terminate called without an active exception").
+    """
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
-        return 0, 1
+        yield 0, 1
+        return
     import torch.distributed as dist
 
-    if not dist.is_initialized():
+    created = not dist.is_initialized()
+    if created:
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-    return dist.get_rank(), dist.get_world_size()
+    try:
+        yield dist.get_rank(), dist.get_world_size()
+    finally:
+        if created and dist.is_initialized():
+            dist.destroy_process_group()
 
 
 def _gather(rows, pooled, failures, rank: int, world: int):
@@ -422,6 +441,7 @@ def _gather(rows, pooled, failures, rank: int, world: int):
 
     gathered = [None] * world if rank == 0 else None
     dist.gather_object((rows, pooled, failures), gathered, dst=0)
+    dist.barrier()  # no rank tears its group down while rank 0 still receives
     if rank != 0:
         return [], [], []
     all_rows, all_pooled, all_failures = [], [], []
