@@ -79,23 +79,26 @@ def warp_right_to_left(right: np.ndarray, disparity: np.ndarray) -> np.ndarray:
                      borderMode=cv2.BORDER_REPLICATE)
 
 
-def nearest_depth(scene: Scene, centre: np.ndarray, direction: np.ndarray) -> float:
-    """Ray/rectangle intersection written from the planes' attributes alone: the smallest t > 0 with
-    centre + t * direction inside a rectangle and its cuts, on a side it can be seen from, or inf."""
-    origin = np.array([p.origin for p in scene.planes])
-    u, v = np.array([p.u for p in scene.planes]), np.array([p.v for p in scene.planes])
-    normal = np.cross(u, v)
-    size = np.array([p.size_m for p in scene.planes])
-    side = np.array([p.side for p in scene.planes])
-    h = np.einsum("pi,pi->p", normal, origin - centre)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = h / (normal @ direction)
-    point = centre + t[:, None] * direction - origin
-    a, b = np.einsum("pi,pi->p", point, u), np.einsum("pi,pi->p", point, v)
-    inside = (t > 0) & (a >= 0) & (a <= size[:, 0]) & (b >= 0) & (b <= size[:, 1]) & (side * h <= 0)
-    for k, plane in enumerate(scene.planes):
-        inside[k] &= all(p * a[k] + q * b[k] + r >= 0 for p, q, r in plane.cuts)
-    return float(t[inside].min()) if inside.any() else np.inf
+def nearest_depths(scene: Scene, centre: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """Ray/rectangle intersections written from the planes' attributes alone, in float64: for each
+    ray centre + t * directions[n] ([N, 3]) the smallest t > 0 inside a rectangle and its cuts, on a
+    side it can be seen from, or inf [N]."""
+    best = np.full(len(directions), np.inf)
+    for plane in scene.planes:
+        origin, u, v = (np.asarray(a, float) for a in (plane.origin, plane.u, plane.v))
+        normal = np.cross(u, v)
+        h = normal @ (origin - centre)
+        if plane.side * h > 0 or h == 0.0:
+            continue
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = h / (directions @ normal)
+        point = centre + t[:, None] * directions - origin
+        a, b = point @ u, point @ v
+        inside = (t > 0) & (a >= 0) & (a <= plane.size_m[0]) & (b >= 0) & (b <= plane.size_m[1])
+        for p, q, r in plane.cuts:
+            inside &= p * a + q * b + r >= 0
+        best = np.where(inside & (t < best), t, best)
+    return best
 
 
 # ----------------------------------------------------------------------------- ground truth
@@ -122,27 +125,50 @@ def test_depth_from_disparity_is_the_distance_along_the_ray(preset, rng):
     k_inv = np.linalg.inv(calib.K)
     for i in range(n_frames):
         R, c = seq.poses.R[i], seq.poses.p[i]
-        for y, x in zip(rng.integers(0, calib.height, 40), rng.integers(0, calib.width, 40), strict=True):
-            direction = R @ (k_inv @ np.array([x, y, 1.0]))  # camera-frame z = 1: t is the depth
-            depth = nearest_depth(scene, c, direction)
-            d = float(seq.disparity[i][y, x])
-            if np.isinf(depth):
-                assert d == 0.0, f"frame {i} pixel ({x}, {y}) sees the sky but has disparity {d}"
-            else:
-                np.testing.assert_allclose(calib.fx * calib.baseline_m / d, depth, rtol=1e-4,
-                                           err_msg=f"frame {i} pixel ({x}, {y})")
+        y, x = rng.integers(0, calib.height, 40), rng.integers(0, calib.width, 40)
+        rays = np.stack([x, y, np.ones(40)], axis=1) @ (R @ k_inv).T  # camera-frame z = 1: t is the depth
+        depth = nearest_depths(scene, c, rays)
+        d = seq.disparity[i][y, x].astype(float)
+        sky = np.isinf(depth)
+        assert (d[sky] == 0.0).all(), f"frame {i}: pixels that see the sky have a disparity"
+        np.testing.assert_allclose(calib.fx * calib.baseline_m / d[~sky], depth[~sky], rtol=1e-4,
+                                   err_msg=f"frame {i}, pixels (x, y) {list(zip(x[~sky], y[~sky], strict=True))}")
 
 
-def test_small_planes_tested_together_give_the_same_buffer_as_one_by_one(monkeypatch):
-    scene, path = build_world("driving", 20, seed=2)
-    calib = stereo_calibration(PRESETS["driving"], SMALL)
-    p, R = path.pose(np.array([1.0]))
-    geom = raycast.view_geometry(scene, calib, R[0], p[0])
-    together = raycast.cast_grid(geom)
-    monkeypatch.setattr(raycast, "SMALL_BOX_PX", -1)
-    one_by_one = raycast.cast_grid(geom)
-    for name in ("w", "plane", "s", "t", "footprint"):
-        np.testing.assert_array_equal(getattr(together, name), getattr(one_by_one, name), err_msg=name)
+def _view_of(preset: str, size, seed: int, t: float):
+    """The scene of ``preset`` as it stands at time t (s), its calibration and the left camera (R, c)."""
+    scene, path = build_world(preset, 20, seed=seed)
+    calib = stereo_calibration(PRESETS[preset], size)
+    p, R = path.pose(np.array([t]))
+    return scene.at(t), calib, R[0], p[0]
+
+
+@pytest.mark.parametrize("preset", ["flying", "driving"])
+def test_cast_grid_inverse_depth_is_the_nearest_ray_intersection_at_every_pixel(preset):
+    """The compiled depth test at every pixel centre against the float64 ray/rectangle intersection."""
+    scene, calib, R, c = _view_of(preset, (48, 96), seed=3, t=0.0)
+    buf = raycast.cast_grid(raycast.view_geometry(scene, calib, R, c))
+    k_inv = np.linalg.inv(calib.K)
+    ys, xs = np.mgrid[0:calib.height, 0:calib.width]
+    rays = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], axis=1) @ (R @ k_inv).T  # camera z = 1
+    expected = (1.0 / nearest_depths(scene, c, rays)).reshape(xs.shape)
+    # A pixel centre within float32 rounding of a silhouette may go either way.
+    agree = np.isclose(buf.w, expected, rtol=1e-4, atol=1e-7)
+    assert agree.mean() > 0.999, f"{(~agree).sum()} of {agree.size} pixels disagree"
+    assert (buf.plane >= 0).sum() > 0.5 * buf.plane.size, "too little of the view is covered to tell"
+
+
+def test_cast_points_at_subpixel_positions_is_the_nearest_ray_intersection(rng):
+    scene, calib, R, c = _view_of("flying", (48, 96), seed=4, t=0.0)
+    geom = raycast.view_geometry(scene, calib, R, c)
+    x = rng.uniform(-0.5, calib.width - 0.5, (3, 200)).astype(np.float32)
+    y = rng.uniform(-0.5, calib.height - 0.5, (3, 200)).astype(np.float32)
+    buf = raycast.cast_points(geom, x, y)
+    k_inv = np.linalg.inv(calib.K)
+    rays = np.stack([x.ravel(), y.ravel(), np.ones(x.size)], axis=1).astype(float) @ (R @ k_inv).T
+    expected = 1.0 / nearest_depths(scene, c, rays)
+    agree = np.isclose(buf.w.ravel(), expected, rtol=1e-4, atol=1e-7)
+    assert agree.mean() > 0.99, f"{(~agree).sum()} of {agree.size} samples disagree"
 
 
 def test_box_in_front_of_wall_occludes_a_band_as_wide_as_the_disparity_jump():

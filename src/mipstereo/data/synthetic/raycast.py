@@ -30,13 +30,13 @@ import cv2
 import numpy as np
 
 from mipstereo.data.sequence import Calibration
+from mipstereo.data.synthetic.depth_test import Z_NEAR_M, box_tasks, depth_test, point_tasks
 from mipstereo.data.synthetic.scene import Scene
 from mipstereo.data.synthetic.textures import TextureAtlas
 
 __all__ = ["Z_NEAR_M", "ViewGeometry", "view_geometry", "cast_grid", "cast_points", "surface_at", "shade",
            "render_view", "RenderedView", "SurfaceBuffer", "Surfaces"]
 
-Z_NEAR_M = 0.05  # near clipping distance: nothing closer than 5 cm is drawn
 LOD_BIAS = 0.5  # extra blur (in mip levels): keeps texture content below ~0.35 cycles/px
 # Sub-pixel sample offsets (px) where the visible surface changes: "n-rooks" patterns have one
 # sample per row and column, which resolves near-horizontal and near-vertical edges as finely as
@@ -44,7 +44,6 @@ LOD_BIAS = 0.5  # extra blur (in mip levels): keeps texture content below ~0.35 
 AA_PATTERN = (np.array([[0, 3], [1, 6], [2, 1], [3, 4], [4, 7], [5, 2], [6, 5], [7, 0]], np.float32)
               + 0.5) / 8 - 0.5
 AA_CONTRAST = 4.0  # grey levels: surface changes with less contrast than this are not anti-aliased
-SMALL_BOX_PX = 2048  # planes whose screen box is at most this many pixels are depth-tested together
 _REMAP_ROW = 1024  # cv2.remap needs sides below 32767: point lists are wrapped into rows of this length
 
 
@@ -199,96 +198,22 @@ def _footprint_coefficients(coef: np.ndarray) -> np.ndarray:
     return np.stack([alpha, beta, delta, np.zeros_like(alpha)], axis=-1).astype(np.float32)
 
 
-def _depth_test(coef: np.ndarray, foot: np.ndarray, extent: np.ndarray, x: np.ndarray, y: np.ndarray,
-                best: SurfaceBuffer, index: int, cut: np.ndarray | None = None) -> None:
-    """Write plane ``index`` into ``best`` where it is hit and nearer; x, y [px] broadcast to its shape.
-
-    ``cut`` [MAX_CUTS, 3, ...] (the plane's ``ViewGeometry.cut``) or None: no cuts."""
-    w = (coef[0, 0] * x + coef[0, 2]) + coef[0, 1] * y
-    hit = w > best.w  # best.w starts at 0 (nothing hit), so this also requires the plane in front
-    hit &= w < 1.0 / Z_NEAR_M
-    st = []
-    for row in (1, 2):
-        if not hit.any():  # hidden, or missed: most far planes of a street end here
-            return
-        wt = (coef[row, 0] * x + coef[row, 2]) + coef[row, 1] * y
-        hit &= wt >= 0.0
-        hit &= wt <= extent[row - 1] * w
-        st.append(wt)
-    if cut is not None:
-        for k in range(cut.shape[0]):
-            hit &= (cut[k, 0] * st[0] + cut[k, 1] * st[1]) + cut[k, 2] * w >= 0.0
-    along_x = (foot[0, 0] * y + foot[0, 1]) ** 2 + (foot[1, 0] * y + foot[1, 1]) ** 2
-    along_y = (foot[0, 2] - foot[0, 0] * x) ** 2 + (foot[1, 2] - foot[1, 0] * x) ** 2
-    np.copyto(best.w, w, where=hit)
-    np.copyto(best.plane, index, where=hit)
-    np.copyto(best.s, st[0], where=hit)
-    np.copyto(best.t, st[1], where=hit)
-    np.copyto(best.footprint, np.maximum(along_x, along_y), where=hit)
-
-
 def cast_grid(geom: ViewGeometry) -> SurfaceBuffer:
-    """Nearest surface at every pixel centre [H, W] (see :class:`SurfaceBuffer`).
-
-    Planes with a large screen box are tested one by one on their box, nearest first; the many
-    small ones (far objects of a street) together, pixel by pixel (``_depth_test_small``), where
-    numpy's per-call cost would otherwise dominate.
-    """
-    h, w = geom.calib.height, geom.calib.width
-    xs = np.arange(w, dtype=np.float32)[None, :]
-    ys = np.arange(h, dtype=np.float32)[:, None]
-    best = SurfaceBuffer.empty((h, w))
-    areas = (geom.boxes[:, 1] - geom.boxes[:, 0]) * (geom.boxes[:, 3] - geom.boxes[:, 2])
-    small = areas <= SMALL_BOX_PX
-    for p, (y0, y1, x0, x1), w_max in zip(geom.candidates[~small], geom.boxes[~small], geom.w_max[~small],
-                                          strict=True):
-        region = best.region((slice(y0, y1), slice(x0, x1)))
-        if w_max < region.w.min():  # wholly behind what is already drawn there
-            continue
-        _depth_test(geom.coef[p], geom.footprint[p], geom.extent[p], xs[:, x0:x1], ys[y0:y1], region, int(p),
-                    geom.cut[p] if geom.has_cut[p] else None)
-    if small.any():
-        _depth_test_small(geom, geom.candidates[small], geom.boxes[small], best)
+    """Nearest surface at every pixel centre [H, W] (see :class:`SurfaceBuffer`): each candidate plane
+    is depth-tested on its screen box."""
+    best = SurfaceBuffer.empty((geom.calib.height, geom.calib.width))
+    _run(geom, box_tasks(geom.candidates, geom.boxes), best)
     return best
 
 
-def _depth_test_small(geom: ViewGeometry, planes: np.ndarray, boxes: np.ndarray, best: SurfaceBuffer) -> None:
-    """The depth test of ``_depth_test`` for many planes at once: every (pixel, plane) pair of the
-    planes' boxes [B, 4] is tested, and at each pixel the nearest hit wins against ``best`` [H, W]."""
-    width = best.w.shape[1]
-    heights, widths = boxes[:, 1] - boxes[:, 0], boxes[:, 3] - boxes[:, 2]
-    areas = heights * widths
-    owner = np.repeat(np.arange(len(planes)), areas)
-    local = np.arange(int(areas.sum())) - np.repeat(np.cumsum(areas) - areas, areas)
-    row = boxes[owner, 0] + local // widths[owner]
-    col = boxes[owner, 2] + local % widths[owner]
-    x, y = col.astype(np.float32), row.astype(np.float32)
-    plane = planes[owner]
-    c = geom.coef[plane].reshape(-1, 9).T  # [9, pairs]: (w, w s, w t) x (x, y, 1)
-    w, s, t = ((c[k] * x + c[k + 2]) + c[k + 1] * y for k in (0, 3, 6))  # rounded as in _depth_test
-    extent = geom.extent[plane]
-    pixel = row * width + col
-    hit = (w > best.w.reshape(-1)[pixel]) & (w < 1.0 / Z_NEAR_M) & (s >= 0.0) & (t >= 0.0)
-    hit &= (s <= extent[:, 0] * w) & (t <= extent[:, 1] * w)
-    if geom.has_cut[planes].any():
-        cut = geom.cut[plane]  # [pairs, MAX_CUTS, 3]
-        for k in range(cut.shape[1]):
-            hit &= (cut[:, k, 0] * s + cut[:, k, 1] * t) + cut[:, k, 2] * w >= 0.0
-    keep = np.flatnonzero(hit)
-    if len(keep) == 0:
-        return
-    order = keep[np.lexsort((w[keep], pixel[keep]))]  # by pixel, nearest (largest w) last
-    last = np.append(pixel[order][1:] != pixel[order][:-1], True)
-    win = order[last]
-    f = geom.footprint[plane[win]]  # [K, 2, 4]
-    along_x = (f[:, 0, 0] * y[win] + f[:, 0, 1]) ** 2 + (f[:, 1, 0] * y[win] + f[:, 1, 1]) ** 2
-    along_y = (f[:, 0, 2] - f[:, 0, 0] * x[win]) ** 2 + (f[:, 1, 2] - f[:, 1, 0] * x[win]) ** 2
-    target = pixel[win]
-    best.w.reshape(-1)[target] = w[win]
-    best.plane.reshape(-1)[target] = plane[win]
-    best.s.reshape(-1)[target] = s[win]
-    best.t.reshape(-1)[target] = t[win]
-    best.footprint.reshape(-1)[target] = np.maximum(along_x, along_y)
+def _run(geom: ViewGeometry, tasks: np.ndarray, best: SurfaceBuffer, x: np.ndarray | None = None,
+         y: np.ndarray | None = None) -> None:
+    """``depth_test`` of ``tasks`` into ``best``: at pixel centres, or at samples x, y (its shape) px."""
+    grid = x is None
+    x = np.zeros((1, 1), np.float32) if grid else x
+    y = np.zeros((1, 1), np.float32) if grid else y
+    depth_test(geom.coef, geom.footprint, geom.extent, geom.cut, geom.has_cut, tasks, grid, x, y,
+               best.w, best.plane, best.s, best.t, best.footprint)
 
 
 def _columns(planes: np.ndarray) -> list[tuple[np.ndarray, int]]:
@@ -309,27 +234,18 @@ def cast_points(geom: ViewGeometry, x: np.ndarray, y: np.ndarray, planes: np.nda
     ``planes`` [K, C] (optional) limits the planes tested at the samples of point k to
     ``planes[k]`` (-1 = none); by default every candidate plane of the view is tested.
     """
-    best = SurfaceBuffer.empty(x.shape)
+    x = np.ascontiguousarray(x, np.float32)
+    y = np.ascontiguousarray(y, np.float32)
     if planes is None:
-        for p in geom.candidates:
-            _depth_test(geom.coef[p], geom.footprint[p], geom.extent[p], x, y, best, int(p),
-                        geom.cut[p] if geom.has_cut[p] else None)
-        return best
-    for column, rows in _columns(planes):
-        # Per-point coefficients [3, 3, 1, K'] broadcast along the samples of each point.
-        column = column[:rows]
-        coef = np.moveaxis(geom.coef[column], 0, -1)[..., None, :]
-        foot = np.moveaxis(geom.footprint[column], 0, -1)[..., None, :]
-        extent = np.moveaxis(geom.extent[column], 0, -1)[..., None, :]
-        cut = np.moveaxis(geom.cut[column], 0, -1)[..., None, :] if geom.has_cut[column].any() else None
-        _depth_test(coef, foot, extent, x[:, :rows], y[:, :rows], best.region((slice(None), slice(0, rows))),
-                    column[None, :], cut)
+        planes = np.tile(geom.candidates, (x.shape[1], 1))
+    best = SurfaceBuffer.empty(x.shape)
+    _run(geom, point_tasks(np.asarray(planes), x.shape[0]), best, x, y)
     return best
 
 
 def surface_at(geom: ViewGeometry, planes: np.ndarray, x: np.ndarray, y: np.ndarray) -> SurfaceBuffer:
     """Plane ``planes[k]`` evaluated at pixel position (x[k], y[k]) [K], whether or not it is hit
-    there (the formulas of :func:`_depth_test`, without the test)."""
+    there (the formulas of ``depth_test``, without the test)."""
     coef = np.moveaxis(geom.coef[planes], 0, -1)  # [3, 3, K]
     foot = np.moveaxis(geom.footprint[planes], 0, -1)
     w, s, t = ((c[0] * x + c[2]) + c[1] * y for c in coef)
