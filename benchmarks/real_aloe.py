@@ -14,11 +14,21 @@ SGBM's best case).
 
 ``--figure PATH`` also draws, per scale, the left image, the GT and each method's disparity (one
 colour scale per row, the GT's range) above their KITTI error maps. ``--steps 0`` skips adaptation.
+
+``--pair motorcycle`` runs the same on a second real pair: Middlebury 2014 *Motorcycle* as
+scikit-image ships it (``skimage.data.stereo_motorcycle``: 500x741, a quarter of the full size, GT
+7-60 px, inf = unknown). It is written to a temporary Middlebury 2014 folder (im0/im1 PNG, disp0.pfm
+by OpenCV's writer, calib.txt from skimage's stated calibration) and read back through
+:func:`mipstereo.data.middlebury.load`, as a user's folder would be; ``--scales 1,0.5`` suits it.
+Neither pair is ever used for training (the renderer's texture list excludes both).
+
+    PYTHONPATH=src OMP_NUM_THREADS=1 python benchmarks/real_aloe.py --pair motorcycle --scales 1,0.5 --steps 0
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import platform
 import tempfile
@@ -26,6 +36,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -49,6 +60,28 @@ def centre_crop(seq: Sequence, multiple: int) -> Sequence:
                     calib=calib, disparity=np.asarray(seq.disparity)[window], name=f"{seq.name}-{ch}x{cw}")
 
 
+# skimage.data.stereo_motorcycle's stated calibration at its (quarter) size.
+MOTORCYCLE_CALIB = {"focal_px": 994.978, "cx": 311.193, "cy": 254.877, "doffs_px": 31.086, "baseline_mm": 193.001}
+
+
+def write_motorcycle(folder: Path) -> Path:
+    """skimage's Motorcycle pair as a Middlebury 2014 folder (im0.png, im1.png, disp0.pfm, calib.txt)."""
+    import skimage.data
+
+    left, right, disparity = skimage.data.stereo_motorcycle()
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, image in (("im0.png", left), ("im1.png", right)):
+        cv2.imwrite(str(folder / name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    if not cv2.imwrite(str(folder / "disp0.pfm"), np.ascontiguousarray(disparity, np.float32)):
+        raise SystemExit(f"could not write {folder / 'disp0.pfm'}")
+    c = MOTORCYCLE_CALIB
+    f, cx, cy, dx = c["focal_px"], c["cx"], c["cy"], c["doffs_px"]
+    (folder / "calib.txt").write_text(
+        f"cam0=[{f} 0 {cx}; 0 {f} {cy}; 0 0 1]\ncam1=[{f} 0 {cx + dx}; 0 {f} {cy}; 0 0 1]\n"
+        f"doffs={dx}\nbaseline={c['baseline_mm']}\nwidth={left.shape[1]}\nheight={left.shape[0]}\n")
+    return folder
+
+
 def score(pred: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
     return float(metrics.d1_all(pred, gt)), float(metrics.epe(pred, gt))
 
@@ -68,6 +101,8 @@ def main() -> None:
     parser.add_argument("--model", default="dispnetc-small-synthetic")
     parser.add_argument("--root", type=Path, default=Path("../shared/realdata/aloe"),
                         help="folder with aloeL.jpg, aloeR.jpg, aloeGT.png (or im0/im1/disp0)")
+    parser.add_argument("--pair", choices=("aloe", "motorcycle"), default="aloe",
+                        help="aloe: the pair in --root; motorcycle: scikit-image's Middlebury 2014 Motorcycle")
     parser.add_argument("--scales", default="0.25,0.5")
     parser.add_argument("--steps", type=int, default=AdaptConfig().steps)
     parser.add_argument("--lr", type=float, default=AdaptConfig().lr)
@@ -75,7 +110,16 @@ def main() -> None:
     parser.add_argument("--figure", type=Path, help="also write a PNG of the disparities and error maps")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    print(f"# Aloe before/after adapt — {machine()}; model {args.model}; adapt {args.steps} steps, lr {args.lr:g}")
+    with contextlib.ExitStack() as stack:
+        if args.pair == "motorcycle":
+            args.root = write_motorcycle(Path(stack.enter_context(tempfile.TemporaryDirectory())) / "motorcycle")
+        run(args, parser)
+
+
+def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
+    """The table (and figure) for the pair in ``args.root``."""
+    title = "Aloe" if args.pair == "aloe" else "Motorcycle"
+    print(f"# {title} before/after adapt — {machine()}; model {args.model}; adapt {args.steps} steps, lr {args.lr:g}")
     print("| scale | crop | GT range px | SGBM D1 % | SGBM EPE | SGBM fit-range D1 % | SGBM fit-range EPE | model D1 % "
           "| model EPE | adapted D1 % | adapted EPE | D1 change | adapt s |")
     print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
@@ -118,7 +162,7 @@ def main() -> None:
         titles = ["left", "GT", *maps]
         print("| " + " | ".join(cells) + " |", flush=True)
     if args.figure:
-        viz.frame_strip(rows, args.figure, column_titles=titles, title=f"Aloe, {args.model}")
+        viz.frame_strip(rows, args.figure, column_titles=titles, title=f"{title}, {args.model}")
         print(f"figure: {args.figure}")
 
 
