@@ -103,6 +103,8 @@ def _assert_same_curve(rows, reference, rtol: float) -> None:
     ("[stage2]\npriors = ['gyro', 'pose-full']\n", r"bad\.toml: stage2\.priors has 'pose-full'"),
     ("[data]\nzoom = 1.5\n", r"bad\.toml: data\.zoom must be a probability in \[0, 1\], got 1\.5"),
     ("[data]\nzoom_max = 0.5\n", r"bad\.toml: data\.zoom_max must be in \[1, 4\], got 0\.5"),
+    ("[data]\nvertical = 2\n", r"bad\.toml: data\.vertical must be a probability in \[0, 1\], got 2"),
+    ("[data]\nvertical_max_px = -1\n", r"bad\.toml: data\.vertical_max_px must be in \[0, 8\] px, got -1"),
     ("[stage2]\ntrain_network = false\npriors = ['none', 'gyro']\n",
      r"bad\.toml: stage2\.priors cannot hold 'none' with stage2\.train_network = false"),
     ("[model]\nname = 'psmnet'\ncorrelation_skip = true\n",
@@ -238,6 +240,42 @@ def test_zoomed_samples_scale_disparity_and_intrinsics_with_the_images(tmp_path)
     # data.zoom = 0 draws nothing: the stream without zoom is the one it always was
     plain = SampleStream(load_config(_write(tmp_path, toml_config(tmp_path, root)), [f"out='{tmp_path}'"]))
     assert torch.all(plain.sample(1, 0)[2] == 5.0)
+
+
+def test_misrectified_samples_shift_the_right_view_vertically_by_a_sub_pixel_amount(tmp_path):
+    """data.vertical: the right view moved down by dy in [-max, max] px (the same in every frame), the
+    left view and the GT untouched: right(x, y) = left(x + 5, y - dy), with np.interp as the reference."""
+    root = tmp_path / "data"
+    folder.save(shifted_sequence(3, n=4, size=(80, 96), disparity=5), root / "s")
+    still = ["data.brightness=0.0", "data.contrast=0.0", "data.saturation=0.0", "data.gamma=0.0"]
+    config = _write(tmp_path, toml_config(tmp_path, root))
+    stream = SampleStream(load_config(config, [f"out='{tmp_path}'", *still, "data.vertical=1.0",
+                                               "data.vertical_max_px=2.0"]))
+    plain = SampleStream(load_config(config, [f"out='{tmp_path}'", *still]))
+    candidates = np.linspace(-2.0, 2.0, 81)
+    shifts = []
+    for index in range(5):
+        left, right, disparity, *_ = stream.sample(1, index)
+        reference = plain.sample(1, index)
+        assert torch.equal(left, reference[0]) and torch.equal(disparity, reference[2])
+        L, R = left.numpy()[..., 5:], right.numpy()[..., :-5]  # [F, 3, H, W'], R(x) = L(y - dy)
+        errors = [_vertical_shift_error(L, R, dy) for dy in candidates]
+        best = int(np.argmin(errors))
+        assert errors[best] < 0.01, f"sample {index}: no vertical shift explains the right view"
+        for frame in range(1, len(L)):  # one dy for the whole sample
+            assert _vertical_shift_error(L[frame:frame + 1], R[frame:frame + 1], candidates[best]) < 0.01
+        shifts.append(candidates[best])
+    assert max(shifts) - min(shifts) > 0.3 and max(np.abs(shifts)) > 0.2  # drawn per sample, not zero
+
+
+def _vertical_shift_error(left: np.ndarray, right: np.ndarray, dy: float) -> float:
+    """Mean |right(y) - left(y - dy)| over rows whose source lies inside, left resampled by np.interp."""
+    y = np.arange(left.shape[-2], dtype=float)
+    inside = (y - dy >= 0) & (y - dy <= y[-1])
+    columns = np.moveaxis(left, -2, -1).reshape(-1, len(y))  # every column as one row of values
+    resampled = np.array([np.interp(y[inside] - dy, y, column) for column in columns])
+    target = np.moveaxis(right, -2, -1).reshape(-1, len(y))[:, inside]
+    return float(np.abs(resampled - target).mean())
 
 
 def _shift_error(left: np.ndarray, right: np.ndarray, shift: float) -> float:

@@ -106,6 +106,11 @@ class DataConfig:
     # scaled alike): larger disparities and smoother texture per pixel, as a higher-resolution camera sees
     zoom: float = 0.0
     zoom_max: float = 2.0
+    # probability that a sample's right view is shifted vertically (uniform in +-vertical_max_px, the
+    # same in all its frames): the rectification error of a real rig, to which a network trained on
+    # perfect pairs is sensitive (benchmarks/RESULTS.md, "Rectification error")
+    vertical: float = 0.0
+    vertical_max_px: float = 1.0
 
 
 @dataclass
@@ -350,13 +355,15 @@ def check_config(config: TrainConfig, source: str = "<config>") -> None:
             fail("data.extra_crop_sizes", f"entries must be [H, W] no larger than data.crop_size, got {size}")
     if not 1.0 <= data.zoom_max <= 4.0:
         fail("data.zoom_max", f"must be in [1, 4], got {data.zoom_max}")
+    if not 0.0 <= data.vertical_max_px <= 8.0:
+        fail("data.vertical_max_px", f"must be in [0, 8] px, got {data.vertical_max_px}")
     for key in ("scene_frames", "samples_per_scene"):
         if getattr(data, key) < 1:
             fail(f"data.{key}", f"must be >= 1, got {getattr(data, key)}")
     for key in ("brightness", "contrast", "saturation", "gamma"):
         if not 0.0 <= getattr(data, key) < 1.0:
             fail(f"data.{key}", f"must be in [0, 1), got {getattr(data, key)}")
-    for key in ("asymmetric", "blur", "noise", "jpeg", "zoom"):
+    for key in ("asymmetric", "blur", "noise", "jpeg", "zoom", "vertical"):
         if not 0.0 <= getattr(data, key) <= 1.0:
             fail(f"data.{key}", f"must be a probability in [0, 1], got {getattr(data, key)}")
     for name in ("stage1", "stage2"):

@@ -47,6 +47,10 @@ Augmentations, all keeping the stereo geometry valid:
 - zoom (``data.zoom``, the probability; factor log-uniform in [1, ``data.zoom_max``]): the frames
   enlarged before the crop and the disparities multiplied alike, so a crop of the training size
   holds the larger disparities and smoother per-pixel texture of a higher-resolution camera;
+- rectification error (``data.vertical``, the probability; shift uniform in +-``data.vertical_max_px``):
+  the right view of a sample moved up or down by a sub-pixel amount, the same in every frame, as a
+  real rig's imperfect rectification leaves it (RAFT-Stereo's "y-jitter"); the disparity, a left-view
+  horizontal offset, is unchanged;
 - stage 2 only: transient faults (glare, row or whole-frame dropout, ``stage2.fault_prob`` per
   frame, drawn by the renderer's own :func:`~mipstereo.data.synthetic.corruptions.plan_corruptions`),
   so that fusion learns to distrust a bad frame; the ground truth stays the clean scene's;
@@ -275,6 +279,7 @@ class SampleStream:
         right = np.stack([_scaled(np.asarray(scene.right[i]), scale, resample)[window] for i in frames])
         disparity = np.stack([scale * _scaled(np.asarray(scene.disparity[i], dtype=np.float32), scale,
                                               cv2.INTER_NEAREST)[window] for i in frames])
+        right = self._misrectify(rng, right)
         if stage == 2 and self.config.stage2.fault_prob > 0:
             left, right = _inject_faults(rng, left, right, self.config.stage2.fault_prob)
         left, right = self._degrade(rng, left), self._degrade(rng, right)
@@ -294,6 +299,21 @@ class SampleStream:
             K[0, 2] -= x0
             K[1, 2] -= y0
         return left_t, right_t, disparity_t, inputs, scene.name, rotations, K
+
+    def _misrectify(self, rng: np.random.Generator, right: np.ndarray) -> np.ndarray:
+        """The right view's frames uint8 [F, h, w, 3] shifted down by dy px, uniform in
+        +-data.vertical_max_px, with probability data.vertical (no draw at all when it is 0, so
+        configurations without it keep their sample stream)."""
+        d = self.config.data
+        if d.vertical <= 0.0:
+            return right
+        shifted, dy = rng.random() < d.vertical, float(rng.uniform(-d.vertical_max_px, d.vertical_max_px))
+        if not shifted:
+            return right
+        h, w = right.shape[1:3]
+        move = np.float32([[1.0, 0.0, 0.0], [0.0, 1.0, dy]])  # output(x, y) = input(x, y - dy)
+        return np.stack([cv2.warpAffine(frame, move, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                         for frame in right])
 
     def _degrade(self, rng: np.random.Generator, images: np.ndarray) -> np.ndarray:
         """Blur, noise and JPEG on one view's frames uint8 [F, h, w, 3] (each with its probability)."""
