@@ -23,6 +23,10 @@ by OpenCV's writer, calib.txt from skimage's stated calibration) and read back t
 Neither pair is ever used for training (the renderer's texture list excludes both).
 
     PYTHONPATH=src OMP_NUM_THREADS=1 python benchmarks/real_aloe.py --pair motorcycle --scales 1,0.5 --steps 0
+
+``--dy -1,-0.5,0,0.5,1`` adds a table of the model's D1 (no adaptation) with the right view shifted
+down by each dy px (bilinear, ``cv2.warpAffine``): how much a rectification error, which every
+real rig leaves, costs the network.
 """
 
 from __future__ import annotations
@@ -82,6 +86,13 @@ def write_motorcycle(folder: Path) -> Path:
     return folder
 
 
+def shifted_down(image: np.ndarray, dy: float) -> np.ndarray:
+    """``image`` [H, W, 3] moved down by dy px (bilinear; edge rows repeated): output(x, y) = image(x, y - dy)."""
+    h, w = image.shape[:2]
+    move = np.float32([[1.0, 0.0, 0.0], [0.0, 1.0, dy]])
+    return cv2.warpAffine(image, move, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
 def score(pred: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
     return float(metrics.d1_all(pred, gt)), float(metrics.epe(pred, gt))
 
@@ -108,6 +119,8 @@ def main() -> None:
     parser.add_argument("--lr", type=float, default=AdaptConfig().lr)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--figure", type=Path, help="also write a PNG of the disparities and error maps")
+    parser.add_argument("--dy", default="", help="also score the model with the right view shifted down by "
+                        "each of these px, e.g. -1,-0.5,0,0.5,1")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     with contextlib.ExitStack() as stack:
@@ -128,6 +141,8 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
     scales = [float(s) for s in args.scales.split(",") if s.strip()]
     if not scales:
         parser.error("--scales needs at least one scale, e.g. 0.25,0.5")
+    shifts = [float(v) for v in args.dy.split(",") if v.strip()]
+    shifted_rows: list[str] = []
     for scale in scales:
         model = models.load(args.model)
         seq = centre_crop(middlebury.load(args.root, scale=scale), int(model.size_multiple))
@@ -137,6 +152,14 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
         sgbm, sgbm_fit = score(run_sgbm(seq.left, seq.right), gt), score(sgbm_fit_map, gt)
         model_map = predict(model, seq)
         before = score(model_map, gt)
+        if shifts:  # before adapt() changes the model
+            misaligned = [replace(seq, right=shifted_down(np.asarray(seq.right)[0], dy)[None]) for dy in shifts]
+            top = int(np.ceil(known.max() / 16) * 16)
+            shifted_rows += [f"| {scale:g} | model | " + " | ".join(f"{score(predict(model, m), gt)[0]:.1f}"
+                                                                 for m in misaligned) + " |",
+                             f"| {scale:g} | SGBM fit-range | " + " | ".join(
+                                 f"{score(run_sgbm(m.left, m.right, max_disparity=top), gt)[0]:.1f}"
+                                 for m in misaligned) + " |"]
         cells = [f"{scale:g}", f"{seq.size[0]}x{seq.size[1]}", f"{known.min():.1f}-{known.max():.1f}",
                  *(f"{d1:.1f} | {epe:.2f}" for d1, epe in (sgbm, sgbm_fit, before))]
         maps = {"SGBM (fitted range)": sgbm_fit_map[0], "model": model_map[0]}
@@ -161,6 +184,11 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
                                                *(viz.error_to_color(m, gt[0]) for m in maps.values())]
         titles = ["left", "GT", *maps]
         print("| " + " | ".join(cells) + " |", flush=True)
+    if shifts:
+        print(f"\nD1-all % with the right view shifted down by dy px (model: {args.model}, no adaptation):")
+        print("| scale | method | " + " | ".join(f"dy {dy:+g}" for dy in shifts) + " |")
+        print("|---|---|" + "---:|" * len(shifts))
+        print("\n".join(shifted_rows), flush=True)
     if args.figure:
         viz.frame_strip(rows, args.figure, column_titles=titles, title=f"{title}, {args.model}")
         print(f"figure: {args.figure}")
