@@ -24,9 +24,9 @@ Neither pair is ever used for training (the renderer's texture list excludes bot
 
     PYTHONPATH=src OMP_NUM_THREADS=1 python benchmarks/real_aloe.py --pair motorcycle --scales 1,0.5 --steps 0
 
-``--dy -1,-0.5,0,0.5,1`` adds a table of the model's D1 (no adaptation) with the right view shifted
-down by each dy px (bilinear, ``cv2.warpAffine``): how much a rectification error, which every
-real rig leaves, costs the network.
+``--dy -1,-0.5,0,0.5,1`` adds a table of the model's D1 (no adaptation) and SGBM's (fitted range) with
+the right view shifted down by each dy px (bilinear, ``cv2.warpAffine``): how much a rectification
+error, which every real rig leaves, costs each.
 """
 
 from __future__ import annotations
@@ -110,8 +110,9 @@ def machine() -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default="dispnetc-small-synthetic")
-    parser.add_argument("--root", type=Path, default=Path("../shared/realdata/aloe"),
-                        help="folder with aloeL.jpg, aloeR.jpg, aloeGT.png (or im0/im1/disp0)")
+    parser.add_argument("--root", type=Path, default=None,
+                        help="folder with aloeL.jpg, aloeR.jpg, aloeGT.png (or im0/im1/disp0); "
+                        "default ../shared/realdata/aloe")
     parser.add_argument("--pair", choices=("aloe", "motorcycle"), default="aloe",
                         help="aloe: the pair in --root; motorcycle: scikit-image's Middlebury 2014 Motorcycle")
     parser.add_argument("--scales", default="0.25,0.5")
@@ -124,6 +125,10 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     with contextlib.ExitStack() as stack:
+        if args.pair == "motorcycle" and args.root is not None:
+            parser.error("--root names Aloe's folder; --pair motorcycle brings its own pair")
+        if args.pair == "aloe" and args.root is None:
+            args.root = Path("../shared/realdata/aloe")
         if args.pair == "motorcycle":
             args.root = write_motorcycle(Path(stack.enter_context(tempfile.TemporaryDirectory())) / "motorcycle")
         run(args, parser)
@@ -148,17 +153,17 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
         seq = centre_crop(middlebury.load(args.root, scale=scale), int(model.size_multiple))
         gt = np.asarray(seq.disparity)
         known = gt[gt > 0]
-        sgbm_fit_map = run_sgbm(seq.left, seq.right, max_disparity=int(np.ceil(known.max() / 16) * 16))
+        fitted_range = int(np.ceil(known.max() / 16) * 16)
+        sgbm_fit_map = run_sgbm(seq.left, seq.right, max_disparity=fitted_range)
         sgbm, sgbm_fit = score(run_sgbm(seq.left, seq.right), gt), score(sgbm_fit_map, gt)
         model_map = predict(model, seq)
         before = score(model_map, gt)
         if shifts:  # before adapt() changes the model
             misaligned = [replace(seq, right=shifted_down(np.asarray(seq.right)[0], dy)[None]) for dy in shifts]
-            top = int(np.ceil(known.max() / 16) * 16)
             shifted_rows += [f"| {scale:g} | model | " + " | ".join(f"{score(predict(model, m), gt)[0]:.1f}"
                                                                  for m in misaligned) + " |",
                              f"| {scale:g} | SGBM fit-range | " + " | ".join(
-                                 f"{score(run_sgbm(m.left, m.right, max_disparity=top), gt)[0]:.1f}"
+                                 f"{score(run_sgbm(m.left, m.right, max_disparity=fitted_range), gt)[0]:.1f}"
                                  for m in misaligned) + " |"]
         cells = [f"{scale:g}", f"{seq.size[0]}x{seq.size[1]}", f"{known.min():.1f}-{known.max():.1f}",
                  *(f"{d1:.1f} | {epe:.2f}" for d1, epe in (sgbm, sgbm_fit, before))]

@@ -427,8 +427,8 @@ def _process_group() -> Iterator[tuple[int, int]]:
     import torch.distributed as dist
 
     created = not dist.is_initialized()
-    if created:
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    if created:  # gloo even with GPUs: only Python objects on the CPU are gathered
+        dist.init_process_group("gloo")
     try:
         yield dist.get_rank(), dist.get_world_size()
     finally:

@@ -147,7 +147,8 @@ def _view_of(preset: str, size, seed: int, t: float):
 def test_cast_grid_inverse_depth_is_the_nearest_ray_intersection_at_every_pixel(preset):
     """The compiled depth test at every pixel centre against the float64 ray/rectangle intersection."""
     scene, calib, R, c = _view_of(preset, (48, 96), seed=3, t=0.0)
-    buf = raycast.cast_grid(raycast.view_geometry(scene, calib, R, c))
+    geom = raycast.view_geometry(scene, calib, R, c)
+    buf = raycast.cast_grid(geom)
     k_inv = np.linalg.inv(calib.K)
     ys, xs = np.mgrid[0:calib.height, 0:calib.width]
     rays = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], axis=1) @ (R @ k_inv).T  # camera z = 1
@@ -156,6 +157,11 @@ def test_cast_grid_inverse_depth_is_the_nearest_ray_intersection_at_every_pixel(
     agree = np.isclose(buf.w, expected, rtol=1e-4, atol=1e-7)
     assert agree.mean() > 0.999, f"{(~agree).sum()} of {agree.size} pixels disagree"
     assert (buf.plane >= 0).sum() > 0.5 * buf.plane.size, "too little of the view is covered to tell"
+    # What the buffer keeps of the winner: its texture numerators and footprint, by the plane formulas.
+    hit = buf.plane >= 0
+    at = raycast.surface_at(geom, buf.plane[hit], xs[hit].astype(np.float32), ys[hit].astype(np.float32))
+    for name in ("w", "s", "t", "footprint"):
+        np.testing.assert_array_equal(getattr(buf, name)[hit], getattr(at, name), err_msg=name)
 
 
 def test_cast_points_at_subpixel_positions_is_the_nearest_ray_intersection(rng):
@@ -169,6 +175,23 @@ def test_cast_points_at_subpixel_positions_is_the_nearest_ray_intersection(rng):
     expected = 1.0 / nearest_depths(scene, c, rays)
     agree = np.isclose(buf.w.ravel(), expected, rtol=1e-4, atol=1e-7)
     assert agree.mean() > 0.99, f"{(~agree).sum()} of {agree.size} samples disagree"
+
+
+def test_cast_points_with_plane_lists_in_any_order_equals_testing_every_plane(rng):
+    """``planes`` [K, C]: each point's candidates shuffled and padded with -1 give the full test's buffer."""
+    scene, calib, R, c = _view_of("flying", (48, 96), seed=4, t=0.0)
+    geom = raycast.view_geometry(scene, calib, R, c)
+    x = rng.uniform(-0.5, calib.width - 0.5, (2, 150)).astype(np.float32)
+    y = rng.uniform(-0.5, calib.height - 0.5, (2, 150)).astype(np.float32)
+    every = raycast.cast_points(geom, x, y)
+    lists = np.full((150, len(geom.candidates) + 3), -1, np.int64)
+    for k in range(150):
+        lists[k, rng.permutation(lists.shape[1])[:len(geom.candidates)]] = rng.permutation(geom.candidates)
+    listed = raycast.cast_points(geom, x, y, lists)
+    for name in ("w", "plane", "s", "t", "footprint"):
+        np.testing.assert_array_equal(getattr(listed, name), getattr(every, name), err_msg=name)
+    with pytest.raises(ValueError, match=r"planes must be \[K=150, C\], got shape \(149, 3\)"):
+        raycast.cast_points(geom, x, y, lists[:149, :3])
 
 
 def test_box_in_front_of_wall_occludes_a_band_as_wide_as_the_disparity_jump():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -88,11 +89,16 @@ def parse_priors(text: str) -> list[str]:
 
 
 def pick_device(name: str | None) -> torch.device:
-    """The torch device ``--device`` names (default: cuda if available); a clear error for anything else."""
+    """The torch device ``--device`` names (default: cuda if available, under torchrun the GPU of this
+    process's ``LOCAL_RANK``); a clear error for anything else."""
     import torch
 
     if name is None:
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        if not torch.cuda.is_available():
+            return torch.device("cpu")
+        if "LOCAL_RANK" in os.environ:
+            return torch.device(f"cuda:{int(os.environ['LOCAL_RANK']) % torch.cuda.device_count()}")
+        return torch.device("cuda")
     try:
         device = torch.device(name)
     except (RuntimeError, ValueError):

@@ -32,7 +32,7 @@ prior (``fusion.prior_inputs``) are computed once on the *whole* scene and then 
 mini-sequence with gaps sees the inputs that the same frames have in a full test sequence (time,
 cumulative rotation distance and cumulative pose distance all accumulate over the skipped frames).
 
-Augmentations, all keeping the stereo geometry valid:
+Augmentations (all but the rectification error keep the stereo geometry exact):
 
 - one random crop window, the same in both views and in every frame of a mini-sequence: a
   horizontal shift of both views leaves the disparity unchanged, and a camera's field of view does

@@ -12,7 +12,11 @@ not depend on the order in which planes are tested.
 
 Written as one loop because numpy needs a pass over memory per operation and per plane; here a
 sample is read once per plane and nothing is allocated. The test is written out once, inside the
-loop: a helper function per sample costs numba more than the test itself.
+loop: a helper function per sample costs numba more than the test itself. numba indexes without
+bounds checks: the callers (``raycast.cast_grid``, ``raycast.cast_points``) check the shapes.
+
+Compiled on first use and cached beside this file (``cache=True``), or in ``~/.cache/numba`` when the
+install is read-only; set ``NUMBA_CACHE_DIR`` where neither is writable.
 """
 
 from __future__ import annotations
@@ -27,8 +31,9 @@ NEAR_W = np.float32(1.0 / Z_NEAR_M)  # its inverse depth (1/m)
 
 
 def box_tasks(planes: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """Tasks [Q, 5] (plane, y0, y1, x0, x1) testing plane ``planes[q]`` on its pixel box ``boxes[q]``
-    (y0, y1, x0, x1; exclusive ends) of an [H, W] buffer, in the given order."""
+    """Tasks [Q, 5] (plane, a0, a1, b0, b1) testing plane ``planes[q]`` on block ``boxes[q]`` (a0, a1,
+    b0, b1; exclusive ends) of the buffer: for an [H, W] grid a pixel box (y0, y1, x0, x1); in the
+    given order."""
     return np.ascontiguousarray(np.column_stack([planes, boxes]), np.int64)
 
 

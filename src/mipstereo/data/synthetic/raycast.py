@@ -145,7 +145,7 @@ def view_geometry(scene: Scene, calib: Calibration, R: np.ndarray, c: np.ndarray
     corners_cam = (arr["corners"] - c) @ R  # [P, 4, 3]
     valid, boxes, w_max = _screen_boxes(corners_cam, calib)
     candidates = np.flatnonzero(seen & _in_frustum(corners_cam, calib) & valid)
-    # Front to back, so that planes hidden behind nearer ones can be skipped (``cast_grid``).
+    # Front to back: where a nearer plane is already drawn, a hidden one fails its first comparison.
     candidates = candidates[np.argsort(-w_max[candidates], kind="stable")]
     extent = (arr["size_m"] * arr["texels_per_m"][:, None]).astype(np.float32)
     cut = np.concatenate([arr["cut"], np.tile([0.0, 0.0, 1.0], (1, arr["cut"].shape[1], 1))]).astype(np.float32)
@@ -234,12 +234,20 @@ def cast_points(geom: ViewGeometry, x: np.ndarray, y: np.ndarray, planes: np.nda
     ``planes`` [K, C] (optional) limits the planes tested at the samples of point k to
     ``planes[k]`` (-1 = none); by default every candidate plane of the view is tested.
     """
-    x = np.ascontiguousarray(x, np.float32)
-    y = np.ascontiguousarray(y, np.float32)
-    if planes is None:
-        planes = np.tile(geom.candidates, (x.shape[1], 1))
+    x, y = (np.ascontiguousarray(v, np.float32) for v in np.broadcast_arrays(x, y))
+    if x.ndim != 2:
+        raise ValueError(f"sample positions must be [S, K], got shape {x.shape}")
+    n_samples, n_points = x.shape
+    if planes is None:  # every candidate at every sample: one task per plane over the whole buffer
+        blocks = np.tile(np.array([0, n_samples, 0, n_points]), (len(geom.candidates), 1))
+        tasks = box_tasks(geom.candidates, blocks)
+    else:
+        planes = np.asarray(planes)
+        if planes.ndim != 2 or planes.shape[0] != n_points:
+            raise ValueError(f"planes must be [K={n_points}, C], got shape {planes.shape}")
+        tasks = point_tasks(planes, n_samples)
     best = SurfaceBuffer.empty(x.shape)
-    _run(geom, point_tasks(np.asarray(planes), x.shape[0]), best, x, y)
+    _run(geom, tasks, best, x, y)
     return best
 
 
