@@ -164,11 +164,16 @@ def test_cast_grid_inverse_depth_is_the_nearest_ray_intersection_at_every_pixel(
         np.testing.assert_array_equal(getattr(buf, name)[hit], getattr(at, name), err_msg=name)
 
 
-def test_cast_points_at_subpixel_positions_is_the_nearest_ray_intersection(rng):
+def _subpixel_samples(rng, shape):
+    """A `flying` view, its geometry, and sample positions x, y [S, K] px uniform over the image."""
     scene, calib, R, c = _view_of("flying", (48, 96), seed=4, t=0.0)
-    geom = raycast.view_geometry(scene, calib, R, c)
-    x = rng.uniform(-0.5, calib.width - 0.5, (3, 200)).astype(np.float32)
-    y = rng.uniform(-0.5, calib.height - 0.5, (3, 200)).astype(np.float32)
+    x = rng.uniform(-0.5, calib.width - 0.5, shape).astype(np.float32)
+    y = rng.uniform(-0.5, calib.height - 0.5, shape).astype(np.float32)
+    return scene, calib, R, c, raycast.view_geometry(scene, calib, R, c), x, y
+
+
+def test_cast_points_at_subpixel_positions_is_the_nearest_ray_intersection(rng):
+    scene, calib, R, c, geom, x, y = _subpixel_samples(rng, (3, 200))
     buf = raycast.cast_points(geom, x, y)
     k_inv = np.linalg.inv(calib.K)
     rays = np.stack([x.ravel(), y.ravel(), np.ones(x.size)], axis=1).astype(float) @ (R @ k_inv).T
@@ -179,10 +184,7 @@ def test_cast_points_at_subpixel_positions_is_the_nearest_ray_intersection(rng):
 
 def test_cast_points_with_plane_lists_in_any_order_equals_testing_every_plane(rng):
     """``planes`` [K, C]: each point's candidates shuffled and padded with -1 give the full test's buffer."""
-    scene, calib, R, c = _view_of("flying", (48, 96), seed=4, t=0.0)
-    geom = raycast.view_geometry(scene, calib, R, c)
-    x = rng.uniform(-0.5, calib.width - 0.5, (2, 150)).astype(np.float32)
-    y = rng.uniform(-0.5, calib.height - 0.5, (2, 150)).astype(np.float32)
+    *_, geom, x, y = _subpixel_samples(rng, (2, 150))
     every = raycast.cast_points(geom, x, y)
     lists = np.full((150, len(geom.candidates) + 3), -1, np.int64)
     for k in range(150):
