@@ -48,6 +48,7 @@ from mipstereo.atomic import atomic_path, atomic_write_text
 from mipstereo.data.sequence import Sequence
 from mipstereo.fusion import MODES, PRIORS, FusionConfig, SequenceEstimator, default_prior, get_prior, prior_inputs
 from mipstereo.models import input_size_warning
+from mipstereo.rectification import rectification_warning
 from mipstereo.sources import SequenceSource
 
 __all__ = ["EvaluateConfig", "BASELINES", "PAPER_FUSION", "RESULT_FIELDS", "SequenceEvaluation", "evaluate",
@@ -390,8 +391,9 @@ def _evaluate_share(model: torch.nn.Module, mine: list[SequenceSource], config: 
         except Exception as error:  # a broken sequence is reported and skipped; the rest still run
             failures.append((name, _describe_error(error)))
             continue
-        if (warning := input_size_warning(model, seq.size)) is not None:
-            tqdm.write(f"warning: {name}: {warning}", file=sys.stderr)
+        for warning in (input_size_warning(model, seq.size), rectification_warning(seq.left, seq.right)):
+            if warning is not None:
+                tqdm.write(f"warning: {name}: {warning}", file=sys.stderr)
         rows.extend(result.rows)
         pooled.append(result.pooled)
         failures.extend((name, message) for message in result.skipped)

@@ -46,6 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from mipstereo.infer import InferConfig, infer
     from mipstereo.models import input_size_warning
+    from mipstereo.rectification import rectification_warning
     from mipstereo.sources import resolve_sources
 
     check_out_folder(args.out)
@@ -60,9 +61,9 @@ def run(args: argparse.Namespace) -> int:
     model, gp_priors = load_model_and_priors(args)
     _, load = sources[0]
     seq = load()
-    warning = input_size_warning(model, seq.size)
-    if warning:
-        print(f"mipstereo infer: warning: {warning}", file=sys.stderr)
+    for warning in (input_size_warning(model, seq.size), rectification_warning(seq.left, seq.right)):
+        if warning:
+            print(f"mipstereo infer: warning: {warning}", file=sys.stderr)
     record = infer(model, seq, args.out, config, gp_prior=gp_priors.get(args.prior), model_name=args.model)
     print(f"wrote {record['frames_done']} frames to {args.out}")
     return 0
