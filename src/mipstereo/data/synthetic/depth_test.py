@@ -15,8 +15,9 @@ sample is read once per plane and nothing is allocated. The test is written out 
 loop: a helper function per sample costs numba more than the test itself. numba indexes without
 bounds checks: the callers (``raycast.cast_grid``, ``raycast.cast_points``) check the shapes.
 
-Compiled on first use and cached beside this file (``cache=True``), or in ``~/.cache/numba`` when the
-install is read-only; set ``NUMBA_CACHE_DIR`` where neither is writable.
+Compiled on first use and cached beside this file, or in ``~/.cache/numba`` when the install is
+read-only (``NUMBA_CACHE_DIR`` picks another place); where no place is writable it is compiled
+anew in each process (~2 s).
 """
 
 from __future__ import annotations
@@ -28,6 +29,14 @@ __all__ = ["Z_NEAR_M", "box_tasks", "point_tasks", "depth_test"]
 
 Z_NEAR_M = 0.05  # near clipping distance: nothing closer than 5 cm is drawn
 NEAR_W = np.float32(1.0 / Z_NEAR_M)  # its inverse depth (1/m)
+
+
+def _compiled(function):
+    """``function`` compiled by numba (no GIL), cached on disk where numba finds a writable place."""
+    try:
+        return numba.njit(cache=True, nogil=True)(function)
+    except RuntimeError:  # "cannot cache function ...: no locator available": compile per process
+        return numba.njit(nogil=True)(function)
 
 
 def box_tasks(planes: np.ndarray, boxes: np.ndarray) -> np.ndarray:
@@ -44,7 +53,7 @@ def point_tasks(planes: np.ndarray, n_samples: int) -> np.ndarray:
     return np.column_stack([planes[k, m], np.zeros_like(k), np.full_like(k, n_samples), k, k + 1]).astype(np.int64)
 
 
-@numba.njit(cache=True, nogil=True)
+@_compiled
 def depth_test(coef, footprint, extent, cut, has_cut, tasks, grid, x, y, w_best, plane_best, s_best, t_best,
                foot_best):
     """Run depth-test ``tasks`` [T, 5] (plane, a0, a1, b0, b1) on the buffers [A, B] (see ``SurfaceBuffer``).
