@@ -28,6 +28,17 @@ def machine_line(threads: int, what: str) -> str:
             f"torch {torch.__version__} ({threads} threads); {what}")
 
 
+def header(threads: int, what: str, columns: list[str]) -> str:
+    """The machine line and the header of a table whose rows :func:`row` prints (right-aligned figures)."""
+    return (machine_line(threads, what) + "\n| code | commit | " + " | ".join(columns) + " |\n|---|---|"
+            + "---:|" * len(columns))
+
+
+def row(cells: list[str]) -> str:
+    """One table row: the imported checkout's folder and commit, then ``cells``."""
+    return f"{code_cells()} " + " | ".join(cells) + " |"
+
+
 def code_cells() -> str:
     """``| folder | commit |``: the first two cells of a row, naming the checkout that was imported."""
     return f"| {Path(mipstereo.__file__).resolve().parents[2]} | {git_commit(short=True)} |"

@@ -18,7 +18,7 @@ import time
 
 import torch
 
-from checkout_rows import code_cells, machine_line
+from checkout_rows import header, row
 from mipstereo import models
 from mipstereo.data import synthetic
 from mipstereo.fusion import DEFAULT_FUSION, SequenceEstimator
@@ -48,10 +48,9 @@ def main() -> None:
             estimator.run(seq)
             best[name] = max(best[name], len(seq) / (time.perf_counter() - start))
     if args.header:
-        print(machine_line(args.threads, f"{args.model}, {args.frames} frames at {args.size}"))
-        print("| code | commit | none fps | default fusion fps | default / none |\n|---|---|---:|---:|---:|")
-    print(f"{code_cells()} {best['none']:.1f} | {best['default']:.1f} | "
-          f"{best['default'] / best['none']:.3f} |", flush=True)
+        print(header(args.threads, f"{args.model}, {args.frames} frames at {args.size}",
+                     ["none fps", "default fusion fps", "default / none"]))
+    print(row([f"{best['none']:.1f}", f"{best['default']:.1f}", f"{best['default'] / best['none']:.3f}"]), flush=True)
 
 
 if __name__ == "__main__":

@@ -19,7 +19,7 @@ import time
 
 import torch
 
-from checkout_rows import code_cells, machine_line
+from checkout_rows import header, row
 from mipstereo import models
 from mipstereo.sources import parse_size
 
@@ -67,10 +67,10 @@ def main() -> None:
 
     step_s, forward_s = best_seconds(train_step, args.repeats), best_seconds(forward, args.repeats)
     if args.header:
-        print(machine_line(args.threads, f"{args.model}, batch {args.batch_size} at {args.size}"))
-        print("| code | commit | training step s | steps/s | forward s | pairs/s |\n|---|---|---:|---:|---:|---:|")
-    print(f"{code_cells()} {step_s:.3f} | {1 / step_s:.2f} | {forward_s:.3f} | "
-          f"{args.batch_size / forward_s:.1f} |", flush=True)
+        print(header(args.threads, f"{args.model}, batch {args.batch_size} at {args.size}",
+                     ["training step s", "steps/s", "forward s", "pairs/s"]))
+    print(row([f"{step_s:.3f}", f"{1 / step_s:.2f}", f"{forward_s:.3f}", f"{args.batch_size / forward_s:.1f}"]),
+          flush=True)
 
 
 if __name__ == "__main__":

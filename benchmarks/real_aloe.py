@@ -50,6 +50,7 @@ from mipstereo.baselines import sgbm as run_sgbm
 from mipstereo.data import middlebury
 from mipstereo.data.sequence import Calibration, Sequence
 from mipstereo.fusion import SequenceEstimator
+from mipstereo.rectification import shifted_down
 
 
 def centre_crop(seq: Sequence, multiple: int) -> Sequence:
@@ -84,13 +85,6 @@ def write_motorcycle(folder: Path) -> Path:
         f"cam0=[{f} 0 {cx}; 0 {f} {cy}; 0 0 1]\ncam1=[{f} 0 {cx + dx}; 0 {f} {cy}; 0 0 1]\n"
         f"doffs={dx}\nbaseline={c['baseline_mm']}\nwidth={left.shape[1]}\nheight={left.shape[0]}\n")
     return folder
-
-
-def shifted_down(image: np.ndarray, dy: float) -> np.ndarray:
-    """``image`` [H, W, 3] moved down by dy px (bilinear; edge rows repeated): output(x, y) = image(x, y - dy)."""
-    h, w = image.shape[:2]
-    move = np.float32([[1.0, 0.0, 0.0], [0.0, 1.0, dy]])
-    return cv2.warpAffine(image, move, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
 def score(pred: np.ndarray, gt: np.ndarray) -> tuple[float, float]:

@@ -1,5 +1,5 @@
 """The rectification check: the right view's vertical offset, measured on a real pair moved by a known
-amount with OpenCV's warpAffine (the reference), and the warning that infer and evaluate print."""
+amount with SciPy's ``ndimage.shift`` (the reference), and the warning that infer and evaluate print."""
 
 from __future__ import annotations
 
@@ -9,19 +9,25 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from mipstereo.cli import main
 from mipstereo.data import middlebury
-from mipstereo.rectification import rectification_warning, vertical_offset
+from mipstereo.rectification import rectification_warning, shifted_down, vertical_offset
 
 ALOE = Path(__file__).parent / "data" / "aloe-eighth"  # Middlebury Aloe at 1/8: 139x160, GT to 28 px
 
 
 def moved_down(image: np.ndarray, dy: float) -> np.ndarray:
-    """``image`` with output(x, y) = image(x, y - dy), bilinear."""
-    h, w = image.shape[:2]
-    return cv2.warpAffine(image, np.float32([[1, 0, 0], [0, 1, dy]]), (w, h), flags=cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_REPLICATE)
+    """``image`` [H, W, 3] uint8 with output(x, y) = image(x, y - dy), bilinear (SciPy)."""
+    moved = ndimage.shift(image.astype(np.float64), (dy, 0.0, 0.0), order=1, mode="nearest")
+    return np.clip(np.rint(moved), 0, 255).astype(np.uint8)
+
+
+def test_shifted_down_is_scipys_shift(aloe):
+    _, right = aloe
+    for dy in (-1.3, 0.25, 2.0):
+        np.testing.assert_allclose(shifted_down(right, dy).astype(int), moved_down(right, dy).astype(int), atol=1)
 
 
 @pytest.fixture(scope="module")

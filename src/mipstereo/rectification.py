@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["VerticalOffset", "vertical_offset", "rectification_warning", "WARN_OFFSET_PX"]
+__all__ = ["VerticalOffset", "vertical_offset", "rectification_warning", "shifted_down", "WARN_OFFSET_PX"]
 
 WARN_OFFSET_PX = 0.5  # |offset| from which infer and evaluate warn: half a pixel costs up to 10 points of D1
 MIN_TRACKS = 20  # fewer consistent tracks than this: no estimate (a textureless or unrelated pair)
@@ -35,6 +35,14 @@ class VerticalOffset:
     dy_px: float
     tracks: int
     mad_px: float
+
+
+def shifted_down(image: np.ndarray, dy: float) -> np.ndarray:
+    """``image`` [H, W, ...] moved down by dy px, a vertical misalignment: output(x, y) = image(x, y - dy)
+    (bilinear, edge rows repeated)."""
+    h, w = image.shape[:2]
+    move = np.float32([[1.0, 0.0, 0.0], [0.0, 1.0, dy]])
+    return cv2.warpAffine(image, move, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
 def _grey(image: np.ndarray) -> np.ndarray:

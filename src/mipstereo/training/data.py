@@ -74,6 +74,7 @@ import torch
 from mipstereo import motion
 from mipstereo.data.sequence import Sequence
 from mipstereo.metrics import luma_tensor
+from mipstereo.rectification import shifted_down
 from mipstereo.training.config import TRAIN_SEED_START, VALIDATION_SEED_START, TrainConfig
 
 __all__ = ["Batch", "Scene", "SampleStream", "scene_seed", "validation_sequences", "load_folder_sequences"]
@@ -310,10 +311,7 @@ class SampleStream:
         shifted, dy = rng.random() < d.vertical, float(rng.uniform(-d.vertical_max_px, d.vertical_max_px))
         if not shifted:
             return right
-        h, w = right.shape[1:3]
-        move = np.float32([[1.0, 0.0, 0.0], [0.0, 1.0, dy]])  # output(x, y) = input(x, y - dy)
-        return np.stack([cv2.warpAffine(frame, move, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-                         for frame in right])
+        return np.stack([shifted_down(frame, dy) for frame in right])
 
     def _degrade(self, rng: np.random.Generator, images: np.ndarray) -> np.ndarray:
         """Blur, noise and JPEG on one view's frames uint8 [F, h, w, 3] (each with its probability)."""
