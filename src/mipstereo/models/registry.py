@@ -35,6 +35,7 @@ from mipstereo.models.checkpoint import (
 )
 from mipstereo.models.dispnetc import DispNetC
 from mipstereo.models.psmnet import PSMNet
+from mipstereo.models.stereonet import StereoNet
 from mipstereo.models.weights import BUNDLED_WEIGHTS, BundledWeights, ModelWeights, remember_weights
 
 __all__ = [
@@ -45,7 +46,7 @@ __all__ = [
     "load_checkpoint",
 ]
 
-ARCHITECTURES: dict[str, Callable[..., nn.Module]] = {"dispnetc": DispNetC, "psmnet": PSMNet}
+ARCHITECTURES: dict[str, Callable[..., nn.Module]] = {"dispnetc": DispNetC, "psmnet": PSMNet, "stereonet": StereoNet}
 
 _OFFICIAL_PREFIX = "module."  # nn.DataParallel's wrapper name in the official checkpoints
 

@@ -63,7 +63,8 @@ class ModelConfig:
     width: float = 0.25  # channel multiplier: 2.8 M parameters at 0.25, trainable on a 2-core CPU
     max_displacement: int = 40  # dispnetc only: correlation range at 1/4 res, 40 -> 160 px (paper)
     correlation_skip: bool = False  # dispnetc only: the decoder also reads the correlation at 1/4 res (ours)
-    maxdisp: int = 192  # psmnet only: disparity levels, the official value
+    maxdisp: int = 192  # psmnet and stereonet: disparity range in px at full resolution (psmnet's official value)
+    groups: int = 8  # stereonet only: channel groups of its cosine cost volume
     spp_pool_sizes: list[int] = field(default_factory=lambda: [64, 32, 16, 8])  # psmnet only: official
     init: str = ""  # a mipstereo checkpoint or bundled model to fine-tune (weights and priors); "" = from scratch
 
@@ -74,6 +75,8 @@ class ModelConfig:
                     "correlation_skip": self.correlation_skip}
         if self.name == "psmnet":
             return {"maxdisp": self.maxdisp, "width": self.width, "spp_pool_sizes": list(self.spp_pool_sizes)}
+        if self.name == "stereonet":
+            return {"maxdisp": self.maxdisp, "width": self.width, "groups": self.groups}
         return {"width": self.width}
 
 

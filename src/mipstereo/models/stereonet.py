@@ -1,0 +1,263 @@
+"""A StereoNet-style cost-volume network (Khamis et al., ECCV 2018) sized for a CPU.
+
+Where DispNetC regresses disparity from a correlation volume through a 2-D encoder--decoder, this
+network keeps the geometry explicit: a cost is computed for every candidate disparity and the
+answer is the softmax-weighted mean of the candidates (soft argmin), so that what it learns is
+*how well two patches match*, not what a scene looks like. Networks built this way transfer from
+synthetic to real images far better than DispNetC (see e.g. Zhang et al., *Domain-invariant Stereo
+Matching Networks*, ECCV 2020, Table 1).
+
+Encoder:
+
+- a siamese feature tower on both images (shared weights): three 5x5 stride-2 convolutions to 1/8
+  resolution, six 3x3 residual blocks, a 3x3 convolution (``32 * width`` channels);
+- a *group-wise cosine* cost volume (GwcNet's group correlation, Guo et al. CVPR 2019, with each
+  group's features normalised to unit length so that a cost is a cosine in [-1, 1] whatever the
+  image's contrast): ``c[g, d, y, x] = cos(f_L^g(y, x), f_R^g(y, x - d))`` for d = 0 .. D - 1,
+  D = ``maxdisp / 8``, 0 where x - d leaves the image;
+- four 3x3x3 convolutions aggregate it to one matching score per disparity: the *latent*
+  ``cost`` ``[B, D, H/8, W/8]`` (disparity as channels), the code the GP prior fuses;
+- two small guide-feature maps of the left image, ``guide4`` (1/4) and ``guide2`` (1/2), which
+  the refinement reads (fusable levels too).
+
+Decoder: the soft argmin of ``cost`` gives disparity at 1/8; StereoNet's hierarchical refinement
+then upsamples it to 1/4 and 1/2, each time adding a residual predicted from the upsampled
+disparity and the guide features by dilated residual blocks (dilations 1, 2, 4, 8, 1, 1); the
+output is the 1/2 map upsampled x2 bilinearly. Every disparity is kept in pixels of the input
+resolution (positive for x_right = x_left - d), not clamped.
+
+Conventions (ours where the paper is silent or differs): leaky ReLU 0.2 after every convolution but
+the last of each head, no batch norm (frames must not interact; StereoNet's batch norm is dropped),
+ImageNet normalisation of the input, the group-wise cosine volume instead of StereoNet's feature
+difference (8x fewer channels for the 3D convolutions, and contrast-invariant).
+
+Training: ``decode(..., multiscale=True)`` returns the full-resolution output, the 1/4 refined map
+and the 1/8 soft argmin, all in px of the input, with loss weights
+:data:`STEREONET_MULTISCALE_WEIGHTS`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from mipstereo.models.blocks import check_stereo_pair, imagenet_normalize, scale_channels
+
+__all__ = ["STEREONET_MULTISCALE_WEIGHTS", "StereoNet", "group_cosine_cost_volume", "soft_argmin"]
+
+# Loss weight of each multiscale output (full resolution, 1/4 refined, 1/8 soft argmin); StereoNet sums
+# the loss of every stage, the finest weighted most here.
+STEREONET_MULTISCALE_WEIGHTS = (0.5, 0.3, 0.2)
+_STRIDE = 8  # the cost volume's resolution: 1/8
+# dilations of the refinement's residual blocks at 1/4 (StereoNet's) and at 1/2 (fewer: 4x the pixels)
+_REFINE_DILATIONS = {4: (1, 2, 4, 8, 1, 1), 2: (1, 2, 4, 1)}
+_LEAK = 0.2
+
+
+def group_cosine_cost_volume(left: Tensor, right: Tensor, levels: int, groups: int) -> Tensor:
+    """Group-wise cosine cost: features [B, C, h, w] -> [B, levels, G, h, w] (disparity-major).
+
+    ``out[b, d, g, y, x]`` is the cosine of the g-th group of C / G channels of ``left`` at (y, x)
+    and of ``right`` at (y, x - d); 0 where x - d < 0.
+    """
+    if left.shape != right.shape or left.dim() != 4:
+        raise ValueError(
+            f"cost volume expects two feature maps [B, C, h, w] of one shape, got "
+            f"{tuple(left.shape)} and {tuple(right.shape)}"
+        )
+    batch, channels, height, width = left.shape
+    if channels % groups:
+        raise ValueError(f"cost volume: {channels} channels do not split into {groups} groups")
+    left_unit = F.normalize(left.view(batch, groups, channels // groups, height, width), dim=2)
+    right_unit = F.normalize(right.view(batch, groups, channels // groups, height, width), dim=2)
+    shifts = []
+    for d in range(levels):
+        if d >= width:  # a disparity wider than the map: nothing to compare
+            shifts.append(left.new_zeros(batch, groups, height, width))
+            continue
+        score = (left_unit[..., d:] * right_unit[..., : width - d]).sum(2)  # [B, G, h, w - d]
+        shifts.append(F.pad(score, (d, 0)))
+    return torch.stack(shifts, dim=1)
+
+
+class DisparityConv(nn.Module):
+    """A 3x3x3 convolution of a disparity-major volume [B, D, C, h, w] -> [B, D, C', h, w].
+
+    Exactly ``nn.Conv3d(C, C', 3, padding=1)`` on the volume ``[B, C, D, h, w]``, computed as one 2-D
+    convolution of the D slices with their two disparity neighbours stacked as channels (zero
+    beyond the range): a CPU runs 2-D convolutions ~8x faster than 3-D ones. ``weight`` is the
+    Conv3d layout ``[C', C, 3, 3, 3]`` (kernel axes disparity, y, x).
+    """
+
+    def __init__(self, in_channels: int, out_channels: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(out_channels, in_channels, 3, 3, 3))
+        self.bias = nn.Parameter(torch.zeros(out_channels))
+
+    def forward(self, volume: Tensor) -> Tensor:
+        batch, levels, channels, height, width = volume.shape
+        padded = F.pad(volume, (0, 0, 0, 0, 0, 0, 1, 1))  # a zero slice before and after the range
+        stacked = torch.cat([padded[:, k : k + levels] for k in range(3)], dim=2)
+        weight = self.weight.transpose(1, 2).reshape(self.weight.shape[0], 3 * channels, 3, 3)
+        out = F.conv2d(stacked.reshape(batch * levels, 3 * channels, height, width), weight, self.bias, padding=1)
+        return out.view(batch, levels, -1, height, width)
+
+
+def soft_argmin(scores: Tensor) -> Tensor:
+    """Matching scores [B, D, h, w] (higher = better) -> expected disparity index [B, 1, h, w]."""
+    candidates = torch.arange(scores.shape[1], device=scores.device, dtype=scores.dtype).view(1, -1, 1, 1)
+    return (F.softmax(scores, dim=1) * candidates).sum(1, keepdim=True)
+
+
+def _conv(in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1,
+          dilation: int = 1) -> nn.Sequential:
+    padding = dilation * (kernel_size - 1) // 2
+    return nn.Sequential(
+        nn.Conv2d(in_channels, out_channels, kernel_size, stride, padding, dilation),
+        nn.LeakyReLU(_LEAK, inplace=True),
+    )
+
+
+class _ResidualBlock(nn.Module):
+    """x + conv(leaky(conv(x))), then leaky ReLU; 3x3 with the given dilation."""
+
+    def __init__(self, channels: int, dilation: int = 1):
+        super().__init__()
+        self.conv1 = nn.Conv2d(channels, channels, 3, padding=dilation, dilation=dilation)
+        self.conv2 = nn.Conv2d(channels, channels, 3, padding=dilation, dilation=dilation)
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = self.conv2(F.leaky_relu(self.conv1(x), _LEAK))
+        return F.leaky_relu(x + y, _LEAK)
+
+
+class _Refinement(nn.Module):
+    """StereoNet's refinement: (disparity [B, 1, h, w] px, guide [B, c, h, w]) -> refined disparity px."""
+
+    def __init__(self, guide_channels: int, channels: int, scale: float, dilations: tuple[int, ...]):
+        super().__init__()
+        self.scale = scale  # px of the input that map to an input value of 1
+        self.head = _conv(1 + guide_channels, channels)
+        self.blocks = nn.Sequential(*[_ResidualBlock(channels, d) for d in dilations])
+        self.out = nn.Conv2d(channels, 1, 3, padding=1)
+
+    def forward(self, disparity: Tensor, guide: Tensor) -> Tensor:
+        x = self.head(torch.cat([disparity / self.scale, guide], dim=1))
+        return disparity + self.scale * self.out(self.blocks(x))
+
+
+class StereoNet(nn.Module):
+    """The cost-volume network with the fusable-network protocol (:mod:`mipstereo.models.protocol`).
+
+    maxdisp: disparity range 0 .. maxdisp - 8 px at full resolution; a positive multiple of 8
+        (the cost volume has maxdisp / 8 levels at 1/8 resolution).
+    width: channel multiplier of the feature tower (32 channels at 1.0), the aggregation (16) and
+        the refinement (32), each at least 8.
+    groups: channel groups of the cosine cost volume; must divide the feature channels.
+    """
+
+    name = "stereonet"
+    size_multiple = _STRIDE
+    multiscale_weights = STEREONET_MULTISCALE_WEIGHTS
+    # the tensors fusion may fuse, latent first, with their stride in input pixels
+    fusion_levels = {"cost": 8, "guide4": 4, "guide2": 2}
+
+    def __init__(self, maxdisp: int = 192, width: float = 1.0, groups: int = 8):
+        super().__init__()
+        if isinstance(maxdisp, bool) or int(maxdisp) != maxdisp or maxdisp < _STRIDE or maxdisp % _STRIDE:
+            raise ValueError(f"stereonet: maxdisp must be a positive multiple of {_STRIDE}, got {maxdisp!r}")
+        first, features, aggregation, refine4, refine2 = (
+            scale_channels(n, width) for n in (16, 32, 8, 24, 12)
+        )
+        if isinstance(groups, bool) or int(groups) != groups or groups < 1 or features % groups:
+            raise ValueError(
+                f"stereonet: groups must be a positive divisor of the {features} feature channels, got {groups!r}"
+            )
+        self.config = {"maxdisp": int(maxdisp), "width": float(width), "groups": int(groups)}
+        self.maxdisp = int(maxdisp)  # the training loss ignores ground truth at or beyond it
+        self.levels = self.maxdisp // _STRIDE
+        self.groups = int(groups)
+        self.features = nn.Sequential(
+            _conv(3, first, 5, 2),
+            _conv(first, features, 3, 2),
+            _conv(features, features, 3, 2),
+            *[_ResidualBlock(features) for _ in range(4)],
+            nn.Conv2d(features, features, 3, padding=1),
+        )
+        self.aggregation = nn.ModuleList([
+            DisparityConv(self.groups, aggregation),
+            DisparityConv(aggregation, aggregation),
+            DisparityConv(aggregation, aggregation),
+            DisparityConv(aggregation, 1),
+        ])
+        self.guide_channels = refine2
+        self.guide2 = nn.Sequential(_conv(3, refine2, 3, 2), _conv(refine2, refine2))
+        self.guide4 = nn.Sequential(_conv(refine2, refine2, 3, 2), _conv(refine2, refine2))
+        self.refine4 = _Refinement(refine2, refine4, float(maxdisp) / 4, _REFINE_DILATIONS[4])
+        self.refine2 = _Refinement(refine2, refine2, float(maxdisp) / 4, _REFINE_DILATIONS[2])
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        for module in self.modules():
+            if isinstance(module, nn.Conv2d | DisparityConv):
+                nn.init.kaiming_normal_(module.weight, a=_LEAK, nonlinearity="leaky_relu")
+                nn.init.zeros_(module.bias)
+        for refinement in (self.refine4, self.refine2):  # start as plain upsampling
+            nn.init.zeros_(refinement.out.weight)
+
+    def encode(self, left: Tensor, right: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+        """Images [B, 3, H, W] in [0, 1] -> latent ``cost`` [B, maxdisp/8, H/8, W/8] and the guides.
+
+        skips: ``guide4`` [B, c, H/4, W/4] and ``guide2`` [B, c, H/2, W/2] of the left image.
+        """
+        check_stereo_pair(left, right, self.size_multiple, self.name)
+        batch = left.shape[0]
+        normalized = imagenet_normalize(torch.cat([left, right], dim=0))
+        features = self.features(normalized)  # one pass: shared weights, no batch statistics
+        volume = group_cosine_cost_volume(features[:batch], features[batch:], self.levels, self.groups)
+        for index, layer in enumerate(self.aggregation):
+            volume = layer(volume) if index == len(self.aggregation) - 1 else F.leaky_relu(layer(volume), _LEAK)
+        cost = volume[:, :, 0]
+        guide2 = self.guide2(normalized[:batch])
+        return cost, {"guide4": self.guide4(guide2), "guide2": guide2}
+
+    def decode(
+        self, latent: Tensor, skips: Mapping[str, Tensor], multiscale: bool = False
+    ) -> Tensor | list[Tensor]:
+        """Latent [B, D, h, w] and guides -> disparity [B, 8h, 8w] px (``[full, 1/4, 1/8]`` if ``multiscale``)."""
+        guide4, guide2 = self._check_decoder_inputs(latent, skips)
+        coarse = _STRIDE * soft_argmin(latent)  # [B, 1, H/8, W/8], px of the input
+        quarter = self.refine4(_upsample(coarse, guide4.shape[-2:]), guide4)
+        half = self.refine2(_upsample(quarter, guide2.shape[-2:]), guide2)
+        disparity = _upsample(half, (2 * half.shape[-2], 2 * half.shape[-1]))[:, 0]
+        if not multiscale:
+            return disparity
+        return [disparity, quarter[:, 0], coarse[:, 0]]
+
+    def forward(self, left: Tensor, right: Tensor) -> Tensor:
+        """Disparity [B, H, W] in px of the left image; ``decode(*encode(left, right))``."""
+        return self.decode(*self.encode(left, right))
+
+    def _check_decoder_inputs(self, latent: Tensor, skips: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
+        if not isinstance(latent, Tensor) or latent.dim() != 4 or latent.shape[1] != self.levels:
+            got = tuple(latent.shape) if isinstance(latent, Tensor) else type(latent).__name__
+            raise ValueError(f"stereonet.decode: expected latent cost [B, {self.levels}, h, w], got {got}")
+        batch, _, height, width = latent.shape
+        expected = {
+            "guide4": (batch, self.guide_channels, 2 * height, 2 * width),
+            "guide2": (batch, self.guide_channels, 4 * height, 4 * width),
+        }
+        for key, shape in expected.items():
+            skip = skips.get(key) if isinstance(skips, Mapping) else None
+            if skip is None or tuple(skip.shape) != shape:
+                got = tuple(skip.shape) if isinstance(skip, Tensor) else "nothing"
+                raise ValueError(f"stereonet.decode: expected skip {key!r} of shape {shape}, got {got}")
+        return skips["guide4"], skips["guide2"]
+
+
+def _upsample(disparity: Tensor, size: tuple[int, int] | torch.Size) -> Tensor:
+    """Disparity [B, 1, h, w] px of the input -> [B, 1, *size], bilinear (values unchanged)."""
+    return F.interpolate(disparity, size=tuple(size), mode="bilinear", align_corners=False)
