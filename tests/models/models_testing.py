@@ -1,7 +1,8 @@
 """Tiny network configurations and helpers shared by the model tests.
 
 The sizes are the smallest that still exercise every layer: DispNetC needs multiples of 64, PSMNet
-multiples of 16 and a 1/4-resolution map at least as large as its largest SPP pool.
+multiples of 16 and a 1/4-resolution map at least as large as its largest SPP pool, StereoNet
+multiples of 8 and a 1/8-resolution map wider than its cost levels.
 """
 
 from __future__ import annotations
@@ -9,12 +10,14 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from mipstereo.models import DispNetC, PSMNet
+from mipstereo.models import DispNetC, PSMNet, StereoNet
 
 DISPNETC_TINY = {"width": 0.125, "max_displacement": 4}
 DISPNETC_SIZE = (64, 128)
 PSMNET_TINY = {"maxdisp": 32, "width": 0.25, "spp_pool_sizes": [8, 4, 2, 1]}
 PSMNET_SIZE = (32, 64)
+STEREONET_TINY = {"maxdisp": 32, "width": 0.5, "groups": 4}
+STEREONET_SIZE = (32, 64)
 
 
 def tiny_dispnetc() -> DispNetC:
@@ -25,6 +28,11 @@ def tiny_dispnetc() -> DispNetC:
 def tiny_psmnet() -> PSMNet:
     torch.manual_seed(0)
     return PSMNet(**PSMNET_TINY)
+
+
+def tiny_stereonet() -> StereoNet:
+    torch.manual_seed(0)
+    return StereoNet(**STEREONET_TINY)
 
 
 def randomise(model: nn.Module, seed: int = 1) -> nn.Module:

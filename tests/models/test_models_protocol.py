@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from models_testing import DISPNETC_SIZE, PSMNET_SIZE, tiny_dispnetc, tiny_psmnet
+from models_testing import (
+    DISPNETC_SIZE,
+    PSMNET_SIZE,
+    STEREONET_SIZE,
+    tiny_dispnetc,
+    tiny_psmnet,
+    tiny_stereonet,
+)
 from torch import nn
 
 from mipstereo.models import (
@@ -107,7 +114,8 @@ def test_check_fusable_rejects_missing_attributes():
         check_fusable(model)
 
 
-@pytest.mark.parametrize("factory, size", [(tiny_dispnetc, DISPNETC_SIZE), (tiny_psmnet, PSMNET_SIZE)])
+@pytest.mark.parametrize("factory, size", [(tiny_dispnetc, DISPNETC_SIZE), (tiny_psmnet, PSMNET_SIZE),
+                                           (tiny_stereonet, STEREONET_SIZE)])
 def test_bundled_architectures_pass_the_protocol_check(factory, size, device):
     model = factory().to(device)
     check_fusable(model, image_size=size)

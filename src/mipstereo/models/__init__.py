@@ -1,5 +1,7 @@
 """Stereo networks with an encoder--decoder split, ready for latent-space fusion.
 
+DispNetC, PSMNet and a StereoNet-style cost-volume network.
+
 ``build(name, **config)`` makes a randomly initialised network, ``load(name_or_path,
 checkpoint=None)`` a trained one (:data:`DEFAULT_MODEL` is the bundled one every command uses;
 ``weights_of(model)`` / ``trained_priors(model)`` say what a loaded one is and its GP
@@ -25,6 +27,13 @@ from mipstereo.models.psmnet import (
     disparity_regression,
 )
 from mipstereo.models.registry import available_models, build, load, load_checkpoint
+from mipstereo.models.stereonet import (
+    STEREONET_MULTISCALE_WEIGHTS,
+    DisparityConv,
+    StereoNet,
+    group_cosine_cost_volume,
+    soft_argmin,
+)
 from mipstereo.models.weights import (
     BUNDLED_WEIGHTS,
     DEFAULT_MODEL,
@@ -40,12 +49,15 @@ __all__ = [
     "DEFAULT_MODEL",
     "DISPNETC_MULTISCALE_WEIGHTS",
     "PSMNET_MULTISCALE_WEIGHTS",
+    "STEREONET_MULTISCALE_WEIGHTS",
     "BundledWeights",
     "CheckpointError",
     "ModelWeights",
     "DispNetC",
+    "DisparityConv",
     "FusableStereoNetwork",
     "PSMNet",
+    "StereoNet",
     "available_models",
     "build",
     "check_fusable",
@@ -54,12 +66,14 @@ __all__ = [
     "correlation1d",
     "crop_padding",
     "disparity_regression",
+    "group_cosine_cost_volume",
     "input_size_warning",
     "load",
     "load_checkpoint",
     "pad_to_multiple",
     "read_checkpoint",
     "save_checkpoint",
+    "soft_argmin",
     "trained_priors",
     "weights_of",
 ]

@@ -22,7 +22,8 @@ Encoder:
 
 Decoder: the soft argmin of ``cost`` gives disparity at 1/8; StereoNet's hierarchical refinement
 then upsamples it to 1/4 and 1/2, each time adding a residual predicted from the upsampled
-disparity and the guide features by dilated residual blocks (dilations 1, 2, 4, 8, 1, 1); the
+disparity and the guide features by dilated residual blocks (dilations 1, 2, 4, 1 at 1/4 and 1, 2
+at 1/2, 16 and 8 channels; StereoNet's 1, 2, 4, 8, 1, 1 at 32 channels cost a CPU 4x more); the
 output is the 1/2 map upsampled x2 bilinearly. Every disparity is kept in pixels of the input
 resolution (positive for x_right = x_left - d), not clamped.
 
@@ -52,8 +53,9 @@ __all__ = ["STEREONET_MULTISCALE_WEIGHTS", "StereoNet", "group_cosine_cost_volum
 # the loss of every stage, the finest weighted most here.
 STEREONET_MULTISCALE_WEIGHTS = (0.5, 0.3, 0.2)
 _STRIDE = 8  # the cost volume's resolution: 1/8
-# dilations of the refinement's residual blocks at 1/4 (StereoNet's) and at 1/2 (fewer: 4x the pixels)
-_REFINE_DILATIONS = {4: (1, 2, 4, 8, 1, 1), 2: (1, 2, 4, 1)}
+# dilations of the refinement's residual blocks at 1/4 and 1/2 (StereoNet: 1, 2, 4, 8, 1, 1 at each;
+# fewer here, a CPU's budget)
+_REFINE_DILATIONS = {4: (1, 2, 4, 1), 2: (1, 2)}
 _LEAK = 0.2
 
 
@@ -154,8 +156,8 @@ class StereoNet(nn.Module):
 
     maxdisp: disparity range 0 .. maxdisp - 8 px at full resolution; a positive multiple of 8
         (the cost volume has maxdisp / 8 levels at 1/8 resolution).
-    width: channel multiplier of the feature tower (32 channels at 1.0), the aggregation (16) and
-        the refinement (32), each at least 8.
+    width: channel multiplier of the feature tower (32 channels at 1.0; its first layer 16), the
+        aggregation (8), the refinement at 1/4 (16) and at 1/2 (8, also the guides'), each at least 8.
     groups: channel groups of the cosine cost volume; must divide the feature channels.
     """
 
@@ -170,7 +172,7 @@ class StereoNet(nn.Module):
         if isinstance(maxdisp, bool) or int(maxdisp) != maxdisp or maxdisp < _STRIDE or maxdisp % _STRIDE:
             raise ValueError(f"stereonet: maxdisp must be a positive multiple of {_STRIDE}, got {maxdisp!r}")
         first, features, aggregation, refine4, refine2 = (
-            scale_channels(n, width) for n in (16, 32, 8, 24, 12)
+            scale_channels(n, width) for n in (16, 32, 8, 16, 8)
         )
         if isinstance(groups, bool) or int(groups) != groups or groups < 1 or features % groups:
             raise ValueError(

@@ -1,0 +1,131 @@
+"""StereoNet-style network: its cost volume, 3-D aggregation and soft argmin against independent references.
+
+References: ``nn.Conv3d`` for the 3x3x3 aggregation computed by 2-D convolutions, a float64 NumPy loop
+of cosines for the group-wise cost volume, SciPy's softmax for the soft argmin.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.special
+import torch
+from models_testing import STEREONET_SIZE, STEREONET_TINY, randomise, stereo_pair, tiny_stereonet
+
+from mipstereo.models import (
+    STEREONET_MULTISCALE_WEIGHTS,
+    DisparityConv,
+    StereoNet,
+    build,
+    group_cosine_cost_volume,
+    soft_argmin,
+)
+
+
+def numpy_cost_volume(left: np.ndarray, right: np.ndarray, levels: int, groups: int) -> np.ndarray:
+    """out[b, d, g, y, x] = cos(left group g at x, right group g at x - d), 0 where x - d < 0."""
+    b, c, h, w = left.shape
+    out = np.zeros((b, levels, groups, h, w))
+    size = c // groups
+    for d in range(levels):
+        for g in range(groups):
+            lg = left[:, g * size:(g + 1) * size]
+            for x in range(d, w):
+                u, v = lg[..., x], right[:, g * size:(g + 1) * size, :, x - d]
+                norms = np.maximum(np.linalg.norm(u, axis=1), 1e-12) * np.maximum(np.linalg.norm(v, axis=1), 1e-12)
+                out[:, d, g, :, x] = (u * v).sum(1) / norms
+    return out
+
+
+@pytest.mark.parametrize("levels", [1, 5, 9])  # 9 > the width 7: levels beyond it are all zero
+def test_cost_volume_is_the_groupwise_cosine(levels, device):
+    generator = torch.Generator().manual_seed(levels)
+    left, right = (torch.randn(2, 8, 3, 7, generator=generator, dtype=torch.float64) for _ in range(2))
+    got = group_cosine_cost_volume(left.to(device), right.to(device), levels, groups=4)
+    expected = numpy_cost_volume(left.numpy(), right.numpy(), levels, 4)
+    np.testing.assert_allclose(got.cpu().numpy(), expected, atol=1e-12)
+
+
+def test_cost_volume_peaks_at_the_true_shift():
+    """Right features = left features moved 3 cells left: every cosine at d = 3 is 1, the maximum."""
+    left = torch.randn(1, 8, 4, 16, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    right = torch.zeros_like(left)
+    right[..., :-3] = left[..., 3:]  # x_right = x_left - 3
+    volume = group_cosine_cost_volume(left, right, levels=6, groups=2)
+    valid = volume[..., 3:-3]  # where x - d stays inside both maps for every level
+    torch.testing.assert_close(valid[:, 3], torch.ones_like(valid[:, 3]))
+    assert (valid.argmax(dim=1) == 3).all()
+
+
+@pytest.mark.parametrize("shape", [(1, 4, 3, 5, 6), (2, 1, 2, 3, 4)])  # [B, D, C, h, w]; D = 1: no neighbour
+def test_disparity_conv_equals_conv3d(shape, device):
+    torch.manual_seed(0)
+    volume = torch.randn(*shape, dtype=torch.float64)
+    layer = DisparityConv(shape[2], 5).double()
+    torch.nn.init.normal_(layer.weight)
+    torch.nn.init.normal_(layer.bias)
+    reference = torch.nn.Conv3d(shape[2], 5, 3, padding=1).double()
+    with torch.no_grad():
+        reference.weight.copy_(layer.weight)
+        reference.bias.copy_(layer.bias)
+        expected = reference(volume.transpose(1, 2)).transpose(1, 2)  # Conv3d reads [B, C, D, h, w]
+        got = layer.to(device)(volume.to(device))
+    torch.testing.assert_close(got.cpu(), expected, atol=1e-10, rtol=1e-10)
+
+
+def test_soft_argmin_is_the_expectation_under_the_softmax():
+    scores = np.random.default_rng(0).normal(size=(2, 6, 3, 4)) * 3
+    expected = (scipy.special.softmax(scores, axis=1) * np.arange(6).reshape(1, 6, 1, 1)).sum(1, keepdims=True)
+    got = soft_argmin(torch.from_numpy(scores))
+    np.testing.assert_allclose(got.numpy(), expected, rtol=1e-12)
+
+
+def test_encode_decode_shapes_and_multiscale_outputs(device):
+    model = tiny_stereonet().to(device).eval()
+    left, right = stereo_pair(STEREONET_SIZE, device=device)
+    height, width = STEREONET_SIZE
+    with torch.no_grad():
+        latent, skips = model.encode(left, right)
+        disparity = model.decode(latent, skips)
+        outputs = model.decode(latent, skips, multiscale=True)
+    assert latent.shape == (2, STEREONET_TINY["maxdisp"] // 8, height // 8, width // 8)
+    assert skips["guide4"].shape[-2:] == (height // 4, width // 4)
+    assert skips["guide2"].shape[-2:] == (height // 2, width // 2)
+    assert disparity.shape == (2, height, width)
+    assert len(outputs) == len(STEREONET_MULTISCALE_WEIGHTS) == 3
+    assert torch.equal(outputs[0], disparity)
+    assert [o.shape[-2:] for o in outputs[1:]] == [(height // 4, width // 4), (height // 8, width // 8)]
+    # a fresh network's refinement adds nothing: the output lies within the soft argmin's range
+    assert ((disparity >= 0) & (disparity <= STEREONET_TINY["maxdisp"] - 8)).all()
+
+
+def test_every_parameter_learns_from_the_multiscale_loss():
+    model = randomise(tiny_stereonet()).train()
+    left, right = stereo_pair(STEREONET_SIZE)
+    outputs = model.decode(*model.encode(left, right), multiscale=True)
+    sum(w * o.mean() for w, o in zip(STEREONET_MULTISCALE_WEIGHTS, outputs, strict=True)).backward()
+    missing = [name for name, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+    assert not missing
+
+
+def test_config_rebuilds_the_architecture():
+    model = build("stereonet", **STEREONET_TINY)
+    rebuilt = StereoNet(**model.config)
+    assert model.config == {"maxdisp": 32, "width": 0.5, "groups": 4}
+    assert [p.shape for p in rebuilt.parameters()] == [p.shape for p in model.parameters()]
+
+
+def test_bad_configurations_and_inputs_raise_value_errors():
+    with pytest.raises(ValueError, match="multiple of 8"):
+        StereoNet(maxdisp=100)
+    with pytest.raises(ValueError, match="divisor of the 32 feature channels"):
+        StereoNet(groups=5)
+    model = tiny_stereonet()
+    left, right = stereo_pair(STEREONET_SIZE, batch=1)
+    with pytest.raises(ValueError, match="multiples of 8"):
+        model(left[..., :60], right[..., :60])
+    latent, skips = model.encode(left, right)
+    with pytest.raises(ValueError, match="skip 'guide2'"):
+        model.decode(latent, {"guide4": skips["guide4"]})
+    with pytest.raises(ValueError, match="latent cost"):
+        model.decode(latent[:, :2], skips)
