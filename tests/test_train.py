@@ -609,3 +609,16 @@ def test_state_dicts_of_checkpoint_pairs_agree(reference_run):
     assert loaded.step == 7 and loaded.state["log"][-1]["step"] == "7"
     assert config_to_dict(load_config(reference_run / "config.toml")) == loaded.state["config"]
     assert torch.equal(loaded.network.pr6.weight, models.load_checkpoint(reference_run / "model.pt")[0].pr6.weight)
+
+
+def test_a_stereonet_trains_from_scratch_and_fuses_every_level(tmp_path, config_file):
+    """model.name = 'stereonet' (its maxdisp and groups from the config) trains through both stages with
+    every level fused, and its model.pt rebuilds that architecture with trained priors."""
+    overrides = [f"out='{tmp_path / 'sn'}'", "model.name='stereonet'", "model.maxdisp=32", "model.width=0.5",
+                 "model.groups=4", "stage1.steps=2", "stage2.steps=2", "stage2.priors=['gyro']",
+                 "stage2.levels=['all']", "validation.sequences=0"]
+    network, priors, _ = models.load_checkpoint(train(load_config(config_file, overrides)))
+    assert network.name == "stereonet" and network.config == {"maxdisp": 32, "width": 0.5, "groups": 4}
+    # the latent's hyperparameters are the prior's own; every other level has its own entry
+    assert set(priors["gyro"]["levels"]) == set(network.fusion_levels) - {"cost"} == {"guide4", "guide2"}
+    assert priors["gyro"]["magnitude"] > 0
