@@ -1,13 +1,13 @@
 """Middlebury Aloe (a real pair) before and after `mipstereo adapt`, beside OpenCV SGBM on the same crop.
 
 For each scale the pair is loaded with :func:`mipstereo.data.middlebury.load` (images area-resized,
-GT nearest-resized and scaled), centre-cropped to a multiple of the network's ``size_multiple`` (so
-network and SGBM see the same pixels and no padding), and scored with D1-all and EPE over the known
-GT pixels. ``adapt`` runs on the crop with its GT removed, so it cannot read it. SGBM is the
-project's baseline (:func:`mipstereo.baselines.sgbm`, 5x5 blocks, 3-way SGBM, invalid = error), once
-with its default range (128 px, capped at half the width: the unmatched left band counts as error)
-and once with the range fitted to the GT maximum (rounded up to 16 px; it knows the GT, so it is
-SGBM's best case).
+GT nearest-resized and scaled), centre-cropped to a multiple of 64 px, a multiple of every bundled
+network's ``size_multiple`` (so every network and SGBM see the same pixels and no padding), and
+scored with D1-all and EPE over the known GT pixels. ``adapt`` runs on the crop with its GT
+removed, so it cannot read it. SGBM is the project's baseline (:func:`mipstereo.baselines.sgbm`,
+5x5 blocks, 3-way SGBM, invalid = error), once with its default range (128 px, capped at half the
+width: the unmatched left band counts as error) and once with the range fitted to the GT maximum
+(rounded up to 16 px; it knows the GT, so it is SGBM's best case).
 
     PYTHONPATH=src OMP_NUM_THREADS=1 python benchmarks/real_aloe.py --model dispnetc-small-synthetic \
         --scales 0.25,0.5 --steps 300 --threads 1
@@ -51,6 +51,8 @@ from mipstereo.data import middlebury
 from mipstereo.data.sequence import Calibration, Sequence
 from mipstereo.fusion import SequenceEstimator
 from mipstereo.rectification import shifted_down
+
+CROP_MULTIPLE = 64  # DispNetC's size_multiple; PSMNet's (16) and StereoNet's (8) divide it: one crop for all
 
 
 def centre_crop(seq: Sequence, multiple: int) -> Sequence:
@@ -144,7 +146,7 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
     shifted_rows: list[str] = []
     for scale in scales:
         model = models.load(args.model)
-        seq = centre_crop(middlebury.load(args.root, scale=scale), int(model.size_multiple))
+        seq = centre_crop(middlebury.load(args.root, scale=scale), CROP_MULTIPLE)
         gt = np.asarray(seq.disparity)
         known = gt[gt > 0]
         fitted_range = int(np.ceil(known.max() / 16) * 16)
