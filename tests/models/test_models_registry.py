@@ -11,7 +11,7 @@ from models_testing import PSMNET_SIZE, PSMNET_TINY, randomise, stereo_pair, tin
 
 import mipstereo.models as models
 import mipstereo.models.weights as weights_module
-from mipstereo.models import CheckpointError, DispNetC, PSMNet, build, load, save_checkpoint
+from mipstereo.models import CheckpointError, DispNetC, PSMNet, StereoNet, build, load, save_checkpoint
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -31,11 +31,12 @@ def test_build_by_name_with_config():
     model = build("dispnetc", width=0.25)
     assert isinstance(model, DispNetC) and model.config == {"width": 0.25, "max_displacement": 40}
     assert isinstance(build("psmnet", **PSMNET_TINY), PSMNet)
-    with pytest.raises(ValueError, match="available: dispnetc, psmnet"):
+    assert isinstance(build("stereonet", maxdisp=32), StereoNet)
+    with pytest.raises(ValueError, match="available: dispnetc, psmnet, stereonet"):
         build("gcnet")
-    assert models.available_models() == {"architectures": ["dispnetc", "psmnet"],
+    assert models.available_models() == {"architectures": ["dispnetc", "psmnet", "stereonet"],
                                          "bundled": ["dispnetc-small-flying", "dispnetc-small-flying-wise",
-                                                     "dispnetc-small-synthetic"]}
+                                                     "dispnetc-small-synthetic", "stereonet-flying"]}
 
 
 def test_official_psmnet_checkpoint_loads_and_reproduces_outputs(tmp_path):
@@ -115,13 +116,13 @@ def test_bundled_weights_load_by_name(tmp_path, monkeypatch):
     assert weights.metadata == {"bundled": "dispnetc-tiny", "description": "a test model", "epochs": 1}
     assert weights.bundled is entry and weights.metrics == {"val/epe_px": 1.5} and weights.source == "dispnetc-tiny"
     assert models.available_models()["bundled"] == ["dispnetc-small-flying", "dispnetc-small-flying-wise",
-                                                    "dispnetc-small-synthetic", "dispnetc-tiny"]
+                                                    "dispnetc-small-synthetic", "dispnetc-tiny", "stereonet-flying"]
     left, right = stereo_pair((64, 128), batch=1)
     with torch.no_grad():
         assert torch.equal(loaded(left, right), model(left, right))
 
 
-BUNDLED = {  # name -> (the config that trained it, its DispNetC config, trained sizes)
+BUNDLED = {  # name -> (the config that trained it, its network config, trained sizes)
     "dispnetc-small-flying": ("dispnetc-small-flying-c.toml", {"width": 0.25, "max_displacement": 40},
                               [(256, 512), (128, 256), (64, 128)]),
     "dispnetc-small-flying-wise": ("dispnetc-small-flying-f.toml",
@@ -129,6 +130,8 @@ BUNDLED = {  # name -> (the config that trained it, its DispNetC config, trained
                                    [(256, 512), (128, 256), (64, 128)]),
     "dispnetc-small-synthetic": ("dispnetc-small-synthetic.toml", {"width": 0.25, "max_displacement": 16},
                                  [(128, 256)]),
+    "stereonet-flying": ("stereonet-flying.toml", {"maxdisp": 192, "width": 1.0, "groups": 8},
+                         [(256, 512), (128, 256), (64, 128)]),
 }
 
 
@@ -139,13 +142,13 @@ def test_the_bundled_models_load_with_their_priors_and_model_cards(name):
     assert models.DEFAULT_MODEL == "dispnetc-small-flying-wise" and models.DEFAULT_MODEL in models.BUNDLED_WEIGHTS
     config_file, network_config, sizes = BUNDLED[name]
     model = load(name)
-    assert isinstance(model, DispNetC) and model.config == network_config
+    config = tomllib.loads((REPO / "configs" / config_file).read_text())
+    assert model.name == config["model"]["name"] and model.config == network_config
     weights = models.weights_of(model)
     entry = models.BUNDLED_WEIGHTS[name]
     raw = torch.load(entry.path, weights_only=True)
     assert sorted(weights.priors) == ["gyro", "pose", "time", "time*gyro"] and weights.priors == raw["priors"]
     assert models.trained_priors(model) == raw["priors"]
-    config = tomllib.loads((REPO / "configs" / config_file).read_text())
     rotation = [tuple(config["data"]["crop_size"]), *(tuple(s) for s in config["data"].get("extra_crop_sizes", []))]
     assert weights.trained_sizes == list(dict.fromkeys(rotation)) == sizes  # each size once, in order
     card = entry.path.with_name(entry.card)

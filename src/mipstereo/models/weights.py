@@ -73,6 +73,18 @@ BUNDLED_WEIGHTS: dict[str, BundledWeights] = {
         # mipstereo demo, held-out seed 0, handheld + driving, 40 frames at 128x256, prior none (model card)
         metrics={"synthetic-heldout-128x256/d1_all_pct": 4.48, "synthetic-heldout-128x256/epe_px": 0.804},
     ),
+    "stereonet-flying": BundledWeights(
+        file="stereonet-flying.pt",
+        description="StereoNet-style cost-volume network (group-wise cosine cost at 1/8, soft argmin, "
+                    "hierarchical refinement; 0.13 M parameters, 192-px range) trained from scratch on part C's "
+                    "mix, with trained per-level priors and noise heads: the bundled model closest to real images",
+        recipe="mipstereo train --config configs/stereonet-flying.toml (7000 per-frame + 80 prior steps, 86 min on "
+               "a 2-core CPU)",
+        card="stereonet-flying.md",
+        # benchmarks/real_aloe.py --model stereonet-flying --steps 0 (model card)
+        metrics={"aloe-quarter/d1_all_pct": 26.8, "aloe-half/d1_all_pct": 29.3,
+                 "motorcycle-full/d1_all_pct": 26.5, "motorcycle-half/d1_all_pct": 34.4},
+    ),
 }
 
 # An input whose height or width differs from the trained size by more than this factor gets a warning:

@@ -1,0 +1,84 @@
+"""Where a StereoNet-style network's time goes: milliseconds per stage of one forward pass.
+
+    PYTHONPATH=src python benchmarks/stereonet_stages.py --model stereonet-flying --size 256x512 --threads 1
+
+Each stage is timed alone on the tensors the previous one produced (best of ``--repeats`` means of
+5 calls, no autograd), then the whole forward for comparison.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable
+
+import torch
+import torch.nn.functional as F
+
+from checkout_rows import machine_line
+from mipstereo import models
+from mipstereo.models.blocks import imagenet_normalize
+from mipstereo.models.stereonet import group_cosine_cost_volume, soft_argmin
+from mipstereo.sources import parse_size
+
+
+def best_ms(call: Callable[[], object], repeats: int) -> float:
+    call()
+    means = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(5):
+            call()
+        means.append((time.perf_counter() - start) / 5)
+    return 1000 * min(means)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", default="stereonet-flying")
+    parser.add_argument("--size", default="256x512", help="HxW, multiples of 8")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    net = models.load(args.model)
+    if net.name != "stereonet":
+        parser.error(f"--model must be a stereonet, got a {net.name}")
+    height, width = parse_size(args.size)
+    generator = torch.Generator().manual_seed(0)
+    left, right = (torch.rand(1, 3, height, width, generator=generator) for _ in range(2))
+    with torch.no_grad():
+        pair = imagenet_normalize(torch.cat([left, right]))
+        features = net.features(pair)
+        volume = group_cosine_cost_volume(features[:1], features[1:], net.levels, net.groups)
+        cost = net.encode(left, right)[0]
+        guide2 = net.guide2(pair[:1])
+        guide4 = net.guide4(guide2)
+        coarse = 8 * soft_argmin(cost)
+        quarter = net.refine4(F.interpolate(coarse, size=guide4.shape[-2:], mode="bilinear"), guide4)
+        half_in = F.interpolate(quarter, size=guide2.shape[-2:], mode="bilinear")
+
+        def aggregate() -> torch.Tensor:
+            x = volume
+            for index, layer in enumerate(net.aggregation):
+                x = layer(x) if index == len(net.aggregation) - 1 else F.leaky_relu(layer(x), 0.2)
+            return x
+
+        stages = {
+            "feature tower (both views)": lambda: net.features(pair),
+            "cost volume": lambda: group_cosine_cost_volume(features[:1], features[1:], net.levels, net.groups),
+            "aggregation (4 DisparityConv)": aggregate,
+            "guides": lambda: net.guide4(net.guide2(pair[:1])),
+            "refinement at 1/4": lambda: net.refine4(F.interpolate(coarse, size=guide4.shape[-2:], mode="bilinear"),
+                                                     guide4),
+            "refinement at 1/2": lambda: net.refine2(half_in, guide2),
+            "whole forward": lambda: net(left, right),
+        }
+        print(machine_line(args.threads, f"{args.model} at {height}x{width}, best of {args.repeats}"))
+        print("| stage | ms |\n|---|---:|")
+        for name, call in stages.items():
+            print(f"| {name} | {best_ms(call, args.repeats):.1f} |")
+
+
+if __name__ == "__main__":
+    main()
