@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import torch
 from torch import Tensor
 
-__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "check_stereo_pair", "imagenet_normalize", "scale_channels"]
+__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "check_skips", "check_stereo_pair", "imagenet_normalize",
+           "scale_channels"]
 
 # torchvision's ImageNet statistics, which the official PSMNet data loaders apply to RGB in [0, 1].
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -58,3 +61,15 @@ def check_stereo_pair(left: Tensor, right: Tensor, size_multiple: int, network: 
             f"got {height}x{width}; "
             "pad with mipstereo.models.pad_to_multiple"
         )
+
+
+def check_skips(skips: Mapping[str, Tensor], expected: Mapping[str, tuple[int, ...]], network: str) -> None:
+    """Raise ValueError unless ``skips`` holds every key of ``expected`` with exactly that shape.
+
+    ``network`` names the caller's ``decode`` in the message.
+    """
+    for key, shape in expected.items():
+        skip = skips.get(key) if isinstance(skips, Mapping) else None
+        if skip is None or tuple(skip.shape) != tuple(shape):
+            got = tuple(skip.shape) if isinstance(skip, Tensor) else "nothing"
+            raise ValueError(f"{network}.decode: expected skip {key!r} of shape {tuple(shape)}, got {got}")

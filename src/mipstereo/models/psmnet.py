@@ -45,7 +45,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mipstereo.models.blocks import check_stereo_pair, imagenet_normalize, scale_channels
+from mipstereo.models.blocks import check_skips, check_stereo_pair, imagenet_normalize, scale_channels
 
 __all__ = ["PSMNET_MULTISCALE_WEIGHTS", "PSMNet", "concat_cost_volume", "disparity_regression"]
 
@@ -353,9 +353,5 @@ class PSMNet(nn.Module):
             "cost0": (batch, c // 2, 4 * depth, 4 * height, 4 * width),
             "pre1": (batch, c, 2 * depth, 2 * height, 2 * width),
         }
-        for key, shape in expected.items():
-            skip = skips.get(key) if isinstance(skips, Mapping) else None
-            if skip is None or tuple(skip.shape) != shape:
-                got = tuple(skip.shape) if isinstance(skip, Tensor) else "nothing"
-                raise ValueError(f"psmnet.decode: expected skip {key!r} of shape {shape}, got {got}")
+        check_skips(skips, expected, self.name)
         return skips["cost0"], skips["pre1"]

@@ -45,7 +45,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mipstereo.models.blocks import check_stereo_pair, imagenet_normalize, scale_channels
+from mipstereo.models.blocks import check_skips, check_stereo_pair, imagenet_normalize, scale_channels
 
 __all__ = ["STEREONET_MULTISCALE_WEIGHTS", "StereoNet", "group_cosine_cost_volume", "soft_argmin"]
 
@@ -252,11 +252,7 @@ class StereoNet(nn.Module):
             "guide4": (batch, self.guide_channels, 2 * height, 2 * width),
             "guide2": (batch, self.guide_channels, 4 * height, 4 * width),
         }
-        for key, shape in expected.items():
-            skip = skips.get(key) if isinstance(skips, Mapping) else None
-            if skip is None or tuple(skip.shape) != shape:
-                got = tuple(skip.shape) if isinstance(skip, Tensor) else "nothing"
-                raise ValueError(f"stereonet.decode: expected skip {key!r} of shape {shape}, got {got}")
+        check_skips(skips, expected, self.name)
         return skips["guide4"], skips["guide2"]
 
 
