@@ -9,14 +9,16 @@ Matching Networks*, ECCV 2020, Table 1).
 
 Encoder:
 
-- a siamese feature tower on both images (shared weights): three 5x5 stride-2 convolutions to 1/8
-  resolution, six 3x3 residual blocks, a 3x3 convolution (``32 * width`` channels);
+- a siamese feature tower on both images (shared weights): three stride-2 convolutions to 1/8
+  resolution (5x5 with 16 channels, then 3x3 with 32; StereoNet: three 5x5), four 3x3 residual
+  blocks (StereoNet: six), a 3x3 convolution (``32 * width`` channels);
 - a *group-wise cosine* cost volume (GwcNet's group correlation, Guo et al. CVPR 2019, with each
   group's features normalised to unit length so that a cost is a cosine in [-1, 1] whatever the
   image's contrast): ``c[g, d, y, x] = cos(f_L^g(y, x), f_R^g(y, x - d))`` for d = 0 .. D - 1,
   D = ``maxdisp / 8``, 0 where x - d leaves the image;
-- four 3x3x3 convolutions aggregate it to one matching score per disparity: the *latent*
-  ``cost`` ``[B, D, H/8, W/8]`` (disparity as channels), the code the GP prior fuses;
+- four 3x3x3 convolutions (:class:`DisparityConv`, 8 channels) aggregate it to one matching score
+  per disparity: the *latent* ``cost`` ``[B, D, H/8, W/8]`` (disparity as channels), the code the
+  GP prior fuses;
 - two small guide-feature maps of the left image, ``guide4`` (1/4) and ``guide2`` (1/2), which
   the refinement reads (fusable levels too).
 
@@ -47,7 +49,7 @@ from torch import Tensor, nn
 
 from mipstereo.models.blocks import check_skips, check_stereo_pair, imagenet_normalize, scale_channels
 
-__all__ = ["STEREONET_MULTISCALE_WEIGHTS", "StereoNet", "group_cosine_cost_volume", "soft_argmin"]
+__all__ = ["STEREONET_MULTISCALE_WEIGHTS", "DisparityConv", "StereoNet", "group_cosine_cost_volume", "soft_argmin"]
 
 # Loss weight of each multiscale output (full resolution, 1/4 refined, 1/8 soft argmin); StereoNet sums
 # the loss of every stage, the finest weighted most here.
