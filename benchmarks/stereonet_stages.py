@@ -51,23 +51,17 @@ def main() -> None:
         pair = imagenet_normalize(torch.cat([left, right]))
         features = net.features(pair)
         volume = group_cosine_cost_volume(features[:1], features[1:], net.levels, net.groups)
-        cost = net.encode(left, right)[0]
+        cost = net.aggregate(volume)
         guide2 = net.guide2(pair[:1])
         guide4 = net.guide4(guide2)
         coarse = 8 * soft_argmin(cost)
         quarter = net.refine4(F.interpolate(coarse, size=guide4.shape[-2:], mode="bilinear"), guide4)
         half_in = F.interpolate(quarter, size=guide2.shape[-2:], mode="bilinear")
 
-        def aggregate() -> torch.Tensor:
-            x = volume
-            for index, layer in enumerate(net.aggregation):
-                x = layer(x) if index == len(net.aggregation) - 1 else F.leaky_relu(layer(x), 0.2)
-            return x
-
         stages = {
             "feature tower (both views)": lambda: net.features(pair),
             "cost volume": lambda: group_cosine_cost_volume(features[:1], features[1:], net.levels, net.groups),
-            "aggregation (4 DisparityConv)": aggregate,
+            "aggregation (4 DisparityConv)": lambda: net.aggregate(volume),
             "guides": lambda: net.guide4(net.guide2(pair[:1])),
             "refinement at 1/4": lambda: net.refine4(F.interpolate(coarse, size=guide4.shape[-2:], mode="bilinear"),
                                                      guide4),

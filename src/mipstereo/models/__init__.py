@@ -11,6 +11,7 @@ priors); every network follows the protocol of
 dicts.
 """
 
+from mipstereo.models.blocks import disparity_regression
 from mipstereo.models.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
 from mipstereo.models.dispnetc import DISPNETC_MULTISCALE_WEIGHTS, DispNetC, correlation1d
 from mipstereo.models.protocol import (
@@ -20,12 +21,7 @@ from mipstereo.models.protocol import (
     crop_padding,
     pad_to_multiple,
 )
-from mipstereo.models.psmnet import (
-    PSMNET_MULTISCALE_WEIGHTS,
-    PSMNet,
-    concat_cost_volume,
-    disparity_regression,
-)
+from mipstereo.models.psmnet import PSMNET_MULTISCALE_WEIGHTS, PSMNet, concat_cost_volume
 from mipstereo.models.registry import available_models, build, load, load_checkpoint
 from mipstereo.models.stereonet import (
     STEREONET_MULTISCALE_WEIGHTS,

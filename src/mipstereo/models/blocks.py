@@ -1,4 +1,5 @@
-"""Small pieces shared by the stereo networks: channel scaling, input checks, ImageNet normalisation."""
+"""Small pieces shared by the stereo networks: channel scaling, input checks, ImageNet normalisation,
+the soft argmax over disparities."""
 
 from __future__ import annotations
 
@@ -7,8 +8,8 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor
 
-__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "check_skips", "check_stereo_pair", "imagenet_normalize",
-           "scale_channels"]
+__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "check_skips", "check_stereo_pair", "disparity_regression",
+           "imagenet_normalize", "scale_channels"]
 
 # torchvision's ImageNet statistics, which the official PSMNet data loaders apply to RGB in [0, 1].
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -73,3 +74,9 @@ def check_skips(skips: Mapping[str, Tensor], expected: Mapping[str, tuple[int, .
         if skip is None or tuple(skip.shape) != tuple(shape):
             got = tuple(skip.shape) if isinstance(skip, Tensor) else "nothing"
             raise ValueError(f"{network}.decode: expected skip {key!r} of shape {tuple(shape)}, got {got}")
+
+
+def disparity_regression(probability: Tensor) -> Tensor:
+    """Soft argmax: probabilities [B, D, H, W] over disparities 0..D-1 px -> expected disparity [B, H, W]."""
+    disparities = torch.arange(probability.shape[1], device=probability.device, dtype=probability.dtype)
+    return torch.sum(probability * disparities.view(1, -1, 1, 1), dim=1)

@@ -45,7 +45,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mipstereo.models.blocks import check_skips, check_stereo_pair, imagenet_normalize, scale_channels
+from mipstereo.models.blocks import (
+    check_skips,
+    check_stereo_pair,
+    disparity_regression,
+    imagenet_normalize,
+    scale_channels,
+)
 
 __all__ = ["PSMNET_MULTISCALE_WEIGHTS", "PSMNet", "concat_cost_volume", "disparity_regression"]
 
@@ -76,12 +82,6 @@ def concat_cost_volume(reference: Tensor, target: Tensor, levels: int) -> Tensor
     valid = (x[None, :] >= torch.arange(levels, device=reference.device)[:, None]).to(reference.dtype)
     masked = reference.unsqueeze(2) * valid[:, None, :]  # [B, C, levels, H, W]
     return torch.cat([masked, shifted], dim=1).contiguous()
-
-
-def disparity_regression(probability: Tensor) -> Tensor:
-    """Soft argmax: probabilities [B, D, H, W] over disparities 0..D-1 px -> expected disparity [B, H, W]."""
-    disparities = torch.arange(probability.shape[1], device=probability.device, dtype=probability.dtype)
-    return torch.sum(probability * disparities.view(1, -1, 1, 1), dim=1)
 
 
 def convbn(

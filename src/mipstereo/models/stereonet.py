@@ -47,7 +47,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mipstereo.models.blocks import check_skips, check_stereo_pair, imagenet_normalize, scale_channels
+from mipstereo.models.blocks import (
+    check_skips,
+    check_stereo_pair,
+    disparity_regression,
+    imagenet_normalize,
+    scale_channels,
+)
 
 __all__ = ["STEREONET_MULTISCALE_WEIGHTS", "DisparityConv", "StereoNet", "group_cosine_cost_volume", "soft_argmin"]
 
@@ -112,8 +118,7 @@ class DisparityConv(nn.Module):
 
 def soft_argmin(scores: Tensor) -> Tensor:
     """Matching scores [B, D, h, w] (higher = better) -> expected disparity index [B, 1, h, w]."""
-    candidates = torch.arange(scores.shape[1], device=scores.device, dtype=scores.dtype).view(1, -1, 1, 1)
-    return (F.softmax(scores, dim=1) * candidates).sum(1, keepdim=True)
+    return disparity_regression(F.softmax(scores, dim=1)).unsqueeze(1)
 
 
 def _conv(in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1,
@@ -222,11 +227,15 @@ class StereoNet(nn.Module):
         normalized = imagenet_normalize(torch.cat([left, right], dim=0))
         features = self.features(normalized)  # one pass: shared weights, no batch statistics
         volume = group_cosine_cost_volume(features[:batch], features[batch:], self.levels, self.groups)
-        for index, layer in enumerate(self.aggregation):
-            volume = layer(volume) if index == len(self.aggregation) - 1 else F.leaky_relu(layer(volume), _LEAK)
-        cost = volume[:, :, 0]
+        cost = self.aggregate(volume)
         guide2 = self.guide2(normalized[:batch])
         return cost, {"guide4": self.guide4(guide2), "guide2": guide2}
+
+    def aggregate(self, volume: Tensor) -> Tensor:
+        """Cost volume [B, D, G, h, w] -> one matching score per disparity [B, D, h, w] (the latent)."""
+        for layer in self.aggregation[:-1]:
+            volume = F.leaky_relu(layer(volume), _LEAK)
+        return self.aggregation[-1](volume)[:, :, 0]
 
     def decode(
         self, latent: Tensor, skips: Mapping[str, Tensor], multiscale: bool = False
