@@ -105,6 +105,7 @@ def _assert_same_curve(rows, reference, rtol: float) -> None:
     ("[data]\nzoom_max = 0.5\n", r"bad\.toml: data\.zoom_max must be in \[1, 4\], got 0\.5"),
     ("[data]\nvertical = 2\n", r"bad\.toml: data\.vertical must be a probability in \[0, 1\], got 2"),
     ("[data]\nvertical_max_px = -1\n", r"bad\.toml: data\.vertical_max_px must be in \[0, 8\] px, got -1"),
+    ("[data]\nnoise_max = 0.5\n", r"bad\.toml: data\.noise_max must be in \[1, 64\] grey levels, got 0\.5"),
     ("[stage2]\ntrain_network = false\npriors = ['none', 'gyro']\n",
      r"bad\.toml: stage2\.priors cannot hold 'none' with stage2\.train_network = false"),
     ("[model]\nname = 'psmnet'\ncorrelation_skip = true\n",
@@ -266,6 +267,26 @@ def test_misrectified_samples_shift_the_right_view_vertically_by_a_sub_pixel_amo
             assert _vertical_shift_error(L[frame:frame + 1], R[frame:frame + 1], candidates[best]) < 0.01
         shifts.append(candidates[best])
     assert max(shifts) - min(shifts) > 0.3 and max(np.abs(shifts)) > 0.2  # drawn per sample, not zero
+
+
+def test_sensor_noise_std_is_drawn_up_to_noise_max(tmp_path):
+    """data.noise = 1, data.noise_max = 16: each view's noise (the sample minus the same sample
+    without noise, in grey levels) has a std drawn in [1, 16]: above the default's 6 for some views,
+    never above 16 (its sample std, measured by np.std over ~23,000 pixels, is within 3 % of the draw)."""
+    root = tmp_path / "data"
+    folder.save(shifted_sequence(3, n=4, size=(80, 96), disparity=5), root / "s")
+    still = ["data.brightness=0.0", "data.contrast=0.0", "data.saturation=0.0", "data.gamma=0.0"]
+    config = _write(tmp_path, toml_config(tmp_path, root))
+    noisy = SampleStream(load_config(config, [f"out='{tmp_path}'", *still, "data.noise=1.0", "data.noise_max=16.0"]))
+    plain = SampleStream(load_config(config, [f"out='{tmp_path}'", *still]))
+    stds = []
+    for index in range(12):
+        sample, reference = noisy.sample(1, index), plain.sample(1, index)
+        for view in (0, 1):
+            difference = 255.0 * (sample[view] - reference[view]).numpy()
+            stds.append(float(np.std(difference)))
+    assert min(stds) > 0.9 and max(stds) < 16.0 * 1.03
+    assert sum(s > 6.5 for s in stds) >= 6  # of 24 views: ~2/3 expected above the default's range
 
 
 def _vertical_shift_error(left: np.ndarray, right: np.ndarray, dy: float) -> float:

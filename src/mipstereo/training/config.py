@@ -103,7 +103,8 @@ class DataConfig:
     gamma: float = 0.15  # gamma range 1 +- 0.15: different response curves
     asymmetric: float = 0.2  # probability that the right view gets its own jitter (as RAFT-Stereo)
     blur: float = 0.0  # probability per view of a Gaussian blur (sigma 0.4-1.6 px): lens and focus
-    noise: float = 0.0  # probability per view of Gaussian sensor noise (std 1-6 grey levels)
+    noise: float = 0.0  # probability per view of Gaussian sensor noise (std uniform in [1, noise_max])
+    noise_max: float = 6.0  # grey levels (of 255): the largest noise std; a dim scene's sensor reaches ~12
     jpeg: float = 0.0  # probability per view of a JPEG round trip (quality 25-90): compressed streams
     # probability that a sample is a zoomed-in view (factor log-uniform in [1, zoom_max], disparities
     # scaled alike): larger disparities and smoother texture per pixel, as a higher-resolution camera sees
@@ -358,6 +359,8 @@ def check_config(config: TrainConfig, source: str = "<config>") -> None:
             fail("data.extra_crop_sizes", f"entries must be [H, W] no larger than data.crop_size, got {size}")
     if not 1.0 <= data.zoom_max <= 4.0:
         fail("data.zoom_max", f"must be in [1, 4], got {data.zoom_max}")
+    if not 1.0 <= data.noise_max <= 64.0:
+        fail("data.noise_max", f"must be in [1, 64] grey levels, got {data.noise_max}")
     if not 0.0 <= data.vertical_max_px <= 8.0:
         fail("data.vertical_max_px", f"must be in [0, 8] px, got {data.vertical_max_px}")
     for key in ("scene_frames", "samples_per_scene"):

@@ -42,8 +42,9 @@ Augmentations (all but the rectification error keep the stereo geometry exact):
   view gets its own draw (two real cameras never respond alike, as RAFT-Stereo's asymmetric
   jitter);
 - image degradations that break the synthetic look, each drawn per view (so the two views differ,
-  as two real cameras do): Gaussian blur (``data.blur``), sensor noise (``data.noise``) and JPEG
-  compression (``data.jpeg``), each the probability that a view gets it;
+  as two real cameras do): Gaussian blur (``data.blur``), sensor noise (``data.noise``, std up to
+  ``data.noise_max`` grey levels) and JPEG compression (``data.jpeg``), each the probability that
+  a view gets it;
 - zoom (``data.zoom``, the probability; factor log-uniform in [1, ``data.zoom_max``]): the frames
   enlarged before the crop and the disparities multiplied alike, so a crop of the training size
   holds the larger disparities and smoother per-pixel texture of a higher-resolution camera;
@@ -317,7 +318,7 @@ class SampleStream:
         """Blur, noise and JPEG on one view's frames uint8 [F, h, w, 3] (each with its probability)."""
         d = self.config.data
         draws = rng.random(3)  # always drawn, so the stream does not depend on the branches
-        sigma, noise_std, quality = rng.uniform(0.4, 1.6), rng.uniform(1.0, 6.0), int(rng.integers(25, 90))
+        sigma, noise_std, quality = rng.uniform(0.4, 1.6), rng.uniform(1.0, d.noise_max), int(rng.integers(25, 90))
         noise_seed = int(rng.integers(2**31))
         if draws[0] >= d.blur and draws[1] >= d.noise and draws[2] >= d.jpeg:
             return images
