@@ -17,7 +17,6 @@ import torch.nn.functional as F
 
 from checkout_rows import machine_line
 from mipstereo import models
-from mipstereo.models.blocks import imagenet_normalize
 from mipstereo.models.stereonet import group_cosine_cost_volume, soft_argmin
 from mipstereo.sources import parse_size
 
@@ -48,7 +47,7 @@ def main() -> None:
     generator = torch.Generator().manual_seed(0)
     left, right = (torch.rand(1, 3, height, width, generator=generator) for _ in range(2))
     with torch.no_grad():
-        pair = imagenet_normalize(torch.cat([left, right]))
+        pair = net.prepare(left, right)
         features = net.features(pair)
         volume = group_cosine_cost_volume(features[:1], features[1:], net.levels, net.groups)
         cost = net.aggregate(volume)

@@ -71,7 +71,8 @@ def group_cosine_cost_volume(left: Tensor, right: Tensor, levels: int, groups: i
     """Group-wise cosine cost: features [B, C, h, w] -> [B, levels, G, h, w] (disparity-major).
 
     ``out[b, d, g, y, x]`` is the cosine of the g-th group of C / G channels of ``left`` at (y, x)
-    and of ``right`` at (y, x - d); 0 where x - d < 0.
+    and of ``right`` at (y, x - d); 0 where x - d < 0. In memory it is [B, levels, h, w, G], groups
+    innermost, the layout :class:`DisparityConv` reads.
     """
     if left.shape != right.shape or left.dim() != 4:
         raise ValueError(
@@ -81,16 +82,18 @@ def group_cosine_cost_volume(left: Tensor, right: Tensor, levels: int, groups: i
     batch, channels, height, width = left.shape
     if channels % groups:
         raise ValueError(f"cost volume: {channels} channels do not split into {groups} groups")
-    left_unit = F.normalize(left.view(batch, groups, channels // groups, height, width), dim=2)
-    right_unit = F.normalize(right.view(batch, groups, channels // groups, height, width), dim=2)
-    shifts = []
-    for d in range(levels):
-        if d >= width:  # a disparity wider than the map: nothing to compare
-            shifts.append(left.new_zeros(batch, groups, height, width))
-            continue
-        score = (left_unit[..., d:] * right_unit[..., : width - d]).sum(2)  # [B, G, h, w - d]
-        shifts.append(F.pad(score, (d, 0)))
-    return torch.stack(shifts, dim=1)
+
+    def unit_groups(features: Tensor) -> Tensor:  # [B, h, w, G, C/G], each group of unit length
+        grouped = features.permute(0, 2, 3, 1).reshape(batch, height, width, groups, channels // groups)
+        return F.normalize(grouped, dim=-1)
+
+    left_unit, right_unit = unit_groups(left), unit_groups(right)
+    # built channels-innermost [B, D, h, w, G] (what DisparityConv reads without a copy), returned as
+    # a [B, D, G, h, w] view of it
+    volume = left.new_zeros(batch, levels, height, width, groups)
+    for d in range(min(levels, width)):  # a disparity wider than the map has nothing to compare: 0
+        volume[:, d, :, d:] = (left_unit[:, :, d:] * right_unit[:, :, : width - d]).sum(-1)
+    return volume.permute(0, 1, 4, 2, 3)
 
 
 class DisparityConv(nn.Module):
@@ -109,11 +112,16 @@ class DisparityConv(nn.Module):
 
     def forward(self, volume: Tensor) -> Tensor:
         batch, levels, channels, height, width = volume.shape
-        padded = F.pad(volume, (0, 0, 0, 0, 0, 0, 1, 1))  # a zero slice before and after the range
-        stacked = torch.cat([padded[:, k : k + levels] for k in range(3)], dim=2)
+        # channels innermost ([B, D, h, w, C] in memory), the layout a CPU's 2-D convolution runs ~2x
+        # faster on at these few channels; a free view of what group_cosine_cost_volume and this
+        # layer return
+        slices = volume.permute(0, 1, 3, 4, 2)
+        padded = F.pad(slices, (0, 0, 0, 0, 0, 0, 1, 1))  # a zero slice before and after the range
+        stacked = torch.cat([padded[:, k : k + levels] for k in range(3)], dim=-1)  # [B, D, h, w, 3C]
         weight = self.weight.transpose(1, 2).reshape(self.weight.shape[0], 3 * channels, 3, 3)
-        out = F.conv2d(stacked.reshape(batch * levels, 3 * channels, height, width), weight, self.bias, padding=1)
-        return out.view(batch, levels, -1, height, width)
+        images = stacked.reshape(batch * levels, height, width, 3 * channels).permute(0, 3, 1, 2)
+        out = F.conv2d(images, weight, self.bias, padding=1)  # [B*D, C', h, w], channels-last
+        return out.permute(0, 2, 3, 1).reshape(batch, levels, height, width, -1).permute(0, 1, 4, 2, 3)
 
 
 def soft_argmin(scores: Tensor) -> Tensor:
@@ -224,12 +232,19 @@ class StereoNet(nn.Module):
         """
         check_stereo_pair(left, right, self.size_multiple, self.name)
         batch = left.shape[0]
-        normalized = imagenet_normalize(torch.cat([left, right], dim=0))
+        normalized = self.prepare(left, right)
         features = self.features(normalized)  # one pass: shared weights, no batch statistics
         volume = group_cosine_cost_volume(features[:batch], features[batch:], self.levels, self.groups)
-        cost = self.aggregate(volume)
+        cost = self.aggregate(volume).contiguous()
         guide2 = self.guide2(normalized[:batch])
-        return cost, {"guide4": self.guide4(guide2), "guide2": guide2}
+        guide4 = self.guide4(guide2)
+        return cost, {"guide4": guide4.contiguous(), "guide2": guide2.contiguous()}
+
+    @staticmethod
+    def prepare(left: Tensor, right: Tensor) -> Tensor:
+        """Both views [B, 3, H, W] in [0, 1] -> one ImageNet-normalised batch [2B, 3, H, W], channels-last
+        in memory (the CPU's convolutions at these few channels run ~1.7x faster on it)."""
+        return imagenet_normalize(torch.cat([left, right], dim=0)).contiguous(memory_format=torch.channels_last)
 
     def aggregate(self, volume: Tensor) -> Tensor:
         """Cost volume [B, D, G, h, w] -> one matching score per disparity [B, D, h, w] (the latent)."""
