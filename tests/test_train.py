@@ -105,6 +105,7 @@ def _assert_same_curve(rows, reference, rtol: float) -> None:
     ("[data]\nzoom_max = 0.5\n", r"bad\.toml: data\.zoom_max must be in \[1, 4\], got 0\.5"),
     ("[data]\nvertical = 2\n", r"bad\.toml: data\.vertical must be a probability in \[0, 1\], got 2"),
     ("[data]\nvertical_max_px = -1\n", r"bad\.toml: data\.vertical_max_px must be in \[0, 8\] px, got -1"),
+    ("[model]\nwidth = -1\n", r"bad\.toml: model\.width must be > 0, or 0 for the architecture's default, got -1"),
     ("[data]\nnoise_max = 0.5\n", r"bad\.toml: data\.noise_max must be in \[1, 64\] grey levels, got 0\.5"),
     ("[stage2]\ntrain_network = false\npriors = ['none', 'gyro']\n",
      r"bad\.toml: stage2\.priors cannot hold 'none' with stage2\.train_network = false"),
@@ -267,6 +268,16 @@ def test_misrectified_samples_shift_the_right_view_vertically_by_a_sub_pixel_amo
             assert _vertical_shift_error(L[frame:frame + 1], R[frame:frame + 1], candidates[best]) < 0.01
         shifts.append(candidates[best])
     assert max(shifts) - min(shifts) > 0.3 and max(np.abs(shifts)) > 0.2  # drawn per sample, not zero
+
+
+@pytest.mark.parametrize(("name", "width", "built"), [("dispnetc", None, 0.25), ("stereonet", None, 1.0),
+                                                    ("psmnet", None, 1.0), ("stereonet", 0.5, 0.5)])
+def test_model_width_zero_builds_the_architectures_default(tmp_path, name, width, built):
+    """[model] width left out (0): dispnetc at a quarter of its channels, the cost-volume networks at
+    their own; a given width is kept."""
+    overrides = [f"out='{tmp_path}'", f"model.name='{name}'"] + ([] if width is None else [f"model.width={width}"])
+    config = load_config(_write(tmp_path, "seed = 1\n"), overrides)
+    assert config.model.build_kwargs()["width"] == built
 
 
 def test_sensor_noise_std_is_drawn_up_to_noise_max(tmp_path):

@@ -52,6 +52,9 @@ TEST_SEEDS = range(0, 1000)  # what evaluate/demo render as held-out test sequen
 VALIDATION_SEED_START = 100_000  # validation sequences: 100_000 + k, k < 1000
 TRAIN_SEED_START = 1_000_000  # every training scene seed is >= this
 
+# [model] width = 0 builds these: the DispNetC at a quarter of its channels (trainable on a 2-core
+# CPU), the cost-volume networks at their own
+DEFAULT_WIDTHS = {"dispnetc": 0.25, "psmnet": 1.0, "stereonet": 1.0}
 STAGE2_PRIORS = ("none", "time", "gyro", "pose", "time*gyro")  # pose-full is dense-only: not trained
 
 
@@ -60,7 +63,9 @@ class ModelConfig:
     """The network to train (``mipstereo.models.build(name, ...)``)."""
 
     name: str = "dispnetc"  # the paper's cheaper architecture; "psmnet" works too (batch norm: see loop.py)
-    width: float = 0.25  # channel multiplier: 2.8 M parameters at 0.25, trainable on a 2-core CPU
+    # channel multiplier; 0 = the architecture's training default (DEFAULT_WIDTHS): dispnetc 0.25 (2.8 M
+    # parameters, trainable on a 2-core CPU), psmnet and stereonet 1.0 (their own sizes)
+    width: float = 0.0
     max_displacement: int = 40  # dispnetc only: correlation range at 1/4 res, 40 -> 160 px (paper)
     correlation_skip: bool = False  # dispnetc only: the decoder also reads the correlation at 1/4 res (ours)
     maxdisp: int = 192  # psmnet and stereonet: disparity range in px at full resolution (psmnet's official value)
@@ -68,16 +73,22 @@ class ModelConfig:
     spp_pool_sizes: list[int] = field(default_factory=lambda: [64, 32, 16, 8])  # psmnet only: official
     init: str = ""  # a mipstereo checkpoint or bundled model to fine-tune (weights and priors); "" = from scratch
 
+    @property
+    def resolved_width(self) -> float:
+        """``width``, or for 0 the architecture's default (:data:`DEFAULT_WIDTHS`, else 1.0)."""
+        return self.width if self.width > 0 else DEFAULT_WIDTHS.get(self.name, 1.0)
+
     def build_kwargs(self) -> dict[str, Any]:
         """The keyword arguments of ``models.build`` for this architecture."""
+        width = self.resolved_width
         if self.name == "dispnetc":
-            return {"width": self.width, "max_displacement": self.max_displacement,
+            return {"width": width, "max_displacement": self.max_displacement,
                     "correlation_skip": self.correlation_skip}
         if self.name == "psmnet":
-            return {"maxdisp": self.maxdisp, "width": self.width, "spp_pool_sizes": list(self.spp_pool_sizes)}
+            return {"maxdisp": self.maxdisp, "width": width, "spp_pool_sizes": list(self.spp_pool_sizes)}
         if self.name == "stereonet":
-            return {"maxdisp": self.maxdisp, "width": self.width, "groups": self.groups}
-        return {"width": self.width}
+            return {"maxdisp": self.maxdisp, "width": width, "groups": self.groups}
+        return {"width": width}
 
 
 @dataclass
@@ -338,6 +349,8 @@ def check_config(config: TrainConfig, source: str = "<config>") -> None:
         fail("device", f"must be auto, cpu or cuda[:N], got {config.device!r}")
     if config.threads < 0:
         fail("threads", f"must be >= 0, got {config.threads}")
+    if config.model.width < 0:
+        fail("model.width", f"must be > 0, or 0 for the architecture's default, got {config.model.width}")
     if config.model.correlation_skip and config.model.name != "dispnetc":
         fail("model.correlation_skip", f"is a dispnetc option; model.name is {config.model.name!r}")
     data = config.data
