@@ -9,7 +9,7 @@ removed, so it cannot read it. SGBM is the project's baseline (:func:`mipstereo.
 width: the unmatched left band counts as error) and once with the range fitted to the GT maximum
 (rounded up to 16 px; it knows the GT, so it is SGBM's best case).
 
-    PYTHONPATH=src OMP_NUM_THREADS=1 python benchmarks/real_aloe.py --model dispnetc-small-synthetic \
+    PYTHONPATH=src OMP_NUM_THREADS=1 python benchmarks/real_aloe.py --model stereonet-flying \
         --scales 0.25,0.5 --steps 300 --threads 1
 
 ``--figure PATH`` also draws, per scale, the left image, the GT and each method's disparity (one
@@ -105,7 +105,7 @@ def machine() -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", default="dispnetc-small-synthetic")
+    parser.add_argument("--model", default=models.DEFAULT_MODEL)
     parser.add_argument("--root", type=Path, default=None,
                         help="folder with aloeL.jpg, aloeR.jpg, aloeGT.png (or im0/im1/disp0); "
                         "default ../shared/realdata/aloe")
