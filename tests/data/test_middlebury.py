@@ -166,7 +166,8 @@ def test_evaluate_and_infer_take_the_pair_folder(tmp_path, one_torch_thread, cap
     model = models.load(models.DEFAULT_MODEL)  # what the CLI runs without --model
     left, right = (torch.from_numpy(cv2.cvtColor(cv2.imread(str(ALOE / f)), cv2.COLOR_BGR2RGB)).permute(2, 0, 1)[None]
                    .float() / 255 for f in ("im0.png", "im1.png"))
-    pad = (0, 192 - 160, 0, 192 - 139)
+    m = model.size_multiple  # the estimator pads right and bottom to it, replicating the edge
+    pad = (0, -160 % m, 0, -139 % m)
     with torch.no_grad():
         direct = model(torch.nn.functional.pad(left, pad, mode="replicate"),
                        torch.nn.functional.pad(right, pad, mode="replicate"))[0, :139, :160].numpy()

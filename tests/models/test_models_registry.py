@@ -36,7 +36,8 @@ def test_build_by_name_with_config():
         build("gcnet")
     assert models.available_models() == {"architectures": ["dispnetc", "psmnet", "stereonet"],
                                          "bundled": ["dispnetc-small-flying", "dispnetc-small-flying-wise",
-                                                     "dispnetc-small-synthetic", "stereonet-flying"]}
+                                                     "dispnetc-small-synthetic", "stereonet-flying",
+                                                     "stereonet-flying-noise"]}
 
 
 def test_official_psmnet_checkpoint_loads_and_reproduces_outputs(tmp_path):
@@ -116,7 +117,8 @@ def test_bundled_weights_load_by_name(tmp_path, monkeypatch):
     assert weights.metadata == {"bundled": "dispnetc-tiny", "description": "a test model", "epochs": 1}
     assert weights.bundled is entry and weights.metrics == {"val/epe_px": 1.5} and weights.source == "dispnetc-tiny"
     assert models.available_models()["bundled"] == ["dispnetc-small-flying", "dispnetc-small-flying-wise",
-                                                    "dispnetc-small-synthetic", "dispnetc-tiny", "stereonet-flying"]
+                                                    "dispnetc-small-synthetic", "dispnetc-tiny", "stereonet-flying",
+                                                    "stereonet-flying-noise"]
     left, right = stereo_pair((64, 128), batch=1)
     with torch.no_grad():
         assert torch.equal(loaded(left, right), model(left, right))
@@ -132,6 +134,8 @@ BUNDLED = {  # name -> (the config that trained it, its network config, trained 
                                  [(128, 256)]),
     "stereonet-flying": ("stereonet-flying.toml", {"maxdisp": 192, "width": 1.0, "groups": 8},
                          [(256, 512), (128, 256), (64, 128)]),
+    "stereonet-flying-noise": ("stereonet-flying-noise.toml", {"maxdisp": 192, "width": 1.0, "groups": 8},
+                               [(256, 512), (128, 256), (64, 128)]),
 }
 
 
@@ -139,7 +143,7 @@ BUNDLED = {  # name -> (the config that trained it, its network config, trained 
 def test_the_bundled_models_load_with_their_priors_and_model_cards(name):
     """The shipped weights: the architecture in their card, the priors stored in the file, the trained input
     sizes of the config that trained them (read with tomllib), a card beside them naming the command."""
-    assert models.DEFAULT_MODEL == "dispnetc-small-flying-wise" and models.DEFAULT_MODEL in models.BUNDLED_WEIGHTS
+    assert models.DEFAULT_MODEL == "stereonet-flying-noise" and models.DEFAULT_MODEL in models.BUNDLED_WEIGHTS
     config_file, network_config, sizes = BUNDLED[name]
     model = load(name)
     config = tomllib.loads((REPO / "configs" / config_file).read_text())

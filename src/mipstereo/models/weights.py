@@ -56,9 +56,10 @@ BUNDLED_WEIGHTS: dict[str, BundledWeights] = {
     ),
     "dispnetc-small-flying-wise": BundledWeights(
         file="dispnetc-small-flying-wise.pt",
-        description="the default: dispnetc-small-flying (part C) and its fine-tune part F (with the cosine-"
+        description="dispnetc-small-flying (part C) and its fine-tune part F (with the cosine-"
                     "correlation skip) mixed half and half in weight space (WiSE-FT): DispNetC width 0.25, 160-px "
-                    "range, 2.8 M parameters, part C's per-level priors and noise heads",
+                    "range, 2.8 M parameters, part C's per-level priors and noise heads (the default until "
+                    "stereonet-flying-noise replaced it; the fastest bundled model)",
         recipe="mipstereo train --config configs/dispnetc-small-flying-f.toml (from part C), then mipstereo "
                "interpolate PART_C.pt PART_F/best.pt --alpha 0.5",
         card="dispnetc-small-flying-wise.md",
@@ -85,6 +86,18 @@ BUNDLED_WEIGHTS: dict[str, BundledWeights] = {
         metrics={"aloe-quarter/d1_all_pct": 26.8, "aloe-half/d1_all_pct": 29.3,
                  "motorcycle-full/d1_all_pct": 26.5, "motorcycle-half/d1_all_pct": 34.4},
     ),
+    "stereonet-flying-noise": BundledWeights(
+        file="stereonet-flying-noise.pt",
+        description="the default: stereonet-flying fine-tuned with sensor noise up to 16 grey levels (low light) "
+                    "and more hand-held and street scenes; the same 0.13 M-parameter cost-volume network, its "
+                    "per-level priors and noise heads retrained",
+        recipe="mipstereo train --config configs/stereonet-flying-noise.toml (from stereonet-flying: 3000 "
+               "per-frame + 80 prior steps, 41 min on a 2-core CPU)",
+        card="stereonet-flying-noise.md",
+        # benchmarks/real_aloe.py --model stereonet-flying-noise --steps 0 (model card)
+        metrics={"aloe-quarter/d1_all_pct": 25.3, "aloe-half/d1_all_pct": 28.9,
+                 "motorcycle-full/d1_all_pct": 25.2, "motorcycle-half/d1_all_pct": 31.9},
+    ),
 }
 
 # An input whose height or width differs from the trained size by more than this factor gets a warning:
@@ -92,7 +105,7 @@ BUNDLED_WEIGHTS: dict[str, BundledWeights] = {
 SIZE_WARNING_FACTOR = 1.5
 
 # The model every command uses unless told otherwise.
-DEFAULT_MODEL = "dispnetc-small-flying-wise"
+DEFAULT_MODEL = "stereonet-flying-noise"
 
 
 @dataclass(frozen=True)
