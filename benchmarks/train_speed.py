@@ -163,7 +163,7 @@ def main() -> None:
     cpu = _cpu_seconds_per_step(args.config)
 
     print(f"machine: {_machine()}")
-    print(f"config: {args.config.name}: {config.model.name} width {config.model.width}, crop "
+    print(f"config: {args.config.name}: {config.model.name} width {config.model.resolved_width}, crop "
           f"{config.data.crop_size[0]}x{config.data.crop_size[1]}, stage-1 batch {s1.batch_size} pairs, stage-2 batch "
           f"{s2.batch_size} x {s2.frames} pairs ({', '.join(s2.priors)} round robin), {args.steps - 1} timed steps")
     print()

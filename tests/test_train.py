@@ -565,6 +565,22 @@ def test_refuses_to_overwrite_a_run_and_to_resume_nothing(reference_run, config_
         train(load_config(config_file, [f"out='{tmp_path / 'empty'}'"]), resume=True)
 
 
+def test_resume_takes_a_left_out_width_as_the_architectures_default(tmp_path):
+    """A run saved before [model] width defaulted to 0 stored dispnetc's 0.25: resuming it with the
+    same config file (width left out) is the same network; another width is refused, naming the key."""
+    from mipstereo.training.config import config_to_dict
+    from mipstereo.training.loop import _check_resumable
+
+    config = load_config(_write(tmp_path, "seed = 1\n"), [f"out='{tmp_path}'"])
+    assert config.model.width == 0.0
+    saved = config_to_dict(config)
+    saved["model"]["width"] = 0.25
+    _check_resumable(config, saved, tmp_path / "state.pt")
+    saved["model"]["width"] = 0.5
+    with pytest.raises(ValueError, match=r"cannot resume .*state\.pt: model differs .*width=0\.5"):
+        _check_resumable(config, saved, tmp_path / "state.pt")
+
+
 def test_fine_tuning_starts_from_the_checkpoint_and_its_priors(reference_run, config_file, tmp_path):
     start = reference_run / "model.pt"
     out = tmp_path / "fine-tune"

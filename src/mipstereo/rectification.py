@@ -1,9 +1,10 @@
 """How well a stereo pair is rectified: the vertical offset of the right view against the left.
 
 In a rectified pair a scene point lies on the same row in both views. A rig whose calibration is
-slightly off leaves a vertical offset, which costs the bundled network far more than it costs a
-block matcher (on Middlebury's Aloe and Motorcycle 1 px raises the default model's D1 by 4-23
-points, SGBM's by 3-7; benchmarks/RESULTS.md, "Rectification error"). :func:`vertical_offset`
+slightly off leaves a vertical offset, which costs every matcher points of D1: on Middlebury's Aloe
+and Motorcycle 1 px raises SGBM's by 3-7, the DispNetC models' (trained on exactly rectified pairs)
+by 4-23 and the default model's (trained with the right view jittered vertically) by 1.4-3.5
+(benchmarks/RESULTS.md, "Rectification error" and "stereonet-flying-noise"). :func:`vertical_offset`
 measures it: corners of the left view (Shi-Tomasi) are tracked into the right view by pyramidal
 Lucas-Kanade (OpenCV), which follows the large horizontal disparity and gives each track a
 sub-pixel vertical component; tracks that do not come back to their corner when tracked from right
@@ -20,7 +21,8 @@ import numpy as np
 
 __all__ = ["VerticalOffset", "vertical_offset", "rectification_warning", "shifted_down", "WARN_OFFSET_PX"]
 
-WARN_OFFSET_PX = 0.5  # |offset| from which infer and evaluate warn: half a pixel costs up to 10 points of D1
+WARN_OFFSET_PX = 0.5  # |offset| from which infer and evaluate warn: half a pixel costs the DispNetC models up to
+# 10 points of D1, the default model up to 1.1
 MIN_TRACKS = 20  # fewer consistent tracks than this: no estimate (a textureless or unrelated pair)
 _LK = {"winSize": (21, 21), "maxLevel": 5,
        "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 0.01)}
@@ -88,5 +90,5 @@ def rectification_warning(left: Sequence[np.ndarray], right: Sequence[np.ndarray
         return None
     where = "lower" if dy > 0 else "higher"
     return (f"the pair looks poorly rectified: the right view shows the scene {abs(dy):.2f} px {where} than the "
-            f"left (corner tracks in {len(offsets)} frame(s)); the bundled networks were trained on exactly "
-            "rectified pairs and lose several points of D1 per pixel of such error: re-rectify")
+            f"left (corner tracks in {len(offsets)} frame(s)); stereo networks lose points of D1 to such an "
+            "error (the bundled ones 1.4-23 per pixel, benchmarks/RESULTS.md): re-rectify")

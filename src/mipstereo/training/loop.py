@@ -54,7 +54,7 @@ import os
 import shlex
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -251,10 +251,12 @@ def _prepare_run_folder(config: TrainConfig, out: Path, resume: bool, layout: Di
 def _check_resumable(config: TrainConfig, saved: dict[str, Any], where: Path) -> None:
     saved_config = config_from_dict(saved, source=str(where))
     for key in ("seed", "model", "data"):
-        if getattr(saved_config, key) != getattr(config, key):
+        theirs, ours = getattr(saved_config, key), getattr(config, key)
+        if key == "model":  # a width left out (0) builds the architecture's default: the same network
+            theirs, ours = (replace(m, width=m.resolved_width) for m in (theirs, ours))
+        if theirs != ours:
             raise ValueError(f"cannot resume {where}: {key} differs from the run's own config "
-                             f"({getattr(saved_config, key)!r} vs {getattr(config, key)!r}); resume with "
-                             "--config RUNDIR/config.toml")
+                             f"({theirs!r} vs {ours!r}); resume with --config RUNDIR/config.toml")
 
 
 def _resume(config: TrainConfig, out: Path, module: TrainingModule, optimizer: torch.optim.Optimizer,
