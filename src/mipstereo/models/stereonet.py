@@ -100,9 +100,11 @@ class DisparityConv(nn.Module):
     """A 3x3x3 convolution of a disparity-major volume [B, D, C, h, w] -> [B, D, C', h, w].
 
     Exactly ``nn.Conv3d(C, C', 3, padding=1)`` on the volume ``[B, C, D, h, w]``, computed as one 2-D
-    convolution of the D slices with their two disparity neighbours stacked as channels (zero
-    beyond the range): a CPU runs 2-D convolutions ~8x faster than 3-D ones. ``weight`` is the
-    Conv3d layout ``[C', C, 3, 3, 3]`` (kernel axes disparity, y, x).
+    convolution of every disparity slice whose ``3 C'`` outputs are the kernel's three disparity
+    taps, then ``out[d] = tap0[d - 1] + tap1[d] + tap2[d + 1]`` (zero beyond the range): a CPU runs
+    2-D convolutions ~8x faster than 3-D ones, and three taps as outputs ~1.5x faster than three
+    neighbours stacked as inputs. ``weight`` is the Conv3d layout ``[C', C, 3, 3, 3]`` (kernel axes
+    disparity, y, x).
     """
 
     def __init__(self, in_channels: int, out_channels: int):
@@ -112,16 +114,17 @@ class DisparityConv(nn.Module):
 
     def forward(self, volume: Tensor) -> Tensor:
         batch, levels, channels, height, width = volume.shape
-        # channels innermost ([B, D, h, w, C] in memory), the layout a CPU's 2-D convolution runs ~2x
-        # faster on at these few channels; a free view of what group_cosine_cost_volume and this
-        # layer return
-        slices = volume.permute(0, 1, 3, 4, 2)
-        padded = F.pad(slices, (0, 0, 0, 0, 0, 0, 1, 1))  # a zero slice before and after the range
-        stacked = torch.cat([padded[:, k : k + levels] for k in range(3)], dim=-1)  # [B, D, h, w, 3C]
-        weight = self.weight.transpose(1, 2).reshape(self.weight.shape[0], 3 * channels, 3, 3)
-        images = stacked.reshape(batch * levels, height, width, 3 * channels).permute(0, 3, 1, 2)
-        out = F.conv2d(images, weight, self.bias, padding=1)  # [B*D, C', h, w], channels-last
-        return out.permute(0, 2, 3, 1).reshape(batch, levels, height, width, -1).permute(0, 1, 4, 2, 3)
+        out_channels = self.weight.shape[0]
+        # every slice as an image, channels innermost in memory ([B, D, h, w, C]: a free view of what
+        # group_cosine_cost_volume and this layer return), the layout a CPU's convolutions at these
+        # few channels run ~2x faster on
+        images = volume.permute(0, 1, 3, 4, 2).reshape(batch * levels, height, width, channels).permute(0, 3, 1, 2)
+        taps = self.weight.permute(2, 0, 1, 3, 4).reshape(3 * out_channels, channels, 3, 3)  # [3C', C, 3, 3]
+        y = F.conv2d(images, taps, padding=1).permute(0, 2, 3, 1).reshape(batch, levels, height, width, 3, out_channels)
+        out = y[..., 1, :] + self.bias  # a new tensor: the in-place sums below leave y for autograd
+        out[:, 1:] += y[:, :-1, ..., 0, :]  # tap 0 reads slice d - 1
+        out[:, :-1] += y[:, 1:, ..., 2, :]  # tap 2 reads slice d + 1
+        return out.permute(0, 1, 4, 2, 3)
 
 
 def soft_argmin(scores: Tensor) -> Tensor:
@@ -162,8 +165,9 @@ class _Refinement(nn.Module):
         self.out = nn.Conv2d(channels, 1, 3, padding=1)
 
     def forward(self, disparity: Tensor, guide: Tensor) -> Tensor:
-        x = self.head(torch.cat([disparity / self.scale, guide], dim=1))
-        return disparity + self.scale * self.out(self.blocks(x))
+        # channels-last, as the tower: these 8-16-channel (dilated) convolutions run ~3x faster on it
+        x = torch.cat([disparity / self.scale, guide], dim=1).contiguous(memory_format=torch.channels_last)
+        return disparity + self.scale * self.out(self.blocks(self.head(x)))
 
 
 class StereoNet(nn.Module):
