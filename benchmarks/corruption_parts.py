@@ -20,6 +20,7 @@ import torch
 from checkout_rows import machine_line
 from mipstereo import metrics, models
 from mipstereo.data import synthetic
+from mipstereo.fusion import SequenceEstimator
 from mipstereo.sources import parse_size
 
 PARTS = ("the presets' own", "noise x4 only", "exposure x4 only", "both (low-light)")
@@ -34,15 +35,9 @@ def corruptions(preset: str, part: str) -> dict[str, float]:
 
 
 def d1_of(model: torch.nn.Module, sequence) -> list[float]:
-    """D1-all % of each frame of ``sequence``, the network alone."""
-    scores = []
-    for i in range(len(sequence)):
-        left, right = (torch.from_numpy(np.asarray(v[i])).permute(2, 0, 1)[None].float() / 255
-                       for v in (sequence.left, sequence.right))
-        with torch.no_grad():
-            disparity = model(left, right)[0].numpy()
-        scores.append(metrics.d1_all(disparity, np.asarray(sequence.disparity[i])))
-    return scores
+    """D1-all % of each frame of ``sequence``, the network alone (no prior)."""
+    predicted = SequenceEstimator(model, "none").run(sequence).disparity
+    return [float(metrics.d1_all(p, np.asarray(g))) for p, g in zip(predicted, sequence.disparity, strict=True)]
 
 
 def main() -> None:

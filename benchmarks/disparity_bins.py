@@ -18,18 +18,14 @@ import torch
 from checkout_rows import machine_line
 from mipstereo import models
 from mipstereo.data import synthetic
+from mipstereo.fusion import SequenceEstimator
 from mipstereo.sources import parse_size
 
 
 def predictions(model: torch.nn.Module, sequence) -> tuple[np.ndarray, np.ndarray]:
-    """Disparity px of every frame and the GT, both [N, H, W] (the network alone)."""
-    out = []
-    for i in range(len(sequence)):
-        left, right = (torch.from_numpy(np.asarray(v[i])).permute(2, 0, 1)[None].float() / 255
-                       for v in (sequence.left, sequence.right))
-        with torch.no_grad():
-            out.append(model(left, right)[0].numpy())
-    return np.stack(out), np.asarray(sequence.disparity, dtype=np.float32)
+    """Disparity px of every frame and the GT, both [N, H, W] (the network alone, no prior)."""
+    predicted = SequenceEstimator(model, "none").run(sequence).disparity
+    return np.asarray(predicted), np.asarray(sequence.disparity, dtype=np.float32)
 
 
 def main() -> None:
