@@ -24,7 +24,10 @@ Encoder:
 
 Decoder: the soft argmin of ``cost`` gives disparity at 1/8; StereoNet's hierarchical refinement
 then upsamples it to 1/4 and 1/2, each time adding a residual predicted from the upsampled
-disparity and the guide features by dilated residual blocks (dilations 1, 2, 4, 1 at 1/4 and 1, 2
+disparity and the guide features (and, with ``fine_radius`` r > 0, at 1/4 a second, narrow cost
+volume: the group-wise cosine of the left and right tower features at 1/4, the right ones sampled at
+the upsampled disparity plus -r .. r quarter-resolution pixels, :func:`fine_cost_volume`, on a 1x1
+projection of them to 16 channels in 4 groups) by dilated residual blocks (dilations 1, 2, 4, 1 at 1/4 and 1, 2
 at 1/2, 16 and 8 channels; StereoNet's 1, 2, 4, 8, 1, 1 at 32 channels cost a CPU 4x more); the
 output is the 1/2 map upsampled x2 bilinearly. Every disparity is kept in pixels of the input
 resolution (positive for x_right = x_left - d), not clamped.
@@ -55,7 +58,8 @@ from mipstereo.models.blocks import (
     scale_channels,
 )
 
-__all__ = ["STEREONET_MULTISCALE_WEIGHTS", "DisparityConv", "StereoNet", "group_cosine_cost_volume", "soft_argmin"]
+__all__ = ["STEREONET_MULTISCALE_WEIGHTS", "DisparityConv", "StereoNet", "fine_cost_volume", "group_cosine_cost_volume",
+           "soft_argmin"]
 
 # Loss weight of each multiscale output (full resolution, 1/4 refined, 1/8 soft argmin); StereoNet sums
 # the loss of every stage, the finest weighted most here.
@@ -65,6 +69,7 @@ _STRIDE = 8  # the cost volume's resolution: 1/8
 # fewer here, a CPU's budget)
 _REFINE_DILATIONS = {4: (1, 2, 4, 1), 2: (1, 2)}
 _LEAK = 0.2
+_FINE_CHANNELS, _FINE_GROUPS = 16, 4  # the fine cost volume's features (a projection of the tower's 32) and groups
 
 
 def group_cosine_cost_volume(left: Tensor, right: Tensor, levels: int, groups: int) -> Tensor:
@@ -94,6 +99,46 @@ def group_cosine_cost_volume(left: Tensor, right: Tensor, levels: int, groups: i
     for d in range(min(levels, width)):  # a disparity wider than the map has nothing to compare: 0
         volume[:, d, :, d:] = (left_unit[:, :, d:] * right_unit[:, :, : width - d]).sum(-1)
     return volume.permute(0, 1, 4, 2, 3)
+
+
+def fine_cost_volume(left: Tensor, right: Tensor, disparity: Tensor, radius: int, groups: int) -> Tensor:
+    """Group-wise cosine cost around a disparity: features [B, C, h, w] -> [B, G (2r + 1), h, w].
+
+    ``out[b, g (2r + 1) + r + k, y, x]`` compares the g-th group of C / G channels of ``left`` at
+    (y, x) with that of ``right`` at (y, x - disparity[b, 0, y, x] - k), for k = -r .. r:
+    ``disparity`` [B, 1, h, w] is in pixels of the feature maps. At integer positions it is the
+    cosine of the two groups; between them, the linear interpolation of the cosines at the two
+    neighbouring columns (each group of ``right`` is normalised, then sampled bilinearly); 0 where
+    the sample leaves the image.
+    """
+    if left.shape != right.shape or left.dim() != 4 or disparity.shape != (left.shape[0], 1, *left.shape[-2:]):
+        raise ValueError(
+            f"fine cost volume expects two feature maps [B, C, h, w] of one shape and a disparity "
+            f"[B, 1, h, w], got {tuple(left.shape)}, {tuple(right.shape)} and {tuple(disparity.shape)}"
+        )
+    batch, channels, height, width = left.shape
+    if channels % groups:
+        raise ValueError(f"fine cost volume: {channels} channels do not split into {groups} groups")
+    per_group = channels // groups
+    left_unit = _unit(left.reshape(batch, groups, per_group, 1, height, width), dim=2)
+    right_unit = _unit(right.reshape(batch, groups, per_group, height, width), dim=2).reshape(right.shape)
+    offsets = torch.arange(-radius, radius + 1, device=left.device, dtype=left.dtype).view(1, -1, 1, 1)
+    x = torch.arange(width, device=left.device, dtype=left.dtype).view(1, 1, 1, width)
+    y = torch.arange(height, device=left.device, dtype=left.dtype).view(1, 1, height, 1)
+    sample_x = x - disparity - offsets  # [B, 2r + 1, h, w] px
+    # grid_sample's coordinates (align_corners=False: pixel j's centre is (2j + 1) / size - 1), the
+    # 2r + 1 offsets stacked along the height so that one call samples them all
+    grid = torch.stack([(2 * sample_x + 1) / width - 1, ((2 * y + 1) / height - 1).expand_as(sample_x)], dim=-1)
+    sampled = F.grid_sample(right_unit, grid.reshape(batch, -1, width, 2), mode="bilinear", padding_mode="zeros",
+                            align_corners=False)  # [B, C, (2r + 1) h, w]
+    sampled = sampled.reshape(batch, groups, per_group, 2 * radius + 1, height, width)
+    return (left_unit * sampled).sum(2).reshape(batch, groups * (2 * radius + 1), height, width)
+
+
+def _unit(x: Tensor, dim: int, eps: float = 1e-12) -> Tensor:
+    """``F.normalize(x, dim=dim, eps=eps)``, as x / sqrt(max(sum of squares, eps²)): on a CPU ~50x faster
+    than it when ``dim`` is not the innermost one."""
+    return x * (x * x).sum(dim, keepdim=True).clamp_min(eps * eps).rsqrt()
 
 
 class DisparityConv(nn.Module):
@@ -165,6 +210,7 @@ class _Refinement(nn.Module):
         self.out = nn.Conv2d(channels, 1, 3, padding=1)
 
     def forward(self, disparity: Tensor, guide: Tensor) -> Tensor:
+        """guide: the guide features, and any further inputs (a fine cost volume), concatenated."""
         # channels-last, as the tower: these 8-16-channel (dilated) convolutions run ~3x faster on it
         x = torch.cat([disparity / self.scale, guide], dim=1).contiguous(memory_format=torch.channels_last)
         return disparity + self.scale * self.out(self.blocks(self.head(x)))
@@ -178,6 +224,10 @@ class StereoNet(nn.Module):
     width: channel multiplier of the feature tower (32 channels at 1.0; its first layer 16), the
         aggregation (8), the refinement at 1/4 (16) and at 1/2 (8, also the guides'), each at least 8.
     groups: channel groups of the cosine cost volume; must divide the feature channels.
+    fine_radius: r > 0 gives the refinement at 1/4 a second, narrow cost volume
+        (:func:`fine_cost_volume`, 2r + 1 candidates 4 input px apart around the upsampled disparity,
+        from a 1x1 projection ``match4`` of the tower's 1/4 features, which ``encode`` then also
+        returns as ``left4`` and ``right4``); 0, StereoNet's refinement, reads the left image only.
     """
 
     name = "stereonet"
@@ -186,7 +236,7 @@ class StereoNet(nn.Module):
     # the tensors fusion may fuse, latent first, with their stride in input pixels
     fusion_levels = {"cost": 8, "guide4": 4, "guide2": 2}
 
-    def __init__(self, maxdisp: int = 192, width: float = 1.0, groups: int = 8):
+    def __init__(self, maxdisp: int = 192, width: float = 1.0, groups: int = 8, fine_radius: int = 0):
         super().__init__()
         if isinstance(maxdisp, bool) or int(maxdisp) != maxdisp or maxdisp < _STRIDE or maxdisp % _STRIDE:
             raise ValueError(f"stereonet: maxdisp must be a positive multiple of {_STRIDE}, got {maxdisp!r}")
@@ -197,7 +247,12 @@ class StereoNet(nn.Module):
             raise ValueError(
                 f"stereonet: groups must be a positive divisor of the {features} feature channels, got {groups!r}"
             )
+        if isinstance(fine_radius, bool) or int(fine_radius) != fine_radius or fine_radius < 0:
+            raise ValueError(f"stereonet: fine_radius must be a non-negative integer, got {fine_radius!r}")
         self.config = {"maxdisp": int(maxdisp), "width": float(width), "groups": int(groups)}
+        if fine_radius:  # only when used: the checkpoints written before it existed load unchanged
+            self.config["fine_radius"] = int(fine_radius)
+        self.fine_radius = int(fine_radius)
         self.maxdisp = int(maxdisp)  # the training loss ignores ground truth at or beyond it
         self.levels = self.maxdisp // _STRIDE
         self.groups = int(groups)
@@ -217,7 +272,10 @@ class StereoNet(nn.Module):
         self.guide_channels = refine2
         self.guide2 = nn.Sequential(_conv(3, refine2, 3, 2), _conv(refine2, refine2))
         self.guide4 = nn.Sequential(_conv(refine2, refine2, 3, 2), _conv(refine2, refine2))
-        self.refine4 = _Refinement(refine2, refine4, float(maxdisp) / 4, _REFINE_DILATIONS[4])
+        self.fine_channels = _FINE_GROUPS * (2 * self.fine_radius + 1) if self.fine_radius else 0
+        if self.fine_radius:
+            self.match4 = nn.Conv2d(features, _FINE_CHANNELS, 1)
+        self.refine4 = _Refinement(refine2 + self.fine_channels, refine4, float(maxdisp) / 4, _REFINE_DILATIONS[4])
         self.refine2 = _Refinement(refine2, refine2, float(maxdisp) / 4, _REFINE_DILATIONS[2])
         self._init_weights()
 
@@ -228,21 +286,30 @@ class StereoNet(nn.Module):
                 nn.init.zeros_(module.bias)
         for refinement in (self.refine4, self.refine2):  # start as plain upsampling
             nn.init.zeros_(refinement.out.weight)
+        if self.fine_channels:  # the fine cost's weights start at zero: see mipstereo.training.growth
+            nn.init.zeros_(self.refine4.head[0].weight[:, -self.fine_channels:])
 
     def encode(self, left: Tensor, right: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         """Images [B, 3, H, W] in [0, 1] -> latent ``cost`` [B, maxdisp/8, H/8, W/8] and the guides.
 
-        skips: ``guide4`` [B, c, H/4, W/4] and ``guide2`` [B, c, H/2, W/2] of the left image.
+        skips: ``guide4`` [B, c, H/4, W/4] and ``guide2`` [B, c, H/2, W/2] of the left image; with
+        ``fine_radius`` > 0 also the matching features at 1/4, ``left4`` and ``right4`` [B, 16, H/4, W/4].
         """
         check_stereo_pair(left, right, self.size_multiple, self.name)
         batch = left.shape[0]
         normalized = self.prepare(left, right)
-        features = self.features(normalized)  # one pass: shared weights, no batch statistics
+        # one pass: shared weights, no batch statistics; the first two layers give the 1/4 features
+        quarter = self.features[:2](normalized)
+        features = self.features[2:](quarter)
         volume = group_cosine_cost_volume(features[:batch], features[batch:], self.levels, self.groups)
         cost = self.aggregate(volume).contiguous()
         guide2 = self.guide2(normalized[:batch])
         guide4 = self.guide4(guide2)
-        return cost, {"guide4": guide4.contiguous(), "guide2": guide2.contiguous()}
+        skips = {"guide4": guide4.contiguous(), "guide2": guide2.contiguous()}
+        if self.fine_radius:
+            match = self.match4(quarter)
+            skips["left4"], skips["right4"] = match[:batch].contiguous(), match[batch:].contiguous()
+        return cost, skips
 
     @staticmethod
     def prepare(left: Tensor, right: Tensor) -> Tensor:
@@ -262,7 +329,12 @@ class StereoNet(nn.Module):
         """Latent [B, D, h, w] and guides -> disparity [B, 8h, 8w] px (``[full, 1/4, 1/8]`` if ``multiscale``)."""
         guide4, guide2 = self._check_decoder_inputs(latent, skips)
         coarse = _STRIDE * soft_argmin(latent)  # [B, 1, H/8, W/8], px of the input
-        quarter = self.refine4(_upsample(coarse, guide4.shape[-2:]), guide4)
+        upsampled = _upsample(coarse, guide4.shape[-2:])
+        if self.fine_radius:  # sampled where the coarse estimate points; no gradient through the sampling position
+            fine = fine_cost_volume(skips["left4"], skips["right4"], upsampled.detach() / 4, self.fine_radius,
+                                    _FINE_GROUPS)
+            guide4 = torch.cat([guide4, fine], dim=1)
+        quarter = self.refine4(upsampled, guide4)
         half = self.refine2(_upsample(quarter, guide2.shape[-2:]), guide2)
         disparity = _upsample(half, (2 * half.shape[-2], 2 * half.shape[-1]))[:, 0]
         if not multiscale:
@@ -282,6 +354,8 @@ class StereoNet(nn.Module):
             "guide4": (batch, self.guide_channels, 2 * height, 2 * width),
             "guide2": (batch, self.guide_channels, 4 * height, 4 * width),
         }
+        if self.fine_radius:
+            expected["left4"] = expected["right4"] = (batch, _FINE_CHANNELS, 2 * height, 2 * width)
         check_skips(skips, expected, self.name)
         return skips["guide4"], skips["guide2"]
 

@@ -70,6 +70,8 @@ class ModelConfig:
     correlation_skip: bool = False  # dispnetc only: the decoder also reads the correlation at 1/4 res (ours)
     maxdisp: int = 192  # psmnet and stereonet: disparity range in px at full resolution (psmnet's official value)
     groups: int = 8  # stereonet only: channel groups of its cosine cost volume
+    # stereonet only: r > 0 adds the narrow 1/4 cost volume (2r + 1 candidates) to its refinement
+    fine_radius: int = 0
     spp_pool_sizes: list[int] = field(default_factory=lambda: [64, 32, 16, 8])  # psmnet only: official
     init: str = ""  # a mipstereo checkpoint or bundled model to fine-tune (weights and priors); "" = from scratch
 
@@ -87,7 +89,7 @@ class ModelConfig:
         if self.name == "psmnet":
             return {"maxdisp": self.maxdisp, "width": width, "spp_pool_sizes": list(self.spp_pool_sizes)}
         if self.name == "stereonet":
-            return {"maxdisp": self.maxdisp, "width": width, "groups": self.groups}
+            return {"maxdisp": self.maxdisp, "width": width, "groups": self.groups, "fine_radius": self.fine_radius}
         return {"width": width}
 
 
@@ -353,6 +355,10 @@ def check_config(config: TrainConfig, source: str = "<config>") -> None:
         fail("model.width", f"must be > 0, or 0 for the architecture's default, got {config.model.width}")
     if config.model.correlation_skip and config.model.name != "dispnetc":
         fail("model.correlation_skip", f"is a dispnetc option; model.name is {config.model.name!r}")
+    if config.model.fine_radius and config.model.name != "stereonet":
+        fail("model.fine_radius", f"is a stereonet option; model.name is {config.model.name!r}")
+    if config.model.fine_radius < 0:
+        fail("model.fine_radius", f"must be >= 0, got {config.model.fine_radius}")
     data = config.data
     if data.source not in ("synthetic", "folders"):
         fail("data.source", f"must be 'synthetic' or 'folders', got {data.source!r}")

@@ -1,7 +1,8 @@
-"""Growing a trained DispNetC into a larger one that starts as the same function.
+"""Growing a trained network into a larger one that starts as the same function.
 
-A fine-tune may widen the correlation range (``max_displacement``) or switch the correlation skip
-on (``correlation_skip``); the weights the larger network adds start at zero, so before training
+A fine-tune of a DispNetC may widen the correlation range (``max_displacement``) or switch the
+correlation skip on (``correlation_skip``); one of a StereoNet may add the fine cost volume to its
+refinement (``fine_radius``). The weights the larger network adds start at zero, so before training
 moves them it computes exactly the old disparities (``mipstereo train`` with ``model.init``, and
 :mod:`mipstereo.training.interpolate`).
 """
@@ -11,11 +12,15 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-__all__ = ["add_correlation_skip", "grown_state", "grows", "loads_into", "widen_correlation"]
+__all__ = ["add_correlation_skip", "add_fine_cost", "grown_state", "grows", "loads_into", "widen_correlation"]
 
 
 def grows(start: nn.Module, network: nn.Module) -> bool:
-    """Whether ``network`` is ``start`` (a dispnetc) grown: a wider correlation and/or the correlation skip."""
+    """Whether ``network`` is ``start`` grown: a dispnetc's wider correlation and/or correlation skip, or
+    a stereonet's fine cost volume."""
+    if start.name == "stereonet":
+        old, new = dict(start.config), dict(network.config)
+        return old.pop("fine_radius", 0) == 0 and new.pop("fine_radius", 0) > 0 and old == new
     if start.name != "dispnetc":
         return False
     grown = ("max_displacement", "correlation_skip")
@@ -58,12 +63,28 @@ def add_correlation_skip(state: dict[str, Tensor], correlation_channels: int) ->
     return {**state, "iconv2.0.weight": torch.cat([weight, extra], dim=1)}
 
 
+def add_fine_cost(state: dict[str, Tensor], network: nn.Module) -> dict[str, Tensor]:
+    """StereoNet weights with the fine cost volume added (``network``: the grown stereonet).
+
+    The refinement at 1/4 reads ``network.fine_channels`` more input channels (after the guide's),
+    whose weights start at zero, so the grown network computes exactly the old function until
+    training moves them; the projection ``match4`` keeps ``network``'s random initialisation (at zero
+    no gradient would reach it or those weights).
+    """
+    weight = state["refine4.head.0.weight"]
+    extra = torch.zeros(weight.shape[0], network.fine_channels, *weight.shape[2:], dtype=weight.dtype)
+    projection = {k: v.clone() for k, v in network.state_dict().items() if k.startswith("match4.")}
+    return {**state, **projection, "refine4.head.0.weight": torch.cat([weight, extra], dim=1)}
+
+
 def grown_state(start: nn.Module, network: nn.Module) -> dict[str, Tensor]:
     """``start``'s weights laid out for ``network``: the same when the configs match, else grown (see
     :func:`loads_into`, which the caller checks first)."""
     state = start.state_dict()
     if start.config == network.config:
         return state
+    if start.name == "stereonet":
+        return add_fine_cost(state, network)
     if start.config["max_displacement"] != network.config["max_displacement"]:
         state = widen_correlation(state, start.max_displacement, network.max_displacement)
     if network.config.get("correlation_skip") and not start.config.get("correlation_skip"):
