@@ -112,6 +112,8 @@ def _assert_same_curve(rows, reference, rtol: float) -> None:
     ("[model]\nname = 'psmnet'\ncorrelation_skip = true\n",
      r"bad\.toml: model\.correlation_skip is a dispnetc option; model\.name is 'psmnet'"),
     ("[model]\ncorrelation_skip = 1\n", r"bad\.toml: model\.correlation_skip must be true or false, got 1"),
+    ("[model]\nfine_radius = 2\n", r"bad\.toml: model\.fine_radius is a stereonet option; model\.name is 'dispnetc'"),
+    ("[model]\nname = 'stereonet'\nfine_radius = -1\n", r"bad\.toml: model\.fine_radius must be >= 0, got -1"),
     ("[stage1\n", r"bad\.toml: not valid TOML"),
 ])
 def test_a_bad_config_names_the_file_the_key_and_what_was_expected(tmp_path, text, message):

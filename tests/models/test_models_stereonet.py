@@ -1,7 +1,8 @@
 """StereoNet-style network: its cost volume, 3-D aggregation and soft argmin against independent references.
 
-References: ``nn.Conv3d`` for the 3x3x3 aggregation computed by 2-D convolutions, a float64 NumPy loop
-of cosines for the group-wise cost volume, SciPy's softmax for the soft argmin.
+References: ``nn.Conv3d`` for the 3x3x3 aggregation computed by 2-D convolutions, float64 NumPy loops
+of cosines for the group-wise cost volume and the fine one (with its linear interpolation written out),
+SciPy's softmax for the soft argmin.
 """
 
 from __future__ import annotations
@@ -17,9 +18,11 @@ from mipstereo.models import (
     DisparityConv,
     StereoNet,
     build,
+    fine_cost_volume,
     group_cosine_cost_volume,
     soft_argmin,
 )
+from mipstereo.training.growth import grown_state, loads_into
 
 
 def numpy_cost_volume(left: np.ndarray, right: np.ndarray, levels: int, groups: int) -> np.ndarray:
@@ -44,6 +47,66 @@ def test_cost_volume_is_the_groupwise_cosine(levels, device):
     got = group_cosine_cost_volume(left.to(device), right.to(device), levels, groups=4)
     expected = numpy_cost_volume(left.numpy(), right.numpy(), levels, 4)
     np.testing.assert_allclose(got.cpu().numpy(), expected, atol=1e-12)
+
+
+def numpy_fine_cost_volume(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, radius: int,
+                           groups: int) -> np.ndarray:
+    """out[b, g (2r + 1) + r + k, y, x]: the cosine of the groups at x and at p = x - disparity - k,
+    interpolated linearly between the columns floor(p) and floor(p) + 1 (a column outside counts 0)."""
+    b, c, h, w = left.shape
+    size = c // groups
+    out = np.zeros((b, groups * (2 * radius + 1), h, w))
+
+    def cosine(u: np.ndarray, v: np.ndarray) -> float:
+        return float(u @ v) / (max(np.linalg.norm(u), 1e-12) * max(np.linalg.norm(v), 1e-12))
+
+    for i, y, x in np.ndindex(b, h, w):
+        for j, k in enumerate(range(-radius, radius + 1)):
+            p = x - disparity[i, 0, y, x] - k
+            column = int(np.floor(p))
+            t = p - column
+            for g in range(groups):
+                u = left[i, g * size:(g + 1) * size, y, x]
+                out[i, g * (2 * radius + 1) + j, y, x] = sum(
+                    weight * cosine(u, right[i, g * size:(g + 1) * size, y, col])
+                    for col, weight in ((column, 1 - t), (column + 1, t)) if 0 <= col < w)
+    return out
+
+
+@pytest.mark.parametrize("radius", [0, 2])
+def test_fine_cost_volume_is_the_interpolated_groupwise_cosine(radius, device):
+    generator = torch.Generator().manual_seed(radius)
+    left, right = (torch.randn(2, 8, 3, 9, generator=generator, dtype=torch.float64) for _ in range(2))
+    disparity = 6 * torch.rand(2, 1, 3, 9, generator=generator, dtype=torch.float64) - 1  # some samples leave the map
+    got = fine_cost_volume(left.to(device), right.to(device), disparity.to(device), radius, groups=2)
+    expected = numpy_fine_cost_volume(left.numpy(), right.numpy(), disparity.numpy(), radius, 2)
+    np.testing.assert_allclose(got.cpu().numpy(), expected, atol=1e-12)
+
+
+def test_fine_cost_volume_peaks_at_the_true_shift():
+    """Right features = left moved 3 cells left and an estimate of 2 px: the candidate k = +1 is the match."""
+    left = torch.randn(1, 8, 4, 16, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    right = torch.zeros_like(left)
+    right[..., :-3] = left[..., 3:]
+    cost = fine_cost_volume(left, right, torch.full((1, 1, 4, 16), 2.0, dtype=torch.float64), radius=2, groups=2)
+    valid = cost.view(1, 2, 5, 4, 16)[..., 5:]  # where x - 2 - k stays inside the map for every k
+    torch.testing.assert_close(valid[:, :, 3], torch.ones_like(valid[:, :, 3]))  # k = +1 is index r + 1 = 3
+    assert (valid.argmax(dim=2) == 3).all()
+
+
+def test_a_grown_fine_network_starts_as_the_function_it_grew_from():
+    """fine_radius added: the refinement's new input weights start at zero (mipstereo.training.growth), so the
+    grown network computes the start network's disparities (up to the rounding of a convolution over more
+    channels); the other way round does not load."""
+    start = randomise(tiny_stereonet()).eval()
+    grown = StereoNet(**STEREONET_TINY, fine_radius=1).eval()
+    assert loads_into(start, grown) and not loads_into(grown, start)
+    grown.load_state_dict(grown_state(start, grown))
+    left, right = stereo_pair(STEREONET_SIZE)
+    with torch.no_grad():
+        torch.testing.assert_close(grown(left, right), start(left, right), atol=1e-5, rtol=0)
+        _, skips = grown.encode(left, right)
+    assert skips["left4"].shape == skips["right4"].shape == (2, 16, STEREONET_SIZE[0] // 4, STEREONET_SIZE[1] // 4)
 
 
 def test_cost_volume_peaks_at_the_true_shift():
@@ -99,8 +162,10 @@ def test_encode_decode_shapes_and_multiscale_outputs(device):
     assert ((disparity >= 0) & (disparity <= STEREONET_TINY["maxdisp"] - 8)).all()
 
 
-def test_every_parameter_learns_from_the_multiscale_loss():
-    model = randomise(tiny_stereonet()).train()
+@pytest.mark.parametrize("fine_radius", [0, 1])
+def test_every_parameter_learns_from_the_multiscale_loss(fine_radius):
+    torch.manual_seed(0)
+    model = randomise(StereoNet(**STEREONET_TINY, fine_radius=fine_radius)).train()
     left, right = stereo_pair(STEREONET_SIZE)
     outputs = model.decode(*model.encode(left, right), multiscale=True)
     sum(w * o.mean() for w, o in zip(STEREONET_MULTISCALE_WEIGHTS, outputs, strict=True)).backward()
@@ -111,8 +176,11 @@ def test_every_parameter_learns_from_the_multiscale_loss():
 def test_config_rebuilds_the_architecture():
     model = build("stereonet", **STEREONET_TINY)
     rebuilt = StereoNet(**model.config)
-    assert model.config == {"maxdisp": 32, "width": 0.5, "groups": 4}
+    assert model.config == {"maxdisp": 32, "width": 0.5, "groups": 4}  # no fine_radius: written only when used
     assert [p.shape for p in rebuilt.parameters()] == [p.shape for p in model.parameters()]
+    fine = build("stereonet", **STEREONET_TINY, fine_radius=2)
+    assert fine.config == {**STEREONET_TINY, "fine_radius": 2}
+    assert [p.shape for p in StereoNet(**fine.config).parameters()] == [p.shape for p in fine.parameters()]
 
 
 def test_bad_configurations_and_inputs_raise_value_errors():
@@ -129,3 +197,11 @@ def test_bad_configurations_and_inputs_raise_value_errors():
         model.decode(latent, {"guide4": skips["guide4"]})
     with pytest.raises(ValueError, match="latent cost"):
         model.decode(latent[:, :2], skips)
+    with pytest.raises(ValueError, match="fine_radius must be a non-negative integer"):
+        StereoNet(fine_radius=-1)
+    fine = StereoNet(**STEREONET_TINY, fine_radius=1)
+    latent, skips = fine.encode(left, right)
+    with pytest.raises(ValueError, match="skip 'right4'"):
+        fine.decode(latent, {k: v for k, v in skips.items() if k != "right4"})
+    with pytest.raises(ValueError, match="a disparity"):
+        fine_cost_volume(skips["left4"], skips["right4"], torch.zeros(1, 1, 2, 2), 1, 4)

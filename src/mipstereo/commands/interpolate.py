@@ -10,7 +10,7 @@ from pathlib import Path
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("init", help="the network the fine-tune started from: a checkpoint or bundled model name")
-    parser.add_argument("tuned", help="the fine-tuned network (same architecture, or a dispnetc grown from init)")
+    parser.add_argument("tuned", help="the fine-tuned network (same architecture, or grown from init)")
     parser.add_argument("--alpha", type=float, default=0.5, help="0 = init, 1 = tuned (default 0.5, WiSE-FT's)")
     parser.add_argument("--out", type=Path, required=True, help="the checkpoint to write")
     parser.add_argument("--force", action="store_true", help="replace an existing --out")

@@ -27,6 +27,7 @@ from mipstereo.models.stereonet import (
     STEREONET_MULTISCALE_WEIGHTS,
     DisparityConv,
     StereoNet,
+    fine_cost_volume,
     group_cosine_cost_volume,
     soft_argmin,
 )
@@ -62,6 +63,7 @@ __all__ = [
     "correlation1d",
     "crop_padding",
     "disparity_regression",
+    "fine_cost_volume",
     "group_cosine_cost_volume",
     "input_size_warning",
     "load",

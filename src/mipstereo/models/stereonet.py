@@ -108,8 +108,9 @@ def fine_cost_volume(left: Tensor, right: Tensor, disparity: Tensor, radius: int
     (y, x) with that of ``right`` at (y, x - disparity[b, 0, y, x] - k), for k = -r .. r:
     ``disparity`` [B, 1, h, w] is in pixels of the feature maps. At integer positions it is the
     cosine of the two groups; between them, the linear interpolation of the cosines at the two
-    neighbouring columns (each group of ``right`` is normalised, then sampled bilinearly); 0 where
-    the sample leaves the image.
+    neighbouring columns (each group of ``right`` is normalised, then sampled bilinearly), a column
+    outside the map counting 0 (so the cost fades to 0 within a pixel of the border). Computed in
+    float32 at least (a bf16 grid would misplace columns beyond 256); returned in ``left``'s dtype.
     """
     if left.shape != right.shape or left.dim() != 4 or disparity.shape != (left.shape[0], 1, *left.shape[-2:]):
         raise ValueError(
@@ -119,6 +120,8 @@ def fine_cost_volume(left: Tensor, right: Tensor, disparity: Tensor, radius: int
     batch, channels, height, width = left.shape
     if channels % groups:
         raise ValueError(f"fine cost volume: {channels} channels do not split into {groups} groups")
+    dtype = left.dtype
+    left, right, disparity = (t.to(torch.promote_types(dtype, torch.float32)) for t in (left, right, disparity))
     per_group = channels // groups
     left_unit = _unit(left.reshape(batch, groups, per_group, 1, height, width), dim=2)
     right_unit = _unit(right.reshape(batch, groups, per_group, height, width), dim=2).reshape(right.shape)
@@ -132,7 +135,7 @@ def fine_cost_volume(left: Tensor, right: Tensor, disparity: Tensor, radius: int
     sampled = F.grid_sample(right_unit, grid.reshape(batch, -1, width, 2), mode="bilinear", padding_mode="zeros",
                             align_corners=False)  # [B, C, (2r + 1) h, w]
     sampled = sampled.reshape(batch, groups, per_group, 2 * radius + 1, height, width)
-    return (left_unit * sampled).sum(2).reshape(batch, groups * (2 * radius + 1), height, width)
+    return (left_unit * sampled).sum(2).reshape(batch, groups * (2 * radius + 1), height, width).to(dtype)
 
 
 def _unit(x: Tensor, dim: int, eps: float = 1e-12) -> Tensor:
@@ -272,7 +275,8 @@ class StereoNet(nn.Module):
         self.guide_channels = refine2
         self.guide2 = nn.Sequential(_conv(3, refine2, 3, 2), _conv(refine2, refine2))
         self.guide4 = nn.Sequential(_conv(refine2, refine2, 3, 2), _conv(refine2, refine2))
-        self.fine_channels = _FINE_GROUPS * (2 * self.fine_radius + 1) if self.fine_radius else 0
+        self.fine_groups = _FINE_GROUPS
+        self.fine_channels = self.fine_groups * (2 * self.fine_radius + 1) if self.fine_radius else 0
         if self.fine_radius:
             self.match4 = nn.Conv2d(features, _FINE_CHANNELS, 1)
         self.refine4 = _Refinement(refine2 + self.fine_channels, refine4, float(maxdisp) / 4, _REFINE_DILATIONS[4])
@@ -332,7 +336,7 @@ class StereoNet(nn.Module):
         upsampled = _upsample(coarse, guide4.shape[-2:])
         if self.fine_radius:  # sampled where the coarse estimate points; no gradient through the sampling position
             fine = fine_cost_volume(skips["left4"], skips["right4"], upsampled.detach() / 4, self.fine_radius,
-                                    _FINE_GROUPS)
+                                    self.fine_groups)
             guide4 = torch.cat([guide4, fine], dim=1)
         quarter = self.refine4(upsampled, guide4)
         half = self.refine2(_upsample(quarter, guide2.shape[-2:]), guide2)

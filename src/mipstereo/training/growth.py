@@ -59,7 +59,7 @@ def add_correlation_skip(state: dict[str, Tensor], correlation_channels: int) ->
     more input channels (after ``conv2``), whose weights start at zero, so the grown network computes
     exactly the old function until training moves them."""
     weight = state["iconv2.0.weight"]
-    extra = torch.zeros(weight.shape[0], correlation_channels, *weight.shape[2:], dtype=weight.dtype)
+    extra = weight.new_zeros(weight.shape[0], correlation_channels, *weight.shape[2:])
     return {**state, "iconv2.0.weight": torch.cat([weight, extra], dim=1)}
 
 
@@ -67,12 +67,12 @@ def add_fine_cost(state: dict[str, Tensor], network: nn.Module) -> dict[str, Ten
     """StereoNet weights with the fine cost volume added (``network``: the grown stereonet).
 
     The refinement at 1/4 reads ``network.fine_channels`` more input channels (after the guide's),
-    whose weights start at zero, so the grown network computes exactly the old function until
-    training moves them; the projection ``match4`` keeps ``network``'s random initialisation (at zero
+    whose weights start at zero, so the grown network computes the old function (up to float rounding:
+    the convolution sums more channels) until training moves them; the projection ``match4`` keeps ``network``'s random initialisation (at zero
     no gradient would reach it or those weights).
     """
     weight = state["refine4.head.0.weight"]
-    extra = torch.zeros(weight.shape[0], network.fine_channels, *weight.shape[2:], dtype=weight.dtype)
+    extra = weight.new_zeros(weight.shape[0], network.fine_channels, *weight.shape[2:])
     projection = {k: v.clone() for k, v in network.state_dict().items() if k.startswith("match4.")}
     return {**state, **projection, "refine4.head.0.weight": torch.cat([weight, extra], dim=1)}
 

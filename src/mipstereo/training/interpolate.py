@@ -5,7 +5,8 @@ towards the new training distribution and away from what it did well before; the
 ``θ(α) = (1 − α) θ_init + α θ_tuned`` of the same architecture often keep both, because the two
 lie in one basin of the loss. Here ``init`` may be the smaller network a fine-tune grew from
 (:mod:`.growth`): it is grown first, so the weights the tuned network added are interpolated from
-zero. The priors are the tuned checkpoint's.
+zero (a StereoNet's fine-cost projection ``match4``, which growth copies from the tuned network, stays
+the tuned one at every alpha). The priors are the tuned checkpoint's.
 
     mipstereo interpolate INIT.pt TUNED.pt --alpha 0.5 --out MIX.pt
 """
@@ -34,7 +35,7 @@ def interpolate(init: nn.Module, tuned: nn.Module, alpha: float) -> nn.Module:
         raise ValueError(f"alpha must be in [0, 1] (0 = init, 1 = tuned), got {alpha!r}")
     if not loads_into(init, tuned):
         raise ValueError(f"cannot interpolate a {init.name} {init.config} with a {tuned.name} {tuned.config}: "
-                         "the tuned network must have init's architecture or be a dispnetc grown from it")
+                         "the tuned network must have init's architecture or be grown from it")
     start = grown_state(init, tuned)
     mixed = {}
     for key, value in tuned.state_dict().items():
