@@ -198,8 +198,8 @@ class _ResidualBlock(nn.Module):
         self.conv2 = nn.Conv2d(channels, channels, 3, padding=dilation, dilation=dilation)
 
     def forward(self, x: Tensor) -> Tensor:
-        y = self.conv2(F.leaky_relu(self.conv1(x), _LEAK, inplace=True))
-        return F.leaky_relu(x + y, _LEAK, inplace=True)
+        y = self.conv2(F.leaky_relu(self.conv1(x), _LEAK))
+        return F.leaky_relu(x + y, _LEAK)
 
 
 class _Refinement(nn.Module):
@@ -324,7 +324,7 @@ class StereoNet(nn.Module):
     def aggregate(self, volume: Tensor) -> Tensor:
         """Cost volume [B, D, G, h, w] -> one matching score per disparity [B, D, h, w] (the latent)."""
         for layer in self.aggregation[:-1]:
-            volume = F.leaky_relu(layer(volume), _LEAK, inplace=True)  # in place: ~1.2x faster per layer
+            volume = F.leaky_relu(layer(volume), _LEAK)
         return self.aggregation[-1](volume)[:, :, 0]
 
     def decode(
