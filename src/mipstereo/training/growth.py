@@ -68,8 +68,8 @@ def add_fine_cost(state: dict[str, Tensor], network: nn.Module) -> dict[str, Ten
 
     The refinement at 1/4 reads ``network.fine_channels`` more input channels (after the guide's),
     whose weights start at zero, so the grown network computes the old function (up to float rounding:
-    the convolution sums more channels) until training moves them; the projection ``match4`` keeps ``network``'s random initialisation (at zero
-    no gradient would reach it or those weights).
+    the convolution sums more channels) until training moves them. The projection ``match4`` keeps
+    ``network``'s random initialisation: at zero no gradient would reach it or those weights.
     """
     weight = state["refine4.head.0.weight"]
     extra = weight.new_zeros(weight.shape[0], network.fine_channels, *weight.shape[2:])
