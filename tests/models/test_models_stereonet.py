@@ -205,3 +205,7 @@ def test_bad_configurations_and_inputs_raise_value_errors():
         fine.decode(latent, {k: v for k, v in skips.items() if k != "right4"})
     with pytest.raises(ValueError, match="a disparity"):
         fine_cost_volume(skips["left4"], skips["right4"], torch.zeros(1, 1, 2, 2), 1, 4)
+    with pytest.raises(ValueError, match="fine cost volume: 16 channels do not split into 3 groups"):
+        fine_cost_volume(skips["left4"], skips["right4"], torch.zeros(1, 1, 8, 16), 1, 3)
+    with pytest.raises(ValueError, match="cost volume expects two feature maps .* of one shape"):
+        group_cosine_cost_volume(torch.zeros(1, 8, 4, 8), torch.zeros(1, 8, 4, 6), 2, 4)

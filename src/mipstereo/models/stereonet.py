@@ -79,14 +79,7 @@ def group_cosine_cost_volume(left: Tensor, right: Tensor, levels: int, groups: i
     and of ``right`` at (y, x - d); 0 where x - d < 0. In memory it is [B, levels, h, w, G], groups
     innermost, the layout :class:`DisparityConv` reads.
     """
-    if left.shape != right.shape or left.dim() != 4:
-        raise ValueError(
-            f"cost volume expects two feature maps [B, C, h, w] of one shape, got "
-            f"{tuple(left.shape)} and {tuple(right.shape)}"
-        )
-    batch, channels, height, width = left.shape
-    if channels % groups:
-        raise ValueError(f"cost volume: {channels} channels do not split into {groups} groups")
+    batch, channels, height, width = _feature_pair_shape(left, right, groups, "cost volume")
 
     def unit_groups(features: Tensor) -> Tensor:  # [B, h, w, G, C/G], each group of unit length
         grouped = features.permute(0, 2, 3, 1).reshape(batch, height, width, groups, channels // groups)
@@ -112,14 +105,10 @@ def fine_cost_volume(left: Tensor, right: Tensor, disparity: Tensor, radius: int
     outside the map counting 0 (so the cost fades to 0 within a pixel of the border). Computed in
     float32 at least (a bf16 grid would misplace columns beyond 256); returned in ``left``'s dtype.
     """
-    if left.shape != right.shape or left.dim() != 4 or disparity.shape != (left.shape[0], 1, *left.shape[-2:]):
-        raise ValueError(
-            f"fine cost volume expects two feature maps [B, C, h, w] of one shape and a disparity "
-            f"[B, 1, h, w], got {tuple(left.shape)}, {tuple(right.shape)} and {tuple(disparity.shape)}"
-        )
-    batch, channels, height, width = left.shape
-    if channels % groups:
-        raise ValueError(f"fine cost volume: {channels} channels do not split into {groups} groups")
+    batch, channels, height, width = _feature_pair_shape(left, right, groups, "fine cost volume")
+    if disparity.shape != (batch, 1, height, width):
+        raise ValueError(f"fine cost volume expects a disparity [B, 1, h, w] = {(batch, 1, height, width)}, "
+                         f"got {tuple(disparity.shape)}")
     dtype = left.dtype
     left, right, disparity = (t.to(torch.promote_types(dtype, torch.float32)) for t in (left, right, disparity))
     per_group = channels // groups
@@ -136,6 +125,16 @@ def fine_cost_volume(left: Tensor, right: Tensor, disparity: Tensor, radius: int
                             align_corners=False)  # [B, C, (2r + 1) h, w]
     sampled = sampled.reshape(batch, groups, per_group, 2 * radius + 1, height, width)
     return (left_unit * sampled).sum(2).reshape(batch, groups * (2 * radius + 1), height, width).to(dtype)
+
+
+def _feature_pair_shape(left: Tensor, right: Tensor, groups: int, volume: str) -> tuple[int, int, int, int]:
+    """[B, C, h, w] of two feature maps of one shape whose C splits into ``groups``; else ValueError."""
+    if left.shape != right.shape or left.dim() != 4:
+        raise ValueError(f"{volume} expects two feature maps [B, C, h, w] of one shape, got "
+                         f"{tuple(left.shape)} and {tuple(right.shape)}")
+    if left.shape[1] % groups:
+        raise ValueError(f"{volume}: {left.shape[1]} channels do not split into {groups} groups")
+    return tuple(left.shape)
 
 
 def _unit(x: Tensor, dim: int, eps: float = 1e-12) -> Tensor:
