@@ -55,7 +55,7 @@ def main() -> None:
         guide4 = net.guide4(guide2)
         coarse = 8 * soft_argmin(cost)
         up4 = F.interpolate(coarse, size=guide4.shape[-2:], mode="bilinear")
-        refine4_in = guide4
+        refine4_in = [guide4]
         quarter_features = net.features[:2](pair)
 
         def fine_cost():  # the projection of both views' 1/4 features, sampled and compared, as decode does
@@ -63,8 +63,8 @@ def main() -> None:
             return fine_cost_volume(match[:1], match[1:], up4 / 4, net.fine_radius, net.fine_groups)
 
         if net.fine_radius:
-            refine4_in = torch.cat([guide4, fine_cost()], dim=1)
-        quarter = net.refine4(up4, refine4_in)
+            refine4_in.append(fine_cost())
+        quarter = net.refine4(up4, *refine4_in)
         half_in = F.interpolate(quarter, size=guide2.shape[-2:], mode="bilinear")
 
         stages = {
@@ -74,7 +74,7 @@ def main() -> None:
             "guides": lambda: net.guide4(net.guide2(pair[:1])),
             **({"fine cost volume (projection, sampling, cosines)": fine_cost} if net.fine_radius else {}),
             "refinement at 1/4": lambda: net.refine4(F.interpolate(coarse, size=guide4.shape[-2:], mode="bilinear"),
-                                                     refine4_in),
+                                                     *refine4_in),
             "refinement at 1/2": lambda: net.refine2(half_in, guide2),
             "whole forward": lambda: net(left, right),
         }

@@ -202,7 +202,7 @@ class _ResidualBlock(nn.Module):
 
 
 class _Refinement(nn.Module):
-    """StereoNet's refinement: (disparity [B, 1, h, w] px, guide [B, c, h, w]) -> refined disparity px."""
+    """StereoNet's refinement: (disparity [B, 1, h, w] px, guide maps [B, c_i, h, w]) -> refined disparity px."""
 
     def __init__(self, guide_channels: int, channels: int, scale: float, dilations: tuple[int, ...]):
         super().__init__()
@@ -211,10 +211,10 @@ class _Refinement(nn.Module):
         self.blocks = nn.Sequential(*[_ResidualBlock(channels, d) for d in dilations])
         self.out = nn.Conv2d(channels, 1, 3, padding=1)
 
-    def forward(self, disparity: Tensor, guide: Tensor) -> Tensor:
-        """guide: the guide features, and any further inputs (a fine cost volume), concatenated."""
+    def forward(self, disparity: Tensor, *guides: Tensor) -> Tensor:
+        """guides: the guide features, then any further inputs (a fine cost volume); their channels sum to c."""
         # channels-last, as the tower: these 8-16-channel (dilated) convolutions run ~3x faster on it
-        x = torch.cat([disparity / self.scale, guide], dim=1).contiguous(memory_format=torch.channels_last)
+        x = torch.cat([disparity / self.scale, *guides], dim=1).contiguous(memory_format=torch.channels_last)
         return disparity + self.scale * self.out(self.blocks(self.head(x)))
 
 
@@ -333,11 +333,11 @@ class StereoNet(nn.Module):
         guide4, guide2 = self._check_decoder_inputs(latent, skips)
         coarse = _STRIDE * soft_argmin(latent)  # [B, 1, H/8, W/8], px of the input
         upsampled = _upsample(coarse, guide4.shape[-2:])
+        inputs4 = [guide4]
         if self.fine_radius:  # sampled where the coarse estimate points; no gradient through the sampling position
-            fine = fine_cost_volume(skips["left4"], skips["right4"], upsampled.detach() / 4, self.fine_radius,
-                                    self.fine_groups)
-            guide4 = torch.cat([guide4, fine], dim=1)
-        quarter = self.refine4(upsampled, guide4)
+            inputs4.append(fine_cost_volume(skips["left4"], skips["right4"], upsampled.detach() / 4,
+                                            self.fine_radius, self.fine_groups))
+        quarter = self.refine4(upsampled, *inputs4)
         half = self.refine2(_upsample(quarter, guide2.shape[-2:]), guide2)
         disparity = _upsample(half, (2 * half.shape[-2], 2 * half.shape[-1]))[:, 0]
         if not multiscale:
