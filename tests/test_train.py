@@ -114,6 +114,11 @@ def _assert_same_curve(rows, reference, rtol: float) -> None:
     ("[model]\ncorrelation_skip = 1\n", r"bad\.toml: model\.correlation_skip must be true or false, got 1"),
     ("[model]\nfine_radius = 2\n", r"bad\.toml: model\.fine_radius is a stereonet option; model\.name is 'dispnetc'"),
     ("[model]\nname = 'stereonet'\nfine_radius = -1\n", r"bad\.toml: model\.fine_radius must be >= 0, got -1"),
+    ("[model]\ndepth = { tower = 2 }\n", r"bad\.toml: model\.depth is a stereonet option; model\.name is 'dispnetc'"),
+    ("[model]\nname = 'stereonet'\ndepth = { aggregation = 1 }\n",
+     r"bad\.toml: model\.depth\['aggregation'\] must be an integer >= 2, got 1"),
+    ("[model]\nname = 'stereonet'\ndepth = { stem = 1 }\n",
+     r"bad\.toml: model\.depth: unknown depth stage\(s\) \['stem'\]"),
     ("[stage1\n", r"bad\.toml: not valid TOML"),
 ])
 def test_a_bad_config_names_the_file_the_key_and_what_was_expected(tmp_path, text, message):

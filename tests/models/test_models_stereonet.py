@@ -22,7 +22,7 @@ from mipstereo.models import (
     group_cosine_cost_volume,
     soft_argmin,
 )
-from mipstereo.training.growth import grown_state, loads_into
+from mipstereo.training.growth import grown_state, loads_into, shallows
 
 
 def numpy_cost_volume(left: np.ndarray, right: np.ndarray, levels: int, groups: int) -> np.ndarray:
@@ -107,6 +107,55 @@ def test_a_grown_fine_network_starts_as_the_function_it_grew_from():
         torch.testing.assert_close(grown(left, right), start(left, right), atol=1e-5, rtol=0)
         _, skips = grown.encode(left, right)
     assert skips["left4"].shape == skips["right4"].shape == (2, 16, STEREONET_SIZE[0] // 4, STEREONET_SIZE[1] // 4)
+
+
+def sliced(network: StereoNet, tower: int, aggregation: int, refine4: int, refine2: int) -> StereoNet:
+    """``network`` with layers dropped by slicing its own module lists (the reference for layer dropping):
+    the first blocks of each stage and each stage's last layer."""
+    features = list(network.features)
+    network.features = torch.nn.Sequential(*features[:3 + tower], features[-1])
+    network.aggregation = torch.nn.ModuleList([*network.aggregation[:aggregation - 1], network.aggregation[-1]])
+    network.refine4.blocks = network.refine4.blocks[:refine4]
+    network.refine2.blocks = network.refine2.blocks[:refine2]
+    return network
+
+
+@pytest.mark.parametrize(("depth", "fine_radius"), [
+    ({"tower": 2, "aggregation": 2, "refine4": 2, "refine2": 0}, 0),
+    ({"tower": 0, "aggregation": 3, "refine4": 4, "refine2": 1}, 0),
+    ({"tower": 1}, 1),  # shallower and grown in one go
+])
+def test_a_shallower_network_from_a_deeper_ones_weights_is_the_deeper_network_with_those_layers_sliced_off(
+        depth, fine_radius):
+    start = randomise(tiny_stereonet()).eval()
+    shallow = StereoNet(**STEREONET_TINY, fine_radius=fine_radius, depth=depth).eval()
+    assert loads_into(start, shallow) and not loads_into(shallow, start)
+    assert shallows(start, shallow) == (not fine_radius)
+    shallow.load_state_dict(grown_state(start, shallow))
+    left, right = stereo_pair(STEREONET_SIZE)
+    reference = sliced(start, **shallow.depth)
+    with torch.no_grad():
+        torch.testing.assert_close(shallow(left, right), reference(left, right), atol=1e-5, rtol=0)
+
+
+def test_depth_is_written_only_when_shallower_and_rebuilds_the_architecture():
+    model = build("stereonet", **STEREONET_TINY, depth={"tower": 4, "aggregation": 4})  # the default depth
+    assert "depth" not in model.config
+    shallow = build("stereonet", **STEREONET_TINY, depth={"aggregation": 3, "refine2": 0})
+    assert shallow.config["depth"] == {"tower": 4, "aggregation": 3, "refine4": 4, "refine2": 0}
+    assert len(shallow.aggregation) == 3 and len(shallow.refine2.blocks) == 0 and len(shallow.features) == 8
+    assert [p.shape for p in StereoNet(**shallow.config).parameters()] == [p.shape for p in shallow.parameters()]
+
+
+@pytest.mark.parametrize(("depth", "message"), [
+    ({"towr": 2}, r"unknown depth stage\(s\) \['towr'\]; stages: tower, aggregation, refine4, refine2"),
+    ({"aggregation": 1}, r"depth\['aggregation'\] must be an integer >= 2, got 1"),
+    ({"refine4": 5}, r"depth\['refine4'\] must be an integer 0 \.\. 4, got 5"),
+    ({"tower": True}, r"depth\['tower'\] must be an integer >= 0, got True"),
+])
+def test_a_bad_depth_names_the_stage_and_its_range(depth, message):
+    with pytest.raises(ValueError, match=message):
+        StereoNet(depth=depth)
 
 
 def test_cost_volume_peaks_at_the_true_shift():

@@ -58,8 +58,8 @@ from mipstereo.models.blocks import (
     scale_channels,
 )
 
-__all__ = ["STEREONET_MULTISCALE_WEIGHTS", "DisparityConv", "StereoNet", "fine_cost_volume", "group_cosine_cost_volume",
-           "soft_argmin"]
+__all__ = ["DEFAULT_DEPTH", "STEREONET_MULTISCALE_WEIGHTS", "DisparityConv", "StereoNet", "checked_depth",
+           "fine_cost_volume", "group_cosine_cost_volume", "soft_argmin"]
 
 # Loss weight of each multiscale output (full resolution, 1/4 refined, 1/8 soft argmin); StereoNet sums
 # the loss of every stage, the finest weighted most here.
@@ -68,6 +68,10 @@ _STRIDE = 8  # the cost volume's resolution: 1/8
 # dilations of the refinement's residual blocks at 1/4 and 1/2 (StereoNet: 1, 2, 4, 8, 1, 1 at each;
 # fewer here, a CPU's budget)
 _REFINE_DILATIONS = {4: (1, 2, 4, 1), 2: (1, 2)}
+# the default depth of each stage (see StereoNet's ``depth``) and the least each may have
+DEFAULT_DEPTH = {"tower": 4, "aggregation": 4, "refine4": len(_REFINE_DILATIONS[4]),
+                 "refine2": len(_REFINE_DILATIONS[2])}
+_MIN_DEPTH = {"tower": 0, "aggregation": 2, "refine4": 0, "refine2": 0}
 _LEAK = 0.2
 _FINE_CHANNELS, _FINE_GROUPS = 16, 4  # the fine cost volume's features (a projection of the tower's 32) and groups
 
@@ -230,6 +234,12 @@ class StereoNet(nn.Module):
         (:func:`fine_cost_volume`, 2r + 1 candidates 4 input px apart around the upsampled disparity,
         from a 1x1 projection ``match4`` of the tower's 1/4 features, which ``encode`` then also
         returns as ``left4`` and ``right4``); 0, StereoNet's refinement, reads the left image only.
+    depth: ``{"tower": n, "aggregation": n, "refine4": n, "refine2": n}``, any subset: the tower's
+        residual blocks (default 4, at least 0), the aggregation's 3x3x3 layers (4, at least 2: the
+        first reads the groups, the last gives the score), and the refinements' residual blocks (the
+        first n of the dilations 1, 2, 4, 1 at 1/4 and of 1, 2 at 1/2; at least 0). A shallower network
+        is faster; :func:`mipstereo.training.growth.shallower_state` starts one from a deeper one's
+        weights.
     """
 
     name = "stereonet"
@@ -238,7 +248,8 @@ class StereoNet(nn.Module):
     # the tensors fusion may fuse, latent first, with their stride in input pixels
     fusion_levels = {"cost": 8, "guide4": 4, "guide2": 2}
 
-    def __init__(self, maxdisp: int = 192, width: float = 1.0, groups: int = 8, fine_radius: int = 0):
+    def __init__(self, maxdisp: int = 192, width: float = 1.0, groups: int = 8, fine_radius: int = 0,
+                 depth: Mapping[str, int] | None = None):
         super().__init__()
         if isinstance(maxdisp, bool) or int(maxdisp) != maxdisp or maxdisp < _STRIDE or maxdisp % _STRIDE:
             raise ValueError(f"stereonet: maxdisp must be a positive multiple of {_STRIDE}, got {maxdisp!r}")
@@ -251,9 +262,12 @@ class StereoNet(nn.Module):
             )
         if isinstance(fine_radius, bool) or int(fine_radius) != fine_radius or fine_radius < 0:
             raise ValueError(f"stereonet: fine_radius must be a non-negative integer, got {fine_radius!r}")
+        self.depth = checked_depth(depth)
         self.config = {"maxdisp": int(maxdisp), "width": float(width), "groups": int(groups)}
         if fine_radius:  # only when used: the checkpoints written before it existed load unchanged
             self.config["fine_radius"] = int(fine_radius)
+        if self.depth != DEFAULT_DEPTH:  # likewise
+            self.config["depth"] = dict(self.depth)
         self.fine_radius = int(fine_radius)
         self.maxdisp = int(maxdisp)  # the training loss ignores ground truth at or beyond it
         self.levels = self.maxdisp // _STRIDE
@@ -262,13 +276,12 @@ class StereoNet(nn.Module):
             _conv(3, first, 5, 2),
             _conv(first, features, 3, 2),
             _conv(features, features, 3, 2),
-            *[_ResidualBlock(features) for _ in range(4)],
+            *[_ResidualBlock(features) for _ in range(self.depth["tower"])],
             nn.Conv2d(features, features, 3, padding=1),
         )
         self.aggregation = nn.ModuleList([
             DisparityConv(self.groups, aggregation),
-            DisparityConv(aggregation, aggregation),
-            DisparityConv(aggregation, aggregation),
+            *[DisparityConv(aggregation, aggregation) for _ in range(self.depth["aggregation"] - 2)],
             DisparityConv(aggregation, 1),
         ])
         self.guide_channels = refine2
@@ -278,8 +291,9 @@ class StereoNet(nn.Module):
         self.fine_channels = self.fine_groups * (2 * self.fine_radius + 1) if self.fine_radius else 0
         if self.fine_radius:
             self.match4 = nn.Conv2d(features, _FINE_CHANNELS, 1)
-        self.refine4 = _Refinement(refine2 + self.fine_channels, refine4, float(maxdisp) / 4, _REFINE_DILATIONS[4])
-        self.refine2 = _Refinement(refine2, refine2, float(maxdisp) / 4, _REFINE_DILATIONS[2])
+        self.refine4 = _Refinement(refine2 + self.fine_channels, refine4, float(maxdisp) / 4,
+                                   _REFINE_DILATIONS[4][: self.depth["refine4"]])
+        self.refine2 = _Refinement(refine2, refine2, float(maxdisp) / 4, _REFINE_DILATIONS[2][: self.depth["refine2"]])
         self._init_weights()
 
     def _init_weights(self) -> None:
@@ -361,6 +375,20 @@ class StereoNet(nn.Module):
             expected["left4"] = expected["right4"] = (batch, _FINE_CHANNELS, 2 * height, 2 * width)
         check_skips(skips, expected, self.name)
         return skips["guide4"], skips["guide2"]
+
+
+def checked_depth(depth: Mapping[str, int] | None) -> dict[str, int]:
+    """``depth`` merged into :data:`DEFAULT_DEPTH`; ValueError naming a stage that is unknown or out of range."""
+    depth = dict(depth or {})
+    unknown = sorted(set(depth) - set(DEFAULT_DEPTH))
+    if unknown:
+        raise ValueError(f"stereonet: unknown depth stage(s) {unknown}; stages: {', '.join(DEFAULT_DEPTH)}")
+    for stage, n in depth.items():
+        most = len(_REFINE_DILATIONS[int(stage[-1])]) if stage.startswith("refine") else None
+        if isinstance(n, bool) or not isinstance(n, int) or n < _MIN_DEPTH[stage] or (most is not None and n > most):
+            bound = f"{_MIN_DEPTH[stage]} .. {most}" if most is not None else f">= {_MIN_DEPTH[stage]}"
+            raise ValueError(f"stereonet: depth[{stage!r}] must be an integer {bound}, got {n!r}")
+    return {**DEFAULT_DEPTH, **depth}
 
 
 def _upsample(disparity: Tensor, size: tuple[int, int] | torch.Size) -> Tensor:

@@ -26,6 +26,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mipstereo.models.stereonet import checked_depth
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - Python 3.10
@@ -72,6 +74,9 @@ class ModelConfig:
     groups: int = 8  # stereonet only: channel groups of its cosine cost volume
     # stereonet only: r > 0 adds the narrow 1/4 cost volume (2r + 1 candidates) to its refinement
     fine_radius: int = 0
+    # stereonet only: fewer residual blocks / aggregation layers per stage, e.g. {tower = 2, aggregation = 3}
+    # (StereoNet's ``depth``; {} = the default depth)
+    depth: dict[str, int] = field(default_factory=dict)
     spp_pool_sizes: list[int] = field(default_factory=lambda: [64, 32, 16, 8])  # psmnet only: official
     init: str = ""  # a mipstereo checkpoint or bundled model to fine-tune (weights and priors); "" = from scratch
 
@@ -89,7 +94,8 @@ class ModelConfig:
         if self.name == "psmnet":
             return {"maxdisp": self.maxdisp, "width": width, "spp_pool_sizes": list(self.spp_pool_sizes)}
         if self.name == "stereonet":
-            return {"maxdisp": self.maxdisp, "width": width, "groups": self.groups, "fine_radius": self.fine_radius}
+            return {"maxdisp": self.maxdisp, "width": width, "groups": self.groups, "fine_radius": self.fine_radius,
+                    "depth": dict(self.depth)}
         return {"width": width}
 
 
@@ -359,6 +365,15 @@ def check_config(config: TrainConfig, source: str = "<config>") -> None:
         fail("model.fine_radius", f"is a stereonet option; model.name is {config.model.name!r}")
     if config.model.fine_radius < 0:
         fail("model.fine_radius", f"must be >= 0, got {config.model.fine_radius}")
+    if config.model.depth:
+        if config.model.name != "stereonet":
+            fail("model.depth", f"is a stereonet option; model.name is {config.model.name!r}")
+        try:
+            checked_depth(config.model.depth)
+        except ValueError as error:  # "stereonet: depth['tower'] must ..." or "stereonet: unknown depth stage(s) ..."
+            message = str(error).removeprefix("stereonet: ")
+            raise ValueError(f"{source}: model.{message}" if message.startswith("depth[")
+                             else f"{source}: model.depth: {message}") from None
     data = config.data
     if data.source not in ("synthetic", "folders"):
         fail("data.source", f"must be 'synthetic' or 'folders', got {data.source!r}")

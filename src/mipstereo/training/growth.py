@@ -1,10 +1,15 @@
-"""Growing a trained network into a larger one that starts as the same function.
+"""Starting a network from another one's weights: growing it, or making it shallower.
 
 A fine-tune of a DispNetC may widen the correlation range (``max_displacement``) or switch the
 correlation skip on (``correlation_skip``); one of a StereoNet may add the fine cost volume to its
 refinement (``fine_radius``). The weights the larger network adds start at zero, so before training
 moves them it computes exactly the old disparities (``mipstereo train`` with ``model.init``, and
 :mod:`mipstereo.training.interpolate`).
+
+A StereoNet may also be made shallower (its ``depth``: fewer residual blocks or aggregation layers)
+for speed, by layer dropping: it keeps the weights of the first blocks of each stage and of each
+stage's last layer, and drops the others. Unlike growth this changes the function, since a residual
+block is not the identity; a fine-tune then recovers what it can.
 """
 
 from __future__ import annotations
@@ -12,15 +17,18 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-__all__ = ["add_correlation_skip", "add_fine_cost", "grown_state", "grows", "loads_into", "widen_correlation"]
+__all__ = ["add_correlation_skip", "add_fine_cost", "grown_state", "grows", "loads_into", "shallower_state", "shallows",
+           "widen_correlation"]
 
 
 def grows(start: nn.Module, network: nn.Module) -> bool:
     """Whether ``network`` is ``start`` grown: a dispnetc's wider correlation and/or correlation skip, or
-    a stereonet's fine cost volume."""
+    a stereonet's fine cost volume (and perhaps a shallower depth, :func:`shallows`)."""
     if start.name == "stereonet":
         old, new = dict(start.config), dict(network.config)
-        return old.pop("fine_radius", 0) == 0 and new.pop("fine_radius", 0) > 0 and old == new
+        old.pop("depth", None), new.pop("depth", None)
+        return (old.pop("fine_radius", 0) == 0 and new.pop("fine_radius", 0) > 0 and old == new
+                and _depth_fits(start, network))
     if start.name != "dispnetc":
         return False
     grown = ("max_displacement", "correlation_skip")
@@ -33,9 +41,59 @@ def grows(start: nn.Module, network: nn.Module) -> bool:
         and not (widens and old.get("correlation_skip", False)))
 
 
+def shallows(start: nn.Module, network: nn.Module) -> bool:
+    """Whether ``network`` is the stereonet ``start`` with no stage deeper and one at least shallower."""
+    if start.name != "stereonet" or network.name != "stereonet":
+        return False
+    old, new = dict(start.config), dict(network.config)
+    old.pop("depth", None), new.pop("depth", None)
+    return old == new and start.depth != network.depth and _depth_fits(start, network)
+
+
+def _depth_fits(start: nn.Module, network: nn.Module) -> bool:
+    return all(network.depth[stage] <= n for stage, n in start.depth.items())
+
+
 def loads_into(start: nn.Module, network: nn.Module) -> bool:
-    """Whether ``start``'s weights fit ``network``: the same architecture and config, or a growth of it."""
-    return start.name == network.name and (start.config == network.config or grows(start, network))
+    """Whether ``start``'s weights fit ``network``: the same architecture and config, a growth of it, or a
+    shallower one."""
+    return start.name == network.name and (start.config == network.config or grows(start, network)
+                                           or shallows(start, network))
+
+
+def shallower_state(state: dict[str, Tensor], start_depth: dict[str, int], depth: dict[str, int]
+                    ) -> dict[str, Tensor]:
+    """StereoNet weights for a shallower ``depth`` (per stage, each <= ``start_depth``'s): layer dropping.
+
+    The tower keeps its first ``depth["tower"]`` residual blocks and its last convolution; the
+    aggregation its first ``depth["aggregation"] - 1`` layers and its last (the score); each refinement
+    its first blocks. Every other weight is kept as it is.
+    """
+    shallow = {}
+    for key, value in state.items():
+        new_key = _shallower_key(key, start_depth, depth)
+        if new_key is not None:
+            shallow[new_key] = value
+    return shallow
+
+
+def _shallower_key(key: str, old: dict[str, int], new: dict[str, int]) -> str | None:
+    """``key`` of a StereoNet state_dict renamed for the shallower ``new`` depth; None if it is dropped."""
+    parts = key.split(".")
+    stem = 3  # features[0:3]: the three strided convolutions, then the residual blocks, then a convolution
+    if parts[0] == "features" and int(parts[1]) >= stem:
+        index = int(parts[1]) - stem
+        if index == old["tower"]:  # the last convolution
+            return ".".join(["features", str(stem + new["tower"]), *parts[2:]])
+        return key if index < new["tower"] else None
+    if parts[0] == "aggregation":
+        index = int(parts[1])
+        if index == old["aggregation"] - 1:  # the score layer
+            return ".".join(["aggregation", str(new["aggregation"] - 1), *parts[2:]])
+        return key if index < new["aggregation"] - 1 else None
+    if parts[0] in ("refine4", "refine2") and parts[1] == "blocks":
+        return key if int(parts[2]) < new[parts[0]] else None
+    return key
 
 
 def widen_correlation(state: dict[str, Tensor], old: int, new: int) -> dict[str, Tensor]:
@@ -78,13 +136,15 @@ def add_fine_cost(state: dict[str, Tensor], network: nn.Module) -> dict[str, Ten
 
 
 def grown_state(start: nn.Module, network: nn.Module) -> dict[str, Tensor]:
-    """``start``'s weights laid out for ``network``: the same when the configs match, else grown (see
-    :func:`loads_into`, which the caller checks first)."""
+    """``start``'s weights laid out for ``network``: the same when the configs match, else grown and/or made
+    shallower (see :func:`loads_into`, which the caller checks first)."""
     state = start.state_dict()
     if start.config == network.config:
         return state
     if start.name == "stereonet":
-        return add_fine_cost(state, network)
+        if start.depth != network.depth:
+            state = shallower_state(state, start.depth, network.depth)
+        return add_fine_cost(state, network) if network.fine_radius and not start.fine_radius else state
     if start.config["max_displacement"] != network.config["max_displacement"]:
         state = widen_correlation(state, start.max_displacement, network.max_displacement)
     if network.config.get("correlation_skip") and not start.config.get("correlation_skip"):

@@ -6,7 +6,8 @@ towards the new training distribution and away from what it did well before; the
 lie in one basin of the loss. Here ``init`` may be the smaller network a fine-tune grew from
 (:mod:`.growth`): it is grown first, so the weights the tuned network added are interpolated from
 zero (a StereoNet's fine-cost projection ``match4``, which growth copies from the tuned network, stays
-the tuned one at every alpha). The priors are the tuned checkpoint's.
+the tuned one at every alpha), or the deeper StereoNet it was made shallower from (its dropped layers
+are dropped first). The priors are the tuned checkpoint's.
 
     mipstereo interpolate INIT.pt TUNED.pt --alpha 0.5 --out MIX.pt
 """
@@ -27,7 +28,7 @@ __all__ = ["interpolate", "write_interpolated"]
 
 
 def interpolate(init: nn.Module, tuned: nn.Module, alpha: float) -> nn.Module:
-    """A copy of ``tuned`` with weights ``(1 − alpha) · init + alpha · tuned`` (``init`` grown if needed).
+    """A copy of ``tuned`` with weights ``(1 − alpha) · init + alpha · tuned`` (``init`` grown or made shallower if needed).
 
     alpha in [0, 1]: 0 is ``init``'s function, 1 is ``tuned``. Integer buffers (counters) are ``tuned``'s.
     """

@@ -155,7 +155,7 @@ def _build_network(config: TrainConfig) -> tuple[nn.Module, dict[str, dict]]:
         raise ValueError(f"model.init {config.model.init!r} is a {start.name} {start.config}, but [model] builds a "
                          f"{network.name} {network.config}; make [model] match it (only dispnetc's "
                          "max_displacement may grow, while correlation_skip is off, and its correlation_skip "
-                         "be switched on; a stereonet may gain a fine_radius)")
+                         "be switched on; a stereonet may gain a fine_radius or lose depth)")
     network.load_state_dict(grown_state(start, network))
     return network, dict(getattr(start, "priors", {}) or {})
 
