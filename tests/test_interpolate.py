@@ -36,6 +36,20 @@ def test_interpolated_weights_are_the_affine_mix_computed_in_numpy(grown):
                                    0.25 * tuned.iconv2[0].weight[:, -c:].detach())
 
 
+def test_a_shallower_stereonet_mixes_with_the_kept_layers_of_the_deeper_one_it_started_from():
+    torch.manual_seed(0)
+    deep = models.build("stereonet", maxdisp=32, width=0.5, groups=4)
+    shallow = models.build("stereonet", maxdisp=32, width=0.5, groups=4, depth={"tower": 1, "aggregation": 2})
+    mixed = interpolate(deep, shallow, 0.5).state_dict()
+    # the last tower convolution sits at features.4 in the shallow one, features.7 in the deep one
+    for deep_key, key in (("features.7.weight", "features.4.weight"), ("aggregation.3.weight", "aggregation.1.weight"),
+                          ("features.3.conv1.weight", "features.3.conv1.weight")):
+        expected = 0.5 * deep.state_dict()[deep_key].double().numpy() + 0.5 * shallow.state_dict()[key].double().numpy()
+        np.testing.assert_allclose(mixed[key].double().numpy(), expected, rtol=1e-6, atol=1e-7, err_msg=key)
+    with pytest.raises(ValueError, match="cannot interpolate a stereonet"):
+        interpolate(shallow, deep, 0.5)  # a deeper network is not a growth
+
+
 def test_alpha_zero_is_init_s_function_and_bad_inputs_are_refused():
     init, tuned = _networks(grown=True)
     generator = torch.Generator().manual_seed(1)

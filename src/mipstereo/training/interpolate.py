@@ -28,7 +28,8 @@ __all__ = ["interpolate", "write_interpolated"]
 
 
 def interpolate(init: nn.Module, tuned: nn.Module, alpha: float) -> nn.Module:
-    """A copy of ``tuned`` with weights ``(1 − alpha) · init + alpha · tuned`` (``init`` grown or made shallower if needed).
+    """A copy of ``tuned`` with weights ``(1 − alpha) · init + alpha · tuned`` (``init`` grown or made shallower
+    if needed).
 
     alpha in [0, 1]: 0 is ``init``'s function, 1 is ``tuned``. Integer buffers (counters) are ``tuned``'s.
     """
@@ -36,7 +37,7 @@ def interpolate(init: nn.Module, tuned: nn.Module, alpha: float) -> nn.Module:
         raise ValueError(f"alpha must be in [0, 1] (0 = init, 1 = tuned), got {alpha!r}")
     if not loads_into(init, tuned):
         raise ValueError(f"cannot interpolate a {init.name} {init.config} with a {tuned.name} {tuned.config}: "
-                         "the tuned network must have init's architecture or be grown from it")
+                         "the tuned network must have init's architecture, be grown from it or be a shallower StereoNet")
     start = grown_state(init, tuned)
     mixed = {}
     for key, value in tuned.state_dict().items():
