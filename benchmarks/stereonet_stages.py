@@ -68,14 +68,14 @@ def main() -> None:
         half_in = F.interpolate(quarter, size=guide2.shape[-2:], mode="bilinear")
 
         stages = {
-            "feature tower (both views)": lambda: net.features(pair),
+            f"feature tower (both views, {len(net.features) - 4} blocks)": lambda: net.features(pair),
             "cost volume": lambda: group_cosine_cost_volume(features[:1], features[1:], net.levels, net.groups),
-            "aggregation (4 DisparityConv)": lambda: net.aggregate(volume),
+            f"aggregation ({len(net.aggregation)} DisparityConv)": lambda: net.aggregate(volume),
             "guides": lambda: net.guide4(net.guide2(pair[:1])),
             **({"fine cost volume (projection, sampling, cosines)": fine_cost} if net.fine_radius else {}),
-            "refinement at 1/4": lambda: net.refine4(F.interpolate(coarse, size=guide4.shape[-2:], mode="bilinear"),
-                                                     *refine4_in),
-            "refinement at 1/2": lambda: net.refine2(half_in, guide2),
+            f"refinement at 1/4 ({len(net.refine4.blocks)} blocks)":
+                lambda: net.refine4(F.interpolate(coarse, size=guide4.shape[-2:], mode="bilinear"), *refine4_in),
+            f"refinement at 1/2 ({len(net.refine2.blocks)} blocks)": lambda: net.refine2(half_in, guide2),
             "whole forward": lambda: net(left, right),
         }
         print(machine_line(args.threads, f"{args.model} at {height}x{width}, best of {args.repeats}"))
