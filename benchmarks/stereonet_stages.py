@@ -68,7 +68,7 @@ def main() -> None:
         half_in = F.interpolate(quarter, size=guide2.shape[-2:], mode="bilinear")
 
         stages = {
-            f"feature tower (both views, {len(net.features) - 4} blocks)": lambda: net.features(pair),
+            f"feature tower (both views, {net.depth['tower']} blocks)": lambda: net.features(pair),
             "cost volume": lambda: group_cosine_cost_volume(features[:1], features[1:], net.levels, net.groups),
             f"aggregation ({len(net.aggregation)} DisparityConv)": lambda: net.aggregate(volume),
             "guides": lambda: net.guide4(net.guide2(pair[:1])),

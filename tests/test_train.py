@@ -116,9 +116,9 @@ def _assert_same_curve(rows, reference, rtol: float) -> None:
     ("[model]\nname = 'stereonet'\nfine_radius = -1\n", r"bad\.toml: model\.fine_radius must be >= 0, got -1"),
     ("[model]\ndepth = { tower = 2 }\n", r"bad\.toml: model\.depth is a stereonet option; model\.name is 'dispnetc'"),
     ("[model]\nname = 'stereonet'\ndepth = { aggregation = 1 }\n",
-     r"bad\.toml: model\.depth\['aggregation'\] must be an integer >= 2, got 1"),
+     r"bad\.toml: model\.depth\.aggregation must be an integer >= 2, got 1"),
     ("[model]\nname = 'stereonet'\ndepth = { stem = 1 }\n",
-     r"bad\.toml: model\.depth: unknown depth stage\(s\) \['stem'\]"),
+     r"bad\.toml: model\.depth has unknown depth stage\(s\) \['stem'\]"),
     ("[stage1\n", r"bad\.toml: not valid TOML"),
 ])
 def test_a_bad_config_names_the_file_the_key_and_what_was_expected(tmp_path, text, message):
@@ -131,7 +131,9 @@ def test_a_bad_config_names_the_file_the_key_and_what_was_expected(tmp_path, tex
 def test_overrides_and_toml_round_trip(tmp_path):
     path = tmp_path / "c.toml"
     path.write_text("[stage1]\nsteps = 3\n")
-    config = load_config(path, ["stage1.steps=7", "stage2.priors=['gyro']", "out=runs/x y", "data.presets.orbit=0.5"])
+    config = load_config(path, ["stage1.steps=7", "stage2.priors=['gyro']", "out=runs/x y", "data.presets.orbit=0.5",
+                                "model.name='stereonet'", "model.depth.tower=2"])
+    assert config.model.depth == {"tower": 2}
     assert (config.stage1.steps, config.stage2.priors, config.out) == (7, ["gyro"], "runs/x y")
     assert config.data.presets == {"handheld": 0.5, "driving": 0.5, "orbit": 0.5}
     # dump_toml is read back by the standard library's TOML parser (an independent reader)
@@ -639,6 +641,25 @@ def test_a_psmnet_fine_tune_starts_from_model_init(tmp_path, config_file):
     network, _ = _build_network(config)
     reference = models.load_checkpoint(start)[0].state_dict()
     assert all(torch.equal(value, reference[key]) for key, value in network.state_dict().items())
+
+
+def test_a_shallower_stereonet_fine_tune_starts_from_model_init_s_kept_layers(tmp_path, config_file):
+    """[model] depth shallower than model.init's: the init's first blocks per stage and last layers are loaded
+    (checked against the init's tower sliced by PyTorch itself); a deeper [model] is refused."""
+    tiny = {"maxdisp": 32, "width": 0.5, "groups": 4}
+    torch.manual_seed(0)
+    start = models.save_checkpoint(tmp_path / "stereonet.pt", models.build("stereonet", **tiny))
+    common = [f"out='{tmp_path / 'x'}'", f"model.init='{start}'", "model.name='stereonet'", "model.maxdisp=32",
+              "model.width=0.5", "model.groups=4"]
+    network, _ = _build_network(load_config(config_file, [*common, "model.depth.tower=1"]))
+    reference = models.load_checkpoint(start)[0]
+    tower = torch.nn.Sequential(*reference.features[:4], reference.features[-1])
+    image = torch.rand(1, 3, 32, 64)
+    with torch.no_grad():
+        torch.testing.assert_close(network.features(image), tower(image))
+    deeper = models.save_checkpoint(tmp_path / "shallow.pt", network)
+    with pytest.raises(ValueError, match="or lose depth"):
+        _build_network(load_config(config_file, [*common, f"model.init='{deeper}'"]))
 
 
 def test_a_frozen_network_keeps_its_weights_while_stage2_trains_the_priors(reference_run, config_file, tmp_path):

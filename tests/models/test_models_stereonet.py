@@ -20,6 +20,8 @@ from mipstereo.models import (
     build,
     fine_cost_volume,
     group_cosine_cost_volume,
+    load_checkpoint,
+    save_checkpoint,
     soft_argmin,
 )
 from mipstereo.training.growth import grown_state, loads_into, shallows
@@ -124,6 +126,7 @@ def sliced(network: StereoNet, tower: int, aggregation: int, refine4: int, refin
     ({"tower": 2, "aggregation": 2, "refine4": 2, "refine2": 0}, 0),
     ({"tower": 0, "aggregation": 3, "refine4": 4, "refine2": 1}, 0),
     ({"tower": 1}, 1),  # shallower and grown in one go
+    ({"tower": 0, "aggregation": 2, "refine4": 0, "refine2": 0}, 2),
 ])
 def test_a_shallower_network_from_a_deeper_ones_weights_is_the_deeper_network_with_those_layers_sliced_off(
         depth, fine_radius):
@@ -138,13 +141,16 @@ def test_a_shallower_network_from_a_deeper_ones_weights_is_the_deeper_network_wi
         torch.testing.assert_close(shallow(left, right), reference(left, right), atol=1e-5, rtol=0)
 
 
-def test_depth_is_written_only_when_shallower_and_rebuilds_the_architecture():
+def test_depth_is_written_only_when_not_the_default_and_rebuilds_the_architecture(tmp_path):
     model = build("stereonet", **STEREONET_TINY, depth={"tower": 4, "aggregation": 4})  # the default depth
     assert "depth" not in model.config
     shallow = build("stereonet", **STEREONET_TINY, depth={"aggregation": 3, "refine2": 0})
     assert shallow.config["depth"] == {"tower": 4, "aggregation": 3, "refine4": 4, "refine2": 0}
     assert len(shallow.aggregation) == 3 and len(shallow.refine2.blocks) == 0 and len(shallow.features) == 8
     assert [p.shape for p in StereoNet(**shallow.config).parameters()] == [p.shape for p in shallow.parameters()]
+    loaded, _, _ = load_checkpoint(save_checkpoint(tmp_path / "shallow.pt", shallow))  # torch.load(weights_only=True)
+    assert loaded.config == shallow.config and loaded.depth == shallow.depth
+    assert all(torch.equal(value, shallow.state_dict()[key]) for key, value in loaded.state_dict().items())
 
 
 @pytest.mark.parametrize(("depth", "message"), [

@@ -11,12 +11,12 @@ Encoder:
 
 - a siamese feature tower on both images (shared weights): three stride-2 convolutions to 1/8
   resolution (5x5 with 16 channels, then 3x3 with 32; StereoNet: three 5x5), four 3x3 residual
-  blocks (StereoNet: six), a 3x3 convolution (``32 * width`` channels);
+  blocks by default (StereoNet: six; see ``depth``), a 3x3 convolution (``32 * width`` channels);
 - a *group-wise cosine* cost volume (GwcNet's group correlation, Guo et al. CVPR 2019, with each
   group's features normalised to unit length so that a cost is a cosine in [-1, 1] whatever the
   image's contrast): ``c[g, d, y, x] = cos(f_L^g(y, x), f_R^g(y, x - d))`` for d = 0 .. D - 1,
   D = ``maxdisp / 8``, 0 where x - d leaves the image;
-- four 3x3x3 convolutions (:class:`DisparityConv`, 8 channels) aggregate it to one matching score
+- four 3x3x3 convolutions by default (:class:`DisparityConv`, 8 channels) aggregate it to one matching score
   per disparity: the *latent* ``cost`` ``[B, D, H/8, W/8]`` (disparity as channels), the code the
   GP prior fuses;
 - two small guide-feature maps of the left image, ``guide4`` (1/4) and ``guide2`` (1/2), which
@@ -27,8 +27,8 @@ then upsamples it to 1/4 and 1/2, each time adding a residual predicted from the
 disparity and the guide features (and, with ``fine_radius`` r > 0, at 1/4 a second, narrow cost
 volume: the group-wise cosine of the left and right tower features at 1/4, the right ones sampled at
 the upsampled disparity plus -r .. r quarter-resolution pixels, :func:`fine_cost_volume`, on a 1x1
-projection of them to 16 channels in 4 groups) by dilated residual blocks (dilations 1, 2, 4, 1 at 1/4 and 1, 2
-at 1/2, 16 and 8 channels; StereoNet's 1, 2, 4, 8, 1, 1 at 32 channels cost a CPU 4x more); the
+projection of them to 16 channels in 4 groups) by dilated residual blocks (by default dilations 1, 2, 4, 1 at
+1/4 and 1, 2 at 1/2, 16 and 8 channels; StereoNet's 1, 2, 4, 8, 1, 1 at 32 channels cost a CPU 4x more); the
 output is the 1/2 map upsampled x2 bilinearly. Every disparity is kept in pixels of the input
 resolution (positive for x_right = x_left - d), not clamped.
 
@@ -59,7 +59,7 @@ from mipstereo.models.blocks import (
 )
 
 __all__ = ["DEFAULT_DEPTH", "STEREONET_MULTISCALE_WEIGHTS", "DisparityConv", "StereoNet", "checked_depth",
-           "fine_cost_volume", "group_cosine_cost_volume", "soft_argmin"]
+           "depth_problem", "fine_cost_volume", "group_cosine_cost_volume", "soft_argmin"]
 
 # Loss weight of each multiscale output (full resolution, 1/4 refined, 1/8 soft argmin); StereoNet sums
 # the loss of every stage, the finest weighted most here.
@@ -377,17 +377,26 @@ class StereoNet(nn.Module):
         return skips["guide4"], skips["guide2"]
 
 
-def checked_depth(depth: Mapping[str, int] | None) -> dict[str, int]:
-    """``depth`` merged into :data:`DEFAULT_DEPTH`; ValueError naming a stage that is unknown or out of range."""
-    depth = dict(depth or {})
+def depth_problem(depth: Mapping[str, int]) -> tuple[str, str] | None:
+    """What is wrong with a StereoNet ``depth``: (stage, message), stage "" for unknown stages; None if fine."""
     unknown = sorted(set(depth) - set(DEFAULT_DEPTH))
     if unknown:
-        raise ValueError(f"stereonet: unknown depth stage(s) {unknown}; stages: {', '.join(DEFAULT_DEPTH)}")
+        return "", f"unknown depth stage(s) {unknown}; stages: {', '.join(DEFAULT_DEPTH)}"
     for stage, n in depth.items():
         most = len(_REFINE_DILATIONS[int(stage[-1])]) if stage.startswith("refine") else None
         if isinstance(n, bool) or not isinstance(n, int) or n < _MIN_DEPTH[stage] or (most is not None and n > most):
             bound = f"{_MIN_DEPTH[stage]} .. {most}" if most is not None else f">= {_MIN_DEPTH[stage]}"
-            raise ValueError(f"stereonet: depth[{stage!r}] must be an integer {bound}, got {n!r}")
+            return stage, f"must be an integer {bound}, got {n!r}"
+    return None
+
+
+def checked_depth(depth: Mapping[str, int] | None) -> dict[str, int]:
+    """``depth`` merged into :data:`DEFAULT_DEPTH`; ValueError naming a stage that is unknown or out of range."""
+    depth = dict(depth or {})
+    problem = depth_problem(depth)
+    if problem:
+        stage, message = problem
+        raise ValueError(f"stereonet: depth[{stage!r}] {message}" if stage else f"stereonet: {message}")
     return {**DEFAULT_DEPTH, **depth}
 
 

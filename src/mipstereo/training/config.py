@@ -26,8 +26,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mipstereo.models.stereonet import checked_depth
-
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - Python 3.10
@@ -74,8 +72,8 @@ class ModelConfig:
     groups: int = 8  # stereonet only: channel groups of its cosine cost volume
     # stereonet only: r > 0 adds the narrow 1/4 cost volume (2r + 1 candidates) to its refinement
     fine_radius: int = 0
-    # stereonet only: fewer residual blocks / aggregation layers per stage, e.g. {tower = 2, aggregation = 3}
-    # (StereoNet's ``depth``; {} = the default depth)
+    # stereonet only: tower blocks, aggregation layers and refinement blocks per stage, e.g. {tower = 2,
+    # aggregation = 3} (StereoNet's ``depth``; {} = the default); a shallower one can start from a deeper init
     depth: dict[str, int] = field(default_factory=dict)
     spp_pool_sizes: list[int] = field(default_factory=lambda: [64, 32, 16, 8])  # psmnet only: official
     init: str = ""  # a mipstereo checkpoint or bundled model to fine-tune (weights and priors); "" = from scratch
@@ -368,12 +366,12 @@ def check_config(config: TrainConfig, source: str = "<config>") -> None:
     if config.model.depth:
         if config.model.name != "stereonet":
             fail("model.depth", f"is a stereonet option; model.name is {config.model.name!r}")
-        try:
-            checked_depth(config.model.depth)
-        except ValueError as error:  # "stereonet: depth['tower'] must ..." or "stereonet: unknown depth stage(s) ..."
-            message = str(error).removeprefix("stereonet: ")
-            raise ValueError(f"{source}: model.{message}" if message.startswith("depth[")
-                             else f"{source}: model.depth: {message}") from None
+        from mipstereo.models.stereonet import depth_problem
+
+        problem = depth_problem(config.model.depth)
+        if problem:
+            stage, message = problem
+            fail(f"model.depth.{stage}" if stage else "model.depth", message if stage else f"has {message}")
     data = config.data
     if data.source not in ("synthetic", "folders"):
         fail("data.source", f"must be 'synthetic' or 'folders', got {data.source!r}")

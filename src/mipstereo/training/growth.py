@@ -6,8 +6,8 @@ refinement (``fine_radius``). The weights the larger network adds start at zero,
 moves them it computes exactly the old disparities (``mipstereo train`` with ``model.init``, and
 :mod:`mipstereo.training.interpolate`).
 
-A StereoNet may also be made shallower (its ``depth``: fewer residual blocks or aggregation layers)
-for speed, by layer dropping: it keeps the weights of the first blocks of each stage and of each
+A StereoNet may also be made shallower (its ``depth``: fewer tower blocks, aggregation layers or
+refinement blocks) for speed, by layer dropping: it keeps the weights of the first blocks of each stage and of each
 stage's last layer, and drops the others. Unlike growth this changes the function, since a residual
 block is not the identity; a fine-tune then recovers what it can.
 """
@@ -17,6 +17,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from mipstereo.models.stereonet import checked_depth
+
 __all__ = ["add_correlation_skip", "add_fine_cost", "grown_state", "grows", "loads_into", "shallower_state", "shallows",
            "widen_correlation"]
 
@@ -25,10 +27,8 @@ def grows(start: nn.Module, network: nn.Module) -> bool:
     """Whether ``network`` is ``start`` grown: a dispnetc's wider correlation and/or correlation skip, or
     a stereonet's fine cost volume (and perhaps a shallower depth, :func:`shallows`)."""
     if start.name == "stereonet":
-        old, new = dict(start.config), dict(network.config)
-        old.pop("depth", None), new.pop("depth", None)
-        return (old.pop("fine_radius", 0) == 0 and new.pop("fine_radius", 0) > 0 and old == new
-                and _depth_fits(start, network))
+        return (start.fine_radius == 0 < network.fine_radius and _depth_fits(start, network)
+                and _without(start.config, "depth", "fine_radius") == _without(network.config, "depth", "fine_radius"))
     if start.name != "dispnetc":
         return False
     grown = ("max_displacement", "correlation_skip")
@@ -42,16 +42,20 @@ def grows(start: nn.Module, network: nn.Module) -> bool:
 
 
 def shallows(start: nn.Module, network: nn.Module) -> bool:
-    """Whether ``network`` is the stereonet ``start`` with no stage deeper and one at least shallower."""
+    """Whether ``network`` is the stereonet ``start`` with no stage deeper and at least one shallower."""
     if start.name != "stereonet" or network.name != "stereonet":
         return False
-    old, new = dict(start.config), dict(network.config)
-    old.pop("depth", None), new.pop("depth", None)
-    return old == new and start.depth != network.depth and _depth_fits(start, network)
+    return (_without(start.config, "depth") == _without(network.config, "depth") and start.depth != network.depth
+            and _depth_fits(start, network))
 
 
 def _depth_fits(start: nn.Module, network: nn.Module) -> bool:
+    """No stage of the stereonet ``network`` is deeper than ``start``'s."""
     return all(network.depth[stage] <= n for stage, n in start.depth.items())
+
+
+def _without(config: dict, *keys: str) -> dict:
+    return {k: v for k, v in config.items() if k not in keys}
 
 
 def loads_into(start: nn.Module, network: nn.Module) -> bool:
@@ -65,10 +69,16 @@ def shallower_state(state: dict[str, Tensor], start_depth: dict[str, int], depth
                     ) -> dict[str, Tensor]:
     """StereoNet weights for a shallower ``depth`` (per stage, each <= ``start_depth``'s): layer dropping.
 
+    Both depths may name any subset of the stages (the rest are :data:`~mipstereo.models.stereonet.DEFAULT_DEPTH`'s).
+
     The tower keeps its first ``depth["tower"]`` residual blocks and its last convolution; the
     aggregation its first ``depth["aggregation"] - 1`` layers and its last (the score); each refinement
     its first blocks. Every other weight is kept as it is.
     """
+    start_depth, depth = checked_depth(start_depth), checked_depth(depth)
+    deeper = [stage for stage, n in depth.items() if n > start_depth[stage]]
+    if deeper:
+        raise ValueError(f"shallower_state: stage(s) {deeper} of {depth} are deeper than the start's {start_depth}")
     shallow = {}
     for key, value in state.items():
         new_key = _shallower_key(key, start_depth, depth)

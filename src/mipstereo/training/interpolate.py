@@ -37,7 +37,8 @@ def interpolate(init: nn.Module, tuned: nn.Module, alpha: float) -> nn.Module:
         raise ValueError(f"alpha must be in [0, 1] (0 = init, 1 = tuned), got {alpha!r}")
     if not loads_into(init, tuned):
         raise ValueError(f"cannot interpolate a {init.name} {init.config} with a {tuned.name} {tuned.config}: "
-                         "the tuned network must have init's architecture, be grown from it or be a shallower StereoNet")
+                         "the tuned network must have init's architecture, be grown from it or be a shallower "
+                         "StereoNet made from it")
     start = grown_state(init, tuned)
     mixed = {}
     for key, value in tuned.state_dict().items():

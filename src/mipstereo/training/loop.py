@@ -68,6 +68,7 @@ from mipstereo import models
 from mipstereo.atomic import atomic_write_text
 from mipstereo.fusion import FusionConfig, FusionParameters, network_levels
 from mipstereo.models.checkpoint import read_checkpoint
+from mipstereo.models.stereonet import checked_depth
 from mipstereo.provenance import git_commit
 from mipstereo.training import run_state as checkpoints
 from mipstereo.training.config import (
@@ -252,8 +253,9 @@ def _check_resumable(config: TrainConfig, saved: dict[str, Any], where: Path) ->
     saved_config = config_from_dict(saved, source=str(where))
     for key in ("seed", "model", "data"):
         theirs, ours = getattr(saved_config, key), getattr(config, key)
-        if key == "model":  # a width left out (0) builds the architecture's default: the same network
-            theirs, ours = (replace(m, width=m.resolved_width) for m in (theirs, ours))
+        if key == "model":  # a width or depth left out builds the architecture's default: the same network
+            theirs, ours = (replace(m, width=m.resolved_width, depth=checked_depth(m.depth) if m.name == "stereonet"
+                                    else m.depth) for m in (theirs, ours))
         if theirs != ours:
             raise ValueError(f"cannot resume {where}: {key} differs from the run's own config "
                              f"({theirs!r} vs {ours!r}); resume with --config RUNDIR/config.toml")
