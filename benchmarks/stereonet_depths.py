@@ -7,7 +7,9 @@ untrained, so only its speed means anything). Frames/s of ``SequenceEstimator(mo
 fusion=DEFAULT_FUSION).run`` on one rendered hand-held sequence held in memory; the depths run one after
 another in each round, so that the VM's drift between minutes falls on all of them alike. Reports the
 median over the rounds and the median of each round's ratio to the first depth listed (the full one by
-default).
+default). With ``--accuracy``, also each depth's D1-all (%, no prior) on held-out hand-held and street
+sequences (seed 201, 8 frames at ``--size``) as it is, before any fine-tune: how much of the function
+dropping those layers keeps.
 """
 
 from __future__ import annotations
@@ -16,10 +18,11 @@ import argparse
 import statistics
 import time
 
+import numpy as np
 import torch
 
 from checkout_rows import machine_line
-from mipstereo import models
+from mipstereo import metrics, models
 from mipstereo.data import synthetic
 from mipstereo.fusion import DEFAULT_FUSION, SequenceEstimator
 from mipstereo.models import StereoNet, weights_of
@@ -30,6 +33,7 @@ from mipstereo.training.growth import grown_state, loads_into
 # tower blocks, aggregation layers, refinement blocks at 1/4 and at 1/2
 DEPTHS = ["4,4,4,2", "2,3,2,1", "2,3,2,0", "2,2,2,1", "2,2,2,0"]
 STAGES = ("tower", "aggregation", "refine4", "refine2")
+ACCURACY_PRESETS = ("handheld", "driving")
 
 
 def shallower(model: StereoNet, depth: dict[str, int]) -> StereoNet:
@@ -61,6 +65,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=30)
     parser.add_argument("--rounds", type=int, default=4)
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--accuracy", action="store_true", help="also D1-all of each depth before any fine-tune")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     model = models.load(args.model)
@@ -84,13 +89,24 @@ def main() -> None:
     full = next(iter(fps))
     print(machine_line(args.threads, f"{args.model} made shallower, default fusion, {args.frames} frames at "
                                      f"{args.size}, {args.rounds} rounds"))
-    print("| tower, aggregation, refine4, refine2 | parameters | frames/s per round | median | median ratio |")
-    print("|---|---:|---|---:|---:|")
+    held_out = {preset: synthetic.render(preset, 8, size=parse_size(args.size), seed=201)
+                for preset in ACCURACY_PRESETS} if args.accuracy else {}
+    accuracy_columns = "".join(f" {preset} D1 % |" for preset in held_out)
+    print(f"| tower, aggregation, refine4, refine2 | parameters | frames/s per round | median | median ratio |"
+          f"{accuracy_columns}")
+    print("|---|---:|---|---:|---:|" + "---:|" * len(held_out))
     for name, values in fps.items():
         ratio = statistics.median(v / f for v, f in zip(values, fps[full], strict=True))
-        params = sum(p.numel() for p in estimators[name].model.parameters())
+        network = estimators[name].model
+        params = sum(p.numel() for p in network.parameters())
+        d1 = "".join(f" {d1_without_prior(network, seq):.1f} |" for seq in held_out.values())
         print(f"| {name} | {params} | {', '.join(f'{v:.1f}' for v in values)} | {statistics.median(values):.1f} "
-              f"| {ratio:.2f} |")
+              f"| {ratio:.2f} |{d1}")
+
+
+def d1_without_prior(network: StereoNet, seq) -> float:
+    """D1-all % of ``network``'s per-frame disparities on ``seq`` (pooled over its frames)."""
+    return metrics.d1_all(SequenceEstimator(network, prior="none").run(seq).disparity, np.asarray(seq.disparity))
 
 
 if __name__ == "__main__":
