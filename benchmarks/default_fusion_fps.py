@@ -9,6 +9,10 @@ run it alternately from each checkout:
     PYTHONPATH=src python benchmarks/default_fusion_fps.py --threads 2
 
 Target: >= 30 frames/s at 256x512 on the 2-core CPU.
+
+The shared VM's speed moves by up to ~1.6x between hours with the code unchanged, so each row also
+gives the machine's float32 matrix-multiply rate at the same threads, measured just before the row's
+runs (best of 5 products of two 1024x1024 matrices): rows from different hours compare by it.
 """
 
 from __future__ import annotations
@@ -23,6 +27,19 @@ from mipstereo import models
 from mipstereo.data import synthetic
 from mipstereo.fusion import DEFAULT_FUSION, SequenceEstimator
 from mipstereo.sources import parse_size
+
+
+def matmul_gflops(size: int = 1024, repeats: int = 5) -> float:
+    """GFLOP/s of ``size`` x ``size`` float32 matrix products at torch's current thread count (best of repeats)."""
+    generator = torch.Generator().manual_seed(0)
+    a, b = (torch.rand(size, size, generator=generator) for _ in range(2))
+    a @ b  # warm-up
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - start)
+    return 2 * size**3 / best / 1e9
 
 
 def main() -> None:
@@ -41,6 +58,7 @@ def main() -> None:
                   "default": SequenceEstimator(model, prior="gyro", mode="filter", fusion=DEFAULT_FUSION)}
     for estimator in estimators.values():
         estimator.run(seq[:4])  # warm-up
+    machine = matmul_gflops()
     best = dict.fromkeys(estimators, 0.0)
     for _ in range(args.repeats):
         for name, estimator in estimators.items():
@@ -49,8 +67,9 @@ def main() -> None:
             best[name] = max(best[name], len(seq) / (time.perf_counter() - start))
     if args.header:
         print(header(args.threads, f"{args.model}, {args.frames} frames at {args.size}",
-                     ["none fps", "default fusion fps", "default / none"]))
-    print(row([f"{best['none']:.1f}", f"{best['default']:.1f}", f"{best['default'] / best['none']:.3f}"]), flush=True)
+                     ["none fps", "default fusion fps", "default / none", "matmul GFLOP/s"]))
+    print(row([f"{best['none']:.1f}", f"{best['default']:.1f}", f"{best['default'] / best['none']:.3f}",
+               f"{machine:.0f}"]), flush=True)
 
 
 if __name__ == "__main__":
