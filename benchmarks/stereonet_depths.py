@@ -39,7 +39,7 @@ ACCURACY_PRESETS = ("handheld", "driving")
 def shallower(model: StereoNet, depth: dict[str, int]) -> StereoNet:
     """``model`` with layers dropped to ``depth``; ValueError if a stage is deeper than ``model``'s."""
     network = StereoNet(**{**model.config, "depth": depth}).eval()
-    if network.config != model.config and not loads_into(model, network):
+    if not loads_into(model, network):
         raise ValueError(f"depth {depth} is deeper than the model's {model.depth} in some stage")
     network.load_state_dict(grown_state(model, network))
     # the estimator reads the trained priors from the model's record (its config still names the full depth:

@@ -68,10 +68,11 @@ _STRIDE = 8  # the cost volume's resolution: 1/8
 # dilations of the refinement's residual blocks at 1/4 and 1/2 (StereoNet: 1, 2, 4, 8, 1, 1 at each;
 # fewer here, a CPU's budget)
 _REFINE_DILATIONS = {4: (1, 2, 4, 1), 2: (1, 2)}
-# the default depth of each stage (see StereoNet's ``depth``) and the least each may have
+# the default depth of each stage (see StereoNet's ``depth``), the least and the most each may have
 DEFAULT_DEPTH = {"tower": 4, "aggregation": 4, "refine4": len(_REFINE_DILATIONS[4]),
                  "refine2": len(_REFINE_DILATIONS[2])}
 _MIN_DEPTH = {"tower": 0, "aggregation": 2, "refine4": 0, "refine2": 0}
+_MAX_DEPTH = {"refine4": DEFAULT_DEPTH["refine4"], "refine2": DEFAULT_DEPTH["refine2"]}  # one block per dilation
 _LEAK = 0.2
 _FINE_CHANNELS, _FINE_GROUPS = 16, 4  # the fine cost volume's features (a projection of the tower's 32) and groups
 
@@ -383,7 +384,7 @@ def depth_problem(depth: Mapping[str, int]) -> tuple[str, str] | None:
     if unknown:
         return "", f"unknown depth stage(s) {unknown}; stages: {', '.join(DEFAULT_DEPTH)}"
     for stage, n in depth.items():
-        most = len(_REFINE_DILATIONS[int(stage[-1])]) if stage.startswith("refine") else None
+        most = _MAX_DEPTH.get(stage)
         if isinstance(n, bool) or not isinstance(n, int) or n < _MIN_DEPTH[stage] or (most is not None and n > most):
             bound = f"{_MIN_DEPTH[stage]} .. {most}" if most is not None else f">= {_MIN_DEPTH[stage]}"
             return stage, f"must be an integer {bound}, got {n!r}"
