@@ -265,8 +265,17 @@ def test_infer_help_shows_its_defaults(capsys):
     with pytest.raises(SystemExit):
         main(["infer", "--help"])
     text = "".join(capsys.readouterr().out.split())  # argparse wraps lines, also at hyphens
-    for default in ("(default:gyro)", "(default:filter)", f"(default:{models.DEFAULT_MODEL})", "(default:4)"):
+    for default in ("(default:gyro)", "(default:filter)", f"(default:{models.DEFAULT_MODEL})",
+                    "(default:4/--workers,sothat4framesareinflight)", "(default:2onaCPUwith2ormorethreads,else1)"):
         assert default in text
+
+
+@pytest.mark.parametrize("value", ["0", "two"])
+def test_infer_refuses_a_bad_worker_count(value, tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["infer", "synthetic:handheld", "--workers", value, "--out", str(tmp_path / "out")])
+    assert f"argument --workers: expected an integer >= 1, got '{value}'" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
 
 
 def test_evaluate_warns_far_from_the_trained_size(tmp_path, capsys):

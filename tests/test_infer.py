@@ -28,12 +28,13 @@ def setup(tmp_path_factory):
     return ckpt, seq_dir
 
 
+@pytest.mark.parametrize("workers", ["1", "2"])
 @pytest.mark.parametrize("mode", ["filter", "smoother"])
-def test_infer_writes_outputs_that_read_back(setup, tmp_path, mode):
+def test_infer_writes_outputs_that_read_back(setup, tmp_path, mode, workers):
     ckpt, seq_dir = setup
     out = tmp_path / "out"
     code = main(["infer", str(seq_dir), "--model", str(ckpt), "--prior", "gyro", "--mode", mode,
-                 "--depth", "png", "--out", str(out)])
+                 "--depth", "png", "--out", str(out), "--workers", workers])
     assert code == 0
     seq = folder.load(seq_dir)
     expected = SequenceEstimator(models.load(ckpt), prior="gyro", mode=mode, fusion=DEFAULT_FUSION).run(seq).disparity
@@ -51,7 +52,9 @@ def test_infer_writes_outputs_that_read_back(setup, tmp_path, mode):
         assert iio.imread(out / "preview" / f"{i:06d}.png").shape == (*seq.size, 3)
     video = iio.imread(out / "video.mp4", index=None)
     assert video.shape[0] == len(seq) and video.shape[2] >= 2 * seq.size[1]
-    assert json.loads((out / "run.json").read_text())["frames_done"] == len(seq)
+    record = json.loads((out / "run.json").read_text())
+    assert record["frames_done"] == len(seq)
+    assert (record["config"]["workers"], record["config"]["batch_size"]) == (int(workers), 4 // int(workers))
 
 
 def test_infer_refuses_non_empty_out_and_resumes(setup, tmp_path, capsys):

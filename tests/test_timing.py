@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 
 import pytest
@@ -28,3 +29,19 @@ def test_frames_per_second():
         timing.frames_per_second({"encoder": 1.0}, 0)
     with pytest.raises(ValueError, match="'encoder'"):
         timing.frames_per_second({"encoder": -1.0}, 3)
+
+
+def test_stage_timer_adds_up_stages_timed_from_several_threads():
+    timer = timing.StageTimer()
+
+    def work() -> None:
+        for _ in range(200):
+            with timer.stage("encoder"):
+                pass
+
+    threads = [threading.Thread(target=work) for _ in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert timer.calls == {"encoder": 800}

@@ -53,6 +53,7 @@ class InferConfig:
     video: bool = True  # an MP4 of left | disparity
     fps: float = 10.0  # frame rate of the video
     batch_size: int = 4  # frames per network batch
+    workers: int = 1  # network threads on batches at once (mipstereo.fusion.workers); 2 suit a multi-core CPU
     resume: bool = False  # continue an interrupted run in OUT
     force: bool = False  # write into a non-empty OUT that is not a run to resume
     rerun: Path | None = None  # a .rrd file for the Rerun viewer; optional: needs the rerun-sdk package
@@ -163,7 +164,7 @@ def infer(model: torch.nn.Module, seq: Sequence, out: Path, config: InferConfig,
     done = _check_out(out, config, run_info)
     # Made first, so a bad prior, mode or lag fails before OUT is touched.
     estimator = SequenceEstimator(model, prior=config.prior, mode=config.mode, gp_prior=gp_prior,
-                                  lag=config.lag, batch_size=config.batch_size,
+                                  lag=config.lag, batch_size=config.batch_size, workers=config.workers,
                                   fusion=FusionConfig(config.levels, config.compensate, config.noise))
     was_empty = not out.exists() or not any(out.iterdir())
     created = not out.exists()

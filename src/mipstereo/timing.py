@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -17,7 +18,8 @@ class StageTimer:
     """Accumulates wall-clock seconds per named stage ("encoder", "fusion", "decoder", ...).
 
     CUDA runs asynchronously, so when the stage's device is a CUDA device the timer synchronises it
-    before starting and before stopping the clock; on CPU nothing is synchronised.
+    before starting and before stopping the clock; on CPU nothing is synchronised. Threads may time
+    stages at once: each one's seconds are added (then stages overlap in wall-clock time).
 
     Example:
         >>> timer = StageTimer()
@@ -31,6 +33,7 @@ class StageTimer:
         self.device = None if device is None else torch.device(device)
         self.seconds: dict[str, float] = {}
         self.calls: dict[str, int] = {}
+        self._lock = threading.Lock()
 
     @contextmanager
     def stage(self, name: str, device: torch.device | str | torch.Tensor | None = None) -> Iterator[None]:
@@ -47,8 +50,10 @@ class StageTimer:
         finally:
             if sync:
                 torch.cuda.synchronize(device)
-            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
-            self.calls[name] = self.calls.get(name, 0) + 1
+            elapsed = time.perf_counter() - start
+            with self._lock:
+                self.seconds[name] = self.seconds.get(name, 0.0) + elapsed
+                self.calls[name] = self.calls.get(name, 0) + 1
 
     def reset(self) -> None:
         self.seconds.clear()

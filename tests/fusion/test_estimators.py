@@ -7,6 +7,8 @@ truncated sequence (causality of ``filter``).
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 import torch
@@ -88,10 +90,11 @@ def distance_matrix(seq: Sequence, prior: str) -> np.ndarray:
     return np.abs(x[:, None, :] - x[None, :, :])
 
 
+@pytest.mark.parametrize("workers", [1, 2])
 @pytest.mark.parametrize("prior", [p for p in PRIORS if p != "none"])
-def test_smoother_latents_equal_dense_gp_regression(model64, prior):
+def test_smoother_latents_equal_dense_gp_regression(model64, prior, workers):
     seq = make_sequence()
-    est = SequenceEstimator(model64, prior=prior, mode="smoother", batch_size=3, keep_latents=True)
+    est = SequenceEstimator(model64, prior=prior, mode="smoother", batch_size=3, keep_latents=True, workers=workers)
     result = est.run(seq)
     expected = dense_reference(result.latents, distance_matrix(seq, prior), est.gp_prior)
     np.testing.assert_allclose(result.fused_latents, expected, rtol=1e-7, atol=1e-9)
@@ -126,15 +129,27 @@ def test_filter_is_causal(model64, prior):
     np.testing.assert_allclose(full.disparity[:4], head.disparity, rtol=0, atol=1e-10)
 
 
+@pytest.mark.parametrize("workers, batch_size", [(1, 4), (2, 1), (3, 2)])
 @pytest.mark.parametrize("prior", ["time", "gyro"])
-def test_filter_latents_equal_causal_dense_posterior(model64, prior):
+def test_filter_latents_equal_causal_dense_posterior(model64, prior, workers, batch_size):
     seq = make_sequence()
-    est = SequenceEstimator(model64, prior=prior, mode="filter", keep_latents=True)
+    est = SequenceEstimator(model64, prior=prior, mode="filter", keep_latents=True, workers=workers,
+                            batch_size=batch_size)
     result = est.run(seq)
     distance = distance_matrix(seq, prior)
     for i in range(len(seq)):
         expected = dense_reference(result.latents[: i + 1], distance[: i + 1, : i + 1], est.gp_prior)[-1]
         np.testing.assert_allclose(result.fused_latents[i], expected, rtol=1e-7, atol=1e-9)
+
+
+def test_iter_frames_with_workers_yields_in_order_and_leaves_no_thread_when_stopped(model64):
+    seq = make_sequence(n=7)
+    est = SequenceEstimator(model64, prior="gyro", mode="filter", batch_size=1, workers=2)
+    assert [frame.index for frame in est.iter_frames(seq)] == list(range(len(seq)))
+    frames = est.iter_frames(seq)
+    next(frames)
+    frames.close()  # a consumer that stops early
+    assert not [t for t in threading.enumerate() if t.name.startswith("network-")]
 
 
 def test_fixed_lag_spans_filter_and_smoother(model64):
@@ -200,7 +215,8 @@ def test_gyro_prior_without_gyro_is_a_clear_error(model64):
 
 @pytest.mark.parametrize("kwargs, match", [({"prior": "lidar"}, "unknown prior"),
                                            ({"mode": "batch"}, "unknown mode"),
-                                           ({"mode": "fixed-lag"}, "lag")])
+                                           ({"mode": "fixed-lag"}, "lag"),
+                                           ({"workers": 0}, "workers must be an integer >= 1, got 0")])
 def test_bad_arguments_are_clear_errors(model64, kwargs, match):
     with pytest.raises(ValueError, match=match):
         SequenceEstimator(model64, **kwargs)
@@ -230,11 +246,12 @@ CONFIGS = [dict(levels="all", compensate="rotation", noise="robust"),
            dict(levels="all", compensate="rotation", noise="fixed")]
 
 
+@pytest.mark.parametrize("workers", [1, 2])
 @pytest.mark.parametrize("config", CONFIGS, ids=lambda c: "-".join(str(v) for v in c.values()))
-def test_streaming_and_offline_causal_paths_agree(config):
+def test_streaming_and_offline_causal_paths_agree(config, workers):
     net = tiny_dispnetc()
     seq = make_sequence(n=5, size=(64, 128), seed=3)
-    offline = SequenceEstimator(net, "gyro", "filter", **config)
+    offline = SequenceEstimator(net, "gyro", "filter", workers=workers, batch_size=2, **config)
     encoded = offline.encode(seq)
     from_store = offline.decode_encoded(seq, encoded)
     encoded.close()

@@ -11,7 +11,10 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     import torch
 
-def add_model_arguments(parser: argparse.ArgumentParser) -> None:
+def add_model_arguments(parser: argparse.ArgumentParser, batch_size_default: str = "4") -> None:
+    """--model, --checkpoint, --prior-file, --device, --batch-size. ``batch_size_default``: what the help
+    gives as --batch-size's default; anything but "4" leaves the option None when not given (the command
+    then chooses)."""
     from mipstereo.models.weights import DEFAULT_MODEL
 
     parser.add_argument("--model", default=DEFAULT_MODEL,
@@ -21,7 +24,8 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prior-file", type=Path, default=None,
                         help="hyperparameters from `mipstereo fit-prior` (override the model's)")
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1, ... (default: cuda if available)")
-    parser.add_argument("--batch-size", type=int, default=4, help="frames per network batch (default: %(default)s)")
+    parser.add_argument("--batch-size", type=int, default=4 if batch_size_default == "4" else None,
+                        help=f"frames per network batch (default: {batch_size_default})")
 
 
 def add_fusion_arguments(parser: argparse.ArgumentParser) -> None:

@@ -19,6 +19,7 @@ import copy
 import math
 import os
 import tempfile
+from collections import deque
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 
@@ -40,6 +41,7 @@ from mipstereo.fusion.engine import (
 )
 from mipstereo.fusion.parameters import FusionParameters
 from mipstereo.fusion.priors import PRIORS, GyroBuffer, PriorKind, frame_rotations, get_prior
+from mipstereo.fusion.workers import NetworkWorkers
 from mipstereo.models.protocol import crop_padding, pad_to_multiple
 from mipstereo.models.weights import trained_priors
 from mipstereo.timing import StageTimer
@@ -203,13 +205,18 @@ class SequenceEstimator:
         keep_latents: return the raw and fused latents [N, D] in the result (for figures).
         levels, compensate, noise: the fusion configuration (:class:`FusionConfig`); ``fusion`` gives
             it as one object instead.
+        workers: threads that run the network on several batches at once, sharing the torch threads
+            (:class:`mipstereo.fusion.workers.NetworkWorkers`; :func:`~mipstereo.fusion.workers.default_workers`
+            gives 2 on a multi-core CPU); the same outputs, more frames/s. Then ``seconds`` holds each
+            stage's time summed over the workers, and the stages overlap: their sum exceeds the wall time.
     """
 
     def __init__(self, model: torch.nn.Module, prior: str | PriorKind = "gyro", mode: str = "smoother",
                  gp_prior: gp.GPPrior | dict | FusionParameters | None = None, lag: int | None = None,
                  batch_size: int = 4, device: torch.device | str | None = None, autocast: bool = False,
                  spill_dir: str | None = None, keep_latents: bool = False, *, levels: str | tuple = "latent",
-                 compensate: str = "none", noise: str = "fixed", fusion: FusionConfig | None = None):
+                 compensate: str = "none", noise: str = "fixed", fusion: FusionConfig | None = None,
+                 workers: int = 1):
         self.kind = get_prior(prior)
         if mode not in MODES:
             raise ValueError(f"unknown mode {mode!r}; expected one of {', '.join(MODES)}")
@@ -217,6 +224,9 @@ class SequenceEstimator:
             raise ValueError(f"mode 'fixed-lag' needs lag >= 0 frames, got {lag!r}")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if isinstance(workers, bool) or int(workers) != workers or workers < 1:
+            raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+        self.workers = int(workers)
         self.config = fusion if fusion is not None else FusionConfig(levels, compensate, noise)
         if self.kind.fuses and not self.kind.markovian and (self.config.compensate != "none"
                                                              or self.config.noise == "robust"):
@@ -334,9 +344,11 @@ class SequenceEstimator:
 
     @torch.no_grad()
     def iter_frames(self, seq: Sequence, clock: StageTimer | None = None) -> Iterator[StreamedFrame]:
-        """Causal modes only: yield each frame's result as soon as it is estimated.
+        """Causal modes only: yield each frame's result as soon as it is estimated, in frame order.
 
-        One pass: encode a batch of frames, fuse each causally, decode; memory independent of N.
+        One pass: encode a batch of frames, fuse each causally, decode; memory independent of N. With
+        ``workers`` > 1 the workers encode the next batches and decode the last ones while this thread
+        fuses (fusion is sequential), at most ``workers`` batches in each stage.
         """
         if not self.is_causal:
             raise ValueError(f"mode {self.mode!r} needs the whole sequence; iter_frames is for mode 'filter'")
@@ -347,14 +359,26 @@ class SequenceEstimator:
             inputs = self.kind.inputs(seq)
             rotations = frame_rotations(seq) if self.config.compensate == "rotation" else None
             fuse = _CausalFusion(self, seq.calib.K)
-        with _eval_mode(self.model):
-            for start, stop in self._batches(len(seq)):
-                with clock.stage("encoder"):
-                    latent, skips, pad = self._encode(*self._pairs(seq, start, stop))
+        batches = iter(self._batches(len(seq)))
+        with _eval_mode(self.model), NetworkWorkers(self.workers) as workers:
+            encoding: deque = deque()  # ((start, stop), future of (latent, skips, pad))
+            decoding: deque = deque()  # (start, latent, fused latent, variance, noise var, future of disparity)
+
+            def encode_next() -> None:
+                batch = next(batches, None)
+                if batch is not None:
+                    encoding.append((batch, workers.submit(self._timed, clock, "encoder", self._encode,
+                                                           *self._pairs(seq, *batch))))
+
+            for _ in range(workers.workers):
+                encode_next()
+            while encoding:
+                (start, stop), job = encoding.popleft()
+                latent, skips, pad = job.result()
                 fused_latent, fused_skips = latent, (dict(skips) if len(self.levels) > 1 else skips)
                 variance, noise_var = [0.0] * (stop - start), [0.0] * (stop - start)
                 if fuse is not None:
-                    with clock.stage("fusion"):
+                    with clock.stage("fusion"), workers.threads():
                         fused_latent = torch.empty_like(latent)
                         for name in self.levels[1:]:
                             fused_skips[name] = torch.empty_like(skips[name])
@@ -367,14 +391,29 @@ class SequenceEstimator:
                             for k, name in enumerate(self.levels):
                                 (fused_latent if k == 0 else fused_skips[name])[j] = out[name]
                             variance[j], noise_var[j] = fuse.variance, fuse.noise_var
-                with clock.stage("decoder"):
-                    disparity = self._decode(fused_latent, fused_skips, pad)
-                for j in range(stop - start):
-                    keep = self.keep_latents
-                    yield StreamedFrame(start + j, disparity[j], variance[j],
-                                        latent[j].reshape(-1).cpu().numpy() if keep else None,
-                                        fused_latent[j].reshape(-1).cpu().numpy() if keep else None,
-                                        noise_var[j])
+                decoding.append((start, latent, fused_latent, variance, noise_var,
+                                 workers.submit(self._timed, clock, "decoder", self._decode, fused_latent,
+                                                fused_skips, pad)))
+                if len(decoding) >= workers.workers:  # the oldest batch's frames, before more work is queued
+                    yield from self._streamed(*decoding.popleft())
+                encode_next()
+            while decoding:
+                yield from self._streamed(*decoding.popleft())
+
+    @staticmethod
+    def _timed(clock: StageTimer, stage: str, job, *args):
+        with clock.stage(stage):
+            return job(*args)
+
+    def _streamed(self, start: int, latent: torch.Tensor, fused_latent: torch.Tensor, variance: list[float],
+                  noise_var: list[float], decoded) -> Iterator[StreamedFrame]:
+        disparity = decoded.result()
+        keep = self.keep_latents
+        for j in range(len(disparity)):
+            yield StreamedFrame(start + j, disparity[j], variance[j],
+                                latent[j].reshape(-1).cpu().numpy() if keep else None,
+                                fused_latent[j].reshape(-1).cpu().numpy() if keep else None,
+                                noise_var[j])
 
     def _run_streaming(self, seq: Sequence, progress: bool) -> FusionResult:
         n = len(seq)
@@ -405,11 +444,13 @@ class SequenceEstimator:
         n = len(seq)
         clock = _timer(self.device)
         encoded = None
-        with _eval_mode(self.model):
-            for start, stop in tqdm(list(self._batches(n)), desc="encode", unit="batch",
-                                    disable=not progress, leave=False):
-                with clock.stage("encoder"):
-                    latent, skips, pad = self._encode(*self._pairs(seq, start, stop))
+        batches = list(self._batches(n))
+        jobs = ((self._encode, *self._pairs(seq, start, stop)) for start, stop in batches)
+        # the stage's wall time (the workers' batches overlap), reading the frames and storing the codes included
+        with _eval_mode(self.model), NetworkWorkers(self.workers) as workers, clock.stage("encoder"):
+            for (start, stop), (latent, skips, pad) in tqdm(zip(batches, workers.ordered(jobs), strict=True),
+                                                            total=len(batches), desc="encode", unit="batch",
+                                                            disable=not progress, leave=False):
                 if encoded is None:
                     store = _FrameStore(n, latent[0].numel(), self.dtype, self.spill_dir)
                     encoded = EncodedSequence(store, tuple(latent.shape[1:]), pad, 0.0)
@@ -434,17 +475,22 @@ class SequenceEstimator:
                 posteriors = self._fuse_offline(seq, encoded)
         fused_latent = posteriors[self.levels[0]].mean.reshape(n, -1) if posteriors else y
         disparity = np.empty((n, *seq.size), dtype=self._numpy_dtype)
-        with _eval_mode(self.model):
-            for start, stop in tqdm(list(self._batches(n)), desc=f"{self.prior}/{self.mode}", unit="batch",
-                                    disable=not progress, leave=False):
-                with clock.stage("decoder"):
-                    latent = fused_latent[start:stop].to(self.device).view(stop - start, *encoded.latent_shape)
-                    skips = _to_device(_stack_skips([encoded.store.get_skips(i) for i in range(start, stop)]),
-                                       self.device)
-                    if len(self.levels) > 1:
-                        skips = {**skips, **{name: posteriors[name].mean[start:stop].to(self.device)
-                                             for name in self.levels[1:]}}
-                    disparity[start:stop] = self._decode(latent, skips, encoded.pad)
+
+        def inputs(start: int, stop: int) -> tuple:
+            latent = fused_latent[start:stop].to(self.device).view(stop - start, *encoded.latent_shape)
+            skips = _to_device(_stack_skips([encoded.store.get_skips(i) for i in range(start, stop)]), self.device)
+            if len(self.levels) > 1:
+                skips = {**skips, **{name: posteriors[name].mean[start:stop].to(self.device)
+                                     for name in self.levels[1:]}}
+            return self._decode, latent, skips, encoded.pad
+
+        batches = list(self._batches(n))
+        with _eval_mode(self.model), NetworkWorkers(self.workers) as workers, clock.stage("decoder"):
+            for (start, stop), decoded in tqdm(zip(batches, workers.ordered(inputs(*b) for b in batches),
+                                                   strict=True), total=len(batches),
+                                               desc=f"{self.prior}/{self.mode}", unit="batch",
+                                               disable=not progress, leave=False):
+                disparity[start:stop] = decoded
         return self._result(disparity, posteriors, clock, y, fused_latent, n)
 
     def _result(self, disparity, posteriors, clock, y, fused_latent, n) -> FusionResult:

@@ -1,0 +1,87 @@
+"""Frames/s of the default model with the default fusion (causal ``filter``) by network workers and batch size.
+
+``SequenceEstimator(model, "gyro", "filter", fusion=DEFAULT_FUSION, workers=W, batch_size=B).run`` on
+one rendered hand-held sequence held in memory; the configurations run in interleaved rounds, and
+the table gives each one's median and best frames/s, its ratio to the first configuration in the
+same rounds (median of the per-round ratios), and the frames in flight (W x B: how many frames a
+live camera must deliver before the first result, the pipeline's look-ahead). It also checks that
+every configuration returns the first one's disparities (to float32 rounding).
+
+    PYTHONPATH=src python benchmarks/network_workers.py --threads 2 --configs 1x4,2x1,2x2,2x4
+
+Target (issue 12): >= 30 frames/s at 256x512 on the 2-core CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from checkout_rows import header, row
+from default_fusion_fps import matmul_gflops
+from mipstereo import models
+from mipstereo.data import synthetic
+from mipstereo.fusion import DEFAULT_FUSION, SequenceEstimator
+from mipstereo.sources import parse_size
+
+
+def parse_configs(text: str) -> list[tuple[int, int]]:
+    """``"1x4,2x1"`` -> [(workers, batch size), ...]."""
+    configs = []
+    for part in text.split(","):
+        try:
+            workers, batch = (int(x) for x in part.strip().lower().split("x"))
+        except ValueError:
+            raise SystemExit(f"--configs: expected WORKERSxBATCH items such as 2x1, got {part!r}") from None
+        if workers < 1 or batch < 1:
+            raise SystemExit(f"--configs: workers and batch size must be >= 1, got {part!r}")
+        configs.append((workers, batch))
+    return configs
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", default=models.DEFAULT_MODEL)
+    parser.add_argument("--size", default="256x512", help="HxW of the rendered sequence")
+    parser.add_argument("--frames", type=int, default=32)
+    parser.add_argument("--configs", default="1x4,2x1,2x2,2x4", type=parse_configs,
+                        help="WORKERSxBATCH, comma-separated; the first is the reference (default: %(default)s)")
+    parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds (default: %(default)s)")
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    seq = synthetic.render("handheld", args.frames, size=parse_size(args.size), seed=0)
+    model = models.load(args.model)
+    estimators = {config: SequenceEstimator(model, prior="gyro", mode="filter", fusion=DEFAULT_FUSION,
+                                            workers=config[0], batch_size=config[1]) for config in args.configs}
+    reference = None
+    for config, estimator in estimators.items():  # warm-up, and the same outputs
+        disparity = estimator.run(seq).disparity
+        if reference is None:
+            reference = disparity
+        elif not np.allclose(disparity, reference, rtol=1e-4, atol=1e-3):
+            worst = float(np.abs(disparity - reference).max())
+            raise SystemExit(f"{config[0]}x{config[1]} differs from the reference by up to {worst:.4g} px")
+    machine = matmul_gflops()
+    fps: dict[tuple[int, int], list[float]] = {config: [] for config in estimators}
+    for _ in range(args.rounds):
+        for config, estimator in estimators.items():
+            start = time.perf_counter()
+            estimator.run(seq)
+            fps[config].append(len(seq) / (time.perf_counter() - start))
+    first = args.configs[0]
+    print(header(args.threads, f"{args.model}, default fusion, filter, {args.frames} frames at {args.size}, "
+                               f"{args.rounds} rounds; matmul {machine:.0f} GFLOP/s before the rounds",
+                 ["workers x batch", "frames in flight", "median fps", "best fps", "ratio to first"]))
+    for config, rates in fps.items():
+        ratio = statistics.median(r / f for r, f in zip(rates, fps[first], strict=True))
+        print(row([f"{config[0]}x{config[1]}", str(config[0] * config[1]), f"{statistics.median(rates):.1f}",
+                   f"{max(rates):.1f}", f"{ratio:.2f}"]), flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,105 @@
+"""Network workers: the encoder and decoder of several frame batches at once, on threads of their own.
+
+A small stereo network does not keep two CPU cores busy: its convolutions on 1/8-resolution maps
+split poorly between two intra-op threads. Two workers of one torch thread each, every one running
+a whole batch, use the cores better (``benchmarks/network_workers.py``). PyTorch releases the GIL
+inside its operators and its thread count is per thread, so the workers need no processes.
+
+``NetworkWorkers(1)`` runs every job at once in the caller's thread: the estimators then behave
+exactly as without workers.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any, TypeVar
+
+import torch
+
+__all__ = ["NetworkWorkers", "default_workers"]
+
+T = TypeVar("T")
+
+
+def default_workers(device: torch.device | str) -> int:
+    """The workers an estimator on ``device`` runs by default: 2 on a CPU where torch has at least 2
+    threads (each worker gets half of them), else 1 (a GPU runs one batch at a time anyway)."""
+    return 2 if torch.device(device).type == "cpu" and torch.get_num_threads() >= 2 else 1
+
+
+class NetworkWorkers:
+    """``workers`` threads that run jobs (``submit``), each with ``threads // workers`` torch threads.
+
+    threads: the torch threads to share out (default: the caller's ``torch.get_num_threads()``).
+    Use as a context manager: leaving it cancels the jobs not started and waits for the running ones,
+    so a consumer that stops early leaves no thread behind.
+    """
+
+    def __init__(self, workers: int, threads: int | None = None):
+        if isinstance(workers, bool) or int(workers) != workers or workers < 1:
+            raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+        self.workers = int(workers)
+        threads = torch.get_num_threads() if threads is None else int(threads)
+        self.threads_per_worker = max(1, threads // self.workers)
+        self._pool = None
+        if self.workers > 1:
+            self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix=f"network-{os.getpid()}",
+                                            initializer=torch.set_num_threads,
+                                            initargs=(self.threads_per_worker,))
+
+    def submit(self, job: Callable[..., T], *args: Any) -> Future[T]:
+        """Run ``job(*args)`` on a free worker (jobs start in the order submitted); one worker runs it now."""
+        if self._pool is not None:
+            return self._pool.submit(_no_grad, job, *args)
+        done: Future[T] = Future()
+        try:
+            done.set_result(_no_grad(job, *args))
+        except Exception as error:  # raised by result(), as a worker's would be
+            done.set_exception(error)
+        return done
+
+    def ordered(self, jobs: Iterable[tuple]) -> Iterator[Any]:
+        """``job(*args)`` for each ``(job, *args)`` of ``jobs``, run on the workers, results in order.
+
+        At most ``workers`` jobs are in flight: the next is taken from ``jobs`` (lazily, in the caller's
+        thread) when the oldest result is handed out.
+        """
+        pending: deque[Future] = deque()
+        for job, *args in jobs:
+            pending.append(self.submit(job, *args))
+            if len(pending) >= self.workers:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+
+    @contextlib.contextmanager
+    def threads(self) -> Iterator[None]:
+        """The caller's thread runs the block with a worker's torch threads (not more threads than cores
+        while the workers run); its own count is restored after."""
+        before = torch.get_num_threads()
+        torch.set_num_threads(self.threads_per_worker if self._pool is not None else before)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(before)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def __enter__(self) -> NetworkWorkers:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+
+def _no_grad(job: Callable[..., T], *args: Any) -> T:
+    # grad mode is per thread: a worker does not inherit the caller's torch.no_grad()
+    with torch.no_grad():
+        return job(*args)
