@@ -25,7 +25,8 @@ from checkout_rows import header, row
 from default_fusion_fps import matmul_gflops
 from mipstereo import models
 from mipstereo.data import synthetic
-from mipstereo.fusion import DEFAULT_FUSION, SequenceEstimator
+from mipstereo.data.sequence import Sequence
+from mipstereo.fusion import DEFAULT_FUSION, SequenceEstimator, StreamingEstimator
 from mipstereo.sources import parse_size
 
 
@@ -81,6 +82,44 @@ def main() -> None:
         ratio = statistics.median(r / f for r, f in zip(rates, fps[first], strict=True))
         print(row([f"{config[0]}x{config[1]}", str(config[0] * config[1]), f"{statistics.median(rates):.1f}",
                    f"{max(rates):.1f}", f"{ratio:.2f}"]), flush=True)
+    live_table(model, seq, args.rounds, args.threads)
+
+
+def gyro_since_last(seq: Sequence) -> list[tuple[np.ndarray, np.ndarray]]:
+    times = np.concatenate([[-np.inf], seq.times])
+    return [tuple(x[(seq.gyro.t > times[i]) & (seq.gyro.t <= times[i + 1])] for x in (seq.gyro.t, seq.gyro.omega))
+            for i in range(len(seq))]
+
+
+def live_run(model, seq: Sequence, workers: int) -> tuple[float, np.ndarray]:
+    """Frames/s of pushing every frame (push with 1 worker, push_async with more) and the disparities."""
+    gyro = gyro_since_last(seq)
+    with StreamingEstimator(model, "gyro", K=seq.calib.K, workers=workers, **DEFAULT_FUSION.as_dict()) as live:
+        start = time.perf_counter()
+        if workers == 1:
+            out = [live.push(seq.left[i], seq.right[i], seq.times[i], gyro[i]) for i in range(len(seq))]
+        else:
+            futures = [live.push_async(seq.left[i], seq.right[i], seq.times[i], gyro[i]) for i in range(len(seq))]
+            out = [future.result() for future in futures]
+        seconds = time.perf_counter() - start
+    return len(seq) / seconds, np.stack(out)
+
+
+def live_table(model, seq: Sequence, rounds: int, threads: int) -> None:
+    _, reference = live_run(model, seq, 1)
+    _, pipelined = live_run(model, seq, 2)
+    if not np.allclose(pipelined, reference, rtol=1e-4, atol=1e-3):
+        raise SystemExit(f"push_async differs from push by up to {np.abs(pipelined - reference).max():.4g} px")
+    fps: dict[int, list[float]] = {1: [], 2: []}
+    for _ in range(rounds):
+        for workers in fps:
+            fps[workers].append(live_run(model, seq, workers)[0])
+    print(f"\n# live: StreamingEstimator, default fusion, {len(seq)} frames, {rounds} rounds, {threads} threads")
+    print("| code | commit | API | median fps | best fps | ratio to push |\n|---|---|---|---:|---:|---:|")
+    for workers, rates in fps.items():
+        ratio = statistics.median(r / f for r, f in zip(rates, fps[1], strict=True))
+        name = "push" if workers == 1 else f"push_async, {workers} workers"
+        print(row([name, f"{statistics.median(rates):.1f}", f"{max(rates):.1f}", f"{ratio:.2f}"]), flush=True)
 
 
 if __name__ == "__main__":

@@ -184,18 +184,66 @@ def test_spilling_to_disk_gives_the_same_result(model64, tmp_path):
     assert list(tmp_path.iterdir()) == []  # the spill folder is cleaned up
 
 
+def gyro_since_last(seq: Sequence) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per frame, the gyro samples after the previous frame's time, up to its own."""
+    t_g, w_g = seq.gyro.t, seq.gyro.omega
+    times = np.concatenate([[-np.inf], seq.times])
+    return [(t_g[(t_g > times[i]) & (t_g <= times[i + 1])], w_g[(t_g > times[i]) & (t_g <= times[i + 1])])
+            for i in range(len(seq))]
+
+
 @pytest.mark.parametrize("prior", ["none", "time", "gyro", "time*gyro"])
 def test_streaming_estimator_equals_filter_mode(model64, prior):
     seq = make_sequence()
     batch = SequenceEstimator(model64, prior=prior, mode="filter").run(seq)
     stream = StreamingEstimator(model64, prior=prior)
-    t_g, w_g = seq.gyro.t, seq.gyro.omega
-    previous = -np.inf
-    for i in range(len(seq)):
-        new = (t_g > previous) & (t_g <= seq.times[i])
-        previous = seq.times[i]
-        out = stream.push(seq.left[i], seq.right[i], seq.times[i], (t_g[new], w_g[new]))
+    for i, gyro in enumerate(gyro_since_last(seq)):
+        out = stream.push(seq.left[i], seq.right[i], seq.times[i], gyro)
         np.testing.assert_allclose(out, batch.disparity[i], rtol=0, atol=1e-8)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+@pytest.mark.parametrize("prior", ["none", "gyro"])
+def test_push_async_equals_filter_mode(model64, prior, workers):
+    seq = make_sequence()
+    batch = SequenceEstimator(model64, prior=prior, mode="filter").run(seq)
+    with StreamingEstimator(model64, prior=prior, workers=workers) as stream:
+        futures = [stream.push_async(seq.left[i], seq.right[i], seq.times[i], gyro)
+                   for i, gyro in enumerate(gyro_since_last(seq))]
+        out = np.stack([future.result() for future in futures])
+        stream.wait()
+        assert stream.in_flight == 0
+    np.testing.assert_allclose(out, batch.disparity, rtol=0, atol=1e-8)
+    assert not [t for t in threading.enumerate() if t.name.startswith(("network-", "fusion-"))]
+
+
+def test_push_and_push_async_mix_in_frame_order(model64):
+    seq = make_sequence()
+    batch = SequenceEstimator(model64, prior="gyro", mode="filter").run(seq)
+    with StreamingEstimator(model64, prior="gyro", workers=2) as stream:
+        out = []
+        for i, gyro in enumerate(gyro_since_last(seq)):
+            args = (seq.left[i], seq.right[i], seq.times[i], gyro)
+            out.append(stream.push(*args) if i % 3 == 2 else stream.push_async(*args))
+        stream.wait()
+        assert stream.variance > 0
+    out = [o if isinstance(o, np.ndarray) else o.result() for o in out]
+    np.testing.assert_allclose(np.stack(out), batch.disparity, rtol=0, atol=1e-8)
+
+
+def test_push_async_errors(model64):
+    seq = make_sequence()
+    gyro = gyro_since_last(seq)
+    with StreamingEstimator(model64, prior="gyro", workers=2) as stream:
+        with pytest.raises(ValueError, match="needs gyro samples at or before the first frame"):
+            stream.push_async(seq.left[0], seq.right[0], seq.times[0])  # raised at once
+        stream.push_async(seq.left[0], seq.right[0], seq.times[0], gyro[0])
+        with pytest.raises(ValueError, match="before the previous frame's"):
+            stream.push_async(seq.left[1], seq.right[1], seq.times[0] - 1.0, gyro[1])
+        bad = stream.push_async(seq.left[1], seq.right[1][:, :-8], seq.times[1], gyro[1])  # views differ in size
+        with pytest.raises(RuntimeError, match="Sizes of tensors must match"):  # the network's error, from result()
+            bad.result()
+        assert np.all(np.isfinite(stream.push_async(seq.left[2], seq.right[2], seq.times[2], gyro[2]).result()))
 
 
 def test_float32_run_on_available_device(device):
@@ -256,14 +304,10 @@ def test_streaming_and_offline_causal_paths_agree(config, workers):
     from_store = offline.decode_encoded(seq, encoded)
     encoded.close()
     one_pass = offline.run(seq)
-    stream = StreamingEstimator(net, "gyro", K=seq.calib.K, **config)
-    pushed, start = [], seq.gyro.t[0]
-    for i in range(len(seq)):
-        upto = seq.gyro.t <= seq.times[i]
-        since = (seq.gyro.t > start) & upto if i else upto
-        pushed.append(stream.push(seq.left[i], seq.right[i], seq.times[i],
-                                  (seq.gyro.t[since], seq.gyro.omega[since])))
-        start = seq.times[i]
+    with StreamingEstimator(net, "gyro", K=seq.calib.K, workers=workers, **config) as stream:
+        push = stream.push if workers == 1 else stream.push_async  # 2 workers: the pipelined live path
+        pushed = [push(seq.left[i], seq.right[i], seq.times[i], gyro) for i, gyro in enumerate(gyro_since_last(seq))]
+        pushed = [p if isinstance(p, np.ndarray) else p.result() for p in pushed]
     np.testing.assert_allclose(one_pass.disparity, from_store.disparity, atol=1e-6, rtol=0)
     np.testing.assert_allclose(np.stack(pushed), from_store.disparity, atol=1e-6, rtol=0)
     np.testing.assert_allclose(one_pass.noise_var, from_store.noise_var, rtol=1e-9)

@@ -21,6 +21,7 @@ import os
 import tempfile
 from collections import deque
 from collections.abc import Iterator, Mapping
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -650,16 +651,24 @@ class StreamingEstimator:
     with the number of frames. Priors: those whose :attr:`PriorKind.streaming` is true (``none``,
     ``time``, ``gyro``, ``time*gyro``); any levels, compensation and noise model.
 
+    ``push`` waits for the frame's disparity. ``push_async`` returns at once with a future of it: with
+    ``workers`` = 2 on a multi-core CPU, frame t + 1 is encoded while frame t is decoded, so a camera
+    can deliver more frames per second (the same outputs; see :mod:`mipstereo.fusion.workers`). Close
+    the estimator (or use it as a context manager) to stop its threads.
+
     Example::
 
         est = StreamingEstimator(mipstereo.models.load(mipstereo.models.DEFAULT_MODEL), prior="gyro")
         for left, right, t, (t_gyro, omega) in camera:   # uint8 [H, W, 3], s, gyro samples since last
             disparity = est.push(left, right, t, (t_gyro, omega))   # [H, W] px
+
+        with StreamingEstimator(model, prior="gyro", workers=2) as est:   # a camera callback
+            est.push_async(left, right, t, (t_gyro, omega)).add_done_callback(publish)
     """
 
     def __init__(self, model: torch.nn.Module, prior: str = "gyro", gp_prior: gp.GPPrior | dict | None = None,
                  device: torch.device | str | None = None, *, levels: str | tuple = "latent",
-                 compensate: str = "none", noise: str = "fixed", K: np.ndarray | None = None):
+                 compensate: str = "none", noise: str = "fixed", K: np.ndarray | None = None, workers: int = 1):
         kind = get_prior(prior)
         if not kind.streaming:
             streaming = ", ".join(name for name in PRIORS if get_prior(name).streaming)
@@ -667,24 +676,28 @@ class StreamingEstimator:
         if compensate != "none" and K is None:
             raise ValueError("compensate 'rotation' needs the camera intrinsics K [3, 3] (StreamingEstimator(K=...))")
         self._estimator = SequenceEstimator(model, kind, "filter", gp_prior, batch_size=1, device=device,
-                                            levels=levels, compensate=compensate, noise=noise)
+                                            levels=levels, compensate=compensate, noise=noise, workers=workers)
         self.kind = kind
         self.prior = kind.name
         self._K = None if K is None else np.asarray(K, dtype=np.float64)
+        self._workers: NetworkWorkers | None = None  # made by the first push_async
+        self._fusion_thread: ThreadPoolExecutor | None = None
+        self._in_flight: set[Future] = set()  # push_async results, the delivered ones pruned on the next
         self.reset()
 
     @property
     def variance(self) -> float:
-        """The latent level's posterior variance after the last push."""
+        """The latent level's posterior variance after the last frame fused."""
         return 0.0 if self._fusion is None else self._fusion.variance
 
     @property
     def noise_var(self) -> float:
-        """The latent level's noise variance used for the last push (inflated on a distrusted frame)."""
+        """The latent level's noise variance used for the last frame fused (inflated on a distrusted frame)."""
         return 0.0 if self._fusion is None else self._fusion.noise_var
 
     def reset(self) -> None:
-        """Forget all frames pushed so far (e.g. after a cut in the video)."""
+        """Forget all frames pushed so far (e.g. after a cut in the video); waits for frames in flight."""
+        self.wait()
         self._fusion = _CausalFusion(self._estimator, self._K) if self.kind.fuses else None
         self._t0: float | None = None
         self._t_prev: float | None = None
@@ -699,6 +712,64 @@ class StreamingEstimator:
         ``gyro_since_last`` = (t [M] s, omega [M, 3] rad/s, left-camera frame): the gyro samples
         received since the previous push (for the first push: at least one sample at or before it).
         """
+        self.wait()  # frames pushed with push_async are fused first
+        x, rotation = self._advance(timestamp, gyro_since_last)
+        est = self._estimator
+        with _eval_mode(est.model):
+            latent, skips, pad = est._encode(np.asarray(left)[None], np.asarray(right)[None])
+            latent, skips = self._fuse(latent, skips, x, rotation)
+            return est._decode(latent, skips, pad)[0]
+
+    def push_async(self, left: np.ndarray, right: np.ndarray, timestamp: float,
+                   gyro_since_last: tuple[np.ndarray, np.ndarray] | None = None) -> Future[np.ndarray]:
+        """As :meth:`push`, without waiting: a future of the disparity [H, W] px. Push from one thread.
+
+        The network runs on the estimator's ``workers``, the fusion in frame order on a thread of its
+        own; the model is put in eval mode. A bad timestamp or a missing gyro raises here, at once; a
+        failure in the network or the fusion is raised by the future's ``result()``.
+        """
+        x, rotation = self._advance(timestamp, gyro_since_last)
+        est = self._estimator
+        if self._workers is None:
+            self._workers = NetworkWorkers(est.workers)
+            # one thread, so frames are fused in the order pushed; with a worker's torch threads
+            self._fusion_thread = ThreadPoolExecutor(1, thread_name_prefix=f"fusion-{os.getpid()}",
+                                                     initializer=torch.set_num_threads,
+                                                     initargs=(self._workers.threads_per_worker,))
+        est.model.eval()
+        encoded = self._workers.submit(est._encode, np.asarray(left)[None], np.asarray(right)[None])
+        result: Future[np.ndarray] = Future()
+        self._in_flight = {f for f in self._in_flight if not f.done()} | {result}
+        self._fusion_thread.submit(self._fuse_and_decode, encoded, x, rotation, result)
+        return result
+
+    @property
+    def in_flight(self) -> int:
+        """Frames given to :meth:`push_async` whose disparity is not back yet. A camera faster than the
+        estimator makes it grow: a live system drops frames while it is above a bound of its choosing."""
+        return sum(not future.done() for future in self._in_flight)
+
+    def wait(self) -> None:
+        """Wait until every frame given to :meth:`push_async` is estimated (its failure is left to its future)."""
+        wait(self._in_flight)  # two workers may finish frames out of order
+
+    def close(self) -> None:
+        """Finish the frames in flight and stop the threads (a later ``push_async`` starts them again)."""
+        self.wait()
+        if self._fusion_thread is not None:
+            self._fusion_thread.shutdown(wait=True)
+            self._workers.close()
+        self._workers = self._fusion_thread = None
+
+    def __enter__(self) -> StreamingEstimator:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def _advance(self, timestamp: float, gyro_since_last) -> tuple[np.ndarray | float | None, np.ndarray | None]:
+        """Check the frame's time, take its gyro samples: its kernel input (None for prior none) and
+        R_prevᵀ R_t (None on the first frame or without a gyro)."""
         est = self._estimator
         t = float(timestamp)
         if self._t_prev is not None and t < self._t_prev:
@@ -708,23 +779,43 @@ class StreamingEstimator:
             self._gyro.add(*gyro_since_last)
         rotation = None
         if self._t0 is None:
-            self._t0 = t
             if uses_gyro and self._gyro.empty:
                 raise ValueError(f"prior {self.prior!r} needs gyro samples at or before the first frame; pass "
                                  "gyro_since_last=(t [M] s, omega [M, 3] rad/s)")
+            self._t0 = t
         elif uses_gyro:
             step, rotation = self._gyro.step(self._t_prev, t)
             self._s += step
         self._t_prev = t
-        with _eval_mode(est.model):
-            latent, skips, pad = est._encode(np.asarray(left)[None], np.asarray(right)[None])
-            if self._fusion is not None:
-                frame = {name: (latent if k == 0 else skips[name])[0] for k, name in enumerate(est.levels)}
-                x = self.kind.stream_input(t - self._t0, self._s)
-                out = self._fusion.update(frame, x, -1, rotation)
-                latent = out[est.levels[0]][None]
-                if len(est.levels) > 1:
-                    skips = {**skips, **{name: out[name][None] for name in est.levels[1:]}}
-            return est._decode(latent, skips, pad)[0]
+        return (self.kind.stream_input(t - self._t0, self._s) if self.kind.fuses else None), rotation
 
+    def _fuse(self, latent: torch.Tensor, skips: dict, x, rotation) -> tuple[torch.Tensor, dict]:
+        """One frame's levels [1, ...] -> their filtered means (unchanged without a prior)."""
+        if self._fusion is None:
+            return latent, skips
+        est = self._estimator
+        frame = {name: (latent if k == 0 else skips[name])[0] for k, name in enumerate(est.levels)}
+        out = self._fusion.update(frame, x, -1, rotation)
+        if len(est.levels) > 1:
+            skips = {**skips, **{name: out[name][None] for name in est.levels[1:]}}
+        return out[est.levels[0]][None], skips
 
+    @torch.no_grad()
+    def _fuse_and_decode(self, encoded: Future, x, rotation, result: Future) -> None:
+        """On the fusion thread: wait for the frame's codes, fuse them, hand the decode to a worker."""
+        try:
+            latent, skips, pad = encoded.result()
+            latent, skips = self._fuse(latent, skips, x, rotation)
+        except BaseException as error:
+            result.set_exception(error)
+            return
+        decoded = self._workers.submit(self._estimator._decode, latent, skips, pad)
+
+        def deliver(done: Future) -> None:
+            error = done.exception()
+            if error is not None:
+                result.set_exception(error)
+            else:
+                result.set_result(done.result()[0])
+
+        decoded.add_done_callback(deliver)
