@@ -248,6 +248,8 @@ class StereoNet(nn.Module):
     multiscale_weights = STEREONET_MULTISCALE_WEIGHTS
     # the tensors fusion may fuse, latent first, with their stride in input pixels
     fusion_levels = {"cost": 8, "guide4": 4, "guide2": 2}
+    # features[:tower_stem] are the three strided convolutions; the residual blocks and a convolution follow
+    tower_stem = 3
 
     def __init__(self, maxdisp: int = 192, width: float = 1.0, groups: int = 8, fine_radius: int = 0,
                  depth: Mapping[str, int] | None = None):

@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from mipstereo.models.stereonet import checked_depth
+from mipstereo.models.stereonet import StereoNet, checked_depth
 
 __all__ = ["add_correlation_skip", "add_fine_cost", "grown_state", "grows", "loads_into", "shallower_state", "shallows",
            "widen_correlation"]
@@ -90,7 +90,7 @@ def shallower_state(state: dict[str, Tensor], start_depth: dict[str, int], depth
 def _shallower_key(key: str, old: dict[str, int], new: dict[str, int]) -> str | None:
     """``key`` of a StereoNet state_dict renamed for the shallower ``new`` depth; None if it is dropped."""
     parts = key.split(".")
-    stem = 3  # features[0:3]: the three strided convolutions, then the residual blocks, then a convolution
+    stem = StereoNet.tower_stem  # the strided convolutions, then the residual blocks, then a convolution
     if parts[0] == "features" and int(parts[1]) >= stem:
         index = int(parts[1]) - stem
         if index == old["tower"]:  # the last convolution
