@@ -3,8 +3,8 @@
 ``SequenceEstimator(model, "gyro", "filter", fusion=DEFAULT_FUSION, workers=W, batch_size=B).run`` on
 one rendered hand-held sequence held in memory; the configurations run in interleaved rounds, and
 the table gives each one's median and best frames/s, its ratio to the first configuration in the
-same rounds (median of the per-round ratios), and the frames in flight (W x B: how many frames a
-live camera must deliver before the first result, the pipeline's look-ahead). It also checks that
+same rounds (median of the per-round ratios), and the frames read ahead ((2W - 1) x B: how many
+frames the estimator reads before its first result, the pipeline's look-ahead). It also checks that
 every configuration returns the first one's disparities (to float32 rounding).
 
     PYTHONPATH=src python benchmarks/network_workers.py --threads 2 --configs 1x4,2x1,2x2,2x4
@@ -77,10 +77,10 @@ def main() -> None:
     first = args.configs[0]
     print(header(args.threads, f"{args.model}, default fusion, filter, {args.frames} frames at {args.size}, "
                                f"{args.rounds} rounds; matmul {machine:.0f} GFLOP/s before the rounds",
-                 ["workers x batch", "frames in flight", "median fps", "best fps", "ratio to first"]))
+                 ["workers x batch", "frames read ahead", "median fps", "best fps", "ratio to first"]))
     for config, rates in fps.items():
         ratio = statistics.median(r / f for r, f in zip(rates, fps[first], strict=True))
-        print(row([f"{config[0]}x{config[1]}", str(config[0] * config[1]), f"{statistics.median(rates):.1f}",
+        print(row([f"{config[0]}x{config[1]}", str((2 * config[0] - 1) * config[1]), f"{statistics.median(rates):.1f}",
                    f"{max(rates):.1f}", f"{ratio:.2f}"]), flush=True)
     live_table(model, seq, args.rounds, args.threads)
 
@@ -100,7 +100,7 @@ def live_run(model, seq: Sequence, workers: int) -> tuple[float, np.ndarray]:
             out = [live.push(seq.left[i], seq.right[i], seq.times[i], gyro[i]) for i in range(len(seq))]
         else:
             futures = [live.push_async(seq.left[i], seq.right[i], seq.times[i], gyro[i]) for i in range(len(seq))]
-            out = [future.result() for future in futures]
+            out = [future.result().disparity for future in futures]
         seconds = time.perf_counter() - start
     return len(seq) / seconds, np.stack(out)
 

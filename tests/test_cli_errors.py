@@ -266,7 +266,7 @@ def test_infer_help_shows_its_defaults(capsys):
         main(["infer", "--help"])
     text = "".join(capsys.readouterr().out.split())  # argparse wraps lines, also at hyphens
     for default in ("(default:gyro)", "(default:filter)", f"(default:{models.DEFAULT_MODEL})",
-                    "(default:4/--workers,sothat4framesareinflight)", "(default:2onaCPUwith2ormorethreads,else1)"):
+                    "(default:4/--workers)", "(default:2onaCPUwith2ormorethreads,else1)"):
         assert default in text
 
 

@@ -15,6 +15,7 @@ from mipstereo.cli import main
 from mipstereo.data import folder, synthetic
 from mipstereo.data.disparity_png import read_disparity_png
 from mipstereo.fusion import DEFAULT_FUSION, SequenceEstimator
+from mipstereo.fusion.workers import default_workers
 
 
 @pytest.fixture(scope="module")
@@ -28,13 +29,13 @@ def setup(tmp_path_factory):
     return ckpt, seq_dir
 
 
-@pytest.mark.parametrize("workers", ["1", "2"])
+@pytest.mark.parametrize("workers", [None, 1, 2])
 @pytest.mark.parametrize("mode", ["filter", "smoother"])
 def test_infer_writes_outputs_that_read_back(setup, tmp_path, mode, workers):
     ckpt, seq_dir = setup
     out = tmp_path / "out"
     code = main(["infer", str(seq_dir), "--model", str(ckpt), "--prior", "gyro", "--mode", mode,
-                 "--depth", "png", "--out", str(out), "--workers", workers])
+                 "--depth", "png", "--out", str(out), *([] if workers is None else ["--workers", str(workers)])])
     assert code == 0
     seq = folder.load(seq_dir)
     expected = SequenceEstimator(models.load(ckpt), prior="gyro", mode=mode, fusion=DEFAULT_FUSION).run(seq).disparity
@@ -54,7 +55,8 @@ def test_infer_writes_outputs_that_read_back(setup, tmp_path, mode, workers):
     assert video.shape[0] == len(seq) and video.shape[2] >= 2 * seq.size[1]
     record = json.loads((out / "run.json").read_text())
     assert record["frames_done"] == len(seq)
-    assert (record["config"]["workers"], record["config"]["batch_size"]) == (int(workers), 4 // int(workers))
+    workers = default_workers("cpu") if workers is None else workers  # left out: 2 with 2+ torch threads
+    assert (record["config"]["workers"], record["config"]["batch_size"]) == (workers, 4 // workers)
 
 
 def test_infer_refuses_non_empty_out_and_resumes(setup, tmp_path, capsys):

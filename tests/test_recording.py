@@ -96,7 +96,9 @@ def test_infer_rerun_recording_reads_back(setup, tmp_path, mode):
     assert sorted(p.name for p in rrd.parent.iterdir()) == ["out.rrd"]  # no temporary file left
     seq = folder.load(seq_dir)
     calib = seq.calib
-    expected = SequenceEstimator(models.load(ckpt), prior="gyro", mode=mode, fusion=DEFAULT_FUSION).run(seq)
+    config = json.loads((tmp_path / "out" / "run.json").read_text())["config"]  # the workers and batch infer ran
+    expected = SequenceEstimator(models.load(ckpt), prior="gyro", mode=mode, fusion=DEFAULT_FUSION,
+                                 workers=config["workers"], batch_size=config["batch_size"]).run(seq)
     chunks = _chunks(rrd)
     assert len(RrdReader(rrd).blueprints()) == 1  # the default layout: 3-D, left, disparity, gyro
 

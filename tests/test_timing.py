@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 
@@ -35,13 +36,18 @@ def test_stage_timer_adds_up_stages_timed_from_several_threads():
     timer = timing.StageTimer()
 
     def work() -> None:
-        for _ in range(200):
+        for _ in range(2000):
             with timer.stage("encoder"):
                 pass
 
-    threads = [threading.Thread(target=work) for _ in range(4)]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
-    assert timer.calls == {"encoder": 800}
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch threads often, so that an unlocked read-add-write loses updates
+    try:
+        threads = [threading.Thread(target=work) for _ in range(4)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+    finally:
+        sys.setswitchinterval(switch)
+    assert timer.calls == {"encoder": 8000}

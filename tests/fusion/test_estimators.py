@@ -8,6 +8,7 @@ truncated sequence (causality of ``filter``).
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -149,7 +150,7 @@ def test_iter_frames_with_workers_yields_in_order_and_leaves_no_thread_when_stop
     frames = est.iter_frames(seq)
     next(frames)
     frames.close()  # a consumer that stops early
-    assert not [t for t in threading.enumerate() if t.name.startswith("network-")]
+    assert not [t for t in threading.enumerate() if t.name.startswith("network_")]
 
 
 def test_fixed_lag_spans_filter_and_smoother(model64):
@@ -202,19 +203,49 @@ def test_streaming_estimator_equals_filter_mode(model64, prior):
         np.testing.assert_allclose(out, batch.disparity[i], rtol=0, atol=1e-8)
 
 
+class SlowDecoder(ToyStereo):
+    """ToyStereo whose decode sleeps a varying time, so that two workers finish frames out of order."""
+
+    def decode(self, latent, skips, multiscale=False):
+        time.sleep(0.02 * (float(latent.abs().sum()) * 1000 % 3))
+        return super().decode(latent, skips, multiscale)
+
+
 @pytest.mark.parametrize("workers", [1, 2])
 @pytest.mark.parametrize("prior", ["none", "gyro"])
-def test_push_async_equals_filter_mode(model64, prior, workers):
+def test_push_async_equals_filter_mode_in_frame_order(prior, workers):
+    torch.manual_seed(0)
+    model = SlowDecoder().double()
     seq = make_sequence()
-    batch = SequenceEstimator(model64, prior=prior, mode="filter").run(seq)
-    with StreamingEstimator(model64, prior=prior, workers=workers) as stream:
-        futures = [stream.push_async(seq.left[i], seq.right[i], seq.times[i], gyro)
-                   for i, gyro in enumerate(gyro_since_last(seq))]
-        out = np.stack([future.result() for future in futures])
+    batch = SequenceEstimator(model, prior=prior, mode="filter", keep_latents=True).run(seq)
+    delivered = []
+    with StreamingEstimator(model, prior=prior, workers=workers) as stream:
+        futures = []
+        for i, gyro in enumerate(gyro_since_last(seq)):
+            futures.append(stream.push_async(seq.left[i], seq.right[i], seq.times[i], gyro))
+            futures[-1].add_done_callback(lambda done: delivered.append(done.result().index))
+        frames = [future.result() for future in futures]
         stream.wait()
         assert stream.in_flight == 0
+    assert delivered == list(range(len(seq)))  # callbacks in frame order, although decodes finish out of order
+    assert [frame.index for frame in frames] == list(range(len(seq)))
+    np.testing.assert_allclose(np.stack([f.disparity for f in frames]), batch.disparity, rtol=0, atol=1e-8)
+    np.testing.assert_allclose([f.variance for f in frames], batch.variance, rtol=1e-10)  # per frame, not the last
+    np.testing.assert_allclose([f.noise_var for f in frames], batch.noise_var, rtol=1e-10)
+    assert not [t for t in threading.enumerate() if t.name.startswith(("network_", "fusion_"))]
+
+
+def test_push_async_copies_the_images(model64):
+    seq = make_sequence()
+    batch = SequenceEstimator(model64, prior="gyro", mode="filter").run(seq)
+    left, right = np.empty_like(seq.left[0]), np.empty_like(seq.right[0])  # one buffer, as a camera driver
+    with StreamingEstimator(model64, prior="gyro", workers=2) as stream:
+        futures = []
+        for i, gyro in enumerate(gyro_since_last(seq)):
+            left[:], right[:] = seq.left[i], seq.right[i]
+            futures.append(stream.push_async(left, right, seq.times[i], gyro))
+        out = np.stack([future.result().disparity for future in futures])
     np.testing.assert_allclose(out, batch.disparity, rtol=0, atol=1e-8)
-    assert not [t for t in threading.enumerate() if t.name.startswith(("network-", "fusion-"))]
 
 
 def test_push_and_push_async_mix_in_frame_order(model64):
@@ -227,8 +258,32 @@ def test_push_and_push_async_mix_in_frame_order(model64):
             out.append(stream.push(*args) if i % 3 == 2 else stream.push_async(*args))
         stream.wait()
         assert stream.variance > 0
-    out = [o if isinstance(o, np.ndarray) else o.result() for o in out]
+        out = [o if isinstance(o, np.ndarray) else o.result() for o in out]
+        assert [o.index for o in out if not isinstance(o, np.ndarray)] == [i for i in range(len(seq)) if i % 3 != 2]
+        stream.reset()  # after a reset the frames count from 0 again, and equal a fresh estimator's
+        again = [stream.push_async(seq.left[i], seq.right[i], seq.times[i], gyro).result()
+                 for i, gyro in enumerate(gyro_since_last(seq))]
+    out = [o if isinstance(o, np.ndarray) else o.disparity for o in out]
     np.testing.assert_allclose(np.stack(out), batch.disparity, rtol=0, atol=1e-8)
+    assert [f.index for f in again] == list(range(len(seq)))
+    np.testing.assert_allclose(np.stack([f.disparity for f in again]), batch.disparity, rtol=0, atol=1e-8)
+
+
+def test_workers_leave_new_threads_the_callers_torch_thread_count(model64):
+    seq = make_sequence()
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        SequenceEstimator(model64, prior="gyro", mode="smoother", workers=2).run(seq)
+        with StreamingEstimator(model64, prior="gyro", workers=2) as stream:
+            stream.push_async(seq.left[0], seq.right[0], seq.times[0], gyro_since_last(seq)[0]).result()
+        seen = []
+        thread = threading.Thread(target=lambda: seen.append(torch.get_num_threads()))
+        thread.start()
+        thread.join()
+        assert seen == [2] and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
 
 
 def test_push_async_errors(model64):
@@ -243,7 +298,8 @@ def test_push_async_errors(model64):
         bad = stream.push_async(seq.left[1], seq.right[1][:, :-8], seq.times[1], gyro[1])  # views differ in size
         with pytest.raises(RuntimeError, match="Sizes of tensors must match"):  # the network's error, from result()
             bad.result()
-        assert np.all(np.isfinite(stream.push_async(seq.left[2], seq.right[2], seq.times[2], gyro[2]).result()))
+        frame = stream.push_async(seq.left[2], seq.right[2], seq.times[2], gyro[2]).result()
+        assert frame.index == 2 and np.all(np.isfinite(frame.disparity))
 
 
 def test_float32_run_on_available_device(device):
@@ -307,7 +363,7 @@ def test_streaming_and_offline_causal_paths_agree(config, workers):
     with StreamingEstimator(net, "gyro", K=seq.calib.K, workers=workers, **config) as stream:
         push = stream.push if workers == 1 else stream.push_async  # 2 workers: the pipelined live path
         pushed = [push(seq.left[i], seq.right[i], seq.times[i], gyro) for i, gyro in enumerate(gyro_since_last(seq))]
-        pushed = [p if isinstance(p, np.ndarray) else p.result() for p in pushed]
+        pushed = [p if isinstance(p, np.ndarray) else p.result().disparity for p in pushed]
     np.testing.assert_allclose(one_pass.disparity, from_store.disparity, atol=1e-6, rtol=0)
     np.testing.assert_allclose(np.stack(pushed), from_store.disparity, atol=1e-6, rtol=0)
     np.testing.assert_allclose(one_pass.noise_var, from_store.noise_var, rtol=1e-9)

@@ -32,7 +32,7 @@ def test_jobs_run_on_worker_threads_with_their_share_of_torch_threads():
         with pool.threads():
             assert torch.get_num_threads() == 2
     assert torch.get_num_threads() == before  # the caller's own count is untouched
-    assert all(name.startswith("network-") and threads == 2 and not grad for name, threads, grad in results)
+    assert all(name.startswith("network_") and threads == 2 and not grad for name, threads, grad in results)
     with NetworkWorkers(1) as inline:
         name, threads, grad = inline.submit(where).result()
     assert name == threading.current_thread().name and threads == before and not grad
@@ -54,7 +54,7 @@ def test_closing_early_leaves_no_thread():
     results = pool.ordered((slow_square, x) for x in range(100))
     next(results)
     pool.close()
-    assert not [t for t in threading.enumerate() if t.name.startswith("network-") and t.is_alive()]
+    assert not [t for t in threading.enumerate() if t.name.startswith("network_") and t.is_alive()]
 
 
 @pytest.mark.parametrize("workers", [0, -1, 1.5, True, "2"])

@@ -11,10 +11,10 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     import torch
 
-def add_model_arguments(parser: argparse.ArgumentParser, batch_size_default: str = "4") -> None:
-    """--model, --checkpoint, --prior-file, --device, --batch-size. ``batch_size_default``: what the help
-    gives as --batch-size's default; anything but "4" leaves the option None when not given (the command
-    then chooses)."""
+def add_model_arguments(parser: argparse.ArgumentParser, batch_size: int | None = 4,
+                        batch_size_help: str = "%(default)s") -> None:
+    """--model, --checkpoint, --prior-file, --device, --batch-size (default ``batch_size``; None lets the
+    command choose, which ``batch_size_help`` then describes)."""
     from mipstereo.models.weights import DEFAULT_MODEL
 
     parser.add_argument("--model", default=DEFAULT_MODEL,
@@ -24,8 +24,8 @@ def add_model_arguments(parser: argparse.ArgumentParser, batch_size_default: str
     parser.add_argument("--prior-file", type=Path, default=None,
                         help="hyperparameters from `mipstereo fit-prior` (override the model's)")
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1, ... (default: cuda if available)")
-    parser.add_argument("--batch-size", type=int, default=4 if batch_size_default == "4" else None,
-                        help=f"frames per network batch (default: {batch_size_default})")
+    parser.add_argument("--batch-size", type=int, default=batch_size,
+                        help=f"frames per network batch (default: {batch_size_help})")
 
 
 def add_fusion_arguments(parser: argparse.ArgumentParser) -> None:

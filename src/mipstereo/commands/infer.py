@@ -19,7 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("source", metavar="SEQ",
                         help="a folder-format sequence, a KITTI drive, a EuRoC mav0, a ROS bag (.bag, .mcap, "
                              "ROS 2 folder; options as 'BAG?left=TOPIC&calib=DIR'), or synthetic:PRESET[:SEED...]")
-    add_model_arguments(parser, batch_size_default="4 / --workers, so that 4 frames are in flight")
+    add_model_arguments(parser, batch_size=None, batch_size_help="4 / --workers")
     parser.add_argument("--prior", default="gyro",
                         help="none, time, gyro, time*gyro, pose, pose-full (default: %(default)s)")
     parser.add_argument("--mode", default="filter", choices=["filter", "smoother", "fixed-lag", "dense"],
@@ -40,8 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the input frames")
     parser.add_argument("--workers", type=_workers, default=None,
                         help="network threads, each on a batch of frames, sharing the torch threads: the same "
-                             "output, more frames/s on a multi-core CPU (default: 2 on a CPU with 2 or more "
-                             "threads, else 1)")
+                             "output, more frames/s on a multi-core CPU; W workers at batch B read (2W - 1) B "
+                             "frames ahead (default: 2 on a CPU with 2 or more threads, else 1)")
     parser.add_argument("--kitti-depth", default=None, metavar="DIR", help="root of data_depth_annotated")
     parser.add_argument("--force", action="store_true", help="write into a non-empty --out")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
@@ -68,9 +68,10 @@ def run(args: argparse.Namespace) -> int:
     sources = resolve_sources([args.source], kitti_depth_root=args.kitti_depth)
     if len(sources) != 1:
         raise ValueError(f"{args.source} holds {len(sources)} sequences; infer takes one (pick a sub-folder)")
+    fusion = fusion_config(args, args.prior)  # a bad fusion option fails before the model is read
     model, gp_priors = load_model_and_priors(args)
     workers = args.workers if args.workers is not None else default_workers(next(model.parameters()).device)
-    config = InferConfig(prior=args.prior, mode=args.mode, lag=args.lag, **fusion_config(args, args.prior).as_dict(),
+    config = InferConfig(prior=args.prior, mode=args.mode, lag=args.lag, **fusion.as_dict(),
                          depth=args.depth,
                          previews=not args.no_previews, video=not args.no_video,
                          batch_size=args.batch_size if args.batch_size is not None else max(1, 4 // workers),

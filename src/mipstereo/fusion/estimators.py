@@ -6,10 +6,11 @@ one fusion engine (:mod:`mipstereo.fusion.engine`); priors are :class:`~mipstere
 objects.
 
 Modes: ``smoother`` (offline, exact posterior given the whole sequence, O(N)), ``filter`` (causal:
-frame t's output depends only on frames <= t and is produced before frame t+1 is read; memory
-independent of N), ``fixed-lag`` (frame t sees frames <= t + lag), ``dense`` (the O(N³)
-reference). ``pose-full`` is not Markovian, so it always takes the dense path (causal dense in
-``filter`` mode).
+frame t's output depends only on frames <= t; with one network worker a batch's outputs are produced
+before the next batch is read, with W workers at batch B after (2W - 1) B frames are read; memory
+independent of N),
+``fixed-lag`` (frame t sees frames <= t + lag), ``dense`` (the O(N³) reference). ``pose-full`` is
+not Markovian, so it always takes the dense path (causal dense in ``filter`` mode).
 """
 
 from __future__ import annotations
@@ -19,10 +20,12 @@ import copy
 import math
 import os
 import tempfile
+import threading
 from collections import deque
 from collections.abc import Iterator, Mapping
-from concurrent.futures import Future, ThreadPoolExecutor, wait
+from concurrent.futures import CancelledError, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -42,7 +45,7 @@ from mipstereo.fusion.engine import (
 )
 from mipstereo.fusion.parameters import FusionParameters
 from mipstereo.fusion.priors import PRIORS, GyroBuffer, PriorKind, frame_rotations, get_prior
-from mipstereo.fusion.workers import NetworkWorkers
+from mipstereo.fusion.workers import NetworkWorkers, checked_workers
 from mipstereo.models.protocol import crop_padding, pad_to_multiple
 from mipstereo.models.weights import trained_priors
 from mipstereo.timing import StageTimer
@@ -72,7 +75,8 @@ class FusionResult:
             without a prior. A frame whose variance stays high was trusted little.
         noise_var: the latent level's observation-noise variance used per frame [N]: constant for
             noise "fixed", inflated on frames the robust or learned model distrusts (a fault detector).
-        seconds: wall time per stage, keys ``encoder``, ``fusion``, ``decoder``.
+        seconds: per stage (keys ``encoder``, ``fusion``, ``decoder``), the summed time of its
+            calls; with several network workers the calls overlap, so the sum exceeds the wall time.
         prior, mode, config: what produced it.
         level_variance, level_noise_var: the same per fused level.
         latents, fused_latents: the encoder's codes and what the decoder read, [N, D], when the
@@ -208,8 +212,8 @@ class SequenceEstimator:
             it as one object instead.
         workers: threads that run the network on several batches at once, sharing the torch threads
             (:class:`mipstereo.fusion.workers.NetworkWorkers`; :func:`~mipstereo.fusion.workers.default_workers`
-            gives 2 on a multi-core CPU); the same outputs, more frames/s. Then ``seconds`` holds each
-            stage's time summed over the workers, and the stages overlap: their sum exceeds the wall time.
+            gives 2 on a multi-core CPU): the same outputs to float32 rounding, more frames/s. The
+            causal path then reads (2W - 1) x batch_size frames before its first result.
     """
 
     def __init__(self, model: torch.nn.Module, prior: str | PriorKind = "gyro", mode: str = "smoother",
@@ -225,9 +229,7 @@ class SequenceEstimator:
             raise ValueError(f"mode 'fixed-lag' needs lag >= 0 frames, got {lag!r}")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        if isinstance(workers, bool) or int(workers) != workers or workers < 1:
-            raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
-        self.workers = int(workers)
+        self.workers = checked_workers(workers)
         self.config = fusion if fusion is not None else FusionConfig(levels, compensate, noise)
         if self.kind.fuses and not self.kind.markovian and (self.config.compensate != "none"
                                                              or self.config.noise == "robust"):
@@ -244,6 +246,8 @@ class SequenceEstimator:
                                  f"{', '.join(flat)} has no declared stride (fusion_levels)")
         self.batch_size = int(batch_size)
         self.device = torch.device(device) if device is not None else next(model.parameters()).device
+        if self.device.type == "cuda" and self.device.index is None:  # a worker thread's current device may differ
+            self.device = torch.device("cuda", torch.cuda.current_device())
         self.model.to(self.device)
         self.parameters = self._fusion_parameters(gp_prior) if self.kind.fuses else None
         self.autocast = autocast
@@ -345,11 +349,12 @@ class SequenceEstimator:
 
     @torch.no_grad()
     def iter_frames(self, seq: Sequence, clock: StageTimer | None = None) -> Iterator[StreamedFrame]:
-        """Causal modes only: yield each frame's result as soon as it is estimated, in frame order.
+        """Causal modes only: yield each frame's result, in frame order, as its batch is decoded.
 
         One pass: encode a batch of frames, fuse each causally, decode; memory independent of N. With
-        ``workers`` > 1 the workers encode the next batches and decode the last ones while this thread
-        fuses (fusion is sequential), at most ``workers`` batches in each stage.
+        W = ``workers`` > 1 the workers encode the next batches and decode the last ones while this
+        thread fuses (fusion is sequential): a batch is yielded once W - 1 more batches are fused, so
+        (2W - 1) x batch_size frames are read before the first result.
         """
         if not self.is_causal:
             raise ValueError(f"mode {self.mode!r} needs the whole sequence; iter_frames is for mode 'filter'")
@@ -363,13 +368,13 @@ class SequenceEstimator:
         batches = iter(self._batches(len(seq)))
         with _eval_mode(self.model), NetworkWorkers(self.workers) as workers:
             encoding: deque = deque()  # ((start, stop), future of (latent, skips, pad))
-            decoding: deque = deque()  # (start, latent, fused latent, variance, noise var, future of disparity)
+            decoding: deque[_Decoding] = deque()
 
             def encode_next() -> None:
                 batch = next(batches, None)
                 if batch is not None:
-                    encoding.append((batch, workers.submit(self._timed, clock, "encoder", self._encode,
-                                                           *self._pairs(seq, *batch))))
+                    encoding.append((batch, workers.submit(self._timed, clock, "encoder", self._encode_frames,
+                                                           seq, *batch)))
 
             for _ in range(workers.workers):
                 encode_next()
@@ -392,29 +397,32 @@ class SequenceEstimator:
                             for k, name in enumerate(self.levels):
                                 (fused_latent if k == 0 else fused_skips[name])[j] = out[name]
                             variance[j], noise_var[j] = fuse.variance, fuse.noise_var
-                decoding.append((start, latent, fused_latent, variance, noise_var,
-                                 workers.submit(self._timed, clock, "decoder", self._decode, fused_latent,
-                                                fused_skips, pad)))
+                decoding.append(_Decoding(start, latent, fused_latent, variance, noise_var,
+                                          workers.submit(self._timed, clock, "decoder", self._decode, fused_latent,
+                                                         fused_skips, pad)))
                 if len(decoding) >= workers.workers:  # the oldest batch's frames, before more work is queued
-                    yield from self._streamed(*decoding.popleft())
+                    yield from self._streamed(decoding.popleft())
                 encode_next()
             while decoding:
-                yield from self._streamed(*decoding.popleft())
+                yield from self._streamed(decoding.popleft())
 
     @staticmethod
     def _timed(clock: StageTimer, stage: str, job, *args):
         with clock.stage(stage):
             return job(*args)
 
-    def _streamed(self, start: int, latent: torch.Tensor, fused_latent: torch.Tensor, variance: list[float],
-                  noise_var: list[float], decoded) -> Iterator[StreamedFrame]:
-        disparity = decoded.result()
+    def _streamed(self, batch: _Decoding) -> Iterator[StreamedFrame]:
+        disparity = batch.disparity.result()
         keep = self.keep_latents
         for j in range(len(disparity)):
-            yield StreamedFrame(start + j, disparity[j], variance[j],
-                                latent[j].reshape(-1).cpu().numpy() if keep else None,
-                                fused_latent[j].reshape(-1).cpu().numpy() if keep else None,
-                                noise_var[j])
+            yield StreamedFrame(batch.start + j, disparity[j], batch.variance[j],
+                                batch.latent[j].reshape(-1).cpu().numpy() if keep else None,
+                                batch.fused_latent[j].reshape(-1).cpu().numpy() if keep else None,
+                                batch.noise_var[j])
+
+    def _encode_frames(self, seq: Sequence, start: int, stop: int):
+        """Frames start..stop-1 of ``seq``, read and encoded (:meth:`_encode`)."""
+        return self._encode(*self._pairs(seq, start, stop))
 
     def _run_streaming(self, seq: Sequence, progress: bool) -> FusionResult:
         n = len(seq)
@@ -446,9 +454,8 @@ class SequenceEstimator:
         clock = _timer(self.device)
         encoded = None
         batches = list(self._batches(n))
-        jobs = ((self._encode, *self._pairs(seq, start, stop)) for start, stop in batches)
-        # the stage's wall time (the workers' batches overlap), reading the frames and storing the codes included
-        with _eval_mode(self.model), NetworkWorkers(self.workers) as workers, clock.stage("encoder"):
+        jobs = ((self._timed, clock, "encoder", self._encode_frames, seq, start, stop) for start, stop in batches)
+        with _eval_mode(self.model), NetworkWorkers(self.workers) as workers:
             for (start, stop), (latent, skips, pad) in tqdm(zip(batches, workers.ordered(jobs), strict=True),
                                                             total=len(batches), desc="encode", unit="batch",
                                                             disable=not progress, leave=False):
@@ -477,18 +484,18 @@ class SequenceEstimator:
         fused_latent = posteriors[self.levels[0]].mean.reshape(n, -1) if posteriors else y
         disparity = np.empty((n, *seq.size), dtype=self._numpy_dtype)
 
-        def inputs(start: int, stop: int) -> tuple:
+        def decode(start: int, stop: int) -> np.ndarray:
             latent = fused_latent[start:stop].to(self.device).view(stop - start, *encoded.latent_shape)
             skips = _to_device(_stack_skips([encoded.store.get_skips(i) for i in range(start, stop)]), self.device)
             if len(self.levels) > 1:
                 skips = {**skips, **{name: posteriors[name].mean[start:stop].to(self.device)
                                      for name in self.levels[1:]}}
-            return self._decode, latent, skips, encoded.pad
+            return self._decode(latent, skips, encoded.pad)
 
         batches = list(self._batches(n))
-        with _eval_mode(self.model), NetworkWorkers(self.workers) as workers, clock.stage("decoder"):
-            for (start, stop), decoded in tqdm(zip(batches, workers.ordered(inputs(*b) for b in batches),
-                                                   strict=True), total=len(batches),
+        jobs = ((self._timed, clock, "decoder", decode, start, stop) for start, stop in batches)
+        with _eval_mode(self.model), NetworkWorkers(self.workers) as workers:
+            for (start, stop), decoded in tqdm(zip(batches, workers.ordered(jobs), strict=True), total=len(batches),
                                                desc=f"{self.prior}/{self.mode}", unit="batch",
                                                disable=not progress, leave=False):
                 disparity[start:stop] = decoded
@@ -551,6 +558,17 @@ class StreamedFrame:
     latent: np.ndarray | None  # [D] encoder output, when keep_latents
     fused_latent: np.ndarray | None  # [D] what the decoder read, when keep_latents
     noise_var: float = 0.0  # the latent level's noise variance used for this frame
+
+
+class _Decoding(NamedTuple):
+    """A batch of the causal path between fusion and its decoded disparity."""
+
+    start: int  # its first frame
+    latent: torch.Tensor  # the encoder's codes [B, ...]
+    fused_latent: torch.Tensor  # what the decoder reads [B, ...]
+    variance: list[float]  # per frame, the latent level's posterior variance
+    noise_var: list[float]  # per frame, its noise variance
+    disparity: Future  # of [B, H, W] px
 
 
 @dataclass
@@ -651,10 +669,11 @@ class StreamingEstimator:
     with the number of frames. Priors: those whose :attr:`PriorKind.streaming` is true (``none``,
     ``time``, ``gyro``, ``time*gyro``); any levels, compensation and noise model.
 
-    ``push`` waits for the frame's disparity. ``push_async`` returns at once with a future of it: with
-    ``workers`` = 2 on a multi-core CPU, frame t + 1 is encoded while frame t is decoded, so a camera
-    can deliver more frames per second (the same outputs; see :mod:`mipstereo.fusion.workers`). Close
-    the estimator (or use it as a context manager) to stop its threads.
+    ``push`` waits for the frame's disparity. ``push_async`` returns at once with a future of the
+    frame's :class:`StreamedFrame` (disparity, posterior and noise variance): with ``workers`` = 2 on a
+    multi-core CPU, frame t + 1 is encoded while frame t is decoded, so a camera can deliver more
+    frames per second (the same outputs to float32 rounding; see :mod:`mipstereo.fusion.workers`).
+    Close the estimator (or use it as a context manager) to stop its threads.
 
     Example::
 
@@ -662,8 +681,10 @@ class StreamingEstimator:
         for left, right, t, (t_gyro, omega) in camera:   # uint8 [H, W, 3], s, gyro samples since last
             disparity = est.push(left, right, t, (t_gyro, omega))   # [H, W] px
 
-        with StreamingEstimator(model, prior="gyro", workers=2) as est:   # a camera callback
-            est.push_async(left, right, t, (t_gyro, omega)).add_done_callback(publish)
+        with StreamingEstimator(model, prior="gyro", workers=2) as est:   # in a camera callback:
+            if est.in_flight < 4:   # else drop the frame: the camera is faster than the estimator
+                est.push_async(left, right, t, (t_gyro, omega)).add_done_callback(
+                    lambda done: publish(done.result().disparity))   # in frame order, on a network thread
     """
 
     def __init__(self, model: torch.nn.Module, prior: str = "gyro", gp_prior: gp.GPPrior | dict | None = None,
@@ -699,6 +720,8 @@ class StreamingEstimator:
         """Forget all frames pushed so far (e.g. after a cut in the video); waits for frames in flight."""
         self.wait()
         self._fusion = _CausalFusion(self._estimator, self._K) if self.kind.fuses else None
+        self._frames = 0  # pushed since the last reset
+        self._delivery = _OrderedDelivery()
         self._t0: float | None = None
         self._t_prev: float | None = None
         self._s = 0.0  # cumulative rotation distance (eq. gyrokernel) up to the previous frame
@@ -721,26 +744,31 @@ class StreamingEstimator:
             return est._decode(latent, skips, pad)[0]
 
     def push_async(self, left: np.ndarray, right: np.ndarray, timestamp: float,
-                   gyro_since_last: tuple[np.ndarray, np.ndarray] | None = None) -> Future[np.ndarray]:
-        """As :meth:`push`, without waiting: a future of the disparity [H, W] px. Push from one thread.
+                   gyro_since_last: tuple[np.ndarray, np.ndarray] | None = None) -> Future[StreamedFrame]:
+        """As :meth:`push`, without waiting: a future of the frame's :class:`StreamedFrame` (``index``:
+        frames pushed before it since the last reset; ``disparity`` [H, W] px; ``variance``,
+        ``noise_var``: the latent level's, as :attr:`variance` after :meth:`push`). Push from one thread.
 
-        The network runs on the estimator's ``workers``, the fusion in frame order on a thread of its
-        own; the model is put in eval mode. A bad timestamp or a missing gyro raises here, at once; a
-        failure in the network or the fusion is raised by the future's ``result()``.
+        The images are copied, so a camera may reuse its buffers. The network runs on the estimator's
+        ``workers`` (with one, the encoder runs before this returns), the fusion in frame order on a
+        thread of its own; the model is put in eval mode. The futures complete in frame order, their
+        callbacks on a network thread (keep them short). A bad timestamp or a missing gyro raises here,
+        at once; a failure in the network or the fusion is raised by that frame's ``result()``.
         """
         x, rotation = self._advance(timestamp, gyro_since_last)
         est = self._estimator
         if self._workers is None:
             self._workers = NetworkWorkers(est.workers)
             # one thread, so frames are fused in the order pushed; with a worker's torch threads
-            self._fusion_thread = ThreadPoolExecutor(1, thread_name_prefix=f"fusion-{os.getpid()}",
+            self._fusion_thread = ThreadPoolExecutor(1, thread_name_prefix="fusion",
                                                      initializer=torch.set_num_threads,
                                                      initargs=(self._workers.threads_per_worker,))
         est.model.eval()
-        encoded = self._workers.submit(est._encode, np.asarray(left)[None], np.asarray(right)[None])
-        result: Future[np.ndarray] = Future()
+        delivery = self._delivery.ticket(Future())
+        encoded = self._workers.submit(est._encode, np.array(left)[None], np.array(right)[None])
+        self._fusion_thread.submit(self._fuse_and_decode, self._frames - 1, encoded, x, rotation, delivery)
+        result = delivery.future
         self._in_flight = {f for f in self._in_flight if not f.done()} | {result}
-        self._fusion_thread.submit(self._fuse_and_decode, encoded, x, rotation, result)
         return result
 
     @property
@@ -758,7 +786,7 @@ class StreamingEstimator:
         self.wait()
         if self._fusion_thread is not None:
             self._fusion_thread.shutdown(wait=True)
-            self._workers.close()
+            self._workers.close()  # also gives new threads the caller's torch thread count again
         self._workers = self._fusion_thread = None
 
     def __enter__(self) -> StreamingEstimator:
@@ -787,6 +815,7 @@ class StreamingEstimator:
             step, rotation = self._gyro.step(self._t_prev, t)
             self._s += step
         self._t_prev = t
+        self._frames += 1
         return (self.kind.stream_input(t - self._t0, self._s) if self.kind.fuses else None), rotation
 
     def _fuse(self, latent: torch.Tensor, skips: dict, x, rotation) -> tuple[torch.Tensor, dict]:
@@ -801,21 +830,59 @@ class StreamingEstimator:
         return out[est.levels[0]][None], skips
 
     @torch.no_grad()
-    def _fuse_and_decode(self, encoded: Future, x, rotation, result: Future) -> None:
-        """On the fusion thread: wait for the frame's codes, fuse them, hand the decode to a worker."""
+    def _fuse_and_decode(self, index: int, encoded: Future, x, rotation, delivery: _Ticket) -> None:
+        """On the fusion thread: wait for frame ``index``'s codes, fuse them, hand the decode to a
+        worker; its result is delivered once every earlier ticket's is."""
         try:
             latent, skips, pad = encoded.result()
             latent, skips = self._fuse(latent, skips, x, rotation)
-        except BaseException as error:
-            result.set_exception(error)
+            fusion = self._fusion
+            variance, noise_var = (0.0, 0.0) if fusion is None else (fusion.variance, fusion.noise_var)
+            decoded = self._workers.submit(self._estimator._decode, latent, skips, pad)
+        except BaseException as error:  # delivered to the frame's future
+            self._delivery.put(delivery, error=error)
             return
-        decoded = self._workers.submit(self._estimator._decode, latent, skips, pad)
 
         def deliver(done: Future) -> None:
-            error = done.exception()
-            if error is not None:
-                result.set_exception(error)
+            if done.cancelled():
+                self._delivery.put(delivery, error=CancelledError())
+            elif done.exception() is not None:
+                self._delivery.put(delivery, error=done.exception())
             else:
-                result.set_result(done.result()[0])
+                frame = StreamedFrame(index, done.result()[0], variance, None, None, noise_var)
+                self._delivery.put(delivery, value=frame)
 
         decoded.add_done_callback(deliver)
+
+
+class _Ticket(NamedTuple):
+    number: int  # its place in the delivery order
+    future: Future
+
+
+class _OrderedDelivery:
+    """Completes futures in the order their tickets were drawn, whatever order their results arrive in."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._drawn = 0
+        self._next = 0
+        self._ready: dict[int, tuple[Future, object, BaseException | None]] = {}
+
+    def ticket(self, future: Future) -> _Ticket:
+        with self._lock:
+            self._drawn += 1
+            return _Ticket(self._drawn - 1, future)
+
+    def put(self, ticket: _Ticket, value: object = None, error: BaseException | None = None) -> None:
+        with self._lock:
+            self._ready[ticket.number] = (ticket.future, value, error)
+            due = []
+            while self._next in self._ready:
+                due.append(self._ready.pop(self._next))
+                self._next += 1
+        for future, value, error in due:  # outside the lock: the callbacks may take a while
+            if error is not None:
+                future.set_exception(error)
+            else:
+                future.set_result(value)

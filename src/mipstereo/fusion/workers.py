@@ -12,7 +12,7 @@ exactly as without workers.
 from __future__ import annotations
 
 import contextlib
-import os
+import numbers
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -20,9 +20,16 @@ from typing import Any, TypeVar
 
 import torch
 
-__all__ = ["NetworkWorkers", "default_workers"]
+__all__ = ["NetworkWorkers", "checked_workers", "default_workers"]
 
 T = TypeVar("T")
+
+
+def checked_workers(value: object, what: str = "workers") -> int:
+    """``value`` as a count of threads, or a ValueError that names ``what`` and the value."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+        raise ValueError(f"{what} must be an integer >= 1, got {value!r}")
+    return int(value)
 
 
 def default_workers(device: torch.device | str) -> int:
@@ -40,14 +47,13 @@ class NetworkWorkers:
     """
 
     def __init__(self, workers: int, threads: int | None = None):
-        if isinstance(workers, bool) or int(workers) != workers or workers < 1:
-            raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
-        self.workers = int(workers)
-        threads = torch.get_num_threads() if threads is None else int(threads)
+        self.workers = checked_workers(workers)
+        self._caller_threads = torch.get_num_threads()
+        threads = self._caller_threads if threads is None else checked_workers(threads, "threads")
         self.threads_per_worker = max(1, threads // self.workers)
         self._pool = None
         if self.workers > 1:
-            self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix=f"network-{os.getpid()}",
+            self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="network",
                                             initializer=torch.set_num_threads,
                                             initargs=(self.threads_per_worker,))
 
@@ -78,8 +84,8 @@ class NetworkWorkers:
 
     @contextlib.contextmanager
     def threads(self) -> Iterator[None]:
-        """The caller's thread runs the block with a worker's torch threads (not more threads than cores
-        while the workers run); its own count is restored after."""
+        """The caller's thread runs the block with a worker's torch threads (with W workers busy, W + 1
+        such threads share the cores, not W + 1 times the caller's count); its own count is restored after."""
         before = torch.get_num_threads()
         torch.set_num_threads(self.threads_per_worker if self._pool is not None else before)
         try:
@@ -88,9 +94,13 @@ class NetworkWorkers:
             torch.set_num_threads(before)
 
     def close(self) -> None:
+        """Cancel the jobs not started, wait for the running ones, and give threads started later the
+        caller's torch thread count again (a worker's ``set_num_threads`` also sets the count that new
+        threads start with)."""
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+            torch.set_num_threads(self._caller_threads)
 
     def __enter__(self) -> NetworkWorkers:
         return self
