@@ -395,3 +395,25 @@ def test_unknown_level_and_learned_noise_without_heads_are_clear_errors():
         seq = make_sequence(n=4, size=(64, 128))
         SequenceEstimator(net, "time", compensate="rotation").run(
             Sequence(seq.left, seq.right, seq.times, seq.calib, name="bare"))
+
+
+class FailingOnThirdBatch(ToyStereo):
+    """ToyStereo whose encoder fails on a batch that holds a white left view."""
+
+    def encode(self, left, right):
+        if bool((left.flatten(1).amin(dim=1) == 1).any()):
+            raise RuntimeError("unreadable frame")
+        return super().encode(left, right)
+
+
+@pytest.mark.parametrize("mode", ["filter", "smoother"])
+def test_a_failing_batch_with_workers_raises_and_leaves_no_thread(mode):
+    torch.manual_seed(0)
+    model = FailingOnThirdBatch().double().train()
+    seq = make_sequence()
+    seq.left = np.asarray(seq.left).copy()
+    seq.left[4:] = 255  # the third batch of 2 fails, while the workers run others
+    with pytest.raises(RuntimeError, match="unreadable frame"):
+        SequenceEstimator(model, prior="gyro", mode=mode, batch_size=2, workers=2).run(seq)
+    assert model.training  # the caller's mode is restored
+    assert not [t for t in threading.enumerate() if t.name.startswith("network_")]
