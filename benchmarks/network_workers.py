@@ -9,6 +9,13 @@ every configuration returns the first one's disparities (to float32 rounding).
 
     PYTHONPATH=src python benchmarks/network_workers.py --threads 2 --configs 1x4,2x1,2x2,2x4
 
+A second table times the live camera's API, ``StreamingEstimator`` with the default fusion, on the
+same frames: ``push`` (one frame at a time, waiting for each) against ``push_async`` with 2 workers
+(frames/s until the last frame's disparity is back; the same outputs, checked). A third paces the
+frames as a camera at ``--camera-hz`` would deliver them, drops those the estimator cannot take (as a
+live system must), and gives the frames dropped and each taken frame's latency, from its arrival to
+its disparity.
+
 Target (issue 12): >= 30 frames/s at 256x512 on the 2-core CPU.
 """
 
@@ -53,6 +60,7 @@ def main() -> None:
                         help="WORKERSxBATCH, comma-separated; the first is the reference (default: %(default)s)")
     parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds (default: %(default)s)")
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--camera-hz", type=float, default=30.0, help="the paced camera's rate (default: %(default)s)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     seq = synthetic.render("handheld", args.frames, size=parse_size(args.size), seed=0)
@@ -83,6 +91,7 @@ def main() -> None:
         print(row([f"{config[0]}x{config[1]}", str((2 * config[0] - 1) * config[1]), f"{statistics.median(rates):.1f}",
                    f"{max(rates):.1f}", f"{ratio:.2f}"]), flush=True)
     live_table(model, seq, args.rounds, args.threads)
+    camera_table(model, seq, args.rounds, args.camera_hz)
 
 
 def gyro_since_last(seq: Sequence) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -120,6 +129,54 @@ def live_table(model, seq: Sequence, rounds: int, threads: int) -> None:
         ratio = statistics.median(r / f for r, f in zip(rates, fps[1], strict=True))
         name = "push" if workers == 1 else f"push_async, {workers} workers"
         print(row([name, f"{statistics.median(rates):.1f}", f"{max(rates):.1f}", f"{ratio:.2f}"]), flush=True)
+
+
+def camera_run(model, seq: Sequence, workers: int, hz: float) -> tuple[np.ndarray, int]:
+    """A camera delivers frame i at i / hz and drops what the estimator cannot take: ``push`` (1 worker)
+    takes the newest frame each time it is free, ``push_async`` (more) takes a frame while fewer than
+    ``workers`` are in flight. Returns the seconds from arrival to disparity of the frames taken, and
+    how many were dropped."""
+    n = len(seq)
+    done = np.full(n, np.nan)  # nan: dropped
+    with StreamingEstimator(model, "gyro", K=seq.calib.K, workers=workers, **DEFAULT_FUSION.as_dict()) as live:
+        arrival = time.perf_counter() + 0.05 + np.arange(n) / hz
+        i, last = 0, -np.inf  # the next frame to look at; the time of the last frame taken
+        while i < n:
+            time.sleep(max(0.0, arrival[i] - time.perf_counter()))
+            i = max(i, int(np.searchsorted(arrival, time.perf_counter(), side="right")) - 1)  # the newest arrived
+            if workers > 1 and live.in_flight > workers:
+                i += 1  # dropped
+                continue
+            since = (seq.gyro.t > last) & (seq.gyro.t <= seq.times[i])  # the gyro samples since the last frame taken
+            args = (seq.left[i], seq.right[i], seq.times[i], (seq.gyro.t[since], seq.gyro.omega[since]))
+            last = seq.times[i]
+            if workers == 1:
+                live.push(*args)
+                done[i] = time.perf_counter()
+            else:
+                done[i] = np.inf  # taken; its time is set when it is back
+                live.push_async(*args).add_done_callback(lambda _, i=i: done.__setitem__(i, time.perf_counter()))
+            i += 1
+        live.wait()
+    taken = ~np.isnan(done)
+    return (done - arrival)[taken], int(n - taken.sum())
+
+
+def camera_table(model, seq: Sequence, rounds: int, hz: float) -> None:
+    runs: dict[int, list[tuple[np.ndarray, int]]] = {1: [], 2: []}
+    for _ in range(rounds):
+        for workers in runs:
+            runs[workers].append(camera_run(model, seq, workers, hz))
+    print(f"\n# camera at {hz:g} Hz, dropping the frames the estimator cannot take: {len(seq)} frames, "
+          f"{rounds} rounds (medians over the rounds)")
+    print("| code | commit | API | frames dropped | latency ms, median | 95th percentile |\n"
+          "|---|---|---|---:|---:|---:|")
+    for workers, results in runs.items():
+        dropped = statistics.median(d for _, d in results)
+        median, p95 = (statistics.median(float(f(lat)) * 1000 for lat, _ in results)
+                       for f in (np.median, lambda r: np.percentile(r, 95)))
+        name = "push" if workers == 1 else f"push_async, {workers} workers, at most {workers + 1} in flight"
+        print(row([name, f"{dropped:g}", f"{median:.0f}", f"{p95:.0f}"]), flush=True)
 
 
 if __name__ == "__main__":

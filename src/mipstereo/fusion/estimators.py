@@ -671,8 +671,9 @@ class StreamingEstimator:
 
     ``push`` waits for the frame's disparity. ``push_async`` returns at once with a future of the
     frame's :class:`StreamedFrame` (disparity, posterior and noise variance): with ``workers`` = 2 on a
-    multi-core CPU, frame t + 1 is encoded while frame t is decoded, so a camera can deliver more
-    frames per second (the same outputs to float32 rounding; see :mod:`mipstereo.fusion.workers`).
+    multi-core CPU, frame t + 1 is encoded while frame t is decoded, so the estimator takes more
+    frames per second, each a little later (on a 2-core CPU half the frames dropped at 36 Hz, ~20 ms
+    more latency: ``benchmarks/network_workers.py``); the same outputs to float32 rounding.
     Close the estimator (or use it as a context manager) to stop its threads.
 
     Example::
