@@ -235,6 +235,73 @@ def test_push_async_equals_filter_mode_in_frame_order(prior, workers):
     assert not [t for t in threading.enumerate() if t.name.startswith(("network_", "fusion_"))]
 
 
+class DecodeDelays(ToyStereo):
+    """ToyStereo whose decode of frame k (counted in call order) sleeps delays[k] s."""
+
+    def __init__(self, delays):
+        super().__init__()
+        self.delays, self.calls = list(delays), 0
+
+    def decode(self, latent, skips, multiscale=False):
+        k, self.calls = self.calls, self.calls + 1
+        time.sleep(self.delays[k] if k < len(self.delays) else 0.0)
+        return super().decode(latent, skips, multiscale)
+
+
+def test_push_async_callbacks_stay_in_frame_order_when_one_is_slow():
+    """Frame 1 is ready first, frame 0 next, and frame 2 while frame 0's (slow) callback still runs."""
+    torch.manual_seed(0)
+    model = DecodeDelays([0.3, 0.0, 0.4, 0.0]).double()
+    seq = make_sequence(n=4)
+    order = []
+
+    def slow(done):
+        time.sleep(0.5 if done.result().index == 0 else 0.0)
+        order.append(done.result().index)
+
+    with StreamingEstimator(model, prior="gyro", workers=2) as stream:
+        for i, gyro in enumerate(gyro_since_last(seq)):
+            stream.push_async(seq.left[i], seq.right[i], seq.times[i], gyro).add_done_callback(slow)
+        stream.wait()
+    time.sleep(0.1)  # the last callbacks run just after the futures are done
+    assert order == [0, 1, 2, 3]
+
+
+def test_push_async_failures_do_not_hold_up_later_frames(model64, monkeypatch):
+    seq = make_sequence()
+    gyro = gyro_since_last(seq)
+    with StreamingEstimator(model64, prior="gyro", workers=2) as stream:
+        first = stream.push_async(seq.left[0], seq.right[0], seq.times[0], gyro[0])
+        assert not first.cancel()  # running from the start: every future gets its result
+        with pytest.raises(ValueError):  # a ragged image fails at once, before the frame counts
+            stream.push_async([[1, 2], [3]], seq.right[1], seq.times[1], gyro[1])
+        fuse = stream._fuse
+
+        def failing_fuse(latent, skips, x, rotation):
+            failing_fuse.calls += 1
+            if failing_fuse.calls == 1:  # the frame pushed next
+                raise FloatingPointError("fusion failed")
+            return fuse(latent, skips, x, rotation)
+
+        first.result(timeout=10)
+        failing_fuse.calls = 0
+        monkeypatch.setattr(stream, "_fuse", failing_fuse)
+        bad = stream.push_async(seq.left[1], seq.right[1], seq.times[1], gyro[1])
+        def refuse(*args):
+            raise RuntimeError("cannot schedule new futures after shutdown")
+
+        stream._fusion_thread.submit = refuse  # as at interpreter shutdown
+        with pytest.raises(RuntimeError, match="cannot schedule"):  # raised here, and its ticket is filled
+            stream.push_async(seq.left[2], seq.right[2], seq.times[2], gyro[2])
+        del stream._fusion_thread.submit
+        last = stream.push_async(seq.left[3], seq.right[3], seq.times[3], gyro[3])
+        with pytest.raises(FloatingPointError, match="fusion failed"):
+            bad.result(timeout=10)
+        assert first.result(timeout=10).index == 0 and last.result(timeout=10).index == 3
+        stream.wait()
+        assert stream.in_flight == 0
+
+
 def test_push_async_copies_the_images(model64):
     seq = make_sequence()
     batch = SequenceEstimator(model64, prior="gyro", mode="filter").run(seq)

@@ -45,7 +45,7 @@ from mipstereo.fusion.engine import (
 )
 from mipstereo.fusion.parameters import FusionParameters
 from mipstereo.fusion.priors import PRIORS, GyroBuffer, PriorKind, frame_rotations, get_prior
-from mipstereo.fusion.workers import NetworkWorkers, checked_workers
+from mipstereo.fusion.workers import NetworkWorkers, checked_workers, set_thread_count
 from mipstereo.models.protocol import crop_padding, pad_to_multiple
 from mipstereo.models.weights import trained_priors
 from mipstereo.timing import StageTimer
@@ -683,7 +683,7 @@ class StreamingEstimator:
             disparity = est.push(left, right, t, (t_gyro, omega))   # [H, W] px
 
         with StreamingEstimator(model, prior="gyro", workers=2) as est:   # in a camera callback:
-            if est.in_flight < 4:   # else drop the frame: the camera is faster than the estimator
+            if est.in_flight <= 2:   # else drop the frame: the camera is faster than the estimator
                 est.push_async(left, right, t, (t_gyro, omega)).add_done_callback(
                     lambda done: publish(done.result().disparity))   # in frame order, on a network thread
     """
@@ -756,18 +756,22 @@ class StreamingEstimator:
         callbacks on a network thread (keep them short). A bad timestamp or a missing gyro raises here,
         at once; a failure in the network or the fusion is raised by that frame's ``result()``.
         """
+        left, right = np.array(left)[None], np.array(right)[None]  # copies; a bad array fails before any state changes
         x, rotation = self._advance(timestamp, gyro_since_last)
         est = self._estimator
         if self._workers is None:
             self._workers = NetworkWorkers(est.workers)
             # one thread, so frames are fused in the order pushed; with a worker's torch threads
-            self._fusion_thread = ThreadPoolExecutor(1, thread_name_prefix="fusion",
-                                                     initializer=torch.set_num_threads,
+            self._fusion_thread = ThreadPoolExecutor(1, thread_name_prefix="fusion", initializer=set_thread_count,
                                                      initargs=(self._workers.threads_per_worker,))
         est.model.eval()
         delivery = self._delivery.ticket(Future())
-        encoded = self._workers.submit(est._encode, np.array(left)[None], np.array(right)[None])
-        self._fusion_thread.submit(self._fuse_and_decode, self._frames - 1, encoded, x, rotation, delivery)
+        try:
+            encoded = self._workers.submit(est._encode, left, right)
+            self._fusion_thread.submit(self._fuse_and_decode, self._frames - 1, encoded, x, rotation, delivery)
+        except BaseException as error:  # the ticket is filled, so the later frames are not held up
+            self._delivery.put(delivery, error=error)
+            raise
         result = delivery.future
         self._in_flight = {f for f in self._in_flight if not f.done()} | {result}
         return result
@@ -869,21 +873,37 @@ class _OrderedDelivery:
         self._drawn = 0
         self._next = 0
         self._ready: dict[int, tuple[Future, object, BaseException | None]] = {}
+        self._delivering = False  # one thread at a time completes futures, so callbacks run in order
 
     def ticket(self, future: Future) -> _Ticket:
+        future.set_running_or_notify_cancel()  # a caller's cancel() now returns False: every ticket is filled
         with self._lock:
             self._drawn += 1
             return _Ticket(self._drawn - 1, future)
 
     def put(self, ticket: _Ticket, value: object = None, error: BaseException | None = None) -> None:
+        """Fill ``ticket``; complete, in this thread, every future that is now due (unless another thread
+        is completing them: it takes this one too)."""
         with self._lock:
             self._ready[ticket.number] = (ticket.future, value, error)
-            due = []
-            while self._next in self._ready:
-                due.append(self._ready.pop(self._next))
+            if self._delivering:
+                return
+            self._delivering = True
+        raised = None
+        while True:
+            with self._lock:
+                item = self._ready.pop(self._next, None)
+                if item is None:
+                    self._delivering = False
+                    break
                 self._next += 1
-        for future, value, error in due:  # outside the lock: the callbacks may take a while
-            if error is not None:
-                future.set_exception(error)
-            else:
-                future.set_result(value)
+            future, value, error = item
+            try:  # outside the lock: the callbacks may take a while
+                if error is not None:
+                    future.set_exception(error)
+                else:
+                    future.set_result(value)
+            except BaseException as callback_error:  # a callback's SystemExit: the later frames still come
+                raised = raised or callback_error
+        if raised is not None:
+            raise raised

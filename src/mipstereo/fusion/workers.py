@@ -20,7 +20,7 @@ from typing import Any, TypeVar
 
 import torch
 
-__all__ = ["NetworkWorkers", "checked_workers", "default_workers"]
+__all__ = ["NetworkWorkers", "checked_workers", "default_workers", "set_thread_count"]
 
 T = TypeVar("T")
 
@@ -48,14 +48,12 @@ class NetworkWorkers:
 
     def __init__(self, workers: int, threads: int | None = None):
         self.workers = checked_workers(workers)
-        self._caller_threads = torch.get_num_threads()
-        threads = self._caller_threads if threads is None else checked_workers(threads, "threads")
+        threads = torch.get_num_threads() if threads is None else checked_workers(threads, "threads")
         self.threads_per_worker = max(1, threads // self.workers)
         self._pool = None
         if self.workers > 1:
             self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="network",
-                                            initializer=torch.set_num_threads,
-                                            initargs=(self.threads_per_worker,))
+                                            initializer=set_thread_count, initargs=(self.threads_per_worker,))
 
     def submit(self, job: Callable[..., T], *args: Any) -> Future[T]:
         """Run ``job(*args)`` on a free worker (jobs start in the order submitted); one worker runs it now."""
@@ -100,13 +98,20 @@ class NetworkWorkers:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
-            torch.set_num_threads(self._caller_threads)
+            torch.set_num_threads(torch.get_num_threads())
 
     def __enter__(self) -> NetworkWorkers:
         return self
 
     def __exit__(self, *exc_info: object) -> None:
         self.close()
+
+
+def set_thread_count(threads: int) -> None:
+    """A new thread's torch thread count: read first (a thread takes the process's count at its first
+    torch call, which another thread may be changing), then set."""
+    torch.get_num_threads()
+    torch.set_num_threads(threads)
 
 
 def _no_grad(job: Callable[..., T], *args: Any) -> T:
