@@ -270,36 +270,37 @@ def test_push_async_callbacks_stay_in_frame_order_when_one_is_slow():
 def test_push_async_failures_do_not_hold_up_later_frames(model64, monkeypatch):
     seq = make_sequence()
     gyro = gyro_since_last(seq)
-    with StreamingEstimator(model64, prior="gyro", workers=2) as stream:
-        first = stream.push_async(seq.left[0], seq.right[0], seq.times[0], gyro[0])
-        assert not first.cancel()  # running from the start: every future gets its result
-        with pytest.raises(ValueError):  # a ragged image fails at once, before the frame counts
-            stream.push_async([[1, 2], [3]], seq.right[1], seq.times[1], gyro[1])
-        fuse = stream._fuse
+    stream = StreamingEstimator(model64, prior="gyro", workers=2)  # closed only if nothing hangs
+    first = stream.push_async(seq.left[0], seq.right[0], seq.times[0], gyro[0])
+    assert not first.cancel()  # running from the start: every future gets its result
+    with pytest.raises(ValueError):  # a ragged image fails at once, before the frame counts
+        stream.push_async([[1, 2], [3]], seq.right[1], seq.times[1], gyro[1])
+    fuse = stream._fuse
 
-        def failing_fuse(latent, skips, x, rotation):
-            failing_fuse.calls += 1
-            if failing_fuse.calls == 1:  # the frame pushed next
-                raise FloatingPointError("fusion failed")
-            return fuse(latent, skips, x, rotation)
+    def failing_fuse(latent, skips, x, rotation):
+        failing_fuse.calls += 1
+        if failing_fuse.calls == 1:  # the frame pushed next
+            raise FloatingPointError("fusion failed")
+        return fuse(latent, skips, x, rotation)
 
-        first.result(timeout=10)
-        failing_fuse.calls = 0
-        monkeypatch.setattr(stream, "_fuse", failing_fuse)
-        bad = stream.push_async(seq.left[1], seq.right[1], seq.times[1], gyro[1])
-        def refuse(*args):
-            raise RuntimeError("cannot schedule new futures after shutdown")
+    first.result(timeout=10)
+    failing_fuse.calls = 0
+    monkeypatch.setattr(stream, "_fuse", failing_fuse)
+    bad = stream.push_async(seq.left[1], seq.right[1], seq.times[1], gyro[1])
 
-        stream._fusion_thread.submit = refuse  # as at interpreter shutdown
-        with pytest.raises(RuntimeError, match="cannot schedule"):  # raised here, and its ticket is filled
-            stream.push_async(seq.left[2], seq.right[2], seq.times[2], gyro[2])
-        del stream._fusion_thread.submit
-        last = stream.push_async(seq.left[3], seq.right[3], seq.times[3], gyro[3])
-        with pytest.raises(FloatingPointError, match="fusion failed"):
-            bad.result(timeout=10)
-        assert first.result(timeout=10).index == 0 and last.result(timeout=10).index == 3
-        stream.wait()
-        assert stream.in_flight == 0
+    def refuse(*args):
+        raise RuntimeError("cannot schedule new futures after shutdown")
+
+    stream._fusion_thread.submit = refuse  # as at interpreter shutdown
+    with pytest.raises(RuntimeError, match="cannot schedule"):  # raised here, and its ticket is filled
+        stream.push_async(seq.left[2], seq.right[2], seq.times[2], gyro[2])
+    del stream._fusion_thread.submit
+    last = stream.push_async(seq.left[3], seq.right[3], seq.times[3], gyro[3])
+    with pytest.raises(FloatingPointError, match="fusion failed"):
+        bad.result(timeout=10)
+    assert stream.wait(timeout=10)  # nothing is held up behind the failed frames
+    assert first.result().index == 0 and last.result().index == 3 and stream.in_flight == 0
+    stream.close()
 
 
 def test_push_async_copies_the_images(model64):

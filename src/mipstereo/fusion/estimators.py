@@ -782,9 +782,10 @@ class StreamingEstimator:
         estimator makes it grow: a live system drops frames while it is above a bound of its choosing."""
         return sum(not future.done() for future in self._in_flight)
 
-    def wait(self) -> None:
-        """Wait until every frame given to :meth:`push_async` is estimated (its failure is left to its future)."""
-        wait(self._in_flight)  # two workers may finish frames out of order
+    def wait(self, timeout: float | None = None) -> bool:
+        """Wait (at most ``timeout`` s) until every frame given to :meth:`push_async` is estimated (a
+        failure is left to its future); True if they all are."""
+        return not wait(self._in_flight, timeout).not_done  # two workers may finish frames out of order
 
     def close(self) -> None:
         """Finish the frames in flight and stop the threads (a later ``push_async`` starts them again)."""
