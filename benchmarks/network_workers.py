@@ -133,8 +133,8 @@ def live_table(model, seq: Sequence, rounds: int, threads: int) -> None:
 
 def camera_run(model, seq: Sequence, workers: int, hz: float) -> tuple[np.ndarray, int]:
     """A camera delivers frame i at i / hz and drops what the estimator cannot take: ``push`` (1 worker)
-    takes the newest frame each time it is free, ``push_async`` (more) takes a frame while fewer than
-    ``workers`` are in flight. Returns the seconds from arrival to disparity of the frames taken, and
+    takes the newest frame each time it is free, ``push_async`` (more) takes a frame on its arrival if at
+    most ``workers`` are in flight. Returns the seconds from arrival to disparity of the frames taken, and
     how many were dropped."""
     n = len(seq)
     done = np.full(n, np.nan)  # nan: dropped
