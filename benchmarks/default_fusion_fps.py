@@ -28,7 +28,7 @@ from checkout_rows import header, row
 from mipstereo import models
 from mipstereo.data import synthetic
 from mipstereo.fusion import DEFAULT_FUSION, SequenceEstimator
-from mipstereo.fusion.workers import default_workers
+from mipstereo.fusion.workers import default_batch_size, default_workers
 from mipstereo.sources import parse_size
 
 
@@ -58,7 +58,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     workers = args.workers if args.workers is not None else default_workers("cpu")
-    batch = args.batch_size if args.batch_size is not None else max(1, 4 // workers)
+    batch = args.batch_size if args.batch_size is not None else default_batch_size(workers)
     seq = synthetic.render("handheld", args.frames, size=parse_size(args.size), seed=0)
     model = models.load(args.model)
     estimators = {"none": SequenceEstimator(model, prior="none", workers=workers, batch_size=batch),

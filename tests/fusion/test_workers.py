@@ -8,7 +8,7 @@ import time
 import pytest
 import torch
 
-from mipstereo.fusion.workers import NetworkWorkers, default_workers
+from mipstereo.fusion.workers import NetworkWorkers, default_batch_size, default_workers
 
 
 def slow_square(x: int) -> int:
@@ -73,3 +73,9 @@ def test_default_workers():
         assert default_workers("cuda") == 1
     finally:
         torch.set_num_threads(before)
+
+
+def test_default_batch_size_keeps_four_frames_per_round_of_workers():
+    assert [default_batch_size(w) for w in (1, 2, 3, 4, 8)] == [4, 2, 1, 1, 1]
+    with pytest.raises(ValueError, match="workers must be an integer >= 1, got 0"):
+        default_batch_size(0)

@@ -48,17 +48,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _workers(text: str) -> int:
+    from mipstereo.fusion.workers import checked_workers
+
     try:
-        value = int(text)
+        return checked_workers(int(text))
     except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return value
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
 
 
 def run(args: argparse.Namespace) -> int:
-    from mipstereo.fusion.workers import default_workers
+    from mipstereo.fusion.workers import default_batch_size, default_workers
     from mipstereo.infer import InferConfig, infer
     from mipstereo.models import input_size_warning
     from mipstereo.rectification import rectification_warning
@@ -74,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     config = InferConfig(prior=args.prior, mode=args.mode, lag=args.lag, **fusion.as_dict(),
                          depth=args.depth,
                          previews=not args.no_previews, video=not args.no_video,
-                         batch_size=args.batch_size if args.batch_size is not None else max(1, 4 // workers),
+                         batch_size=args.batch_size if args.batch_size is not None else default_batch_size(workers),
                          workers=workers,
                          resume=args.resume, force=args.force, rerun=args.rerun,
                          bag_out=args.bag_out)

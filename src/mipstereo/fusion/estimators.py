@@ -704,7 +704,7 @@ class StreamingEstimator:
         self._K = None if K is None else np.asarray(K, dtype=np.float64)
         self._workers: NetworkWorkers | None = None  # made by the first push_async
         self._fusion_thread: ThreadPoolExecutor | None = None
-        self._in_flight: set[Future] = set()  # push_async results, the delivered ones pruned on the next
+        self._delivery = _OrderedDelivery()
         self.reset()
 
     @property
@@ -765,27 +765,26 @@ class StreamingEstimator:
             self._fusion_thread = ThreadPoolExecutor(1, thread_name_prefix="fusion", initializer=set_thread_count,
                                                      initargs=(self._workers.threads_per_worker,))
         est.model.eval()
-        delivery = self._delivery.ticket(Future())
+        delivery = self._delivery.ticket()
         try:
             encoded = self._workers.submit(est._encode, left, right)
             self._fusion_thread.submit(self._fuse_and_decode, self._frames - 1, encoded, x, rotation, delivery)
         except BaseException as error:  # the ticket is filled, so the later frames are not held up
             self._delivery.put(delivery, error=error)
             raise
-        result = delivery.future
-        self._in_flight = {f for f in self._in_flight if not f.done()} | {result}
-        return result
+        return delivery.future
 
     @property
     def in_flight(self) -> int:
         """Frames given to :meth:`push_async` whose disparity is not back yet. A camera faster than the
         estimator makes it grow: a live system drops frames while it is above a bound of its choosing."""
-        return sum(not future.done() for future in self._in_flight)
+        return self._delivery.pending
 
     def wait(self, timeout: float | None = None) -> bool:
         """Wait (at most ``timeout`` s) until every frame given to :meth:`push_async` is estimated (a
         failure is left to its future); True if they all are."""
-        return not wait(self._in_flight, timeout).not_done  # two workers may finish frames out of order
+        last = self._delivery.last
+        return last is None or not wait([last], timeout).not_done  # the futures complete in order
 
     def close(self) -> None:
         """Finish the frames in flight and stop the threads (a later ``push_async`` starts them again)."""
@@ -875,12 +874,22 @@ class _OrderedDelivery:
         self._next = 0
         self._ready: dict[int, tuple[Future, object, BaseException | None]] = {}
         self._delivering = False  # one thread at a time completes futures, so callbacks run in order
+        self.last: Future | None = None  # the latest ticket's: the last to complete
 
-    def ticket(self, future: Future) -> _Ticket:
-        future.set_running_or_notify_cancel()  # a caller's cancel() now returns False: every ticket is filled
+    def ticket(self) -> _Ticket:
+        """The next place in the order, with its future (running: a caller's cancel() returns False)."""
+        future: Future = Future()
+        future.set_running_or_notify_cancel()
         with self._lock:
             self._drawn += 1
+            self.last = future
             return _Ticket(self._drawn - 1, future)
+
+    @property
+    def pending(self) -> int:
+        """Tickets drawn whose future is not completed yet."""
+        with self._lock:
+            return self._drawn - self._next
 
     def put(self, ticket: _Ticket, value: object = None, error: BaseException | None = None) -> None:
         """Fill ``ticket``; complete, in this thread, every future that is now due (unless another thread

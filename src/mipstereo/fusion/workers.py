@@ -20,7 +20,7 @@ from typing import Any, TypeVar
 
 import torch
 
-__all__ = ["NetworkWorkers", "checked_workers", "default_workers", "set_thread_count"]
+__all__ = ["NetworkWorkers", "checked_workers", "default_batch_size", "default_workers", "set_thread_count"]
 
 T = TypeVar("T")
 
@@ -36,6 +36,11 @@ def default_workers(device: torch.device | str) -> int:
     """The workers an estimator on ``device`` runs by default: 2 on a CPU where torch has at least 2
     threads (each worker gets half of them), else 1 (a GPU runs one batch at a time anyway)."""
     return 2 if torch.device(device).type == "cpu" and torch.get_num_threads() >= 2 else 1
+
+
+def default_batch_size(workers: int) -> int:
+    """Frames per batch with ``workers`` workers by default: 4 / workers (4 with one, 2 with two)."""
+    return max(1, 4 // checked_workers(workers))
 
 
 class NetworkWorkers:
