@@ -75,7 +75,7 @@ def test_default_workers():
         torch.set_num_threads(before)
 
 
-def test_default_batch_size_keeps_four_frames_per_round_of_workers():
+def test_default_batch_size_is_four_over_the_workers():
     assert [default_batch_size(w) for w in (1, 2, 3, 4, 8)] == [4, 2, 1, 1, 1]
     with pytest.raises(ValueError, match="workers must be an integer >= 1, got 0"):
         default_batch_size(0)
