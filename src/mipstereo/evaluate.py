@@ -104,7 +104,8 @@ def split_fusion(scoped: dict) -> tuple[dict, tuple[str, ...] | None, tuple[str,
 def _defined(prior: str, fusion: dict) -> bool:
     """A dense-only prior (pose-full) has no motion compensation or robust noise: those rows are not run."""
     kind = get_prior(prior)
-    return kind.markovian or (fusion.get("compensate", "none") == "none" and fusion.get("noise", "fixed") != "robust")
+    return kind.markovian or (fusion.get("compensate", "none") == "none"
+                              and not FusionConfig(noise=fusion.get("noise", "fixed")).adaptive_noise)
 
 
 def fusion_fields(fusion: dict | None) -> dict[str, str]:

@@ -414,6 +414,7 @@ def tiny_dispnetc():
 
 
 CONFIGS = [dict(levels="all", compensate="rotation", noise="robust"),
+           dict(levels="all", compensate="rotation", noise="pixel"),
            dict(levels=("latent", "conv2", "conv1"), compensate="none", noise="robust"),
            dict(levels="all", compensate="rotation", noise="fixed")]
 

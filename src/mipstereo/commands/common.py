@@ -40,8 +40,10 @@ def add_fusion_arguments(parser: argparse.ArgumentParser) -> None:
                         help="warp each level's state by the camera rotation between frames (gyro, else poses) "
                              f"(default: {default['compensate']})")
     parser.add_argument("--noise", choices=NOISE_MODELS, default=None,
-                        help="per-frame noise: fixed, robust (distrust frames whose innovation is far above the "
-                             "others'), learned (the model's trained noise heads) "
+                        help="trust in each frame: fixed, robust (distrust frames whose innovation is far above "
+                             "the others'), pixel (per-pixel trust: distrust a frame whose median pixel disagrees, "
+                             "follow the frame where it disagrees locally: moving objects, disocclusions), learned "
+                             "(the model's trained noise heads) "
                              f"(default: {default['noise']}; fixed for the dense-only pose-full)")
 
 

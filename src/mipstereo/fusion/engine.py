@@ -10,7 +10,16 @@ docs/fusion.md; in short, per level and pixel p:
     z_t(p) = f(x_t) along the pixel's track,  y_t(p) = z_t(p) + ε_t,  ε_t ~ N(0, σ² · w_t)
 
 where ``w_t`` is 1 (``noise="fixed"``), inflated from the frame's standardized innovation
-(``"robust"``, causal), or predicted from the frame's code by a small head (``"learned"``). With
+(``"robust"``, causal), or predicted from the frame's code by a small head (``"learned"``).
+
+``noise="pixel"`` (per-pixel trust) tells a fault from a change of the scene by where the frame
+disagrees with the prediction: a frame whose *median* pixel disagrees (glare, dropout) has ``w_t``
+inflated as ``"robust"`` does, while the pixels that disagree locally (a moving edge, a
+disocclusion, an object crossing the view) take a *jump*: the value state's predicted variance is
+multiplied there by λ_t(p) ≥ 1 (process noise J_t(p) = (λ_t(p) − 1) P⁻_t[0, 0](p) added to the
+value), so the update follows the new observation and the smoother does not carry it back into
+the frames before. ``1 / λ_t(p)`` is the per-pixel trust in the prior, an output
+(:attr:`LevelPosterior.trust`). With
 ``compensate="rotation"`` a pixel's track follows the camera rotation (the infinite homography
 K_s R K_s⁻¹ at the level's stride, :mod:`.compensation`): before each prediction the previous state
 (mean and derivative, and its covariance) is resampled into the current grid, and pixels whose
@@ -45,10 +54,20 @@ __all__ = ["MODES", "COMPENSATIONS", "NOISE_MODELS", "DEFAULT_FUSION", "FusionCo
 
 MODES = ("smoother", "filter", "fixed-lag", "dense")
 COMPENSATIONS = ("none", "rotation")
-NOISE_MODELS = ("fixed", "robust", "learned")
+NOISE_MODELS = ("fixed", "robust", "pixel", "learned")
+# The noise models whose weights the causal filter computes from the innovations (they need a
+# Markovian prior, and the frames in order).
+ADAPTIVE_NOISE = ("robust", "pixel")
 # A frame whose standardized innovation exceeds this many times the median of the earlier frames'
 # has its noise inflated by the excess (faulty frames measured 10-38x the median; clean ones < 2x).
 ROBUST_THRESHOLD = 3.0
+# noise "pixel": a pixel whose standardized innovation (3x3 mean) exceeds this many times the typical
+# frame's takes a jump of its value state. Lower follows the network more (clean D1 closer to no
+# prior, less temporal smoothing): on the stress suite's held-out clean and faults sequences 1.0
+# gave D1 2.93 % / TEPE 0.278 px, 2.0 gave 3.13 % / 0.265 px, against 3.41 % / 0.243 px for "robust"
+# (benchmarks/RESULTS.md, "Per-pixel trust").
+PIXEL_JUMP_THRESHOLD = 2.0
+PIXEL_SUPPORT = 3  # px of the level: the box over which a pixel's standardized innovation is averaged
 
 
 @dataclass(frozen=True)
@@ -61,7 +80,9 @@ class FusionConfig:
         compensate: "none", or "rotation" (warp each level's state by the camera rotation between
             frames, from the gyro or the poses).
         noise: "fixed" (σ² as trained), "robust" (inflate a frame's σ² from its standardized
-            innovation, causally) or "learned" (a head predicts log σ²_t from the frame's code).
+            innovation, causally), "pixel" (per-pixel trust: "robust" judged on the median pixel,
+            and a jump of the state where the frame disagrees locally) or "learned" (a head
+            predicts log σ²_t from the frame's code).
     """
 
     levels: str | tuple[str, ...] = "latent"
@@ -95,6 +116,11 @@ class FusionConfig:
         return tuple(dict.fromkeys(chosen))
 
     @property
+    def adaptive_noise(self) -> bool:
+        """True when the causal filter sets the noise from the innovations (needs a Markovian prior)."""
+        return self.noise in ADAPTIVE_NOISE
+
+    @property
     def is_paper(self) -> bool:
         return self.levels == "latent" and self.compensate == "none" and self.noise == "fixed"
 
@@ -125,11 +151,14 @@ class NoiseHead(nn.Module):
 @dataclass
 class LevelPosterior:
     """Posterior of one level: mean like the observations, and per frame the mean state variance
-    over pixels [N] and the noise variance used [N]."""
+    over pixels [N] and the noise variance used [N]; for noise "pixel" the per-pixel trust in the
+    prior 1 / λ_t(p) [N, h, w] in (0, 1] (1: the prior kept; near 0: the frame's observation taken
+    over), else None."""
 
     mean: Tensor
     variance: Tensor
     noise_var: Tensor
+    trust: Tensor | None = None
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -176,8 +205,11 @@ def _transition(A: Tensor, m: Tensor) -> Tensor:
 
 
 def _predict(m: Tensor, P: Tensor, A: Tensor, Q: Tensor, pinf: Tensor,
-             warp_t: tuple[Tensor, Tensor] | None) -> tuple[Tensor, Tensor]:
-    """m [s, C, h, w], P [s, s, hp, wp] -> the prediction for the next frame (warped first)."""
+             warp_t: tuple[Tensor, Tensor] | None, jump: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """m [s, C, h, w], P [s, s, hp, wp] -> the prediction for the next frame (warped first).
+
+    jump: process noise [h, w] added to the value state only (noise "pixel"), or None.
+    """
     if warp_t is not None:
         grid, inside = warp_t
         m = warp(m, grid) * inside
@@ -188,7 +220,31 @@ def _predict(m: Tensor, P: Tensor, A: Tensor, Q: Tensor, pinf: Tensor,
         P = (A @ P[:, :, 0, 0] @ A.T + Q)[:, :, None, None]
     else:
         P = torch.einsum("ij,jkhw,lk->ilhw", A, P, A) + Q[:, :, None, None]
+    if jump is not None:
+        P = _with_jump(P, jump)
     return m, P
+
+
+def _with_jump(P: Tensor, jump: Tensor) -> Tensor:
+    """P [s, s, hp, wp] with ``jump`` [h, w] added to the value's variance P[0, 0] (per pixel)."""
+    P = P.expand(*P.shape[:2], *jump.shape).clone()
+    P[0, 0] += jump
+    return P
+
+
+def _pixel_ratio(innovation: Tensor, P: Tensor, noise_var: Tensor) -> Tensor:
+    """Per pixel, the channels' mean of (y - H m⁻)² / S [h, w]: about 1 where the frame fits the model."""
+    S = P[0, 0] + noise_var
+    return (innovation.square() / S).mean(0) if innovation.dim() == 3 else innovation.square() / S
+
+
+def _pixel_jump(ratio: Tensor, P: Tensor, reference: float) -> tuple[Tensor, Tensor]:
+    """noise "pixel": the jump J [h, w] and the trust 1/λ [h, w] of a frame judged by its pixels' ratios
+    [h, w] against the typical frame's ``reference`` (see the module docstring)."""
+    k = PIXEL_SUPPORT
+    local = torch.nn.functional.avg_pool2d(ratio[None, None], k, 1, k // 2, count_include_pad=False)[0, 0]
+    lam = (local / (PIXEL_JUMP_THRESHOLD * reference)).clamp(min=1.0)
+    return (lam - 1.0) * P[0, 0], 1.0 / lam
 
 
 def _update(m: Tensor, P: Tensor, innovation: Tensor, noise_var: Tensor, in_place: bool = False
@@ -239,8 +295,11 @@ class CausalStepper:
     """One level's causal GP fusion, frame by frame: the forward pass of the general path.
 
     Args:
-        prior: the level's GP prior. noise: "fixed" | "robust" | "learned"; head: the level's
+        prior: the level's GP prior. noise: one of :data:`NOISE_MODELS`; head: the level's
         :class:`NoiseHead` for "learned".
+
+    After each step, ``jump`` and ``trust`` are the frame's jump [h, w] and trust map [h, w] for
+    noise "pixel" (None otherwise).
     """
 
     def __init__(self, prior: gp.GPPrior, noise: str = "fixed", head: NoiseHead | None = None) -> None:
@@ -258,6 +317,8 @@ class CausalStepper:
         self._innovation: Tensor | None = None  # reused between frames when autograd is off
         self.variance: float | None = None
         self.noise_var: float | None = None
+        self.jump: Tensor | None = None
+        self.trust: Tensor | None = None
 
     def step(self, y: Tensor, A: Tensor, Q: Tensor, warp_t: tuple[Tensor, Tensor] | None = None,
              log_weight: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -284,6 +345,8 @@ class CausalStepper:
             sigma2 = sigma2 * _robust_weight(ratio, self._history)
             if self._frames > 0:  # frame 0 is judged against the prior, not a prediction: not a reference
                 self._history.append(ratio)
+        elif self.noise == "pixel":
+            P, sigma2 = self._pixel_trust(innovation, P, sigma2)
         elif self.noise == "learned":
             weight = log_weight if log_weight is not None else self.head(field[None])[0]
             sigma2 = sigma2 * torch.exp(weight)
@@ -293,6 +356,21 @@ class CausalStepper:
         self.variance = float(self._P[0, 0].detach().mean())
         self.noise_var = float(sigma2.detach())
         return self._m, self._P, predicted, sigma2
+
+    def _pixel_trust(self, innovation: Tensor, P: Tensor, sigma2: Tensor) -> tuple[Tensor, Tensor]:
+        """noise "pixel": the frame's weight from its median pixel ratio, then the local jumps.
+        Frame 0 (judged against the prior) and a frame without history take neither."""
+        ratio = _pixel_ratio(innovation, P, sigma2)
+        median = float(ratio.median().detach())
+        earlier = list(self._history)
+        if self._frames > 0:  # frame 0 is judged against the prior, not a prediction: not a reference
+            self._history.append(median)
+        if not earlier:
+            self.jump = self.trust = None
+            return P, sigma2
+        weight = _robust_weight(median, earlier)
+        self.jump, self.trust = _pixel_jump(ratio / weight, P, max(float(np.median(earlier)), 1e-12))
+        return _with_jump(P, self.jump), sigma2 * weight
 
     def _innovation_buffer(self, field: Tensor) -> Tensor:
         buffer = self._innovation
@@ -320,7 +398,7 @@ def _general_path(y: Tensor, A: Tensor, Q: Tensor, prior: gp.GPPrior, mode: str,
     n = y.shape[0]
     stepper = CausalStepper(prior, noise, head)
     log_weights = head(y if y.dim() == 4 else y.reshape(n, -1)) if noise == "learned" else None
-    means, covs, noise_vars = [], [], []
+    means, covs, noise_vars, jumps, trusts = [], [], [], [], []
     for t in range(n):
         warp_t = warps.forward[t] if warps is not None and t > 0 else None
         m, P, _, sigma2 = stepper.step(y[t], A[t], Q[t], warp_t,
@@ -328,11 +406,14 @@ def _general_path(y: Tensor, A: Tensor, Q: Tensor, prior: gp.GPPrior, mode: str,
         means.append(m)
         covs.append(P)
         noise_vars.append(sigma2)
+        jumps.append(stepper.jump)
+        trusts.append(stepper.trust)
     noise_var = torch.stack(noise_vars)
+    trust = _trust_maps(trusts, means[0]) if noise == "pixel" else None
     if mode == "filter":
         mean = torch.stack([m[0] for m in means])
         variance = torch.stack([P[0, 0].mean() for P in covs])
-        return LevelPosterior(mean.reshape(y.shape), variance, noise_var)
+        return LevelPosterior(mean.reshape(y.shape), variance, noise_var, trust)
     pinf = prior.kernel.Pinf().to(device=y.device, dtype=y.dtype)
     A, Q = A.to(y.dtype), Q.to(y.dtype)
 
@@ -341,7 +422,7 @@ def _general_path(y: Tensor, A: Tensor, Q: Tensor, prior: gp.GPPrior, mode: str,
         ms, Ps = means[stop], covs[stop]
         for t in range(stop - 1, start - 1, -1):
             fwd, bwd = (warps.forward[t + 1], warps.backward[t]) if warps is not None else (None, None)
-            ms, Ps = _rts_step(means[t], covs[t], ms, Ps, A[t + 1], Q[t + 1], pinf, fwd, bwd)
+            ms, Ps = _rts_step(means[t], covs[t], ms, Ps, A[t + 1], Q[t + 1], pinf, fwd, bwd, jumps[t + 1])
         return ms, Ps
 
     if mode == "fixed-lag":
@@ -350,25 +431,36 @@ def _general_path(y: Tensor, A: Tensor, Q: Tensor, prior: gp.GPPrior, mode: str,
         smoothed = [(means[-1], covs[-1])]
         for t in range(n - 2, -1, -1):
             fwd, bwd = (warps.forward[t + 1], warps.backward[t]) if warps is not None else (None, None)
-            smoothed.append(_rts_step(means[t], covs[t], *smoothed[-1], A[t + 1], Q[t + 1], pinf, fwd, bwd))
+            smoothed.append(_rts_step(means[t], covs[t], *smoothed[-1], A[t + 1], Q[t + 1], pinf, fwd, bwd,
+                                      jumps[t + 1]))
         smoothed.reverse()
     mean = torch.stack([m[0] for m, _ in smoothed])
     variance = torch.stack([P[0, 0].mean() for _, P in smoothed])
-    return LevelPosterior(mean.reshape(y.shape), variance, noise_var)
+    return LevelPosterior(mean.reshape(y.shape), variance, noise_var, trust)
+
+
+def _trust_maps(trusts: list[Tensor | None], like: Tensor) -> Tensor:
+    """The per-frame trust maps [N, h, w] of noise "pixel" (1 on frames that took no jump)."""
+    return torch.stack([torch.ones(like.shape[-2:], dtype=like.dtype, device=like.device) if trust is None
+                        else trust.detach() for trust in trusts])
 
 
 def _rts_step(m: Tensor, P: Tensor, ms_next: Tensor, Ps_next: Tensor, A: Tensor, Q: Tensor, pinf: Tensor,
-              fwd: tuple[Tensor, Tensor] | None, bwd: tuple[Tensor, Tensor] | None) -> tuple[Tensor, Tensor]:
+              fwd: tuple[Tensor, Tensor] | None, bwd: tuple[Tensor, Tensor] | None,
+              jump_next: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Smoothed state at t from the filtered (m, P) at t and the smoothed state at t + 1.
 
     The gain G = P Aᵀ (A P Aᵀ + Q)⁻¹ is taken along the pixel's track in frame t's grid; the next
     frame's correction (smoothed − predicted) is sampled back along the track (``bwd``), zero where
     the track leaves the view and zero at pixels of t + 1 that restarted from the prior (their
     prediction did not come from frame t, so their correction says nothing about it).
+    ``jump_next`` [h, w]: the jumps of frame t + 1 (noise "pixel"), part of its process noise.
     """
-    m_pred, P_pred = _predict(m, P, A, Q, pinf, fwd)
+    m_pred, P_pred = _predict(m, P, A, Q, pinf, fwd, jump_next)
     PAt = torch.einsum("ijhw,kj->ikhw", P, A)
     P_ahead = torch.einsum("ij,jkhw->ikhw", A, PAt) + Q[:, :, None, None]
+    if jump_next is not None:  # along the track: the jump of the pixel of t + 1 that p moves to
+        P_ahead = _with_jump(P_ahead, jump_next if bwd is None else warp(jump_next, bwd[0]))
     G = torch.einsum("ijhw,jkhw->ikhw", PAt, _small_inverse(P_ahead))
     dm, dP = ms_next - m_pred, Ps_next - P_pred
     if fwd is not None:  # pixels of t + 1 that restarted from the prior did not come from frame t
@@ -408,6 +500,9 @@ def fuse_offline(levels: Mapping[str, Tensor], inputs: Tensor, priors: Mapping[s
     if mode == "dense":
         if warps:
             raise ValueError("the dense reference has no motion compensation; use mode smoother or filter")
+        if noise == "pixel":
+            raise ValueError("the dense reference has no per-pixel trust (noise 'pixel'); use mode smoother, "
+                             "fixed-lag or filter")
         return {name: fuse_dense(y, gp.pairwise_distance(_as_inputs(inputs, y)), priors[name], noise=noise,
                                  head=(heads or {}).get(name), inputs=inputs) for name, y in levels.items()}
     out = {}
@@ -434,6 +529,9 @@ def fuse_dense(y: Tensor, distance: Tensor, prior: gp.GPPrior, *, noise: str = "
     Per-frame noise for ``robust`` is the one the causal filter assigns (it needs Markovian
     ``inputs``); for ``learned`` the head's.
     """
+    if noise == "pixel":
+        raise ValueError("the dense posterior has no per-pixel trust (noise 'pixel'): it needs a Markovian prior "
+                         "in mode smoother, fixed-lag or filter")
     n = y.shape[0]
     flat = y.reshape(n, -1)
     sigma2 = prior.noise_var.to(device=y.device, dtype=y.dtype)

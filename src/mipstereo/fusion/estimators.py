@@ -79,6 +79,8 @@ class FusionResult:
             calls; with several network workers the calls overlap, so the sum exceeds the wall time.
         prior, mode, config: what produced it.
         level_variance, level_noise_var: the same per fused level.
+        level_trust: for noise "pixel", per fused level its trust in the prior [N, h, w] at the level's
+            resolution, in (0, 1]: low where a frame disagreed locally and was followed (offline runs).
         latents, fused_latents: the encoder's codes and what the decoder read, [N, D], when the
             estimator was made with ``keep_latents=True``.
     """
@@ -92,6 +94,7 @@ class FusionResult:
     config: FusionConfig = field(default_factory=FusionConfig)
     level_variance: dict[str, np.ndarray] = field(default_factory=dict)
     level_noise_var: dict[str, np.ndarray] = field(default_factory=dict)
+    level_trust: dict[str, np.ndarray] = field(default_factory=dict)
     latents: np.ndarray | None = None
     fused_latents: np.ndarray | None = None
 
@@ -232,9 +235,12 @@ class SequenceEstimator:
         self.workers = checked_workers(workers)
         self.config = fusion if fusion is not None else FusionConfig(levels, compensate, noise)
         if self.kind.fuses and not self.kind.markovian and (self.config.compensate != "none"
-                                                             or self.config.noise == "robust"):
+                                                             or self.config.adaptive_noise):
             raise ValueError(f"prior {self.kind.name!r} is not Markovian (dense only): it takes compensate 'none' "
                              "and noise 'fixed' or 'learned'")
+        if self.config.noise == "pixel" and mode == "dense":
+            raise ValueError("mode 'dense' has no per-pixel trust (noise 'pixel'); use mode smoother, fixed-lag "
+                             "or filter")
         self.model = model
         self.prior, self.mode, self.lag = self.kind.name, mode, (None if lag is None else int(lag))
         self.available_levels = network_levels(model)
@@ -512,6 +518,7 @@ class SequenceEstimator:
                             self.mode, numpy(latent.noise_var) if latent else zeros, self.config,
                             level_variance={k: numpy(p.variance) for k, p in posteriors.items()},
                             level_noise_var={k: numpy(p.noise_var) for k, p in posteriors.items()},
+                            level_trust={k: numpy(p.trust) for k, p in posteriors.items() if p.trust is not None},
                             latents=y.numpy().copy() if keep else None,
                             fused_latents=fused_latent.cpu().numpy().copy() if keep else None)
 
