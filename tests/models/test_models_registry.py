@@ -32,9 +32,10 @@ def test_build_by_name_with_config():
     assert isinstance(model, DispNetC) and model.config == {"width": 0.25, "max_displacement": 40}
     assert isinstance(build("psmnet", **PSMNET_TINY), PSMNet)
     assert isinstance(build("stereonet", maxdisp=32), StereoNet)
-    with pytest.raises(ValueError, match="available: dispnetc, psmnet, stereonet"):
+    with pytest.raises(ValueError, match="available: dispnetc, psmnet, raft-stereo, raft-stereo-realtime, stereonet"):
         build("gcnet")
-    assert models.available_models() == {"architectures": ["dispnetc", "psmnet", "stereonet"],
+    assert models.available_models() == {"architectures": ["dispnetc", "psmnet", "raft-stereo",
+                                                           "raft-stereo-realtime", "stereonet"],
                                          "bundled": ["dispnetc-small-flying", "dispnetc-small-flying-wise",
                                                      "dispnetc-small-synthetic", "stereonet-flying",
                                                      "stereonet-flying-noise"]}

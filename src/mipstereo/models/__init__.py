@@ -1,6 +1,7 @@
 """Stereo networks with an encoder--decoder split, ready for latent-space fusion.
 
-DispNetC, PSMNet and a StereoNet-style cost-volume network.
+DispNetC, PSMNet, a StereoNet-style cost-volume network, and RAFT-Stereo (standard and realtime,
+loading the official checkpoints).
 
 ``build(name, **config)`` makes a randomly initialised network, ``load(name_or_path,
 checkpoint=None)`` a trained one (:data:`DEFAULT_MODEL` is the bundled one every command uses;
@@ -22,6 +23,7 @@ from mipstereo.models.protocol import (
     pad_to_multiple,
 )
 from mipstereo.models.psmnet import PSMNET_MULTISCALE_WEIGHTS, PSMNet, concat_cost_volume
+from mipstereo.models.raft_stereo import RAFTStereo
 from mipstereo.models.registry import available_models, build, load, load_checkpoint
 from mipstereo.models.stereonet import (
     STEREONET_MULTISCALE_WEIGHTS,
@@ -54,6 +56,7 @@ __all__ = [
     "DisparityConv",
     "FusableStereoNetwork",
     "PSMNet",
+    "RAFTStereo",
     "StereoNet",
     "available_models",
     "build",

@@ -1,4 +1,4 @@
-"""Building networks by name and loading weights: ours, bundled ones, and official PSMNet files.
+"""Building networks by name and loading weights: ours, bundled ones, and official PSMNet / RAFT-Stereo files.
 
 ``build(name, **config)`` makes a randomly initialised network; ``load(name_or_path,
 checkpoint=None)`` makes a trained one from
@@ -7,7 +7,9 @@ checkpoint=None)`` makes a trained one from
 (b) an architecture name with ``checkpoint=`` a weights file: a mipstereo checkpoint of that
     architecture, or a bare ``{"state_dict": ...}`` file such as the official PSMNet releases
     (keys prefixed ``module.`` by ``nn.DataParallel``, ``num_batches_tracked`` possibly absent,
-    optionally ``epoch`` and ``train_loss``), loaded strictly into ``build(name, **config)``;
+    optionally ``epoch`` and ``train_loss``), or a bare state_dict such as the official RAFT-Stereo
+    releases (``module.`` prefixed too), loaded strictly into ``build(name, **config)``; options the
+    file's keys pin down (RAFT-Stereo's context norm) are taken from it unless ``config`` names them;
 (c) the name of a bundled model in ``mipstereo/weights/`` (:data:`BUNDLED_WEIGHTS`).
 
 Loaded models are in eval mode; what each is (source, GP priors, metadata, trained input size) is
@@ -35,6 +37,11 @@ from mipstereo.models.checkpoint import (
 )
 from mipstereo.models.dispnetc import DispNetC
 from mipstereo.models.psmnet import PSMNet
+from mipstereo.models.raft_stereo import (
+    build_raft_stereo,
+    build_raft_stereo_realtime,
+    raft_stereo_config_from_state_dict,
+)
 from mipstereo.models.stereonet import StereoNet
 from mipstereo.models.weights import BUNDLED_WEIGHTS, BundledWeights, ModelWeights, remember_weights
 
@@ -46,7 +53,20 @@ __all__ = [
     "load_checkpoint",
 ]
 
-ARCHITECTURES: dict[str, Callable[..., nn.Module]] = {"dispnetc": DispNetC, "psmnet": PSMNet, "stereonet": StereoNet}
+ARCHITECTURES: dict[str, Callable[..., nn.Module]] = {
+    "dispnetc": DispNetC,
+    "psmnet": PSMNet,
+    "raft-stereo": build_raft_stereo,
+    "raft-stereo-realtime": build_raft_stereo_realtime,
+    "stereonet": StereoNet,
+}
+
+# Options that an official weights file's keys pin down, per architecture: state_dict (``module.``
+# stripped) -> config entries, used unless the caller passes them (RAFT-Stereo's context norm).
+_CONFIG_FROM_WEIGHTS: dict[str, Callable[[dict[str, torch.Tensor]], dict[str, Any]]] = {
+    "raft-stereo": raft_stereo_config_from_state_dict,
+    "raft-stereo-realtime": raft_stereo_config_from_state_dict,
+}
 
 _OFFICIAL_PREFIX = "module."  # nn.DataParallel's wrapper name in the official checkpoints
 
@@ -165,6 +185,8 @@ def _load_architecture_weights(
             raise CheckpointError(f"{path} holds a {checked['model']!r} model, not {name!r}")
         return _build_from_checkpoint(checked, path, map_location), _weights(str(path), checked)
     state_dict = _bare_state_dict(content, path)
+    if name in _CONFIG_FROM_WEIGHTS:
+        config = {**_CONFIG_FROM_WEIGHTS[name](state_dict), **config}
     model = build(name, **config)
     load_state_dict_checked(model, state_dict, source=str(path), allowed_missing=("num_batches_tracked",))
     metadata: dict[str, Any] = {"source": str(path)}
