@@ -119,7 +119,8 @@ def test_a_file_with_wrong_keys_is_refused_naming_them(tmp_path):
                                               r"unexpected keys: update_block\.extra\.weight"):
         load("raft-stereo", checkpoint=tmp_path / "bad.pth")
     realtime = official_file(build("raft-stereo-realtime"), tmp_path / "raftstereo-realtime.pth")
-    with pytest.raises(CheckpointError, match=r"unexpected keys: .*conv2\.1\.weight"):
+    with pytest.raises(CheckpointError, match=r"unexpected keys: .*conv2\.1\.weight.*"
+                                              r"the layout of 'raft-stereo-realtime': load it with --model"):
         load("raft-stereo", checkpoint=realtime)
 
 
@@ -271,3 +272,26 @@ def test_cuda_forward_matches_the_cpu(name):
         expected = model(left, right)
         on_gpu = model.to("cuda")(left.to("cuda"), right.to("cuda")).cpu()
     assert (on_gpu - expected).abs().max().item() <= 1e-3 * max(1.0, expected.abs().max().item())
+
+
+# -- the command line ------------------------------------------------------------------------------
+
+
+def test_infer_runs_an_official_format_file_and_names_a_mismatched_one(tmp_path, capsys):
+    from mipstereo.cli import main
+    from mipstereo.data import folder, synthetic
+    from mipstereo.data.disparity_png import read_disparity_png
+
+    weights = official_file(randomise(tiny("raft-stereo-realtime")), tmp_path / "raftstereo-realtime.pth")
+    seq = folder.save(synthetic.render("handheld", 2, size=(64, 128), seed=3), tmp_path / "seq")
+    argv = ["infer", str(seq), "--model", "raft-stereo-realtime", "--checkpoint", str(weights), "--prior", "none",
+            "--out", str(tmp_path / "out")]
+    assert main(argv) == 0
+    written = [read_disparity_png(tmp_path / "out" / "disparity" / f"{i:06d}.png") for i in range(2)]
+    assert [disparity.shape for disparity in written] == [(64, 128)] * 2
+    capsys.readouterr()
+    argv = ["infer", str(seq), "--model", "raft-stereo", "--checkpoint", str(weights), "--out", str(tmp_path / "o2")]
+    assert main(argv) == 2
+    error = capsys.readouterr().err
+    assert "raftstereo-realtime.pth" in error and "--model raft-stereo-realtime" in error
+    assert "Traceback" not in error

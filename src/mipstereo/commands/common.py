@@ -18,9 +18,12 @@ def add_model_arguments(parser: argparse.ArgumentParser, batch_size: int | None 
     from mipstereo.models.weights import DEFAULT_MODEL
 
     parser.add_argument("--model", default=DEFAULT_MODEL,
-                        help=f"a bundled model name, a mipstereo checkpoint, or 'psmnet' with --checkpoint "
+                        help=f"a bundled model name, a mipstereo checkpoint, or an architecture with --checkpoint: "
+                             f"psmnet, raft-stereo, raft-stereo-realtime "
                              f"(default: {DEFAULT_MODEL})")
-    parser.add_argument("--checkpoint", default=None, help="an official checkpoint file for --model psmnet/dispnetc")
+    parser.add_argument("--checkpoint", default=None,
+                        help="a weights file for --model ARCHITECTURE: an official PSMNet or RAFT-Stereo release "
+                             "(e.g. raftstereo-middlebury.pth, raftstereo-realtime.pth) or a mipstereo checkpoint")
     parser.add_argument("--prior-file", type=Path, default=None,
                         help="hyperparameters from `mipstereo fit-prior` (override the model's)")
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1, ... (default: cuda if available)")

@@ -64,6 +64,7 @@ __all__ = [
     "build_raft_stereo",
     "build_raft_stereo_realtime",
     "raft_stereo_config_from_state_dict",
+    "raft_stereo_variant_of",
 ]
 
 RAFT_STEREO_GAMMA = 0.9  # the sequence loss's decay per iteration (RAFT, RAFT-Stereo)
@@ -529,3 +530,8 @@ def raft_stereo_config_from_state_dict(state_dict: Mapping[str, Tensor]) -> dict
     (iraftstereo_rvc) was trained with ``context_norm="instance"``.
     """
     return {"context_norm": "batch" if "cnet.norm1.weight" in state_dict else "instance"}
+
+
+def raft_stereo_variant_of(state_dict: Mapping[str, Tensor]) -> str:
+    """The registry name whose layout an official file has: the realtime one has ``conv2`` (shared backbone)."""
+    return "raft-stereo-realtime" if "conv2.1.weight" in state_dict else "raft-stereo"

@@ -41,6 +41,7 @@ from mipstereo.models.raft_stereo import (
     build_raft_stereo,
     build_raft_stereo_realtime,
     raft_stereo_config_from_state_dict,
+    raft_stereo_variant_of,
 )
 from mipstereo.models.stereonet import StereoNet
 from mipstereo.models.weights import BUNDLED_WEIGHTS, BundledWeights, ModelWeights, remember_weights
@@ -66,6 +67,11 @@ ARCHITECTURES: dict[str, Callable[..., nn.Module]] = {
 _CONFIG_FROM_WEIGHTS: dict[str, Callable[[dict[str, torch.Tensor]], dict[str, Any]]] = {
     "raft-stereo": raft_stereo_config_from_state_dict,
     "raft-stereo-realtime": raft_stereo_config_from_state_dict,
+}
+# The architecture whose layout a weights file has, to name it when the file does not fit the one asked for.
+_ARCHITECTURE_OF_WEIGHTS: dict[str, Callable[[dict[str, torch.Tensor]], str]] = {
+    "raft-stereo": raft_stereo_variant_of,
+    "raft-stereo-realtime": raft_stereo_variant_of,
 }
 
 _OFFICIAL_PREFIX = "module."  # nn.DataParallel's wrapper name in the official checkpoints
@@ -188,7 +194,14 @@ def _load_architecture_weights(
     if name in _CONFIG_FROM_WEIGHTS:
         config = {**_CONFIG_FROM_WEIGHTS[name](state_dict), **config}
     model = build(name, **config)
-    load_state_dict_checked(model, state_dict, source=str(path), allowed_missing=("num_batches_tracked",))
+    try:
+        load_state_dict_checked(model, state_dict, source=str(path), allowed_missing=("num_batches_tracked",))
+    except CheckpointError as error:
+        found = _ARCHITECTURE_OF_WEIGHTS[name](state_dict) if name in _ARCHITECTURE_OF_WEIGHTS else name
+        if found == name:
+            raise
+        raise CheckpointError(f"{error}; the file has the layout of {found!r}: load it with --model {found} "
+                              f"(models.load({found!r}, checkpoint=...))") from None
     metadata: dict[str, Any] = {"source": str(path)}
     for key in ("epoch", "train_loss"):
         if isinstance(content, dict) and isinstance(content.get(key), int | float):
