@@ -119,6 +119,9 @@ def _assert_same_curve(rows, reference, rtol: float) -> None:
      r"bad\.toml: model\.depth\.aggregation must be an integer >= 2, got 1"),
     ("[model]\nname = 'stereonet'\ndepth = { stem = 1 }\n",
      r"bad\.toml: model\.depth has unknown depth stage\(s\) \['stem'\]"),
+    ("[model]\nname = 'raft-stereo'\n",
+     r"bad\.toml: model\.name must be one of dispnetc, psmnet, stereonet \(the architectures training supports\), "
+     r"got 'raft-stereo'"),
     ("[stage1\n", r"bad\.toml: not valid TOML"),
 ])
 def test_a_bad_config_names_the_file_the_key_and_what_was_expected(tmp_path, text, message):

@@ -55,6 +55,9 @@ TRAIN_SEED_START = 1_000_000  # every training scene seed is >= this
 # [model] width = 0 builds these: the DispNetC at a quarter of its channels (trainable on a 2-core
 # CPU), the cost-volume networks at their own
 DEFAULT_WIDTHS = {"dispnetc": 0.25, "psmnet": 1.0, "stereonet": 1.0}
+# the architectures `mipstereo train` builds ([model] name); the others of the registry (raft-stereo,
+# raft-stereo-realtime) load official weights for inference only
+TRAINABLE_ARCHITECTURES = ("dispnetc", "psmnet", "stereonet")
 STAGE2_PRIORS = ("none", "time", "gyro", "pose", "time*gyro")  # pose-full is dense-only: not trained
 
 
@@ -355,6 +358,9 @@ def check_config(config: TrainConfig, source: str = "<config>") -> None:
         fail("device", f"must be auto, cpu or cuda[:N], got {config.device!r}")
     if config.threads < 0:
         fail("threads", f"must be >= 0, got {config.threads}")
+    if config.model.name not in TRAINABLE_ARCHITECTURES:
+        fail("model.name", f"must be one of {', '.join(TRAINABLE_ARCHITECTURES)} (the architectures training "
+             f"supports), got {config.model.name!r}")
     if config.model.width < 0:
         fail("model.width", f"must be > 0, or 0 for the architecture's default, got {config.model.width}")
     if config.model.correlation_skip and config.model.name != "dispnetc":
