@@ -252,6 +252,39 @@ def test_init_disparity_warm_starts_the_iterations():
         model.decode(latent, {**skips, "init_disparity": torch.zeros(low)}, init_disparity=torch.zeros(low))
 
 
+def test_a_still_update_keeps_the_warm_start_in_input_pixels():
+    """With a zero flow head and uniform upsampling weights, the output is the warm start itself: positive
+    disparity in input px, upsampled as the mean of each 3x3 neighbourhood (zero-padded at the border)."""
+    model = randomise(tiny("raft-stereo-realtime")).eval()
+    with torch.no_grad():
+        for layer in (model.update_block.flow_head.conv2, model.update_block.mask[2]):
+            layer.weight.zero_()
+            layer.bias.zero_()
+        latent, skips = model.encode(*stereo_pair(SIZE, batch=1))
+        coarse = torch.arange(4 * 8, dtype=torch.float32).reshape(1, 4, 8)  # input px, at 1/8
+        disparity = model.decode(latent, skips, init_disparity=coarse)
+    padded = np.pad(coarse[0].numpy(), 1)
+    means = np.array([[padded[y:y + 3, x:x + 3].mean() for x in range(8)] for y in range(4)])
+    np.testing.assert_allclose(disparity[0].numpy(), np.kron(means, np.ones((8, 8))), rtol=1e-6, atol=1e-5)
+
+
+@pytest.mark.parametrize("name, config, calls", [
+    ("raft-stereo", {}, {"gru08": 1, "gru16": 1, "gru32": 1}),
+    ("raft-stereo", {"slow_fast_gru": True}, {"gru08": 1, "gru16": 2, "gru32": 3}),
+    ("raft-stereo-realtime", {}, {"gru08": 1, "gru16": 2, "gru32": 0}),
+])
+def test_gru_levels_step_as_the_official_schedule(name, config, calls):
+    """Per iteration the finest GRU steps once; slow-fast steps the coarser ones more often."""
+    model = tiny(name, **config).eval()
+    counted = dict.fromkeys(calls, 0)
+    for level in calls:
+        getattr(model.update_block, level).register_forward_hook(
+            lambda *_, level=level: counted.__setitem__(level, counted[level] + 1))
+    with torch.no_grad():
+        model.decode(*model.encode(*stereo_pair(SIZE, batch=1)), iters=2)
+    assert counted == {level: 2 * n for level, n in calls.items()}
+
+
 def test_decode_names_a_missing_or_misshapen_skip():
     model = tiny("raft-stereo").eval()
     latent, skips = model.encode(*stereo_pair(SIZE, batch=1))

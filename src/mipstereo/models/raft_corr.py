@@ -31,7 +31,8 @@ class CorrelationPyramid1D:
     """The correlation volume of two feature maps and its pooled levels, looked up by :meth:`__call__`.
 
     left, right: feature maps [B, C, H, W] of one shape (any float dtype; computed in at least
-    float32). levels: pyramid levels (>= 1); radius: lookup radius r in columns of each level.
+    float32, autocast or not, as the official). levels: pyramid levels (>= 1); radius: lookup
+    radius r in columns of each level.
     """
 
     def __init__(self, left: Tensor, right: Tensor, levels: int = 4, radius: int = 4):
@@ -47,7 +48,8 @@ class CorrelationPyramid1D:
         batch, channels, height, width = left.shape
         self.shape = (batch, height, width)
         dtype = torch.promote_types(left.dtype, torch.float32)
-        volume = torch.einsum("bcyx,bcyw->byxw", left.to(dtype), right.to(dtype)) / math.sqrt(channels)
+        with torch.autocast(left.device.type, enabled=False):  # in full precision under autocast too
+            volume = torch.einsum("bcyx,bcyw->byxw", left.to(dtype), right.to(dtype)) / math.sqrt(channels)
         volume = volume.reshape(batch * height * width, 1, width)  # one row of right columns per left pixel
         self.pyramid = [volume]
         for _ in range(self.levels - 1):
