@@ -237,8 +237,8 @@ def test_forward_is_decode_of_encode_and_iters_sets_the_outputs(name):
 
 def test_init_disparity_warm_starts_the_iterations():
     model = randomise(tiny("raft-stereo-realtime")).eval()
-    latent, skips = model.encode(*stereo_pair(SIZE, batch=2))
-    low = (2, SIZE[0] // 8, SIZE[1] // 8)
+    latent, skips = model.encode(*stereo_pair(SIZE, batch=1))
+    low = (1, SIZE[0] // 8, SIZE[1] // 8)
     with torch.no_grad():
         cold = model.decode(latent, skips)
         # the official start is a zero flow
@@ -247,7 +247,7 @@ def test_init_disparity_warm_starts_the_iterations():
         assert not torch.allclose(warm, cold)
         assert torch.equal(model.decode(latent, {**skips, "init_disparity": torch.full(low, 16.0)}), warm)
     with pytest.raises(ValueError, match="init_disparity must be"):
-        model.decode(latent, skips, init_disparity=torch.zeros(2, *SIZE))
+        model.decode(latent, skips, init_disparity=torch.zeros(1, *SIZE))
     with pytest.raises(ValueError, match="both"):
         model.decode(latent, {**skips, "init_disparity": torch.zeros(low)}, init_disparity=torch.zeros(low))
 
