@@ -52,6 +52,8 @@ CONFIGS = (
     ("all+rot filter", "gyro", "filter", {"levels": "all", "compensate": "rotation"}),
     ("all+rot smoother", "gyro", "smoother", {"levels": "all", "compensate": "rotation"}),
     ("default filter", "gyro", "filter", DEFAULT_FUSION.as_dict()),  # the CLI's: all levels, robust noise
+    ("pixel filter", "gyro", "filter", {"levels": "all", "noise": "pixel"}),  # per-pixel trust, causal
+    ("pixel smoother", "gyro", "smoother", {"levels": "all", "noise": "pixel"}),
 )
 
 

@@ -62,10 +62,8 @@ ADAPTIVE_NOISE = ("robust", "pixel")
 # has its noise inflated by the excess (faulty frames measured 10-38x the median; clean ones < 2x).
 ROBUST_THRESHOLD = 3.0
 # noise "pixel": a pixel whose standardized innovation (3x3 mean) exceeds this many times the typical
-# frame's takes a jump of its value state. Lower follows the network more (clean D1 closer to no
-# prior, less temporal smoothing): on the stress suite's held-out clean and faults sequences 1.0
-# gave D1 2.93 % / TEPE 0.278 px, 2.0 gave 3.13 % / 0.265 px, against 3.41 % / 0.243 px for "robust"
-# (benchmarks/RESULTS.md, "Per-pixel trust").
+# frame's takes a jump of its value state. Lower follows the network more: clean D1 closer to no
+# prior's, less temporal smoothing (the sweep over 1-9 is in benchmarks/RESULTS.md, "Per-pixel trust").
 PIXEL_JUMP_THRESHOLD = 2.0
 PIXEL_SUPPORT = 3  # px of the level: the box over which a pixel's standardized innovation is averaged
 
