@@ -17,10 +17,17 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["atomic_path", "atomic_write_text", "atomic_torch_save", "fsync_folder", "remove_stale_temporaries"]
+__all__ = ["atomic_path", "temporary_name", "atomic_write_text", "atomic_torch_save", "fsync_folder",
+           "remove_stale_temporaries"]
 
 # The temporary names atomic_path hands out: .STEM.PID.HEX8SUFFIX (see _temporary_name).
 _TEMPORARY = re.compile(r"^\.(?P<stem>.*)\.(?P<pid>\d+)\.[0-9a-f]{8}(\.[^.]*)?$")
+
+
+def temporary_name(path: str | os.PathLike) -> Path:
+    """The hidden name beside ``path`` that :func:`atomic_path` writes first (``.STEM.PID.HEX8SUFFIX``),
+    for writers that must create the file themselves; :func:`remove_stale_temporaries` knows it."""
+    return _temporary_name(Path(path))
 
 
 def _temporary_name(path: Path) -> Path:

@@ -10,9 +10,13 @@ header stamp and the bag's log time):
   the latent (its time is the bag log time, as Float64 has no header).
 
 The format follows the file name: ``.bag`` is a ROS 1 bag, ``.mcap`` a single MCAP file (ROS 2
-CDR messages, as Foxglove and ``ros2 bag`` read), anything else a ROS 2 bag folder with MCAP
-storage. The bag is written under a temporary name beside the target and renamed into place when
-closed, so an interrupted run leaves no half-written bag under the final name.
+CDR messages, as Foxglove and ``ros2 bag`` read), a name without a suffix a ROS 2 bag folder with
+MCAP storage (``NAME/NAME.mcap`` and ``NAME/metadata.yaml``); any other suffix is refused. The bag
+is written in a hidden temporary folder beside the target and renamed into place when closed, so
+an interrupted run leaves no half-written bag under the final name.
+
+An existing target is refused unless ``overwrite``; even then a folder is replaced only when it is
+itself a ROS 2 bag folder (it holds ``metadata.yaml``): any other folder is never deleted.
 """
 
 from __future__ import annotations
@@ -30,7 +34,8 @@ import numpy as np
 
 from mipstereo.data.sequence import Calibration, Sequence
 
-__all__ = ["BagWriter", "bag_output", "frame_stamps_ns", "DISPARITY_TOPIC", "DEPTH_TOPIC", "VARIANCE_TOPIC"]
+__all__ = ["BagWriter", "bag_output", "check_bag_target", "frame_stamps_ns", "DISPARITY_TOPIC", "DEPTH_TOPIC",
+           "VARIANCE_TOPIC"]
 
 DISPARITY_TOPIC = "/mipstereo/disparity"
 DEPTH_TOPIC = "/mipstereo/depth"
@@ -39,19 +44,46 @@ _TYPES = {DISPARITY_TOPIC: "stereo_msgs/msg/DisparityImage", DEPTH_TOPIC: "senso
           VARIANCE_TOPIC: "std_msgs/msg/Float64"}
 
 
+_FILE_SUFFIXES = (".bag", ".mcap")
+
+
+def check_bag_target(path: Path | str, overwrite: bool = False, flag: str = "--bag-out") -> None:
+    """Refuse a bag target that cannot or must not be written, before any work (see the module docstring)."""
+    path = Path(path)
+    is_ros2_folder = path.is_dir() and (path / "metadata.yaml").is_file()
+    if path.suffix not in (*_FILE_SUFFIXES, "") and not is_ros2_folder:
+        raise ValueError(f"{flag} {path}: unknown bag format {path.suffix!r}; name it FILE.mcap (one MCAP file), "
+                         "FILE.bag (ROS 1) or a name without a suffix (a ROS 2 bag folder)")
+    if not path.parent.is_dir():
+        raise FileNotFoundError(f"{flag} {path}: folder {path.parent} does not exist")
+    if not (path.exists() or path.is_symlink()):
+        return
+    if path.suffix in _FILE_SUFFIXES and path.is_dir():
+        raise FileExistsError(f"{flag} {path} is a folder; a {path.suffix} bag is a file (choose another name)")
+    if path.suffix == "" and not path.is_dir():
+        raise FileExistsError(f"{flag} {path} is a file; a ROS 2 bag is a folder (choose another name, or "
+                              "end it in .mcap or .bag for a file)")
+    if path.is_dir() and not is_ros2_folder:
+        raise FileExistsError(f"{flag} {path} is a folder that is not a ROS 2 bag (no metadata.yaml); it is "
+                              "never replaced: choose a new name")
+    if not overwrite:
+        raise FileExistsError(f"{flag} {path} exists; pass --force to replace it")
+
+
 class BagWriter:
     """Write one frame at a time: ``with BagWriter(path, calib) as bag: bag.write(stamp_ns, d, v)``."""
 
-    def __init__(self, path: Path | str, calib: Calibration, frame_id: str = "left_camera"):
+    def __init__(self, path: Path | str, calib: Calibration, frame_id: str = "left_camera",
+                 overwrite: bool = False):
         self.path = Path(path)
         self.calib = calib
         self.frame_id = frame_id
         self.ros1 = self.path.suffix == ".bag"
-        if not self.path.parent.is_dir():
-            raise FileNotFoundError(f"cannot write {self.path}: folder {self.path.parent} does not exist")
-        if self.path.exists() and self.path.is_dir() != (self.path.suffix not in (".bag", ".mcap")):
-            raise FileExistsError(f"{self.path} exists and is not a {'folder' if self.path.is_dir() else 'file'}")
-        self._tmp = self.path.with_name(f".{self.path.stem}.{os.getpid()}.{uuid.uuid4().hex[:8]}.partial")
+        check_bag_target(self.path, overwrite)
+        # A hidden folder beside the target; the bag is written inside it under the target's own name, so
+        # that a ROS 2 folder's storage file is NAME.mcap (rosbags names it after its folder).
+        self._stage = self.path.with_name(f".{self.path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.partial")
+        self._tmp = self._stage / (self.path.stem if self.path.suffix == ".mcap" else self.path.name)
         self._writer: Any = None
         self._connections: dict[str, Any] = {}
         self.frames = 0
@@ -60,18 +92,23 @@ class BagWriter:
         from rosbags.typesys import Stores, get_typestore
 
         self.typestore = get_typestore(Stores.ROS1_NOETIC if self.ros1 else Stores.ROS2_HUMBLE)
-        if self.ros1:
-            from rosbags.rosbag1 import Writer as Writer1
+        self._stage.mkdir()
+        try:
+            if self.ros1:
+                from rosbags.rosbag1 import Writer as Writer1
 
-            self._writer = Writer1(self._tmp)
-        else:
-            from rosbags.rosbag2 import StoragePlugin
-            from rosbags.rosbag2 import Writer as Writer2
+                self._writer = Writer1(self._tmp)
+            else:
+                from rosbags.rosbag2 import StoragePlugin
+                from rosbags.rosbag2 import Writer as Writer2
 
-            self._writer = Writer2(self._tmp, version=9, storage_plugin=StoragePlugin.MCAP)
-        self._writer.open()
-        for topic, msgtype in _TYPES.items():
-            self._connections[topic] = self._writer.add_connection(topic, msgtype, typestore=self.typestore)
+                self._writer = Writer2(self._tmp, version=9, storage_plugin=StoragePlugin.MCAP)
+            self._writer.open()
+            for topic, msgtype in _TYPES.items():
+                self._connections[topic] = self._writer.add_connection(topic, msgtype, typestore=self.typestore)
+        except BaseException:
+            self._discard()
+            raise
         return self
 
     def write(self, stamp_ns: int, disparity_px: np.ndarray, variance: float) -> None:
@@ -125,26 +162,28 @@ class BagWriter:
         self._move_into_place()
 
     def _move_into_place(self) -> None:
-        if self.path.suffix == ".mcap":
-            # rosbags writes a ROS 2 bag folder; its one .mcap file is self-contained.
-            inner = self._tmp / f"{self._tmp.name}.mcap"
-            staged = self._tmp.with_name(self._tmp.name + ".mcap")
-            os.replace(inner, staged)
-            shutil.rmtree(self._tmp, ignore_errors=True)
-            os.replace(staged, self.path)
-        elif self.path.is_dir():
-            old = self.path.with_name(f".{self.path.name}.old-{uuid.uuid4().hex[:8]}")
-            os.replace(self.path, old)
-            os.replace(self._tmp, self.path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(self._tmp, self.path)
+        try:
+            if self.path.suffix == ".mcap":
+                # rosbags writes a ROS 2 bag folder; its one .mcap file is self-contained.
+                os.replace(self._tmp / f"{self._tmp.name}.mcap", self.path)
+            elif self.path.is_dir():  # a ROS 2 bag folder (check_bag_target): swapped, then the old one removed
+                if not (self.path / "metadata.yaml").is_file():
+                    raise FileExistsError(f"{self.path} is a folder that is not a ROS 2 bag (no metadata.yaml); "
+                                          "it is never replaced: choose a new name")
+                old = self._stage / ".old"
+                os.replace(self.path, old)
+                try:
+                    os.replace(self._tmp, self.path)
+                except BaseException:
+                    os.replace(old, self.path)
+                    raise
+            else:
+                os.replace(self._tmp, self.path)
+        finally:
+            self._discard()
 
     def _discard(self) -> None:
-        if self._tmp.is_dir():
-            shutil.rmtree(self._tmp, ignore_errors=True)
-        elif self._tmp.exists():
-            self._tmp.unlink()
+        shutil.rmtree(self._stage, ignore_errors=True)
 
 
 def frame_stamps_ns(seq: Sequence) -> np.ndarray:
@@ -157,12 +196,14 @@ def frame_stamps_ns(seq: Sequence) -> np.ndarray:
 
 
 @contextmanager
-def bag_output(path: Path | None, seq: Sequence) -> Iterator[Callable[[int, np.ndarray, float], None]]:
+def bag_output(path: Path | None, seq: Sequence,
+               overwrite: bool = False) -> Iterator[Callable[[int, np.ndarray, float], None]]:
     """``record(i, disparity_px [H, W], variance)`` writing frame ``i`` of ``seq`` into the bag ``path``
     (stamped like the frame), or a no-op when ``path`` is None. The bag appears when the block ends."""
     if path is None:
         yield lambda i, disparity, variance: None
         return
     stamps = frame_stamps_ns(seq)
-    with BagWriter(path, seq.calib, frame_id=str(seq.extras.get("frame_id", "left_camera"))) as bag:
+    with BagWriter(path, seq.calib, frame_id=str(seq.extras.get("frame_id", "left_camera")),
+                   overwrite=overwrite) as bag:
         yield lambda i, disparity, variance: bag.write(int(stamps[i]), disparity, variance)

@@ -17,6 +17,7 @@ scale, resume and what a failed run leaves are described in docs/infer.md.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -30,7 +31,7 @@ from tqdm.auto import tqdm
 
 from mipstereo import viz
 from mipstereo.atomic import atomic_path, remove_stale_temporaries
-from mipstereo.bag_writer import bag_output
+from mipstereo.bag_writer import bag_output, check_bag_target
 from mipstereo.data.disparity_png import read_disparity_png, write_disparity_png
 from mipstereo.data.sequence import Sequence
 from mipstereo.fusion import DEFAULT_FUSION, FusionConfig, SequenceEstimator
@@ -126,9 +127,22 @@ class _Writer:
 
 
 def _check_out(out: Path, config: InferConfig, run_info: dict) -> int:
-    """Frames already done (for resume), after refusing to clobber an unrelated non-empty folder."""
+    """Frames already done (for resume), after refusing to clobber an unrelated non-empty folder, an
+    existing --bag-out or --rerun without ``force``, or a folder in their place."""
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"--out {out} is a file; give a folder (new or empty) for the outputs")
+    for flag, target in (("--bag-out", config.bag_out), ("--rerun", config.rerun)):
+        if target is not None and Path(os.path.realpath(out)) in (Path(os.path.realpath(target)),
+                                                                  *Path(os.path.realpath(out)).parents):
+            raise ValueError(f"{flag} {target} is or holds --out {out}; write it somewhere else")
+    if config.bag_out is not None:
+        check_bag_target(config.bag_out, overwrite=config.force)
+    rerun = None if config.rerun is None else Path(config.rerun)
+    if rerun is not None and (rerun.exists() or rerun.is_symlink()):
+        if rerun.is_dir():
+            raise FileExistsError(f"--rerun {config.rerun} is a folder; give a .rrd file name")
+        if not config.force:
+            raise FileExistsError(f"--rerun {config.rerun} exists; pass --force to replace it")
     if not out.exists() or not any(out.iterdir()):
         return 0
     run_file = out / "run.json"
@@ -182,7 +196,8 @@ def _run(estimator: SequenceEstimator, seq: Sequence, out: Path, config: InferCo
          progress: bool) -> None:
     done = record["frames_done"]
     # Opened first, so a missing rerun-sdk fails before OUT is touched.
-    with _open_recording(config, seq) as rerun_frame, bag_output(config.bag_out, seq) as bag_frame:
+    with _open_recording(config, seq) as rerun_frame, bag_output(config.bag_out, seq,
+                                                                          overwrite=config.force) as bag_frame:
         def recording(i: int, disparity: np.ndarray, variance: float, vmax: float) -> None:
             rerun_frame(i, disparity, variance, vmax)
             bag_frame(i, disparity, variance)

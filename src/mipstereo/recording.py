@@ -22,7 +22,6 @@ final name (an exception inside ``with`` discards the partial recording).
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -31,6 +30,7 @@ import cv2
 import numpy as np
 
 from mipstereo import viz
+from mipstereo.atomic import temporary_name
 from mipstereo.data.sequence import Calibration, Poses
 
 __all__ = ["RerunRecorder", "backproject"]
@@ -102,9 +102,8 @@ class RerunRecorder:
         self.calib, self.poses, self.vmax_px = calib, poses, vmax_px
         self.point_stride, self.jpeg_quality = point_stride, jpeg_quality
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.stem}.", suffix=".rrd.part", dir=self.path.parent)
-        os.close(fd)
-        self._tmp: Path | None = Path(tmp)
+        # Not mkstemp, whose 0600 mode would stick to the recording: rerun creates the file (umask's mode).
+        self._tmp: Path | None = temporary_name(self.path)
         try:
             self._stream = rr.RecordingStream(application_id)
             self._stream.save(self._tmp, default_blueprint=self._blueprint())

@@ -28,7 +28,7 @@ from pathlib import Path
 
 from mipstereo.data.sequence import Sequence
 
-__all__ = ["SequenceSource", "resolve_sources", "parse_size", "split_bag_spec", "BAG_OPTIONS"]
+__all__ = ["SequenceSource", "resolve_sources", "source_paths", "parse_size", "split_bag_spec", "BAG_OPTIONS"]
 
 SequenceSource = tuple[str, Callable[[], Sequence]]
 
@@ -107,6 +107,31 @@ def resolve_sources(specs: list[str], kitti_depth_root: str | None = None) -> li
             raise FileNotFoundError(f"no such sequence or data set: {spec}")
         sources.extend(_resolve_path(path, kitti_depth_root))
     return sources
+
+
+def source_paths(spec: str, kitti_depth_root: str | None = None) -> list[Path]:
+    """The files and folders a source spec reads (the sequence folder, the bag file or folder, a bag's
+    ``calib=`` folder, the KITTI depth root), for refusing an output that would overwrite one of them."""
+    paths: list[Path] = [Path(kitti_depth_root)] if kitti_depth_root else []
+    if spec.startswith("synthetic:"):
+        return paths
+    if spec.startswith("kitti-val:"):
+        return [*paths, Path(spec[len("kitti-val:"):])]
+    if spec.startswith("middlebury:"):
+        head, sep, tail = spec[len("middlebury:"):].rpartition(":")
+        try:
+            float(tail)
+            folder = head if sep else tail
+        except ValueError:
+            folder = spec[len("middlebury:"):]
+        return [*paths, Path(folder)]
+    if not Path(spec).exists() and "?" in spec:
+        from urllib.parse import parse_qsl
+
+        text, _, query = spec.partition("?")
+        calib = dict(parse_qsl(query, keep_blank_values=True)).get("calib")
+        return [*paths, Path(text), *([Path(calib)] if calib else [])]
+    return [*paths, Path(spec)]
 
 
 def split_bag_spec(spec: str) -> tuple[Path, dict[str, str]]:

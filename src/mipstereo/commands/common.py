@@ -75,6 +75,40 @@ def check_out_folder(out: Path | None, flag: str = "--out", empty: bool = False)
                               "with an earlier run's)")
 
 
+def check_outputs_apart(inputs: list[Path], outputs: dict[str, Path | None], *, inside_ok: bool = False,
+                        what: str = "the input") -> None:
+    """Refuse, before any work and whatever ``--force`` says, an output (``{flag: path}``) that is one of
+    ``inputs``, lies inside one or holds one: writing it would replace, delete or mix into what is read.
+    With ``inside_ok`` an output may lie inside an input (a bag file inside ``--out``)."""
+    for flag, out in outputs.items():
+        if out is None:
+            continue
+        real_out = Path(os.path.realpath(out))
+        for source in inputs:
+            real_source = Path(os.path.realpath(source))
+            if real_out == real_source:
+                relation = "is"
+            elif real_source in real_out.parents and not inside_ok:
+                relation = "lies inside"
+            elif real_out in real_source.parents:
+                relation = "holds"
+            else:
+                continue
+            why = "an output never replaces an input, even with --force" if what == "the input" else \
+                "one output would replace the other"
+            raise ValueError(f"{flag} {out} {relation} {what} {source}; write it somewhere else ({why})")
+
+
+def check_new_file(path: Path | None, flag: str, force: bool) -> None:
+    """Refuse an existing ``path`` without ``--force``, and a folder in place of the file even with it."""
+    if path is None or not (path.exists() or path.is_symlink()):
+        return
+    if path.is_dir():
+        raise FileExistsError(f"{flag} {path} is a folder; give a file name (a folder is never replaced)")
+    if not force:
+        raise FileExistsError(f"{flag} {path} exists; pass --force to replace it")
+
+
 def size_argument(text: str) -> tuple[int, int]:
     """argparse type for HxW: :func:`mipstereo.sources.parse_size` with argparse's error type."""
     from mipstereo.sources import parse_size

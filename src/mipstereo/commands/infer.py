@@ -9,7 +9,9 @@ from pathlib import Path
 from mipstereo.commands.common import (
     add_fusion_arguments,
     add_model_arguments,
+    check_new_file,
     check_out_folder,
+    check_outputs_apart,
     fusion_config,
     load_model_and_priors,
 )
@@ -26,24 +28,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="filter is causal and streams (default: %(default)s)")
     parser.add_argument("--lag", type=int, default=None, help="look-ahead frames for --mode fixed-lag (required there)")
     add_fusion_arguments(parser)
-    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--out", type=Path, required=True,
+                        help="output folder (never the input, inside it, or holding it)")
     parser.add_argument("--depth", choices=["png", "npy"], default=None,
                         help="also write depth: png = uint16 millimetres, npy = float32 metres (default: no depth)")
     parser.add_argument("--no-previews", action="store_true", help="skip the colour PNGs")
     parser.add_argument("--no-video", action="store_true", help="skip video.mp4")
     parser.add_argument("--rerun", type=Path, default=None, metavar="FILE.rrd",
                         help="also write a Rerun recording (images, disparity, depth, 3-D points, gyro); "
-                             "needs pip install 'mipstereo[rerun]'")
+                             "needs pip install 'mipstereo[rerun]'; an existing file is replaced only with --force")
     parser.add_argument("--bag-out", type=Path, default=None, metavar="OUT.mcap",
                         help="also write a ROS bag (.mcap, .bag, or a ROS 2 bag folder) of the fused disparity "
                              "(stereo_msgs/DisparityImage), depth (32FC1) and posterior variance, stamped like "
-                             "the input frames")
+                             "the input frames; a name without a suffix is a ROS 2 bag folder. An existing "
+                             "target is replaced only with --force, and a folder only if it is itself a ROS 2 "
+                             "bag (metadata.yaml): any other folder is never deleted")
     parser.add_argument("--workers", type=_workers, default=None,
                         help="network threads, each on a batch of frames, sharing the torch threads: the same "
                              "output, more frames/s on a multi-core CPU; W workers at batch B read (2W - 1) B "
                              "frames ahead (default: 2 on a CPU with 2 or more threads, else 1)")
     parser.add_argument("--kitti-depth", default=None, metavar="DIR", help="root of data_depth_annotated")
-    parser.add_argument("--force", action="store_true", help="write into a non-empty --out")
+    parser.add_argument("--force", action="store_true",
+                        help="write into a non-empty --out; replace an existing --bag-out or --rerun")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
 
 
@@ -57,13 +63,22 @@ def _workers(text: str) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    from mipstereo.bag_writer import check_bag_target
     from mipstereo.fusion.workers import default_batch_size, default_workers
     from mipstereo.infer import InferConfig, infer
     from mipstereo.models import input_size_warning
     from mipstereo.rectification import rectification_warning
-    from mipstereo.sources import resolve_sources
+    from mipstereo.sources import resolve_sources, source_paths
 
     check_out_folder(args.out)
+    inputs = [*source_paths(args.source, args.kitti_depth),
+              *(Path(p) for p in (args.model, args.checkpoint, args.prior_file) if p and Path(p).exists())]
+    check_outputs_apart(inputs, {"--out": args.out, "--bag-out": args.bag_out, "--rerun": args.rerun})
+    check_outputs_apart([args.out], {"--bag-out": args.bag_out, "--rerun": args.rerun}, inside_ok=True,
+                        what="--out")
+    if args.bag_out is not None:
+        check_bag_target(args.bag_out, overwrite=args.force)
+    check_new_file(args.rerun, "--rerun", args.force)
     sources = resolve_sources([args.source], kitti_depth_root=args.kitti_depth)
     if len(sources) != 1:
         raise ValueError(f"{args.source} holds {len(sources)} sequences; infer takes one (pick a sub-folder)")

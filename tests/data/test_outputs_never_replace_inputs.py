@@ -1,0 +1,175 @@
+"""The new-user trial's data-loss defects through the CLI: an output never replaces an input (even
+with --force), nor anything existing without --force; the error is one line naming the flag and the
+path, nothing is destroyed, and the corrected command then runs."""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+import stat
+from pathlib import Path
+
+import pytest
+import torch
+from bag_fixtures import BagSpec, write_bag
+
+from mipstereo import models
+from mipstereo.cli import main
+from mipstereo.data import folder, synthetic
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """A random tiny DispNetC checkpoint and a 4-frame 32x64 folder sequence (read-only: copy it)."""
+    root = tmp_path_factory.mktemp("outputs")
+    torch.manual_seed(0)
+    checkpoint = models.save_checkpoint(root / "tiny.pt", models.build("dispnetc", width=0.0625,
+                                                                       max_displacement=8))
+    seq = folder.save(synthetic.render("handheld", 4, size=(32, 64), seed=3), root / "seq")
+    return checkpoint, seq
+
+
+def infer_args(tiny, seq, out, *extra: str) -> list[str]:
+    return ["infer", str(seq), "--model", str(tiny[0]), "--device", "cpu", "--prior", "time", "--no-video",
+            "--no-previews", "--out", str(out), *extra]
+
+
+def fails(capsys, argv: list[str], *expected: str) -> str:
+    """Exit 2, one error line holding every ``expected`` text, no traceback."""
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    lines = [line for line in err.splitlines() if "error:" in line]
+    assert len(lines) == 1, err
+    assert lines[0].startswith(f"mipstereo {argv[0]}: error: "), err
+    for text in expected:
+        assert text in lines[0], (text, lines[0])
+    return lines[0]
+
+
+def digest(path: Path) -> dict[str, str]:
+    """Every file under ``path`` (or the file itself) -> its SHA-1: what must survive a refused run."""
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    return {str(p.relative_to(path.parent)): hashlib.sha1(p.read_bytes()).hexdigest() for p in files}
+
+
+# ------------------------------------------------------------------ defect 1: --bag-out destroys inputs
+
+
+@pytest.mark.parametrize("force", [[], ["--force"]])
+def test_bag_out_that_is_the_input_bag_is_refused_and_the_recording_kept(tiny, tmp_path, capsys, force):
+    bag = write_bag(tmp_path / "good.bag", synthetic.render("handheld", 4, size=(32, 64), seed=3),
+                    BagSpec(kind="ros1"))
+    before = digest(bag)
+    fails(capsys, infer_args(tiny, bag, tmp_path / "o", "--bag-out", str(bag), *force),
+          f"--bag-out {bag} is the input", "never replaces an input")
+    assert digest(bag) == before
+    assert not (tmp_path / "o").exists()
+    assert main(infer_args(tiny, bag, tmp_path / "o", "--bag-out", str(tmp_path / "fused.bag"))) == 0
+
+
+@pytest.mark.parametrize("force", [[], ["--force"]])
+def test_bag_out_an_existing_plain_folder_is_never_deleted(tiny, tmp_path, capsys, force):
+    notes = tmp_path / "d" / "notes.txt"
+    notes.parent.mkdir()
+    notes.write_text("x")
+    fails(capsys, infer_args(tiny, tiny[1], tmp_path / "o", "--bag-out", str(notes.parent), *force),
+          f"--bag-out {notes.parent}", "not a ROS 2 bag", "never replaced")
+    assert notes.read_text() == "x" and list(notes.parent.iterdir()) == [notes]
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("force", [[], ["--force"]])
+def test_bag_out_that_is_the_input_sequence_folder_is_refused_before_any_work(tiny, tmp_path, capsys, force):
+    before = digest(tiny[1])
+    fails(capsys, infer_args(tiny, tiny[1], tmp_path / "o", "--bag-out", str(tiny[1]), *force),
+          f"--bag-out {tiny[1]} is the input")
+    fails(capsys, infer_args(tiny, tiny[1], tmp_path / "o", "--bag-out", str(tiny[1] / "fused.mcap"), *force),
+          f"--bag-out {tiny[1] / 'fused.mcap'} lies inside the input")
+    fails(capsys, infer_args(tiny, tiny[1], tmp_path / "o", "--rerun", str(tiny[1] / "run.rrd"), *force),
+          "--rerun", "lies inside the input")
+    assert digest(tiny[1]) == before
+    assert not (tmp_path / "o").exists()
+
+
+def test_bag_out_that_holds_the_out_folder_is_refused(tiny, tmp_path, capsys):
+    fails(capsys, infer_args(tiny, tiny[1], tmp_path / "b" / "o", "--bag-out", str(tmp_path / "b")),
+          f"--bag-out {tmp_path / 'b'} holds --out")
+    assert not (tmp_path / "b").exists()
+
+
+# ------------------------------------------------------------------------ defect 2: silent overwrites
+
+
+@pytest.mark.parametrize("name", ["fused.bag", "fused.mcap", "fused.rrd"])
+def test_an_existing_bag_out_or_rerun_file_needs_force(tiny, tmp_path, capsys, name):
+    target = tmp_path / name
+    target.write_text("mine")
+    flag = "--rerun" if name.endswith(".rrd") else "--bag-out"
+    fails(capsys, infer_args(tiny, tiny[1], tmp_path / "o", flag, str(target)), f"{flag} {target} exists",
+          "--force")
+    assert target.read_text() == "mine"
+    assert not (tmp_path / "o").exists()
+    assert main(infer_args(tiny, tiny[1], tmp_path / "o", flag, str(target), "--force")) == 0
+    assert target.read_bytes() != b"mine" and target.stat().st_size > 1000
+    assert stat.S_IMODE(target.stat().st_mode) & 0o044 == 0o044  # readable by others, as every output
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+@pytest.mark.parametrize("where", ["same", "inside", "holding"])
+def test_out_that_is_the_input_is_refused_even_with_force(tiny, tmp_path, capsys, where):
+    seq = Path(shutil.copytree(tiny[1], tmp_path / "p" / "seq"))
+    before = digest(seq)
+    out = {"same": seq, "inside": seq / "results", "holding": seq.parent}[where]
+    relation = {"same": "is", "inside": "lies inside", "holding": "holds"}[where]
+    fails(capsys, infer_args(tiny, seq, out, "--force"), f"--out {out} {relation} the input {seq}")
+    assert digest(seq) == before  # its ground-truth disparity/*.png too
+    assert sorted(p.name for p in seq.parent.iterdir()) == ["seq"]
+
+
+# ------------------------------------------------------------------------- the ROS 2 bag folder output
+
+
+def test_ros2_bag_folder_output_names_its_storage_after_the_folder(tiny, tmp_path, capsys):
+    from rosbags.highlevel import AnyReader
+
+    bag = tmp_path / "x"
+    assert main(infer_args(tiny, tiny[1], tmp_path / "o", "--bag-out", str(bag))) == 0
+    assert sorted(p.name for p in bag.iterdir()) == ["metadata.yaml", "x.mcap"]  # no hidden .x.PID.HEX file
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+    fails(capsys, infer_args(tiny, tiny[1], tmp_path / "o2", "--bag-out", str(bag)), f"--bag-out {bag} exists",
+          "--force")
+    assert main(infer_args(tiny, tiny[1], tmp_path / "o2", "--bag-out", str(bag), "--force")) == 0  # a bag: replaced
+    assert sorted(p.name for p in bag.iterdir()) == ["metadata.yaml", "x.mcap"]
+    with AnyReader([bag]) as reader:
+        assert sum(1 for _ in reader.messages()) == 3 * 4  # disparity, depth, variance per frame
+
+
+def test_bag_out_with_an_unknown_suffix_is_refused(tiny, tmp_path, capsys):
+    target = tmp_path / "x.txt"
+    fails(capsys, infer_args(tiny, tiny[1], tmp_path / "o", "--bag-out", str(target)),
+          f"--bag-out {target}", "unknown bag format '.txt'", ".mcap", ".bag", "ROS 2 bag folder")
+    assert not target.exists() and not (tmp_path / "o").exists()
+
+
+# ------------------------------------------------------------------------------------------- convert
+
+
+def test_convert_into_a_non_empty_folder_names_the_force_flag(tiny, tmp_path, capsys):
+    out = tmp_path / "c"
+    out.mkdir()
+    (out / "notes.txt").write_text("x")
+    line = fails(capsys, ["convert", str(tiny[1]), "--out", str(out)], f"--out {out} is not empty", "--force")
+    assert "overwrite=True" not in line
+    assert (out / "notes.txt").read_text() == "x"
+    assert main(["convert", str(tiny[1]), "--out", str(out), "--force"]) == 0
+    assert len(folder.load(out)) == 4
+
+
+def test_convert_onto_its_own_input_is_refused_even_with_force(tiny, tmp_path, capsys):
+    seq = Path(shutil.copytree(tiny[1], tmp_path / "seq"))
+    before = digest(seq)
+    fails(capsys, ["convert", str(seq), "--out", str(seq), "--force"], f"--out {seq} is the input")
+    assert digest(seq) == before
