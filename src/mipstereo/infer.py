@@ -213,6 +213,7 @@ def _run(estimator: SequenceEstimator, seq: Sequence, out: Path, config: InferCo
             _atomic_write(out / "run.json", lambda t: Path(t).write_text(text))
 
         def emit(i: int, disparity: np.ndarray, variance: float) -> None:
+            _check_usable(disparity, i, seq.name, record["model"])
             if writer.vmax is None:
                 writer.vmax = record["colour_range_px"] = colour_range_px(disparity, seq.calib.width)
             recording(i, disparity, variance, writer.vmax)
@@ -234,6 +235,21 @@ def _run(estimator: SequenceEstimator, seq: Sequence, out: Path, config: InferCo
     if config.video:
         record["video"] = str(writer.video().name)
         mark(len(seq))
+
+
+def _check_usable(disparity: np.ndarray, i: int, name: str, model_name: str) -> None:
+    """Refuse a frame whose prediction has a NaN/inf pixel (as ``evaluate`` does) or no valid pixel at all:
+    such output means a broken model or prior, and writing it would pass all-zero maps off as results."""
+    from mipstereo.metrics import check_finite_prediction
+
+    model = f"model {model_name}" if model_name else "the model"
+    try:
+        check_finite_prediction(disparity, i)
+    except ValueError as error:
+        raise ValueError(f"{name}: {error} (is {model} or its prior broken?); frame {i} was not written") from None
+    if not np.any(np.asarray(disparity) > 0):
+        raise ValueError(f"{name}: predicted disparity of frame {i} has no valid pixel (all <= 0) (is {model} "
+                         f"or its prior broken?); frame {i} was not written")
 
 
 def _remove_what_we_made(out: Path, created: bool) -> None:

@@ -32,6 +32,7 @@ import torch.nn.functional as F
 # Re-exported until fusion.py (the lead's) imports them from mipstereo.timing, their home.
 
 __all__ = [
+    "check_finite_prediction",
     "valid_mask",
     "d1_all",
     "epe",
@@ -158,6 +159,13 @@ def _frame_sums(x: torch.Tensor) -> np.ndarray:
     ~1e-7 and 0/1 counts exact below 2**24 px); frames are combined in float64 afterwards.
     """
     return x.flatten(1).sum(1).double().cpu().numpy()
+
+
+def check_finite_prediction(disparity: torch.Tensor | np.ndarray, start: int = 0) -> None:
+    """Raise ValueError naming the first frame of ``disparity`` ([n, H, W] or one [H, W] frame, frame
+    index ``start`` onwards) with a NaN/inf pixel: ``evaluate`` and ``infer`` refuse such a prediction."""
+    tensor = torch.as_tensor(np.asarray(disparity) if not isinstance(disparity, torch.Tensor) else disparity)
+    _check_finite(tensor.reshape(1, *tensor.shape) if tensor.ndim == 2 else tensor, start)
 
 
 def _check_finite(disparity: torch.Tensor, start: int) -> None:

@@ -5,6 +5,7 @@ path, nothing is destroyed, and the corrected command then runs."""
 from __future__ import annotations
 
 import hashlib
+import json
 import shutil
 import stat
 from pathlib import Path
@@ -173,3 +174,33 @@ def test_convert_onto_its_own_input_is_refused_even_with_force(tiny, tmp_path, c
     before = digest(seq)
     fails(capsys, ["convert", str(seq), "--out", str(seq), "--force"], f"--out {seq} is the input")
     assert digest(seq) == before
+
+
+# ------------------------------------------------------------------- defect 3: silent all-invalid output
+
+
+def test_infer_with_nan_weights_fails_instead_of_writing_all_zero_maps(tiny, tmp_path, capsys):
+    model = models.build("dispnetc", width=0.0625, max_displacement=8)
+    with torch.no_grad():
+        for parameter in model.parameters():
+            parameter.fill_(float("nan"))
+    broken = models.save_checkpoint(tmp_path / "nan.pt", model)
+    out = tmp_path / "o"
+    fails(capsys, infer_args(tiny, tiny[1], out, "--model", str(broken)), "frame 0", "NaN/inf pixels",
+          str(broken), "not written")
+    assert not out.exists()  # nothing that blocks the retry
+    assert main(infer_args(tiny, tiny[1], out)) == 0
+    # evaluate refuses the same model with the same check
+    assert main(["evaluate", str(tiny[1]), "--model", str(broken), "--priors", "none", "--no-figures",
+                 "--device", "cpu"]) == 1
+    assert "frame 0 has 2048 NaN/inf pixels" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("key", "value"), [("magnitude", 1e40), ("lengthscale", 1e-30), ("noise_var", 1e40)])
+def test_a_prior_file_with_absurd_hyperparameters_is_refused(tiny, tmp_path, capsys, key, value):
+    prior = {"kernel": "matern32", "magnitude": 0.5, "lengthscale": 0.4, "noise_var": 0.3, key: value}
+    path = tmp_path / "prior.json"
+    path.write_text(json.dumps({"format": "mipstereo-prior", "version": 1, "priors": {"time": prior}}))
+    fails(capsys, infer_args(tiny, tiny[1], tmp_path / "o", "--prior-file", str(path)), str(path), repr(key),
+          "between 1e-08 and 1e+08", f"got {value!r}")
+    assert not (tmp_path / "o").exists()

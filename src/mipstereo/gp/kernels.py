@@ -342,6 +342,7 @@ class GPPrior(nn.Module):
             kernel = Product(*(_factor_from_dict(f, f"factor {i}") for i, f in enumerate(factors)))
         else:
             raise ValueError(f"GP prior 'kernel' must be 'matern32' or 'product', got {kind!r}")
+        _check_sane("GP prior", "noise_var", d["noise_var"])
         return cls(kernel, d["noise_var"])
 
 
@@ -355,7 +356,25 @@ def _factor_dict(kernel: Matern32) -> dict[str, float]:
     return {"magnitude": _plain(kernel.magnitude), "lengthscale": _plain(kernel.lengthscale)}
 
 
+# The range a stored hyperparameter must lie in. Trained and fitted values lie within 1e-5..1e2; far
+# outside, the float32 fusion overflows or underflows (a magnitude of 1e40 or a lengthscale of 1e-30 gives
+# all-zero disparities), so a file or checkpoint with such a value is refused when read.
+SANE_RANGE = (1e-8, 1e8)
+
+
+def _check_sane(where: str, key: str, value: Any) -> None:
+    low, high = SANE_RANGE
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        return  # the constructor names a value that is not a number
+    if math.isfinite(number) and number > 0 and not low <= number <= high:
+        raise ValueError(f"{where} {key!r} must be between {low:g} and {high:g}, got {value!r}")
+
+
 def _factor_from_dict(d: Any, where: str) -> Matern32:
     if not isinstance(d, dict) or "magnitude" not in d or "lengthscale" not in d:
         raise ValueError(f"{where} needs 'magnitude' and 'lengthscale', got {d!r}")
+    for key in ("magnitude", "lengthscale"):
+        _check_sane(where, key, d[key])
     return Matern32(d["magnitude"], d["lengthscale"])
