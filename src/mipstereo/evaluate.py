@@ -49,7 +49,7 @@ from mipstereo.data.sequence import Sequence
 from mipstereo.fusion import MODES, PRIORS, FusionConfig, SequenceEstimator, default_prior, get_prior, prior_inputs
 from mipstereo.models import input_size_warning
 from mipstereo.rectification import rectification_warning
-from mipstereo.sources import SequenceSource
+from mipstereo.sources import SequenceSource, missing_motion
 
 __all__ = ["EvaluateConfig", "BASELINES", "PAPER_FUSION", "RESULT_FIELDS", "SequenceEvaluation", "evaluate",
            "evaluate_sequence", "format_table", "method_key", "row_key", "warm_up", "write_failures",
@@ -271,8 +271,8 @@ def row_key(row: dict) -> str:
 
 
 def _missing_motion(seq: Sequence, prior: str) -> str:
-    """Why ``seq`` cannot run ``prior`` ("" when it can)."""
-    return get_prior(prior).missing(seq) or ""
+    """Why ``seq`` cannot run ``prior`` ("" when it can), naming the loader's file (:func:`missing_motion`)."""
+    return missing_motion(seq, prior) or ""
 
 
 def _figures(seq: Sequence, outputs: dict, latents: dict, out: Path, config: EvaluateConfig) -> None:

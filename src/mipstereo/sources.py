@@ -28,7 +28,8 @@ from pathlib import Path
 
 from mipstereo.data.sequence import Sequence
 
-__all__ = ["SequenceSource", "resolve_sources", "source_paths", "parse_size", "split_bag_spec", "BAG_OPTIONS"]
+__all__ = ["SequenceSource", "resolve_sources", "source_paths", "missing_motion", "parse_size", "split_bag_spec",
+           "BAG_OPTIONS"]
 
 SequenceSource = tuple[str, Callable[[], Sequence]]
 
@@ -43,6 +44,22 @@ BAG_OPTIONS = {
     "calib": "a EuRoC mav0 folder or a calib.yaml, for bags without CameraInfo",
     "tolerance": "largest left/right header-stamp difference of a pair, in seconds",
 }
+
+
+def missing_motion(seq: Sequence, prior: str) -> str | None:
+    """Why ``seq`` cannot drive ``prior`` (the prior's own sentence), or None; where the loader knows
+    which file lacked the motion (``extras["poses_missing"]``, e.g. an empty EuRoC ground truth, and
+    ``extras["gyro_source"]``, e.g. a KITTI oxts folder), the sentence names that file."""
+    from mipstereo.fusion import get_prior
+
+    reason = get_prior(prior).missing(seq)
+    if reason is None:
+        return None
+    if "poses" in get_prior(prior).needs and seq.poses is None and seq.extras.get("poses_missing"):
+        reason = f"{reason}: {seq.extras['poses_missing']}"
+    if seq.extras.get("gyro_source"):
+        reason = reason.replace("(imu.csv)", f"({seq.extras['gyro_source']})")
+    return reason
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -273,4 +290,4 @@ def _load_kitti(drive: Path, depth_root: str | None) -> Sequence:
 def _load_euroc(mav0: Path) -> Sequence:
     from mipstereo.data import euroc
 
-    return euroc.load(mav0)
+    return euroc.load(mav0, report=lambda line: print(line, file=sys.stderr))

@@ -246,11 +246,14 @@ def test_ns_timestamps_not_increasing_are_named(fake, sensor):
         euroc.load(fake.mav0)
 
 
-def test_listed_image_missing_is_named_with_its_csv_line(fake):
+def test_a_listed_image_missing_skips_its_frame_with_a_warning_naming_the_csv_line(fake):
     image = fake.mav0 / "cam1" / "data" / f"{fake.frame_ns[3]}.png"
     image.unlink()
-    with pytest.raises(FileNotFoundError, match=re.escape(f"image missing: {image} (") + ".*line 5"):
-        euroc.load(fake.mav0)
+    with pytest.warns(UserWarning, match=re.escape("1 listed images are missing") + ".*" +
+                      re.escape(f"cam1/data.csv: 1, first {image.name} on line 5")):
+        seq = euroc.load(fake.mav0)
+    assert fake.frame_ns[3] not in seq.extras["timestamps_ns"]
+    assert len(seq) == len(fake.frame_ns) - 1 - 1  # the frame before the ground truth starts is cut too
 
 
 def test_image_of_wrong_size_is_named_when_read(fake):

@@ -10,9 +10,11 @@ import shutil
 import stat
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from bag_fixtures import BagSpec, write_bag
+from fake_trees import make_euroc
 
 from mipstereo import models
 from mipstereo.cli import main
@@ -204,3 +206,47 @@ def test_a_prior_file_with_absurd_hyperparameters_is_refused(tiny, tmp_path, cap
     fails(capsys, infer_args(tiny, tiny[1], tmp_path / "o", "--prior-file", str(path)), str(path), repr(key),
           "between 1e-08 and 1e+08", f"got {value!r}")
     assert not (tmp_path / "o").exists()
+
+
+# -------------------------------------------------------------------- defect 4: real data as published
+
+
+def _published_v1_01_excerpt(root: Path, gt_text: str) -> Path:
+    """The EuRoC V1_01 excerpt a VIO project ships as a fixture: cam1/data.csv lists four frames whose
+    images are absent, and the ground-truth csv is empty."""
+    fake = make_euroc(root, np.random.default_rng(0), n_frames=10, size=(64, 32))
+    for ns in fake.frame_ns[3:7]:
+        (fake.mav0 / "cam1" / "data" / f"{ns}.png").unlink()
+    (fake.mav0 / "state_groundtruth_estimate0" / "data.csv").write_text(gt_text)
+    return root
+
+
+@pytest.mark.parametrize("gt_text", ["", "#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m]\n"],
+                         ids=["zero-bytes", "header-only"])
+def test_a_euroc_excerpt_with_unshipped_frames_and_empty_ground_truth_runs(tiny, tmp_path, capsys, gt_text):
+    root = _published_v1_01_excerpt(tmp_path / "V1_01", gt_text)
+    out = tmp_path / "o"
+    assert main(["infer", str(root), "--model", str(tiny[0]), "--device", "cpu", "--no-video", "--no-previews",
+                 "--out", str(out)]) == 0  # the default prior (gyro) runs on the IMU
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "error" not in err
+    missing = [line for line in err.splitlines() if "listed images are missing" in line]
+    assert len(missing) == 1 and "4 listed images" in missing[0] and "cam1/data.csv: 4" in missing[0], err
+    gt = [line for line in err.splitlines() if "state_groundtruth_estimate0/data.csv" in line]
+    assert len(gt) == 1 and "no data rows" in gt[0] and gt[0].startswith("warning: "), err
+    assert len(list((out / "disparity").glob("*.png"))) == 10 - 4  # 11 listed in cam1, 10 in cam0, 4 absent
+    # where the ground truth is used, it is a clear error naming the file
+    fails(capsys, ["infer", str(root), "--model", str(tiny[0]), "--device", "cpu", "--prior", "pose",
+                   "--out", str(tmp_path / "o2")], "needs camera poses", "state_groundtruth_estimate0/data.csv",
+          "no data rows")
+    assert not (tmp_path / "o2").exists()
+    evaluate_line = _evaluate_error(capsys, root, tiny)
+    assert "state_groundtruth_estimate0/data.csv has no data rows" in evaluate_line
+
+
+def _evaluate_error(capsys, root: Path, tiny) -> str:
+    assert main(["evaluate", str(root), "--model", str(tiny[0]), "--device", "cpu", "--priors", "none,pose",
+                 "--no-figures"]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return next(line for line in err.splitlines() if "needs camera poses" in line)

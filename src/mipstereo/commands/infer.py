@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     from mipstereo.infer import InferConfig, infer
     from mipstereo.models import input_size_warning
     from mipstereo.rectification import rectification_warning
-    from mipstereo.sources import resolve_sources, source_paths
+    from mipstereo.sources import missing_motion, resolve_sources, source_paths
 
     check_out_folder(args.out)
     inputs = [*source_paths(args.source, args.kitti_depth),
@@ -94,6 +94,9 @@ def run(args: argparse.Namespace) -> int:
                          bag_out=args.bag_out)
     _, load = sources[0]
     seq = load()
+    reason = missing_motion(seq, args.prior)
+    if reason is not None:
+        raise ValueError(reason)
     for warning in (input_size_warning(model, seq.size), rectification_warning(seq.left, seq.right)):
         if warning:
             print(f"mipstereo infer: warning: {warning}", file=sys.stderr)

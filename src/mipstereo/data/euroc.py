@@ -20,6 +20,8 @@ sensors.
 
 from __future__ import annotations
 
+import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -194,17 +196,27 @@ def _read_float_csv(path: Path, n_columns: int, header: str) -> tuple[np.ndarray
     return ns, values
 
 
-def _camera_frames(cam_dir: Path) -> dict[int, Path]:
-    """ns -> image file of one camera, from its data.csv; every listed file must exist."""
+def _camera_frames(cam_dir: Path) -> tuple[dict[int, Path], list[tuple[int, Path]]]:
+    """ns -> image file of one camera, from its data.csv, and the (line, file) of each listed image that
+    is not there (published excerpts list frames they do not ship: those frames are skipped)."""
     csv = cam_dir / "data.csv"
     ns, rows, line_nos = _read_csv(csv, 2, "#timestamp [ns],filename")
     frames: dict[int, Path] = {}
+    missing: list[tuple[int, Path]] = []
     for t, (name,), line_no in zip(ns, rows, line_nos, strict=True):
         image = cam_dir / "data" / name
-        if not image.is_file():
-            raise FileNotFoundError(f"image missing: {image} ({csv} line {line_no})")
-        frames[int(t)] = image
-    return frames
+        if image.is_file():
+            frames[int(t)] = image
+        else:
+            missing.append((line_no, image))
+    return frames, missing
+
+
+def _warn(report: Callable[[str], None] | None, line: str) -> None:
+    if report is None:
+        warnings.warn(line, stacklevel=3)
+    else:
+        report(f"warning: {line}")
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -308,7 +320,8 @@ def _groundtruth_poses(gt_dir: Path, ns: np.ndarray, values: np.ndarray, frame_n
 # Loader
 
 
-def load(mav0_dir: Path | str, *, crop_to_groundtruth: bool = True) -> Sequence:
+def load(mav0_dir: Path | str, *, crop_to_groundtruth: bool = True,
+         report: Callable[[str], None] | None = None) -> Sequence:
     """Load a EuRoC/ASL ``mav0`` folder as a rectified stereo sequence.
 
     Frames are the timestamps present in both cam0 and cam1 (a frame missing from either camera is
@@ -317,8 +330,13 @@ def load(mav0_dir: Path | str, *, crop_to_groundtruth: bool = True) -> Sequence:
     the cameras) and gets one pose per frame; with ``crop_to_groundtruth=False`` every frame is kept
     and poses are attached only when the ground truth spans all of them.
 
+    Images listed in a ``data.csv`` but not on disk (published excerpts ship such lists) drop their
+    frames, with one warning that counts them. An empty ground-truth csv is like an absent one: no
+    poses, with a warning; ``extras["poses_missing"]`` then says why, for the priors that need poses.
+
     Args:
         mav0_dir: the ``mav0`` folder.
+        report: called with each warning line (default: :func:`warnings.warn`).
     Returns:
         A :class:`Sequence`: rectified images [N, H, W, 3] uint8 (lazy), times [N] s since the
         first frame, the rectified calibration (P1, baseline from P2), the gyro (imu0, when
@@ -331,15 +349,27 @@ def load(mav0_dir: Path | str, *, crop_to_groundtruth: bool = True) -> Sequence:
         raise FileNotFoundError(f"mav0 folder missing: {mav0}")
     cam0, cam1 = (read_camera(mav0 / f"cam{k}" / "sensor.yaml") for k in (0, 1))
     rect = stereo_rectification(cam0, cam1)
-    left_files, right_files = (_camera_frames(mav0 / f"cam{k}") for k in (0, 1))
+    (left_files, left_missing), (right_files, right_missing) = (_camera_frames(mav0 / f"cam{k}") for k in (0, 1))
+    if left_missing or right_missing:
+        lost = [(f"cam{k}/data.csv", n, first) for k, (n, first) in
+                enumerate(((len(left_missing), left_missing[:1]), (len(right_missing), right_missing[:1]))) if n]
+        _warn(report, f"{mav0}: {len(left_missing) + len(right_missing)} listed images are missing, their "
+                      "frames skipped (" + "; ".join(f"{csv}: {n}, first {first[0][1].name} on line {first[0][0]}"
+                                                     for csv, n, first in lost) + ")")
     frame_ns = np.array(sorted(set(left_files) & set(right_files)), dtype=np.int64)
     if frame_ns.size == 0:
-        raise ValueError(f"{mav0 / 'cam0' / 'data.csv'} and {mav0 / 'cam1' / 'data.csv'} share no timestamp; "
-                         f"cannot pair the stereo images")
+        raise ValueError(f"{mav0 / 'cam0' / 'data.csv'} and {mav0 / 'cam1' / 'data.csv'} share no timestamp "
+                         f"with an image on disk; cannot pair the stereo images")
 
     gt_dir = mav0 / "state_groundtruth_estimate0"
+    gt_csv = gt_dir / "data.csv"
     poses = None
-    if (gt_dir / "data.csv").is_file():
+    poses_missing = f"{gt_csv} is absent" if not gt_csv.is_file() else None
+    if gt_csv.is_file() and not _has_data_rows(gt_csv):
+        poses_missing = f"{gt_csv} has no data rows"
+    if poses_missing is not None:
+        _warn(report, f"{poses_missing}: loading without ground-truth poses")
+    if poses_missing is None:
         gt_ns, gt_values = _read_float_csv(gt_dir / "data.csv", 17, _GT_HEADER)
         inside = (frame_ns >= gt_ns[0]) & (frame_ns <= gt_ns[-1])
         if crop_to_groundtruth:
@@ -369,4 +399,11 @@ def load(mav0_dir: Path | str, *, crop_to_groundtruth: bool = True) -> Sequence:
     right = LazyFrames(lambda k: _rectified_rgb(rect, 1, rights[k]), len(rights), shape, np.uint8)
     return Sequence(left=left, right=right, times=times, calib=rect.calib, gyro=gyro, poses=poses,
                     name=mav0.parent.name or mav0.name,
-                    extras={"timestamps_ns": frame_ns, "rectification": rect})
+                    extras={"timestamps_ns": frame_ns, "rectification": rect,
+                            **({"poses_missing": poses_missing} if poses is None and poses_missing else {})})
+
+
+def _has_data_rows(csv: Path) -> bool:
+    """Whether an ASL csv holds a line that is neither blank nor a ``#`` header."""
+    with open(csv, encoding="utf-8", errors="replace") as stream:
+        return any(line.strip() and not line.lstrip().startswith("#") for line in stream)
