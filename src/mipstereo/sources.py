@@ -284,7 +284,7 @@ def _load_kitti(drive: Path, depth_root: str | None) -> Sequence:
             if candidate.is_dir():
                 depth_dir = candidate
                 break
-    return kitti.load(drive, depth_dir=depth_dir)
+    return kitti.load(drive, depth_dir=depth_dir, report=lambda line: print(line, file=sys.stderr))
 
 
 def _load_euroc(mav0: Path) -> Sequence:

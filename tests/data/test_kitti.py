@@ -309,11 +309,18 @@ def test_missing_image_dirs_are_named(fake, sub):
         kitti.load(fake.drive_dir)
 
 
-def test_missing_right_image_is_named(fake):
+def test_a_frame_missing_from_either_camera_is_skipped_with_one_warning(fake):
     (fake.drive_dir / "image_03" / "data" / "0000000006.png").unlink()
-    with pytest.raises(FileNotFoundError, match=re.escape(
-            f"right image missing: {fake.drive_dir / 'image_03' / 'data' / '0000000006.png'}")):
-        kitti.load(fake.drive_dir)
+    (fake.drive_dir / "image_02" / "data" / "0000000003.png").unlink()
+    with pytest.warns(UserWarning) as caught:
+        seq = kitti.load(fake.drive_dir)
+    assert len(caught) == 1
+    message = str(caught[0].message)
+    assert "2 frames have only one of their two images and are skipped" in message
+    assert f"1 missing from {fake.drive_dir / 'image_03' / 'data'} (first frame 0000000006)" in message
+    assert f"1 missing from {fake.drive_dir / 'image_02' / 'data'} (first frame 0000000003)" in message
+    assert list(seq.extras["frame_index"]) == [0, 1, 2, 4, 5, 7]
+    np.testing.assert_allclose(seq.times, (fake.image_ns[[0, 1, 2, 4, 5, 7]] - fake.image_ns[0]) / 1e9)
 
 
 def test_image_of_wrong_size_is_named_when_read(fake):

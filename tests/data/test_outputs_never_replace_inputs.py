@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 from bag_fixtures import BagSpec, write_bag
-from fake_trees import make_euroc
+from fake_trees import kitti_timestamp, make_euroc, make_kitti_drive
 
 from mipstereo import models
 from mipstereo.cli import main
@@ -250,3 +250,18 @@ def _evaluate_error(capsys, root: Path, tiny) -> str:
     err = capsys.readouterr().err
     assert "Traceback" not in err
     return next(line for line in err.splitlines() if "needs camera poses" in line)
+
+
+def test_a_kitti_drive_whose_last_oxts_packet_precedes_the_last_frame_runs_with_the_default_prior(
+        tiny, tmp_path, capsys):
+    fake = make_kitti_drive(tmp_path, np.random.default_rng(0), n_frames=4, size=(32, 64), depth_skip=None)
+    oxts_ns = fake.image_ns + np.array([1, -2, 2, -3]) * 1_000_000  # the last packet 3 ms before the last frame
+    (fake.drive_dir / "oxts" / "timestamps.txt").write_text("".join(kitti_timestamp(t) + "\n" for t in oxts_ns))
+    (fake.drive_dir / "image_03" / "data" / "0000000001.png").unlink()  # and a frame without its right image
+    out = tmp_path / "o"
+    assert main(["infer", str(fake.drive_dir), "--model", str(tiny[0]), "--device", "cpu", "--no-video",
+                 "--no-previews", "--out", str(out)]) == 0  # the default prior: gyro
+    err = capsys.readouterr().err
+    assert "imu.csv" not in err and "Traceback" not in err
+    assert [line for line in err.splitlines() if "only one of their two images" in line] != []
+    assert len(list((out / "disparity").glob("*.png"))) == 3

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import calendar
 import re
+import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from datetime import datetime
 from pathlib import Path
@@ -304,15 +306,39 @@ def _read_rgb(path: Path, width: int, height: int) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
-def _stereo_files(drive_dir: Path) -> tuple[list[int], list[Path], list[Path]]:
-    left = _list_frames(drive_dir / "image_02" / "data", ".png", "left image (image_02)")
-    right_dir = drive_dir / "image_03" / "data"
+def _stereo_files(drive_dir: Path, report: Callable[[str], None] | None = None,
+                  ) -> tuple[list[int], list[Path], list[Path]]:
+    """The frames with both images; a frame with only one of them is skipped, with one warning."""
+    left_dir, right_dir = drive_dir / "image_02" / "data", drive_dir / "image_03" / "data"
+    left = _list_frames(left_dir, ".png", "left image (image_02)")
     right = _list_frames(right_dir, ".png", "right image (image_03)")
-    for index, path in left.items():
-        if index not in right:
-            raise FileNotFoundError(f"right image missing: {right_dir / path.name} "
-                                    f"(left image {path} exists)")
-    return list(left), list(left.values()), [right[i] for i in left]
+    frames = [i for i in left if i in right]
+    only = {folder: sorted(set(a) - set(b)) for folder, a, b in ((right_dir, left, right), (left_dir, right, left))}
+    lost = [f"{len(indices)} missing from {folder} (first frame {indices[0]:010d})"
+            for folder, indices in only.items() if indices]
+    if lost:
+        _warn(report, f"{drive_dir}: {sum(map(len, only.values()))} frames have only one of their two "
+                      f"images and are skipped ({'; '.join(lost)})")
+    if not frames:
+        raise FileNotFoundError(f"{left_dir} and {right_dir} share no frame number; no stereo pair to load")
+    return frames, [left[i] for i in frames], [right[i] for i in frames]
+
+
+def _warn(report: Callable[[str], None] | None, line: str) -> None:
+    if report is None:
+        warnings.warn(line, stacklevel=3)
+    else:
+        report(f"warning: {line}")
+
+
+def _hold_ends(t: np.ndarray, values: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Hold the first and last sample out to the first and last frame: the synced OXTS packet of a frame
+    is a few ms off its image (check_stream_covers has allowed up to one frame interval)."""
+    if t[0] > times[0]:
+        t, values = np.r_[times[0], t], np.vstack([values[:1], values])
+    if t[-1] < times[-1]:
+        t, values = np.r_[t, times[-1]], np.vstack([values, values[-1:]])
+    return t, values
 
 
 def _sync_oxts(drive_dir: Path, frames: list[int]) -> tuple[np.ndarray, np.ndarray]:
@@ -407,7 +433,7 @@ def _read_disparity(path: Path | None, calib: Calibration) -> np.ndarray:
 
 
 def load(drive_dir: Path | str, depth_dir: Path | str | None = None, *, oxts: str = "auto",
-         restrict_to_gt: bool = True) -> Sequence:
+         restrict_to_gt: bool = True, report: Callable[[str], None] | None = None) -> Sequence:
     """Load a KITTI raw sync drive, with ground-truth disparity when ``depth_dir`` is given.
 
     Args:
@@ -420,6 +446,8 @@ def load(drive_dir: Path | str, depth_dir: Path | str | None = None, *, oxts: st
         restrict_to_gt: with ``depth_dir``, keep only the frames that have an annotation (the
             annotations skip the first and last 5 frames of each drive), as the paper evaluates;
             False keeps every frame and gives frames without annotation an all-invalid (0) disparity.
+        report: called with each warning line (default: :func:`warnings.warn`): a frame with only one
+            of its two images is skipped, with one warning that counts them.
     Returns:
         A :class:`Sequence` with lazily read images [N, H, W, 3] uint8 (not padded), times [N] s
         since frame 0000000000, the cam2/cam3 calibration, disparity [N, H, W] float32 px (0 =
@@ -432,7 +460,7 @@ def load(drive_dir: Path | str, depth_dir: Path | str | None = None, *, oxts: st
         raise ValueError(f"oxts must be 'auto', 'extract' or 'sync', got {oxts!r}")
     if not drive_dir.is_dir():
         raise FileNotFoundError(f"KITTI drive folder missing: {drive_dir}")
-    frames, left_files, right_files = _stereo_files(drive_dir)
+    frames, left_files, right_files = _stereo_files(drive_dir, report)
     width, height = _image_size(left_files[0])
     kcal = load_calibration(drive_dir.parent, width, height)
 
@@ -453,6 +481,7 @@ def load(drive_dir: Path | str, depth_dir: Path | str | None = None, *, oxts: st
     t_gyro = (gyro_ns - t0_ns) / 1e9
     check_stream_covers(t_gyro, times, source, what="OXTS stream")
     omega_cam = gyro_packets[:, _WX:_WX + 3] @ kcal.R_cam2_imu.T
+    t_gyro, omega_cam = _hold_ends(t_gyro, omega_cam, times)
     poses = _poses_from_oxts(sync_packets, kcal.T_cam2_imu)
 
     keep = np.arange(len(frames))
@@ -474,7 +503,8 @@ def load(drive_dir: Path | str, depth_dir: Path | str | None = None, *, oxts: st
     gyro = GyroStream(t_gyro, omega_cam).crop(float(times[0]), float(times[-1]))
     return Sequence(left=left, right=right, times=times, calib=kcal.calib, disparity=disparity, gyro=gyro,
                     poses=poses[keep], name=drive_dir.name,
-                    extras={"frame_index": np.asarray(frames)[keep], "kitti_calibration": kcal})
+                    extras={"frame_index": np.asarray(frames)[keep], "kitti_calibration": kcal,
+                            "gyro_source": str(source)})
 
 
 def paper_val_split(raw_root: Path | str, depth_root: Path | str) -> list[DriveSegment]:
