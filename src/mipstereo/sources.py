@@ -271,7 +271,7 @@ def _load_middlebury(path: Path, scale: float) -> Sequence:
 def _load_folder(path: Path) -> Sequence:
     from mipstereo.data import folder
 
-    return folder.load(path)
+    return folder.load(path, report=lambda line: print(line, file=sys.stderr))
 
 
 def _load_kitti(drive: Path, depth_root: str | None) -> Sequence:

@@ -4,6 +4,7 @@ input giving an error that names the file and line."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import imageio.v3 as iio
@@ -283,7 +284,6 @@ def corrupt(root: Path, case: str) -> None:
 
 
 BAD_INPUTS = [
-    ("missing image", FileNotFoundError, r"left image missing: .*seq/left/000002.png \(frames.csv line 4\)"),
     ("missing disparity", FileNotFoundError, r"disparity missing: .*/000001.png \(frames.csv line 3\)"),
     ("bad timestamp", ValueError, r"frames.csv line 3: bad timestamp 'abc'"),
     ("nan timestamp", ValueError, r"frames.csv line 3: bad timestamp 'nan'"),
@@ -318,6 +318,28 @@ def test_bad_folder_gives_error_naming_file_and_line(tmp_path, rng, case, error,
     write_tree(tmp_path / "seq", rng)
     corrupt(tmp_path / "seq", case)
     with pytest.raises(error, match=message):
+        folder.load(tmp_path / "seq")
+
+
+def test_a_frame_whose_image_is_missing_is_skipped_with_one_warning(tmp_path, rng):
+    write_tree(tmp_path / "seq", rng)
+    corrupt(tmp_path / "seq", "missing image")  # left/000002.png, frames.csv line 4
+    (tmp_path / "seq/right/000003.png").unlink()
+    with pytest.warns(UserWarning) as caught:
+        seq = folder.load(tmp_path / "seq")
+    assert len(caught) == 1
+    assert re.search(r"frames.csv: 2 listed frames have a missing left or right image and are skipped "
+                     r"\(first on line 4\)", str(caught[0].message))
+    assert list(seq.times) == [0.0, 0.1]
+    if seq.poses is not None:
+        assert len(seq.poses) == 2
+
+
+def test_all_images_missing_is_still_an_error_naming_the_first(tmp_path, rng):
+    write_tree(tmp_path / "seq", rng)
+    for png in (tmp_path / "seq/left").glob("*.png"):
+        png.unlink()
+    with pytest.raises(FileNotFoundError, match=r"left image missing: .*seq/left/000000.png \(frames.csv line 2\)"):
         folder.load(tmp_path / "seq")
 
 

@@ -80,10 +80,13 @@ class _FrameTable:
     bad_frames: np.ndarray | None = None
 
 
-def load(path: str | os.PathLike) -> Sequence:
+def load(path: str | os.PathLike, report: Callable[[str], None] | None = None) -> Sequence:
     """Read a sequence folder into a :class:`Sequence` (images read lazily, on access).
 
-    Raises FileNotFoundError for a missing folder, table or listed image, and ValueError naming
+    A frame whose left or right image is not on disk is skipped, with one warning that counts them
+    (``report(line)``, default :func:`warnings.warn`); a poses.csv without rows loads no poses, with a
+    warning. Raises FileNotFoundError for a missing folder, table, listed disparity or mask (or when
+    no frame has both images), and ValueError naming
     the file (and line) for malformed content. Images whose size differs from calib.yaml, and
     disparity PNGs that are not uint16, are detected for frame 0 at load and for other frames
     when they are read. When poses.csv exists without imu.csv, the gyro stream is derived from the
@@ -93,7 +96,8 @@ def load(path: str | os.PathLike) -> Sequence:
     if not root.is_dir():
         raise FileNotFoundError(f"sequence folder not found: {root}")
     calib = _read_calib(root / CALIB_FILE)
-    table = _read_frames(root / FRAMES_FILE)
+    full_table = _read_frames(root / FRAMES_FILE)
+    table = _drop_frames_without_images(root, full_table, report)
     _check_listed_files_exist(root, table)
     n = len(table.times)
     shape = (calib.height, calib.width)
@@ -111,13 +115,48 @@ def load(path: str | os.PathLike) -> Sequence:
             if frames is not None:
                 frames[0]  # noqa: B018 -- decode frame 0 now so a size or type mismatch shows at load
     poses, quaternions = (None, None)
-    if (root / POSES_FILE).exists():
-        poses, quaternions = _read_poses(root / POSES_FILE, table)
+    if (root / POSES_FILE).exists() and not _has_data_rows(root / POSES_FILE):
+        extras["poses_missing"] = f"{root / POSES_FILE} has no data rows"
+        _warn(report, f"{extras['poses_missing']}: loading without poses")
+    elif (root / POSES_FILE).exists():
+        poses, quaternions = _read_poses(root / POSES_FILE, full_table)  # one row per listed frame
     gyro = _read_imu(root / IMU_FILE) if (root / IMU_FILE).exists() else None
     if gyro is None and quaternions is not None and n:
-        gyro = _gyro_from_poses(root / POSES_FILE, table.times, quaternions)
+        gyro = _gyro_from_poses(root / POSES_FILE, full_table.times, quaternions)
+    if poses is not None:
+        poses = poses[np.flatnonzero(np.isin(full_table.lines, table.lines))]
     return Sequence(left=left, right=right, times=table.times, calib=calib, disparity=disparity, gyro=gyro,
                     poses=poses, name=root.resolve().name, extras=extras)
+
+
+def _drop_frames_without_images(root: Path, table: _FrameTable, report: Callable[[str], None] | None,
+                                ) -> _FrameTable:
+    """The table without the frames whose left or right image is not on disk, with one warning that
+    counts them (its first line named); the table itself when all are there."""
+    missing = [k for k in range(len(table.times))
+               if any(not (root / table.paths[side][k]).is_file() for side in ("left", "right"))]
+    if not missing:
+        return table
+    if len(missing) == len(table.times):
+        _check_listed_files_exist(root, table)  # not one frame: the error names the first missing file
+    _warn(report, f"{root / FRAMES_FILE}: {len(missing)} listed frames have a missing left or right image and "
+                  f"are skipped (first on line {table.lines[missing[0]]})")
+    keep = np.setdiff1d(np.arange(len(table.times)), missing)
+    return _FrameTable(table.times[keep], {name: [cells[k] for k in keep] for name, cells in table.paths.items()},
+                       [table.lines[k] for k in keep], None if table.bad_frames is None else table.bad_frames[keep])
+
+
+def _has_data_rows(file: Path) -> bool:
+    """Whether a csv holds a line after its header that is not blank."""
+    with open(file, encoding="utf-8-sig", errors="replace") as stream:
+        return any(line.strip() for line in list(stream)[1:])
+
+
+def _warn(report: Callable[[str], None] | None, line: str) -> None:
+    if report is None:
+        warnings.warn(line, stacklevel=3)
+    else:
+        report(f"warning: {line}")
 
 
 def _read_calib(file: Path) -> Calibration:
