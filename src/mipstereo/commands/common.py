@@ -24,7 +24,7 @@ def add_model_arguments(parser: argparse.ArgumentParser, batch_size: int | None 
     parser.add_argument("--prior-file", type=Path, default=None,
                         help="hyperparameters from `mipstereo fit-prior` (override the model's)")
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1, ... (default: cuda if available)")
-    parser.add_argument("--batch-size", type=int, default=batch_size,
+    parser.add_argument("--batch-size", type=positive_int, default=batch_size,
                         help=f"frames per network batch (default: {batch_size_help})")
 
 
@@ -70,9 +70,28 @@ def check_out_folder(out: Path | None, flag: str = "--out", empty: bool = False)
     if existing is not None and not existing.is_dir():
         where = "is a file" if existing == out else f"cannot be made: {existing} is a file"
         raise FileExistsError(f"{flag} {out} {where}; give a folder (new or empty) for the outputs")
+    if existing is not None:
+        check_writable_folder(existing, flag, out)
     if empty and out.is_dir() and any(out.iterdir()):
         raise FileExistsError(f"{flag} {out} is not empty; choose a new folder (results are never mixed "
                               "with an earlier run's)")
+
+
+def check_out_file(out: Path | None, flag: str = "--out") -> None:
+    """Refuse, before any work, a file output that is an existing folder, or whose folder is missing or
+    not writable (so the error comes at once and names the user's path, not a temporary name)."""
+    if out is None:
+        return
+    if out.is_dir():
+        raise IsADirectoryError(f"{flag} {out} is a folder; give a file name (a folder is never replaced)")
+    check_writable_folder(out.parent if str(out.parent) else Path("."), flag, out)
+
+
+def check_writable_folder(folder: Path, flag: str, out: Path) -> None:
+    """Refuse ``out`` when the nearest existing folder at or above ``folder`` is not writable."""
+    existing = next((p for p in (folder, *folder.parents) if p.exists()), None)
+    if existing is not None and existing.is_dir() and not os.access(existing, os.W_OK | os.X_OK):
+        raise PermissionError(f"{flag} {out}: cannot write in {existing} (permission denied)")
 
 
 def check_outputs_apart(inputs: list[Path], outputs: dict[str, Path | None], *, inside_ok: bool = False,
@@ -107,6 +126,43 @@ def check_new_file(path: Path | None, flag: str, force: bool) -> None:
         raise FileExistsError(f"{flag} {path} is a folder; give a file name (a folder is never replaced)")
     if not force:
         raise FileExistsError(f"{flag} {path} exists; pass --force to replace it")
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1 (argparse names the flag in its error)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
+def non_negative_float(text: str) -> float:
+    """argparse type: a finite number >= 0."""
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
 
 
 def size_argument(text: str) -> tuple[int, int]:

@@ -50,6 +50,9 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"{args.sequence} holds {len(sources)} sequences ({', '.join(n for n, _ in sources[:5])}"
                          f"{', ...' if len(sources) > 5 else ''}); fit-prior fits one sequence: name it")
     name, load = sources[0]
+    from mipstereo.commands.common import check_out_file
+
+    check_out_file(args.out if args.out is not None else Path(f"{name}.prior.json"))
     seq = load()
     model, model_priors = load_model_and_priors(args)
     fit = fit_priors(model, seq, config, model_priors)

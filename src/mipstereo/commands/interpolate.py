@@ -17,8 +17,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from mipstereo.commands.common import check_out_file
     from mipstereo.training.interpolate import write_interpolated
 
+    check_out_file(args.out)
     command = shlex.join(["mipstereo", *sys.argv[1:]])
     path = write_interpolated(args.init, args.tuned, args.alpha, args.out, command=command, force=args.force)
     print(f"wrote {path}: (1 - {args.alpha:g}) x {args.init} + {args.alpha:g} x {args.tuned}")

@@ -1,0 +1,102 @@
+"""Flags and outputs the new-user trial found checked only after the work (or never): each is now
+refused before any work, with one line naming the flag and the value or path."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+from mipstereo import models
+from mipstereo.cli import main
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+SEQ = "synthetic:handheld:0:4:32x64"
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    torch.manual_seed(0)
+    return models.save_checkpoint(tmp_path_factory.mktemp("model") / "tiny.pt",
+                                  models.build("dispnetc", width=0.0625, max_displacement=8))
+
+
+def parse_error(capsys, argv: list[str], *expected: str) -> None:
+    """An argparse refusal: exit 2 at parse time, the flag and value named, no traceback."""
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    line = err.strip().splitlines()[-1]
+    for text in expected:
+        assert text in line, (text, err)
+
+
+def fails(capsys, argv: list[str], *expected: str) -> str:
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    lines = [line for line in err.splitlines() if "error:" in line]
+    assert len(lines) == 1, err
+    for text in expected:
+        assert text in lines[0], (text, lines[0])
+    return lines[0]
+
+
+@pytest.mark.parametrize("command", [["bench", "--quick"], ["evaluate", SEQ], ["infer", SEQ]])
+def test_batch_size_zero_is_refused_at_parse_time(tmp_path, capsys, command):
+    out = tmp_path / "b"
+    parse_error(capsys, [*command, "--batch-size", "0", "--out", str(out)],
+                "argument --batch-size: expected an integer >= 1, got '0'")
+    assert not out.exists()  # so the retry into it is not refused as "not empty"
+
+
+@pytest.mark.parametrize(("flag", "value", "expected"), [
+    ("--temporal-weight", "-1", "expected a finite number >= 0, got '-1'"),
+    ("--smoothness-weight", "nan", "expected a finite number >= 0, got 'nan'"),
+    ("--lr", "0", "expected a finite number > 0, got '0'"),
+    ("--threads", "-1", "expected an integer >= 1, got '-1'"),
+    ("--crop", "64", "size must look like HxW"),
+])
+def test_adapt_names_the_flag_of_a_bad_number(tmp_path, capsys, flag, value, expected):
+    parse_error(capsys, ["adapt", SEQ, "--out", str(tmp_path / "a.pt"), flag, value], f"argument {flag}:",
+                expected)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_adapt_crop_larger_than_the_frames_is_refused(checkpoint, tmp_path, capsys):
+    fails(capsys, ["adapt", SEQ, "--model", str(checkpoint), "--device", "cpu", "--out", str(tmp_path / "a.pt"),
+                   "--crop", "64x64"], "--crop 64x64 is larger than the 32x64 frames of handheld-s0")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("command", ["adapt", "interpolate"])
+def test_a_file_out_that_is_an_existing_folder_is_refused_before_any_work(checkpoint, tmp_path, capsys, command):
+    folder = tmp_path / "DIR"
+    folder.mkdir()
+    (folder / "notes.txt").write_text("x")
+    argv = (["adapt", SEQ, "--model", str(checkpoint), "--device", "cpu", "--steps", "1"] if command == "adapt"
+            else ["interpolate", str(checkpoint), str(checkpoint), "--alpha", "0.5"])
+    fails(capsys, [*argv, "--out", str(folder), "--force"], f"--out {folder} is a folder")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["DIR"]  # no DIR.md beside it
+    assert (folder / "notes.txt").read_text() == "x"
+
+
+@pytest.mark.parametrize("command", ["adapt", "fit-prior", "bench"])
+def test_an_unwritable_out_is_refused_before_any_work_naming_the_users_path(checkpoint, tmp_path, capsys,
+                                                                          monkeypatch, command):
+    readonly = tmp_path / "readonly"
+    readonly.mkdir()
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda path, mode: False if Path(path) == readonly else real_access(path, mode))
+    out = readonly / ("b" if command == "bench" else "x.pt" if command == "adapt" else "x.prior.json")
+    model = ["--model", str(checkpoint), "--device", "cpu"]
+    argv = {"adapt": ["adapt", SEQ, *model, "--steps", "1"], "fit-prior": ["fit-prior", SEQ, *model],
+            "bench": ["bench", "--quick", *model]}[command]
+    line = fails(capsys, [*argv, "--out", str(out)], f"--out {out}: cannot write in {readonly}", "permission")
+    assert ".partial" not in line and f"{os.getpid()}." not in line
+    assert list(readonly.iterdir()) == []
