@@ -100,3 +100,27 @@ def test_an_unwritable_out_is_refused_before_any_work_naming_the_users_path(chec
     line = fails(capsys, [*argv, "--out", str(out)], f"--out {out}: cannot write in {readonly}", "permission")
     assert ".partial" not in line and f"{os.getpid()}." not in line
     assert list(readonly.iterdir()) == []
+
+
+def test_adapt_on_a_full_disk_says_so_and_leaves_neither_card_nor_checkpoint(checkpoint, tmp_path, capsys,
+                                                                            monkeypatch):
+    import shutil
+    from collections import namedtuple
+
+    real_save, real_usage = torch.save, shutil.disk_usage
+
+    def full_disk_save(obj, stream, *args, **kwargs):
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 64 vs 0")
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(torch, "save", full_disk_save)
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(2**30, 2**30, 0))
+    out = tmp_path / "a.pt"
+    argv = ["adapt", SEQ, "--model", str(checkpoint), "--device", "cpu", "--steps", "1", "--out", str(out)]
+    line = fails(capsys, argv, "No space left on device", "a.pt")
+    assert "enforce fail" not in line
+    assert sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith(".")) == []
+    monkeypatch.setattr(torch, "save", real_save)
+    monkeypatch.setattr(shutil, "disk_usage", real_usage)
+    assert main(argv) == 0  # the retry, once there is room
+    assert out.is_file() and out.with_suffix(".md").is_file()

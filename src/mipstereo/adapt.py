@@ -49,7 +49,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from mipstereo.atomic import atomic_write_text
+from mipstereo.atomic import atomic_path
 from mipstereo.data.sequence import Sequence
 from mipstereo.models import save_checkpoint
 from mipstereo.models.protocol import crop_padding, pad_to_multiple
@@ -406,9 +406,11 @@ def adapt_online(model: nn.Module, sequences: list[Sequence], config: AdaptConfi
 
 
 def _write_result(out: Path, model: nn.Module, priors: dict, metadata: dict) -> None:
-    """The card, then the checkpoint (each atomically), then the resumable checkpoints go."""
-    atomic_write_text(card_path(out), _card(out, metadata))
-    save_checkpoint(out, model, priors=priors, metadata=metadata)
+    """The card staged, the checkpoint written, the card moved into place (so a failed checkpoint write,
+    a full disk, leaves neither), then the resumable checkpoints go."""
+    with atomic_path(card_path(out)) as card:
+        card.write_text(_card(out, metadata), encoding="utf-8")
+        save_checkpoint(out, model, priors=priors, metadata=metadata)
     shutil.rmtree(work_folder(out), ignore_errors=True)
 
 

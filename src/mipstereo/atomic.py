@@ -68,10 +68,30 @@ def atomic_write_text(path: str | os.PathLike, text: str, durable: bool = False)
 
 
 def atomic_torch_save(obj: object, path: str | os.PathLike) -> Path:
-    """``torch.save`` to a temporary file beside ``path``, fsync, then rename over ``path``."""
-    with atomic_path(path, durable=True) as tmp, open(tmp, "wb") as stream:
-        torch.save(obj, stream)
+    """``torch.save`` to a temporary file beside ``path``, fsync, then rename over ``path``.
+
+    torch's zip writer reports a failed write (a full disk) as a RuntimeError ("[enforce fail at
+    inline_container.cc:...] unexpected pos"); it is raised as an OSError naming ``path``, with
+    ENOSPC when the disk has (almost) no room left."""
+    try:
+        with atomic_path(path, durable=True) as tmp, open(tmp, "wb") as stream:
+            torch.save(obj, stream)
+    except RuntimeError as error:
+        raise _write_error(Path(path), error) from None
     return Path(path)
+
+
+def _write_error(path: Path, error: BaseException) -> OSError:
+    import errno
+    import shutil
+
+    try:
+        full = shutil.disk_usage(path.parent).free < 16 * 2**20
+    except OSError:
+        full = False
+    if full:
+        return OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+    return OSError(errno.EIO, f"could not write ({str(error).splitlines()[0][:200]})", str(path))
 
 
 def fsync_folder(folder: Path) -> None:
