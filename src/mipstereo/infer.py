@@ -101,6 +101,16 @@ class _Writer:
         for sub in ["disparity"] + (["depth"] if config.depth else []) + (["preview"] if config.previews else []):
             (out / sub).mkdir(parents=True, exist_ok=True)
 
+    def complete(self, i: int) -> bool:
+        """Whether every file of frame ``i`` is on disk (a resumed run rewrites a frame that lost one)."""
+        name = f"{i:06d}"
+        files = [self.out / "disparity" / f"{name}.png"]
+        if self.config.depth:
+            files.append(self.out / "depth" / f"{name}.{'png' if self.config.depth == 'png' else 'npy'}")
+        if self.config.previews:
+            files.append(self.out / "preview" / f"{name}.png")
+        return all(f.is_file() for f in files)
+
     def write(self, i: int, disparity: np.ndarray) -> None:
         name = f"{i:06d}"
         write_disparity_png(self.out / "disparity" / f"{name}.png", disparity)
@@ -221,6 +231,8 @@ def _run(estimator: SequenceEstimator, seq: Sequence, out: Path, config: InferCo
                 writer.write(i, disparity)
                 mark(i + 1)
                 bar.update(1)
+            elif not writer.complete(i):  # resumed over a folder that lost a file of an earlier frame
+                writer.write(i, disparity)
 
         with tqdm(total=len(seq), initial=done, desc=f"infer {seq.name}", unit="frame",
                   disable=not progress) as bar:

@@ -265,3 +265,13 @@ def test_a_kitti_drive_whose_last_oxts_packet_precedes_the_last_frame_runs_with_
     assert "imu.csv" not in err and "Traceback" not in err
     assert [line for line in err.splitlines() if "only one of their two images" in line] != []
     assert len(list((out / "disparity").glob("*.png"))) == 3
+
+
+def test_resume_rewrites_a_middle_frame_whose_png_was_deleted(tiny, tmp_path):
+    out = tmp_path / "o"
+    assert main(infer_args(tiny, tiny[1], out)) == 0
+    first = (out / "disparity" / "000001.png").read_bytes()
+    (out / "disparity" / "000001.png").unlink()
+    assert main([*infer_args(tiny, tiny[1], out), "--resume"]) == 0
+    assert sorted(p.name for p in (out / "disparity").glob("*.png")) == [f"{i:06d}.png" for i in range(4)]
+    assert (out / "disparity" / "000001.png").read_bytes() == first  # the same estimate as the first run
