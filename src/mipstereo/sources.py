@@ -162,6 +162,9 @@ def split_bag_spec(spec: str) -> tuple[Path, dict[str, str]]:
     except ValueError:
         raise ValueError(f"{spec}: the options after '?' must look like key=value&key=value") from None
     options = dict(pairs)
+    repeated = sorted({key for key, _ in pairs if [k for k, _ in pairs].count(key) > 1})
+    if repeated:
+        raise ValueError(f"{spec}: bag option {', '.join(repeated)} is given more than once; give each key once")
     unknown = sorted(set(options) - set(BAG_OPTIONS))
     if unknown:
         raise ValueError(f"{spec}: unknown bag option {', '.join(unknown)} (expected {', '.join(BAG_OPTIONS)})")

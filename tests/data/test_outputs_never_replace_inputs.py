@@ -275,3 +275,10 @@ def test_resume_rewrites_a_middle_frame_whose_png_was_deleted(tiny, tmp_path):
     assert main([*infer_args(tiny, tiny[1], out), "--resume"]) == 0
     assert sorted(p.name for p in (out / "disparity").glob("*.png")) == [f"{i:06d}.png" for i in range(4)]
     assert (out / "disparity" / "000001.png").read_bytes() == first  # the same estimate as the first run
+
+
+def test_a_repeated_bag_option_is_refused_not_silently_the_last(tiny, tmp_path, capsys):
+    bag = write_bag(tmp_path / "run", synthetic.render("handheld", 4, size=(32, 64), seed=3), BagSpec())
+    fails(capsys, infer_args(tiny, f"{bag}?imu=none&imu=/imu0", tmp_path / "o"), "bag option imu is given more "
+          "than once")
+    assert not (tmp_path / "o").exists()
