@@ -108,7 +108,8 @@ def test_evaluate_sgbm_on_a_sequence_too_small_for_opencv(tiny, tmp_path, capsys
 # ------------------------------------------------------------------ leftovers that block the retry (item 3)
 
 
-@pytest.mark.parametrize("options", [["--mode", "fixed-lag"], ["--prior", "bogus"], ["--batch-size", "0"]])
+# --batch-size 0 is refused by argparse now (tests/test_cli_checks_up_front.py)
+@pytest.mark.parametrize("options", [["--mode", "fixed-lag"], ["--prior", "bogus"]])
 def test_option_errors_leave_no_out_folder(tiny, tmp_path, capsys, options):
     fails(capsys, infer_args(tiny, tiny[1], tmp_path / "out", *options))
     assert not (tmp_path / "out").exists()
