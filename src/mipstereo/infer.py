@@ -17,6 +17,7 @@ scale, resume and what a failed run leaves are described in docs/infer.md.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -30,7 +31,7 @@ from tqdm.auto import tqdm
 
 from mipstereo import viz
 from mipstereo.atomic import atomic_path, remove_stale_temporaries
-from mipstereo.bag_writer import bag_output
+from mipstereo.bag_writer import bag_output, check_bag_target
 from mipstereo.data.disparity_png import read_disparity_png, write_disparity_png
 from mipstereo.data.sequence import Sequence
 from mipstereo.fusion import DEFAULT_FUSION, FusionConfig, SequenceEstimator
@@ -100,6 +101,16 @@ class _Writer:
         for sub in ["disparity"] + (["depth"] if config.depth else []) + (["preview"] if config.previews else []):
             (out / sub).mkdir(parents=True, exist_ok=True)
 
+    def complete(self, i: int) -> bool:
+        """Whether every file of frame ``i`` is on disk (a resumed run rewrites a frame that lost one)."""
+        name = f"{i:06d}"
+        files = [self.out / "disparity" / f"{name}.png"]
+        if self.config.depth:
+            files.append(self.out / "depth" / f"{name}.{'png' if self.config.depth == 'png' else 'npy'}")
+        if self.config.previews:
+            files.append(self.out / "preview" / f"{name}.png")
+        return all(f.is_file() for f in files)
+
     def write(self, i: int, disparity: np.ndarray) -> None:
         name = f"{i:06d}"
         write_disparity_png(self.out / "disparity" / f"{name}.png", disparity)
@@ -126,9 +137,22 @@ class _Writer:
 
 
 def _check_out(out: Path, config: InferConfig, run_info: dict) -> int:
-    """Frames already done (for resume), after refusing to clobber an unrelated non-empty folder."""
+    """Frames already done (for resume), after refusing to clobber an unrelated non-empty folder, an
+    existing --bag-out or --rerun without ``force``, or a folder in their place."""
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"--out {out} is a file; give a folder (new or empty) for the outputs")
+    for flag, target in (("--bag-out", config.bag_out), ("--rerun", config.rerun)):
+        if target is not None and Path(os.path.realpath(out)) in (Path(os.path.realpath(target)),
+                                                                  *Path(os.path.realpath(out)).parents):
+            raise ValueError(f"{flag} {target} is or holds --out {out}; write it somewhere else")
+    if config.bag_out is not None:
+        check_bag_target(config.bag_out, overwrite=config.force)
+    rerun = None if config.rerun is None else Path(config.rerun)
+    if rerun is not None and (rerun.exists() or rerun.is_symlink()):
+        if rerun.is_dir():
+            raise FileExistsError(f"--rerun {config.rerun} is a folder; give a .rrd file name")
+        if not config.force:
+            raise FileExistsError(f"--rerun {config.rerun} exists; pass --force to replace it")
     if not out.exists() or not any(out.iterdir()):
         return 0
     run_file = out / "run.json"
@@ -182,7 +206,8 @@ def _run(estimator: SequenceEstimator, seq: Sequence, out: Path, config: InferCo
          progress: bool) -> None:
     done = record["frames_done"]
     # Opened first, so a missing rerun-sdk fails before OUT is touched.
-    with _open_recording(config, seq) as rerun_frame, bag_output(config.bag_out, seq) as bag_frame:
+    with _open_recording(config, seq) as rerun_frame, bag_output(config.bag_out, seq,
+                                                                          overwrite=config.force) as bag_frame:
         def recording(i: int, disparity: np.ndarray, variance: float, vmax: float) -> None:
             rerun_frame(i, disparity, variance, vmax)
             bag_frame(i, disparity, variance)
@@ -198,6 +223,7 @@ def _run(estimator: SequenceEstimator, seq: Sequence, out: Path, config: InferCo
             _atomic_write(out / "run.json", lambda t: Path(t).write_text(text))
 
         def emit(i: int, disparity: np.ndarray, variance: float) -> None:
+            _check_usable(disparity, i, seq.name, record["model"])
             if writer.vmax is None:
                 writer.vmax = record["colour_range_px"] = colour_range_px(disparity, seq.calib.width)
             recording(i, disparity, variance, writer.vmax)
@@ -205,6 +231,8 @@ def _run(estimator: SequenceEstimator, seq: Sequence, out: Path, config: InferCo
                 writer.write(i, disparity)
                 mark(i + 1)
                 bar.update(1)
+            elif not writer.complete(i):  # resumed over a folder that lost a file of an earlier frame
+                writer.write(i, disparity)
 
         with tqdm(total=len(seq), initial=done, desc=f"infer {seq.name}", unit="frame",
                   disable=not progress) as bar:
@@ -219,6 +247,21 @@ def _run(estimator: SequenceEstimator, seq: Sequence, out: Path, config: InferCo
     if config.video:
         record["video"] = str(writer.video().name)
         mark(len(seq))
+
+
+def _check_usable(disparity: np.ndarray, i: int, name: str, model_name: str) -> None:
+    """Refuse a frame whose prediction has a NaN/inf pixel (as ``evaluate`` does) or no valid pixel at all:
+    such output means a broken model or prior, and writing it would pass all-zero maps off as results."""
+    from mipstereo.metrics import check_finite_prediction
+
+    model = f"model {model_name}" if model_name else "the model"
+    try:
+        check_finite_prediction(disparity, i)
+    except ValueError as error:
+        raise ValueError(f"{name}: {error} (is {model} or its prior broken?); frame {i} was not written") from None
+    if not np.any(np.asarray(disparity) > 0):
+        raise ValueError(f"{name}: predicted disparity of frame {i} has no valid pixel (all <= 0) (is {model} "
+                         f"or its prior broken?); frame {i} was not written")
 
 
 def _remove_what_we_made(out: Path, created: bool) -> None:

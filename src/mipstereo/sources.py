@@ -28,7 +28,8 @@ from pathlib import Path
 
 from mipstereo.data.sequence import Sequence
 
-__all__ = ["SequenceSource", "resolve_sources", "parse_size", "split_bag_spec", "BAG_OPTIONS"]
+__all__ = ["SequenceSource", "resolve_sources", "source_paths", "missing_motion", "parse_size", "split_bag_spec",
+           "BAG_OPTIONS"]
 
 SequenceSource = tuple[str, Callable[[], Sequence]]
 
@@ -43,6 +44,22 @@ BAG_OPTIONS = {
     "calib": "a EuRoC mav0 folder or a calib.yaml, for bags without CameraInfo",
     "tolerance": "largest left/right header-stamp difference of a pair, in seconds",
 }
+
+
+def missing_motion(seq: Sequence, prior: str) -> str | None:
+    """Why ``seq`` cannot drive ``prior`` (the prior's own sentence), or None; where the loader knows
+    which file lacked the motion (``extras["poses_missing"]``, e.g. an empty EuRoC ground truth, and
+    ``extras["gyro_source"]``, e.g. a KITTI oxts folder), the sentence names that file."""
+    from mipstereo.fusion import get_prior
+
+    reason = get_prior(prior).missing(seq)
+    if reason is None:
+        return None
+    if "poses" in get_prior(prior).needs and seq.poses is None and seq.extras.get("poses_missing"):
+        reason = f"{reason}: {seq.extras['poses_missing']}"
+    if seq.extras.get("gyro_source"):
+        reason = reason.replace("(imu.csv)", f"({seq.extras['gyro_source']})")
+    return reason
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -109,6 +126,31 @@ def resolve_sources(specs: list[str], kitti_depth_root: str | None = None) -> li
     return sources
 
 
+def source_paths(spec: str, kitti_depth_root: str | None = None) -> list[Path]:
+    """The files and folders a source spec reads (the sequence folder, the bag file or folder, a bag's
+    ``calib=`` folder, the KITTI depth root), for refusing an output that would overwrite one of them."""
+    paths: list[Path] = [Path(kitti_depth_root)] if kitti_depth_root else []
+    if spec.startswith("synthetic:"):
+        return paths
+    if spec.startswith("kitti-val:"):
+        return [*paths, Path(spec[len("kitti-val:"):])]
+    if spec.startswith("middlebury:"):
+        head, sep, tail = spec[len("middlebury:"):].rpartition(":")
+        try:
+            float(tail)
+            folder = head if sep else tail
+        except ValueError:
+            folder = spec[len("middlebury:"):]
+        return [*paths, Path(folder)]
+    if not Path(spec).exists() and "?" in spec:
+        from urllib.parse import parse_qsl
+
+        text, _, query = spec.partition("?")
+        calib = dict(parse_qsl(query, keep_blank_values=True)).get("calib")
+        return [*paths, Path(text), *([Path(calib)] if calib else [])]
+    return [*paths, Path(spec)]
+
+
 def split_bag_spec(spec: str) -> tuple[Path, dict[str, str]]:
     """'run.bag?left=/a&imu=none' -> (Path('run.bag'), {'left': '/a', 'imu': 'none'}), keys checked."""
     from urllib.parse import parse_qsl
@@ -120,6 +162,9 @@ def split_bag_spec(spec: str) -> tuple[Path, dict[str, str]]:
     except ValueError:
         raise ValueError(f"{spec}: the options after '?' must look like key=value&key=value") from None
     options = dict(pairs)
+    repeated = sorted({key for key, _ in pairs if [k for k, _ in pairs].count(key) > 1})
+    if repeated:
+        raise ValueError(f"{spec}: bag option {', '.join(repeated)} is given more than once; give each key once")
     unknown = sorted(set(options) - set(BAG_OPTIONS))
     if unknown:
         raise ValueError(f"{spec}: unknown bag option {', '.join(unknown)} (expected {', '.join(BAG_OPTIONS)})")
@@ -229,7 +274,7 @@ def _load_middlebury(path: Path, scale: float) -> Sequence:
 def _load_folder(path: Path) -> Sequence:
     from mipstereo.data import folder
 
-    return folder.load(path)
+    return folder.load(path, report=lambda line: print(line, file=sys.stderr))
 
 
 def _load_kitti(drive: Path, depth_root: str | None) -> Sequence:
@@ -242,10 +287,10 @@ def _load_kitti(drive: Path, depth_root: str | None) -> Sequence:
             if candidate.is_dir():
                 depth_dir = candidate
                 break
-    return kitti.load(drive, depth_dir=depth_dir)
+    return kitti.load(drive, depth_dir=depth_dir, report=lambda line: print(line, file=sys.stderr))
 
 
 def _load_euroc(mav0: Path) -> Sequence:
     from mipstereo.data import euroc
 
-    return euroc.load(mav0)
+    return euroc.load(mav0, report=lambda line: print(line, file=sys.stderr))
