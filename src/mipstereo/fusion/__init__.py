@@ -2,9 +2,11 @@
 
 :mod:`.priors` (prior kinds as objects), :mod:`.engine` (the one fusion engine: offline solve and
 causal stepper over named levels, per-frame noise), :mod:`.compensation` (warps for motion
-compensation), :mod:`.parameters` (per-level priors and noise heads), :mod:`.estimators`
-(``SequenceEstimator`` / ``StreamingEstimator``: encode once, fuse, decode). The model is in
-docs/fusion.md.
+compensation), :mod:`.parameters` (per-level priors and noise heads), :mod:`.stages` (the network
+stage runner's parts: levels, the frame store, skip trees, images to tensors), :mod:`.sequence`
+(``SequenceEstimator``: encode once, fuse, decode), :mod:`.causal` (frame-by-frame causal fusion),
+:mod:`.streaming` (``StreamingEstimator``: one frame in, one out), :mod:`.results` (``FusionResult``,
+``StreamedFrame``), :mod:`.ordered` (futures completed in order). The model is in docs/fusion.md.
 """
 
 from mipstereo.fusion.engine import (
@@ -16,16 +18,12 @@ from mipstereo.fusion.engine import (
     NoiseHead,
     fuse_offline,
 )
-from mipstereo.fusion.estimators import (
-    EncodedSequence,
-    FusionResult,
-    SequenceEstimator,
-    StreamedFrame,
-    StreamingEstimator,
-    network_levels,
-)
 from mipstereo.fusion.parameters import FusionParameters
 from mipstereo.fusion.priors import PRIORS, PriorKind, default_prior, frame_rotations, get_prior, prior_inputs
+from mipstereo.fusion.results import FusionResult, StreamedFrame
+from mipstereo.fusion.sequence import SequenceEstimator
+from mipstereo.fusion.stages import EncodedSequence, network_levels
+from mipstereo.fusion.streaming import StreamingEstimator
 
 __all__ = ["PRIORS", "MODES", "DEFAULT_FUSION", "COMPENSATIONS", "NOISE_MODELS", "FusionConfig", "FusionParameters",
            "NoiseHead", "PriorKind", "EncodedSequence", "FusionResult", "SequenceEstimator", "StreamedFrame",

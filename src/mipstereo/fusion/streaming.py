@@ -1,0 +1,217 @@
+"""StreamingEstimator: one stereo pair in, its disparity out, constant memory (the causal ``filter``)."""
+
+from __future__ import annotations
+
+from concurrent.futures import CancelledError, Future, ThreadPoolExecutor, wait
+
+import numpy as np
+import torch
+
+from mipstereo import gp
+from mipstereo.fusion.causal import CausalFusion
+from mipstereo.fusion.ordered import OrderedDelivery, Ticket
+from mipstereo.fusion.priors import PRIORS, GyroBuffer, get_prior
+from mipstereo.fusion.results import StreamedFrame
+from mipstereo.fusion.sequence import SequenceEstimator
+from mipstereo.fusion.stages import eval_mode
+from mipstereo.fusion.workers import NetworkWorkers, set_thread_count
+
+__all__ = ["StreamingEstimator"]
+
+
+class StreamingEstimator:
+    """Live-camera fusion: push one stereo pair at a time, get its disparity back at once.
+
+    Causal (``filter``), so each output depends only on frames pushed so far, and memory does not grow
+    with the number of frames. Priors: those whose :attr:`PriorKind.streaming` is true (``none``,
+    ``time``, ``gyro``, ``time*gyro``); any levels, compensation and noise model.
+
+    ``push`` waits for the frame's disparity. ``push_async`` returns at once with a future of the
+    frame's :class:`StreamedFrame` (disparity, posterior and noise variance): with ``workers`` = 2 on a
+    multi-core CPU, frame t + 1 is encoded while frame t is decoded, so the estimator takes more
+    frames per second, each a little later (on a 2-core CPU half the frames dropped at 36 Hz, ~20 ms
+    more latency: ``benchmarks/network_workers.py``); the same outputs to float32 rounding.
+    Close the estimator (or use it as a context manager) to stop its threads.
+
+    Example::
+
+        est = StreamingEstimator(mipstereo.models.load(mipstereo.models.DEFAULT_MODEL), prior="gyro")
+        for left, right, t, (t_gyro, omega) in camera:   # uint8 [H, W, 3], s, gyro samples since last
+            disparity = est.push(left, right, t, (t_gyro, omega))   # [H, W] px
+
+        with StreamingEstimator(model, prior="gyro", workers=2) as est:   # in a camera callback:
+            if est.in_flight <= 2:   # else drop the frame: the camera is faster than the estimator
+                est.push_async(left, right, t, (t_gyro, omega)).add_done_callback(
+                    lambda done: publish(done.result().disparity))   # in frame order, on a network thread
+    """
+
+    def __init__(self, model: torch.nn.Module, prior: str = "gyro", gp_prior: gp.GPPrior | dict | None = None,
+                 device: torch.device | str | None = None, *, levels: str | tuple = "latent",
+                 compensate: str = "none", noise: str = "fixed", K: np.ndarray | None = None, workers: int = 1):
+        kind = get_prior(prior)
+        if not kind.streaming:
+            streaming = ", ".join(name for name in PRIORS if get_prior(name).streaming)
+            raise ValueError(f"streaming supports priors {streaming}; got {prior!r}")
+        if compensate != "none" and K is None:
+            raise ValueError("compensate 'rotation' needs the camera intrinsics K [3, 3] (StreamingEstimator(K=...))")
+        self._estimator = SequenceEstimator(model, kind, "filter", gp_prior, batch_size=1, device=device,
+                                            levels=levels, compensate=compensate, noise=noise, workers=workers)
+        self.kind = kind
+        self.prior = kind.name
+        self._K = None if K is None else np.asarray(K, dtype=np.float64)
+        self._workers: NetworkWorkers | None = None  # made by the first push_async
+        self._fusion_thread: ThreadPoolExecutor | None = None
+        self._delivery = OrderedDelivery()
+        self.reset()
+
+    @property
+    def variance(self) -> float:
+        """The latent level's posterior variance after the last frame fused."""
+        return 0.0 if self._fusion is None else self._fusion.variance
+
+    @property
+    def noise_var(self) -> float:
+        """The latent level's noise variance used for the last frame fused (inflated on a distrusted frame)."""
+        return 0.0 if self._fusion is None else self._fusion.noise_var
+
+    def reset(self) -> None:
+        """Forget all frames pushed so far (e.g. after a cut in the video); waits for frames in flight."""
+        self.wait()
+        self._fusion = CausalFusion(self._estimator, self._K) if self.kind.fuses else None
+        self._frames = 0  # pushed since the last reset
+        self._delivery = OrderedDelivery()
+        self._t0: float | None = None
+        self._t_prev: float | None = None
+        self._s = 0.0  # cumulative rotation distance (eq. gyrokernel) up to the previous frame
+        self._gyro = GyroBuffer()
+
+    @torch.no_grad()
+    def push(self, left: np.ndarray, right: np.ndarray, timestamp: float,
+             gyro_since_last: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """Disparity [H, W] px for one rectified pair (uint8 [H, W, 3]) taken at ``timestamp`` s.
+
+        ``gyro_since_last`` = (t [M] s, omega [M, 3] rad/s, left-camera frame): the gyro samples
+        received since the previous push (for the first push: at least one sample at or before it).
+        """
+        self.wait()  # frames pushed with push_async are fused first
+        x, rotation = self._advance(timestamp, gyro_since_last)
+        est = self._estimator
+        with eval_mode(est.model):
+            latent, skips, pad = est._encode(np.asarray(left)[None], np.asarray(right)[None])
+            latent, skips = self._fuse(latent, skips, x, rotation)
+            return est._decode(latent, skips, pad)[0]
+
+    def push_async(self, left: np.ndarray, right: np.ndarray, timestamp: float,
+                   gyro_since_last: tuple[np.ndarray, np.ndarray] | None = None) -> Future[StreamedFrame]:
+        """As :meth:`push`, without waiting: a future of the frame's :class:`StreamedFrame` (``index``:
+        frames pushed before it since the last reset; ``disparity`` [H, W] px; ``variance``,
+        ``noise_var``: the latent level's, as :attr:`variance` after :meth:`push`). Push from one thread.
+
+        The images are copied, so a camera may reuse its buffers. The network runs on the estimator's
+        ``workers`` (with one, the encoder runs before this returns), the fusion in frame order on a
+        thread of its own; the model is put in eval mode. The futures complete in frame order, their
+        callbacks on a network thread (keep them short). A bad timestamp or a missing gyro raises here,
+        at once; a failure in the network or the fusion is raised by that frame's ``result()``.
+        """
+        left, right = np.array(left)[None], np.array(right)[None]  # copies; a bad array fails before any state changes
+        x, rotation = self._advance(timestamp, gyro_since_last)
+        est = self._estimator
+        if self._workers is None:
+            self._workers = NetworkWorkers(est.workers)
+            # one thread, so frames are fused in the order pushed; with a worker's torch threads
+            self._fusion_thread = ThreadPoolExecutor(1, thread_name_prefix="fusion", initializer=set_thread_count,
+                                                     initargs=(self._workers.threads_per_worker,))
+        est.model.eval()
+        delivery = self._delivery.ticket()
+        try:
+            encoded = self._workers.submit(est._encode, left, right)
+            self._fusion_thread.submit(self._fuse_and_decode, self._frames - 1, encoded, x, rotation, delivery)
+        except BaseException as error:  # the ticket is filled, so the later frames are not held up
+            self._delivery.put(delivery, error=error)
+            raise
+        return delivery.future
+
+    @property
+    def in_flight(self) -> int:
+        """Frames given to :meth:`push_async` whose disparity is not back yet. A camera faster than the
+        estimator makes it grow: a live system drops frames while it is above a bound of its choosing."""
+        return self._delivery.pending
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Wait (at most ``timeout`` s) until every frame given to :meth:`push_async` is estimated (a
+        failure is left to its future); True if they all are."""
+        last = self._delivery.last
+        return last is None or not wait([last], timeout).not_done  # the futures complete in order
+
+    def close(self) -> None:
+        """Finish the frames in flight and stop the threads (a later ``push_async`` starts them again)."""
+        self.wait()
+        if self._fusion_thread is not None:
+            self._fusion_thread.shutdown(wait=True)
+            self._workers.close()  # also gives new threads the caller's torch thread count again
+        self._workers = self._fusion_thread = None
+
+    def __enter__(self) -> StreamingEstimator:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def _advance(self, timestamp: float, gyro_since_last) -> tuple[np.ndarray | float | None, np.ndarray | None]:
+        """Check the frame's time, take its gyro samples: its kernel input (None for prior none) and
+        R_prevᵀ R_t (None on the first frame or without a gyro)."""
+        est = self._estimator
+        t = float(timestamp)
+        if self._t_prev is not None and t < self._t_prev:
+            raise ValueError(f"timestamp {t} s is before the previous frame's {self._t_prev} s")
+        uses_gyro = "gyro" in self.kind.needs or est.config.compensate == "rotation"
+        if uses_gyro and gyro_since_last is not None:
+            self._gyro.add(*gyro_since_last)
+        rotation = None
+        if self._t0 is None:
+            if uses_gyro and self._gyro.empty:
+                raise ValueError(f"prior {self.prior!r} needs gyro samples at or before the first frame; pass "
+                                 "gyro_since_last=(t [M] s, omega [M, 3] rad/s)")
+            self._t0 = t
+        elif uses_gyro:
+            step, rotation = self._gyro.step(self._t_prev, t)
+            self._s += step
+        self._t_prev = t
+        self._frames += 1
+        return (self.kind.stream_input(t - self._t0, self._s) if self.kind.fuses else None), rotation
+
+    def _fuse(self, latent: torch.Tensor, skips: dict, x, rotation) -> tuple[torch.Tensor, dict]:
+        """One frame's levels [1, ...] -> their filtered means (unchanged without a prior)."""
+        if self._fusion is None:
+            return latent, skips
+        est = self._estimator
+        frame = {name: (latent if k == 0 else skips[name])[0] for k, name in enumerate(est.levels)}
+        out = self._fusion.update(frame, x, -1, rotation)
+        if len(est.levels) > 1:
+            skips = {**skips, **{name: out[name][None] for name in est.levels[1:]}}
+        return out[est.levels[0]][None], skips
+
+    @torch.no_grad()
+    def _fuse_and_decode(self, index: int, encoded: Future, x, rotation, delivery: Ticket) -> None:
+        """On the fusion thread: wait for frame ``index``'s codes, fuse them, hand the decode to a
+        worker; its result is delivered once every earlier ticket's is."""
+        try:
+            latent, skips, pad = encoded.result()
+            latent, skips = self._fuse(latent, skips, x, rotation)
+            fusion = self._fusion
+            variance, noise_var = (0.0, 0.0) if fusion is None else (fusion.variance, fusion.noise_var)
+            decoded = self._workers.submit(self._estimator._decode, latent, skips, pad)
+        except BaseException as error:  # delivered to the frame's future
+            self._delivery.put(delivery, error=error)
+            return
+
+        def deliver(done: Future) -> None:
+            if done.cancelled():
+                self._delivery.put(delivery, error=CancelledError())
+            elif done.exception() is not None:
+                self._delivery.put(delivery, error=done.exception())
+            else:
+                frame = StreamedFrame(index, done.result()[0], variance, None, None, noise_var)
+                self._delivery.put(delivery, value=frame)
+
+        decoded.add_done_callback(deliver)
