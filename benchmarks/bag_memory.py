@@ -96,7 +96,7 @@ def main() -> int:
     parser.add_argument("--size", default="256x512", help="HxW")
     parser.add_argument("--format", choices=("mcap", "bag"), default="mcap")
     parser.add_argument("--bag-out", action="store_true", help="also write infer --bag-out (a second big file)")
-    parser.add_argument("--model", default="dispnetc-small-synthetic")
+    parser.add_argument("--model", default="stereonet-flying-noise")
     parser.add_argument("--scratch", type=Path, default=None, help="keep the bag and outputs here")
     args = parser.parse_args()
     h, w = (int(v) for v in args.size.split("x"))

@@ -1,7 +1,7 @@
 """Which part of a stress-suite condition hurts a model: its corruptions applied one at a time.
 
     PYTHONPATH=src OMP_NUM_THREADS=1 python benchmarks/corruption_parts.py \
-        --models stereonet-flying,stereonet-flying-noise,dispnetc-small-flying-wise
+        --models stereonet-flying-noise,dispnetc-small-flying-wise
 
 The suite's ``low-light`` condition (:mod:`mipstereo.bench`) multiplies the presets' sensor noise by 4
 (read-noise std x4, shot-noise variance x16) and their exposure time by 4 (motion blur). Each

@@ -13,7 +13,7 @@ levels with rotation compensation, filter >= 0.85x on CPU; filter's peak memory 
 
     python benchmarks/fusion_overhead.py                       # the full table (many minutes on a CPU)
     python benchmarks/fusion_overhead.py --frames 20 --sizes 64x128 --widths 0.25 --no-psmnet   # quick
-    python benchmarks/fusion_overhead.py --sizes 256x512 --widths 0.25 --models dispnetc-small-flying --no-psmnet \
+    python benchmarks/fusion_overhead.py --sizes 256x512 --widths 0.25 --models dispnetc-small-flying-wise --no-psmnet \
         --frames 30 --memory-frames 20,21          # real time: the bundled model with the default fusion
 """
 
@@ -99,7 +99,7 @@ def main() -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--memory-frames", default="20,200", help="sequence lengths for the filter memory check")
     parser.add_argument("--models", default="", help="bundled models (or checkpoints) to add, comma-separated, "
-                        "e.g. dispnetc-small-flying: the real-time figure of issue 12")
+                        "e.g. dispnetc-small-flying-wise: the real-time figure of issue 12")
     parser.add_argument("--no-psmnet", action="store_true")
     parser.add_argument("--psmnet-width", type=float, default=0.25, help="PSMNet width (1.0 = official)")
     parser.add_argument("--psmnet-maxdisp", type=int, default=64, help="PSMNet disparity levels (192 = official)")

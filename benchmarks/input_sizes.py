@@ -1,7 +1,7 @@
 """How a model's accuracy depends on the input size: D1-all and EPE (no prior) on held-out synthetic
 sequences rendered at several sizes, side by side for several models.
 
-    python benchmarks/input_sizes.py --models dispnetc-small-synthetic,dispnetc-small-flying \
+    python benchmarks/input_sizes.py --models stereonet-flying-noise,dispnetc-small-flying-wise \
         --sizes 64x128,128x256,256x512 --presets handheld,driving,flying --frames 8
 """
 
@@ -21,7 +21,7 @@ from mipstereo.sources import parse_size
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--models", default="dispnetc-small-synthetic")
+    parser.add_argument("--models", default="stereonet-flying-noise")
     parser.add_argument("--sizes", default="64x128,128x256,256x512")
     parser.add_argument("--presets", default="handheld,driving,flying")
     parser.add_argument("--seeds", default="201,202", help="held-out test seeds (0-999)")

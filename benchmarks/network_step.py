@@ -6,8 +6,8 @@ warm-up; one table row per call. To compare two versions of the network code on 
 run it alternately from each checkout, naming the model (the default is the checkout's own
 ``DEFAULT_MODEL``, which may differ between them):
 
-    PYTHONPATH=OLD/src python benchmarks/network_step.py --threads 1 --model dispnetc-small-flying
-    PYTHONPATH=src python benchmarks/network_step.py --threads 1 --model dispnetc-small-flying
+    PYTHONPATH=OLD/src python benchmarks/network_step.py --threads 1 --model dispnetc-small-flying-wise
+    PYTHONPATH=src python benchmarks/network_step.py --threads 1 --model dispnetc-small-flying-wise
 
 The renderer must keep up with this step (``benchmarks/render_speed.py``; issue 12: >= 2x).
 """

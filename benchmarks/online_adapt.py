@@ -34,7 +34,7 @@ def halves(pred: np.ndarray, gt: np.ndarray) -> list[str]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", default="dispnetc-small-synthetic")
+    parser.add_argument("--model", default="stereonet-flying-noise")
     parser.add_argument("--preset", default="handheld")
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--frames", type=int, default=30)

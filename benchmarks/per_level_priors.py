@@ -49,7 +49,7 @@ def methods() -> list[tuple[str, str, dict, bool]]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", default="dispnetc-small-synthetic")
+    parser.add_argument("--model", default="dispnetc-small-flying-wise")
     args = parser.parse_args()
     torch.set_num_threads(1)
     model = models.load(args.model)

@@ -9,7 +9,7 @@ removed, so it cannot read it. SGBM is the project's baseline (:func:`mipstereo.
 width: the unmatched left band counts as error) and once with the range fitted to the GT maximum
 (rounded up to 16 px; it knows the GT, so it is SGBM's best case).
 
-    PYTHONPATH=src OMP_NUM_THREADS=1 python benchmarks/real_aloe.py --model stereonet-flying \
+    PYTHONPATH=src OMP_NUM_THREADS=1 python benchmarks/real_aloe.py --model stereonet-flying-noise \
         --scales 0.25,0.5 --steps 300 --threads 1
 
 ``--figure PATH`` also draws, per scale, the left image, the GT and each method's disparity (one

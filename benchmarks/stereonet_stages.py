@@ -1,6 +1,6 @@
 """Where a StereoNet-style network's time goes: milliseconds per stage of one forward pass.
 
-    PYTHONPATH=src python benchmarks/stereonet_stages.py --model stereonet-flying --size 256x512 --threads 1
+    PYTHONPATH=src python benchmarks/stereonet_stages.py --model stereonet-flying-noise --size 256x512 --threads 1
 
 Each stage is timed alone on the tensors the previous one produced (best of ``--repeats`` means of
 5 calls, no autograd), then the whole forward for comparison.
@@ -34,7 +34,7 @@ def best_ms(call: Callable[[], object], repeats: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", default="stereonet-flying")
+    parser.add_argument("--model", default="stereonet-flying-noise")
     parser.add_argument("--size", default="256x512", help="HxW, multiples of 8")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=3)

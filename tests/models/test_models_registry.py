@@ -35,9 +35,7 @@ def test_build_by_name_with_config():
     with pytest.raises(ValueError, match="available: dispnetc, psmnet, stereonet"):
         build("gcnet")
     assert models.available_models() == {"architectures": ["dispnetc", "psmnet", "stereonet"],
-                                         "bundled": ["dispnetc-small-flying", "dispnetc-small-flying-wise",
-                                                     "dispnetc-small-synthetic", "stereonet-flying",
-                                                     "stereonet-flying-noise"]}
+                                         "bundled": ["dispnetc-small-flying-wise", "stereonet-flying-noise"]}
 
 
 def test_official_psmnet_checkpoint_loads_and_reproduces_outputs(tmp_path):
@@ -95,7 +93,7 @@ def test_unknown_names_and_missing_files_get_helpful_errors(tmp_path):
     with pytest.raises(ValueError, match=r"needs weights: pass --checkpoint FILE.*build\('dispnetc'\)"):
         load("dispnetc")
     with pytest.raises(
-        ValueError, match="unknown model 'dispnetc-huge'.*dispnetc-small-synthetic.*dispnetc, psmnet"
+        ValueError, match="unknown model 'dispnetc-huge'.*dispnetc-small-flying-wise.*dispnetc, psmnet"
     ):
         load("dispnetc-huge")
     with pytest.raises(FileNotFoundError, match="missing.pt"):
@@ -116,8 +114,7 @@ def test_bundled_weights_load_by_name(tmp_path, monkeypatch):
     weights = models.weights_of(loaded)
     assert weights.metadata == {"bundled": "dispnetc-tiny", "description": "a test model", "epochs": 1}
     assert weights.bundled is entry and weights.metrics == {"val/epe_px": 1.5} and weights.source == "dispnetc-tiny"
-    assert models.available_models()["bundled"] == ["dispnetc-small-flying", "dispnetc-small-flying-wise",
-                                                    "dispnetc-small-synthetic", "dispnetc-tiny", "stereonet-flying",
+    assert models.available_models()["bundled"] == ["dispnetc-small-flying-wise", "dispnetc-tiny",
                                                     "stereonet-flying-noise"]
     left, right = stereo_pair((64, 128), batch=1)
     with torch.no_grad():
@@ -125,15 +122,9 @@ def test_bundled_weights_load_by_name(tmp_path, monkeypatch):
 
 
 BUNDLED = {  # name -> (the config that trained it, its network config, trained sizes)
-    "dispnetc-small-flying": ("dispnetc-small-flying-c.toml", {"width": 0.25, "max_displacement": 40},
-                              [(256, 512), (128, 256), (64, 128)]),
     "dispnetc-small-flying-wise": ("dispnetc-small-flying-f.toml",
                                    {"width": 0.25, "max_displacement": 40, "correlation_skip": True},
                                    [(256, 512), (128, 256), (64, 128)]),
-    "dispnetc-small-synthetic": ("dispnetc-small-synthetic.toml", {"width": 0.25, "max_displacement": 16},
-                                 [(128, 256)]),
-    "stereonet-flying": ("stereonet-flying.toml", {"maxdisp": 192, "width": 1.0, "groups": 8},
-                         [(256, 512), (128, 256), (64, 128)]),
     "stereonet-flying-noise": ("stereonet-flying-noise.toml", {"maxdisp": 192, "width": 1.0, "groups": 8},
                                [(256, 512), (128, 256), (64, 128)]),
 }

@@ -44,55 +44,25 @@ class BundledWeights:
 
 # name -> bundled model; filled in as trained models are added to src/mipstereo/weights/
 BUNDLED_WEIGHTS: dict[str, BundledWeights] = {
-    "dispnetc-small-flying": BundledWeights(
-        file="dispnetc-small-flying.pt",
-        description="DispNetC width 0.25, 160-px correlation range (2.8 M parameters) with jointly trained per-level "
-                    "time, gyro, time*gyro and pose priors and noise heads, trained mostly on FlyingThings-like "
-                    "synthetic scenes at 256x512, 128x256 and 64x128 (parts A-C; the default until "
-                    "dispnetc-small-flying-wise replaced it)",
-        recipe="mipstereo train --config configs/dispnetc-small-flying.toml, then -b.toml, then -c.toml "
-               "(1300 + 200, 1200 + 120 and 4400 + 160 steps, 150 min in all on a 2-core CPU)",
-        card="dispnetc-small-flying.md",
-    ),
     "dispnetc-small-flying-wise": BundledWeights(
         file="dispnetc-small-flying-wise.pt",
-        description="dispnetc-small-flying (part C) and its fine-tune part F (with the cosine-"
-                    "correlation skip) mixed half and half in weight space (WiSE-FT): DispNetC width 0.25, 160-px "
-                    "range, 2.8 M parameters, part C's per-level priors and noise heads (the default until "
-                    "stereonet-flying-noise replaced it; the fastest bundled model)",
-        recipe="mipstereo train --config configs/dispnetc-small-flying-f.toml (from part C), then mipstereo "
-               "interpolate PART_C.pt PART_F/best.pt --alpha 0.5",
+        description="the paper's architecture: DispNetC width 0.25, 160-px range, 2.8 M parameters, with a "
+                    "cosine-correlation skip; two synthetic fine-tunes (parts C and F) mixed half and half in "
+                    "weight space (WiSE-FT), part C's per-level priors and noise heads (the default until "
+                    "stereonet-flying-noise replaced it)",
+        recipe="mipstereo train --config configs/dispnetc-small-synthetic.toml, then dispnetc-small-flying.toml, "
+               "-b.toml, -c.toml (part C) and -f.toml (part F, from part C), then mipstereo interpolate "
+               "PART_C.pt PART_F/best.pt --alpha 0.5 (the card gives the chain)",
         card="dispnetc-small-flying-wise.md",
-    ),
-    "dispnetc-small-synthetic": BundledWeights(
-        file="dispnetc-small-synthetic.pt",
-        description="DispNetC width 0.25 (2.8 M parameters) with jointly trained time, gyro, time*gyro and pose "
-                    "priors, trained on synthetic handheld + driving sequences at 128x256",
-        recipe="mipstereo train --config configs/dispnetc-small-synthetic.toml (1500 per-frame + 750 joint "
-               "steps, 26 min on a shared 2-core CPU)",
-        card="dispnetc-small-synthetic.md",
-        # mipstereo demo, held-out seed 0, handheld + driving, 40 frames at 128x256, prior none (model card)
-        metrics={"synthetic-heldout-128x256/d1_all_pct": 4.48, "synthetic-heldout-128x256/epe_px": 0.804},
-    ),
-    "stereonet-flying": BundledWeights(
-        file="stereonet-flying.pt",
-        description="StereoNet-style cost-volume network (group-wise cosine cost at 1/8, soft argmin, "
-                    "hierarchical refinement; 0.13 M parameters, 192-px range) trained from scratch on part C's "
-                    "mix, with trained per-level priors and noise heads: the bundled model closest to real images",
-        recipe="mipstereo train --config configs/stereonet-flying.toml (7000 per-frame + 80 prior steps, 86 min on "
-               "a 2-core CPU)",
-        card="stereonet-flying.md",
-        # benchmarks/real_aloe.py --model stereonet-flying --steps 0 (model card)
-        metrics={"aloe-quarter/d1_all_pct": 26.8, "aloe-half/d1_all_pct": 29.3,
-                 "motorcycle-full/d1_all_pct": 26.5, "motorcycle-half/d1_all_pct": 34.4},
     ),
     "stereonet-flying-noise": BundledWeights(
         file="stereonet-flying-noise.pt",
-        description="the default: stereonet-flying fine-tuned with sensor noise up to 16 grey levels (low light) "
-                    "and more hand-held and street scenes; the same 0.13 M-parameter cost-volume network, its "
-                    "per-level priors and noise heads retrained",
-        recipe="mipstereo train --config configs/stereonet-flying-noise.toml (from stereonet-flying: 3000 "
-               "per-frame + 80 prior steps, 41 min on a 2-core CPU)",
+        description="the default: a StereoNet-style cost-volume network (group-wise cosine cost at 1/8, soft "
+                    "argmin, hierarchical refinement; 0.13 M parameters, 192-px range) trained on synthetic "
+                    "scenes, then fine-tuned with sensor noise up to 16 grey levels (low light), with per-level "
+                    "priors and noise heads",
+        recipe="mipstereo train --config configs/stereonet-flying.toml (from scratch: 7000 + 80 steps), then "
+               "configs/stereonet-flying-noise.toml (from its model.pt: 3000 per-frame + 80 prior steps)",
         card="stereonet-flying-noise.md",
         # benchmarks/real_aloe.py --model stereonet-flying-noise --steps 0 (model card)
         metrics={"aloe-quarter/d1_all_pct": 25.3, "aloe-half/d1_all_pct": 28.9,
@@ -100,8 +70,8 @@ BUNDLED_WEIGHTS: dict[str, BundledWeights] = {
     ),
 }
 
-# An input whose height or width differs from the trained size by more than this factor gets a warning:
-# the bundled model scores D1-all 0.6 % at its 128x256, 84 % at 64x128 and 95 % at 256x512 (issue 14).
+# An input whose height or width differs from every trained size by more than this factor gets a warning:
+# far from its training sizes a network's D1-all rises steeply (each model card has its table of sizes).
 SIZE_WARNING_FACTOR = 1.5
 
 # The model every command uses unless told otherwise.
