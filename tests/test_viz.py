@@ -129,3 +129,16 @@ def test_write_video_rejects_bad_frames_and_leaves_no_file(tmp_path):
     with pytest.raises(ValueError, match="no frames"):
         viz.write_video([], tmp_path / "empty.mp4")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_labelled_row_keeps_each_panel_under_its_caption():
+    rng = np.random.default_rng(0)
+    panels = [rng.integers(0, 256, (40, w, 3), dtype=np.uint8) for w in (30, 50)]
+    row = viz.labelled_row(panels, ["left", "default fusion"])
+    strip = row.shape[0] - 40
+    assert row.dtype == np.uint8 and row.shape[1] == 80 and strip > 0
+    np.testing.assert_array_equal(row[strip:, :30], panels[0])
+    np.testing.assert_array_equal(row[strip:, 30:], panels[1])
+    assert row[:strip, :30].any() and row[:strip, 30:].any()  # some caption text in each strip
+    with pytest.raises(ValueError, match="2 panels but 1 labels"):
+        viz.labelled_row(panels, ["left"])

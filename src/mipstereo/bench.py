@@ -58,7 +58,8 @@ from mipstereo.evaluate import (
 from mipstereo.provenance import git_commit
 
 __all__ = ["Condition", "Suite", "SequenceSpec", "SUITES", "FUSIONS", "BenchResult", "run_suite", "aggregate",
-           "headline", "write_outputs", "METRICS"]
+           "headline", "default_method", "default_comparison", "default_headline", "default_table", "write_outputs",
+           "METRICS"]
 
 # Every fusion configuration the estimator offers, each SequenceEstimator(..., **fusion); {} is the paper's
 # (latent level only, no motion compensation, fixed noise) and runs with every prior x mode. The engine's
@@ -446,6 +447,79 @@ def headline(aggregated: list[dict], metric: str = "epe") -> list[dict]:
     return out
 
 
+def default_method() -> str:
+    """The method key of what ``mipstereo infer`` runs by default (:class:`mipstereo.infer.InferConfig`: the
+    gyro prior, causal filter, :data:`mipstereo.fusion.DEFAULT_FUSION`), e.g. "gyro/filter/levels=all/noise=robust"."""
+    from mipstereo.infer import InferConfig
+
+    c = InferConfig()
+    return method_key(c.prior, c.mode, {"levels": c.levels, "compensate": c.compensate, "noise": c.noise})
+
+
+DEFAULT_BASELINE = method_key("output-gp", "filter")  # smoothing the outputs, causally: the default's fair rival
+_DEFAULT_METRICS = (("epe", "EPE"), ("epe_faulty", "EPE faulty"), ("epe_clean", "EPE clean"), ("tepe", "TEPE"))
+
+
+def default_comparison(aggregated: list[dict]) -> list[dict]:
+    """Per condition: the aggregated rows of ``none``, the default fusion and causal output smoothing,
+    ``{"condition", "none", "default", "output_gp"}`` (a value None where the method did not run)."""
+    key = default_method()
+    out = []
+    for condition in dict.fromkeys(a["condition"] for a in aggregated):
+        mine = {a["method"]: a for a in aggregated if a["condition"] == condition}
+        out.append({"condition": condition, "none": mine.get("none"), "default": mine.get(key),
+                    "output_gp": mine.get(DEFAULT_BASELINE)})
+    return out
+
+
+def _relative(rows: list[dict], metric: str, method: str, against: str) -> tuple[float | None, int]:
+    """(mean over conditions of ``method``'s ``metric``) / (the same of ``against``) - 1, over the conditions
+    where both have it, and how many those are."""
+    pairs = [(r[method][metric], r[against][metric]) for r in rows
+             if r[method] is not None and r[against] is not None
+             and r[method].get(metric) is not None and r[against].get(metric) is not None]
+    if not pairs or not sum(b for _, b in pairs):
+        return None, len(pairs)
+    return sum(a for a, _ in pairs) / sum(b for _, b in pairs) - 1.0, len(pairs)
+
+
+def default_headline(aggregated: list[dict]) -> str:
+    """One line: what the default fusion did here, against no prior and against causal output smoothing
+    (relative change of the mean over conditions; negative = lower error with the prior)."""
+    rows = default_comparison(aggregated)
+    parts = []
+    for against, name in (("none", "no prior"), ("output_gp", DEFAULT_BASELINE)):
+        faulty, n_faulty = _relative(rows, "epe_faulty", "default", against)
+        tepe, _ = _relative(rows, "tepe", "default", against)
+        clean, _ = _relative(rows, "epe_clean", "default", against)
+        if faulty is None and tepe is None and clean is None:
+            continue
+        parts.append(f"faulty-frame EPE {_sign(faulty)} ({n_faulty} condition{'s' if n_faulty != 1 else ''} with "
+                     f"faulty frames), TEPE {_sign(tepe)}, clean-frame EPE {_sign(clean)} against {name}")
+    if not parts:
+        return f"default fusion ({default_method()}): not measured"
+    return f"default fusion ({default_method()}): " + "; ".join(parts)
+
+
+def default_table(aggregated: list[dict]) -> str:
+    """Per condition, three rows: no prior, the default fusion and causal output smoothing; EPE over all,
+    faulty and clean frames and TEPE (px), each fused row's change against no prior."""
+    header = " | ".join(f"{label} px | vs none" for _, label in _DEFAULT_METRICS)
+    lines = [f"| condition | method | {header} |", "|---|---|" + "---:|---:|" * len(_DEFAULT_METRICS)]
+    for r in default_comparison(aggregated):
+        for role, label in (("none", "none"), ("default", "default fusion"), ("output_gp", DEFAULT_BASELINE)):
+            a = r[role]
+            if a is None:
+                continue
+            cells = []
+            for metric, _ in _DEFAULT_METRICS:
+                base = None if r["none"] is None else r["none"].get(metric)
+                change = None if role == "none" or a.get(metric) is None or not base else (a[metric] - base) / base
+                cells += [_v(a.get(metric)), "" if role == "none" else _sign(change)]
+            lines.append(f"| {r['condition']} | {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 # ----------------------------------------------------------------------------------------- outputs
 
 
@@ -560,8 +634,10 @@ def write_outputs(result: BenchResult, out: Path, figures: bool = True) -> dict[
             _curve_figure(result, aggregated, condition, stem.with_name(stem.name + "_per_frame_epe.png"))
     summary = (f"# mipstereo bench {result.meta.get('suite')}{' --quick' if result.meta.get('quick') else ''}\n\n"
                f"{result.meta.get('machine')}; {result.meta.get('date')}; commit {result.meta.get('commit')}; "
-               f"{result.meta.get('seconds', 0):.0f} s\n\n## Best fused configuration per condition (EPE)\n\n"
-               f"{headline_table(aggregated)}\n\n## κ_gyro against none and output-gp (EPE px: all / faulty / "
+               f"{result.meta.get('seconds', 0):.0f} s\n\n## The default fusion against no prior and output "
+               f"smoothing\n\n{default_headline(aggregated)}\n\n{default_table(aggregated)}\n\n"
+               f"## Best fused configuration per condition (EPE; picked on these same sequences, so optimistic)"
+               f"\n\n{headline_table(aggregated)}\n\n## κ_gyro against none and output-gp (EPE px: all / faulty / "
                f"clean frames)\n\n{gyro_table(aggregated)}\n\n## Per condition\n\n" + "\n\n".join(tables) + "\n")
     written["summary"] = atomic_write_text(out / "summary.md", summary)
     return written

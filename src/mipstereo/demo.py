@@ -2,12 +2,14 @@
 
 Every condition of suite ``v1`` (:mod:`mipstereo.bench`) once, on one short held-out sequence each
 (test seed 0, which the suite itself does not use; presets taken in turn), with every prior x mode
-and the baselines. Writes under ``out/``:
+and the baselines. What it reports first is the default, what ``mipstereo infer`` runs
+(:func:`mipstereo.bench.default_method`), against no prior and against smoothing the outputs
+causally; the best-of search over every configuration follows in ``summary.md``. Writes under ``out/``:
 
     results.json, failures.json   the bench schema (docs/results-schema.md)
-    summary.md, tables/           the headline table and one table per condition
+    summary.md, tables/           the default's table, the best-of table, one table per condition
     figures/                      per condition: EPE bars with intervals, per-frame EPE with faulty frames shaded
-    video.mp4                     left | ground truth | no prior | gyro smoother, for the `faults` sequence
+    video.mp4                     left | ground truth | no prior | default fusion, for the `faults` sequence
 """
 
 from __future__ import annotations
@@ -19,7 +21,18 @@ from pathlib import Path
 import numpy as np
 
 from mipstereo import viz
-from mipstereo.bench import SUITES, SequenceSpec, aggregate, headline_table, run_suite, shorter, write_outputs
+from mipstereo.bench import (
+    SUITES,
+    SequenceSpec,
+    aggregate,
+    default_headline,
+    default_method,
+    default_table,
+    headline_table,
+    run_suite,
+    shorter,
+    write_outputs,
+)
 from mipstereo.data.sequence import Sequence
 from mipstereo.models.weights import DEFAULT_MODEL
 
@@ -41,7 +54,7 @@ class DemoConfig:
 
 
 def _video_writer(out: Path, condition: str, fps: float = 10.0):
-    """A bench hook that writes left | GT | no prior | gyro smoother for the first ``condition`` sequence."""
+    """A bench hook writing left | GT | no prior | default fusion, labelled, for the first ``condition`` sequence."""
     written: list[Path] = []
 
     def hook(spec: SequenceSpec, seq: Sequence, outputs: dict[str, np.ndarray]) -> None:
@@ -49,7 +62,9 @@ def _video_writer(out: Path, condition: str, fps: float = 10.0):
             return
         gt = None if seq.disparity is None else np.asarray(seq.disparity)
         vmax = float(np.nanpercentile(gt[gt > 0], 99.5)) if gt is not None else float(np.nanmax(outputs["none"]))
-        fused = next((k for k in ("gyro/smoother", "gyro/filter", "time/smoother") if k in outputs), "none")
+        fused = next((k for k in (default_method(), "gyro/filter", "gyro/smoother") if k in outputs), "none")
+        labels = ["left", *(["ground truth"] if gt is not None else []), "no prior",
+                  "default fusion" if fused == default_method() else fused]
 
         def frames():
             for i in range(len(seq)):
@@ -58,7 +73,7 @@ def _video_writer(out: Path, condition: str, fps: float = 10.0):
                     panels.append(viz.disparity_to_color(gt[i], vmax=vmax))
                 panels += [viz.disparity_to_color(outputs["none"][i], vmax=vmax),
                            viz.disparity_to_color(outputs[fused][i], vmax=vmax)]
-                yield np.concatenate(panels, axis=1)
+                yield viz.labelled_row(panels, labels)
 
         written.append(viz.write_video(frames(), out / "video.mp4", fps=fps))
 
@@ -66,7 +81,8 @@ def _video_writer(out: Path, condition: str, fps: float = 10.0):
 
 
 def run_demo(config: DemoConfig, out: Path, progress: bool = True) -> dict:
-    """Run the demo; returns {"rows", "aggregated", "failures", "table", "seconds", "video", "meta"}."""
+    """Run the demo; returns {"rows", "aggregated", "failures", "table" (the default's), "headline" (one line),
+    "best_table" (the best-of search), "seconds", "video", "meta"}."""
     from mipstereo import models
 
     start = time.perf_counter()
@@ -79,5 +95,6 @@ def run_demo(config: DemoConfig, out: Path, progress: bool = True) -> dict:
     write_outputs(result, out, figures=config.figures)
     aggregated = aggregate(result.rows)
     return {"rows": result.rows, "aggregated": aggregated, "failures": result.failures,
-            "table": headline_table(aggregated), "seconds": time.perf_counter() - start,
+            "table": default_table(aggregated), "headline": default_headline(aggregated),
+            "best_table": headline_table(aggregated), "seconds": time.perf_counter() - start,
             "video": video[0] if video else None, "meta": result.meta}

@@ -11,6 +11,7 @@ returns the path it wrote.
 * :func:`plot_per_frame` -- per-frame metric curves of a few methods, marked frames shaded.
 * :func:`plot_bars` -- one bar per method with an interval whisker.
 * :func:`frame_strip` -- a labelled grid of images, rows x frames (Fig. 4/5).
+* :func:`labelled_row` -- images side by side, each under a caption (a video's panels).
 * :func:`write_video` -- an H.264 MP4 from uint8 frames.
 """
 
@@ -370,6 +371,31 @@ def frame_strip(
 
 # ----------------------------------------------------------------------------------------------------
 # video
+
+
+def labelled_row(panels: Sequence[np.ndarray], labels: Sequence[str]) -> np.ndarray:
+    """uint8 RGB images [H, W, 3] side by side, each under a black caption strip with its label in white.
+
+    Args:
+        panels: images of the same height.
+        labels: one per panel; a label wider than its panel is cut.
+    Returns:
+        uint8 [H + strip, sum of widths, 3].
+    """
+    import cv2
+
+    if len(panels) != len(labels):
+        raise ValueError(f"{len(panels)} panels but {len(labels)} labels")
+    height = panels[0].shape[0]
+    scale = max(0.3, min(0.6, height / 300))
+    strip = int(round(26 * scale / 0.6)) + 2
+    out = []
+    for panel, label in zip(panels, labels, strict=True):
+        caption = np.zeros((strip, panel.shape[1], 3), np.uint8)
+        cv2.putText(caption, label, (3, strip - 6), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255),
+                    1, cv2.LINE_AA)
+        out.append(np.concatenate([caption, np.asarray(panel, np.uint8)], axis=0))
+    return np.concatenate(out, axis=1)
 
 
 def write_video(frames: Iterable[Any], path: str | os.PathLike, fps: float = 10) -> Path:

@@ -52,11 +52,13 @@ def run(args: argparse.Namespace) -> int:
     print(f"mipstereo demo: model {config.model}, every condition of bench suite {config.suite} once "
           f"(held-out seed {config.seed}, {config.frames} frames at {config.size[0]}x{config.size[1]})", flush=True)
     result = run_demo(config, args.out)
-    print("\nEPE (px) per condition: the best fused configuration against no prior and against output-gp "
-          "(negative change = the prior helps; the best is picked on these same sequences)\n")
+    print("\nPer condition: what `mipstereo infer` runs by default against no prior and against smoothing the "
+          "outputs causally (px; negative change = lower error with the prior)\n")
     print(result["table"])
+    print(f"\n{result['headline']}")
     for name, message in result["failures"]:
         print(f"failed {name}: {message}", file=sys.stderr)
-    print(f"\nwrote {args.out}/results.json, summary.md, tables/, figures/"
+    print(f"\nwrote {args.out}/results.json, summary.md (with the best-of search over every configuration), "
+          f"tables/, figures/"
           f"{', video.mp4' if result['video'] else ''} in {result['seconds']:.0f} s ({result['meta']['machine']})")
     return 1 if result["failures"] else 0
