@@ -70,7 +70,7 @@ __all__ = ["AdaptConfig", "OnlineResult", "adapt", "adapt_online", "card_path", 
 class AdaptConfig:
     """Settings of an adaptation run (the CLI's options map one to one)."""
 
-    steps: int = 200  # 1-6 min on one CPU thread for Aloe at 1/4-1/2 size, where D1 fell ~70 % (benchmarks/RESULTS.md)
+    steps: int = 200  # 1-3 min on one CPU thread per real pair, default model (benchmarks/RESULTS.md, "Real pairs")
     lr: float = 1e-4  # Monodepth's Adam rate; higher rates let the photometric loss collapse texture-less regions
     pairs_per_step: int = 1  # a single pair or a short sequence is the typical input: more adds no new data
     crop: tuple[int, int] | None = None  # random HxW crops of larger frames (None: whole frames), for memory

@@ -4,7 +4,7 @@ In a rectified pair a scene point lies on the same row in both views. A rig whos
 slightly off leaves a vertical offset, which costs every matcher points of D1: on Middlebury's Aloe
 and Motorcycle 1 px raises SGBM's by 3-7, the DispNetC models' (trained on exactly rectified pairs)
 by 4-23 and the default model's (trained with the right view jittered vertically) by 1.4-3.5
-(benchmarks/RESULTS.md, "Rectification error" and "stereonet-flying-noise"). :func:`vertical_offset`
+(benchmarks/RESULTS.md, "Real pairs"). :func:`vertical_offset`
 measures it: corners of the left view (Shi-Tomasi) are tracked into the right view by pyramidal
 Lucas-Kanade (OpenCV), which follows the large horizontal disparity and gives each track a
 sub-pixel vertical component; tracks that do not come back to their corner when tracked from right

@@ -129,7 +129,7 @@ class DataConfig:
     zoom_max: float = 2.0
     # probability that a sample's right view is shifted vertically (uniform in +-vertical_max_px, the
     # same in all its frames): the rectification error of a real rig, to which a network trained on
-    # perfect pairs is sensitive (benchmarks/RESULTS.md, "Rectification error")
+    # perfect pairs is sensitive (benchmarks/RESULTS.md, "Real pairs")
     vertical: float = 0.0
     vertical_max_px: float = 1.0
 
