@@ -126,15 +126,16 @@ def _temporal_prior(seq: Sequence) -> str | None:
 
 
 def _fused_targets(model: nn.Module, sequences: list[Sequence], priors: dict[str, dict], batch_size: int) -> _Targets:
-    from mipstereo.fusion import SequenceEstimator
+    from mipstereo.fusion import PAPER_FUSION, Mode, SequenceEstimator
 
     out, used = {}, {}
     for k, seq in enumerate(sequences):
         prior = _temporal_prior(seq)
         if prior is None:
             continue
-        estimator = SequenceEstimator(model, prior=prior, mode="smoother", gp_prior=priors.get(prior),
-                                      batch_size=batch_size)
+        # the paper's latent fusion: the teacher the measured adapt results were obtained with
+        estimator = SequenceEstimator(model, prior=prior, mode=Mode.SMOOTHER, gp_prior=priors.get(prior),
+                                      batch_size=batch_size, fusion=PAPER_FUSION)
         out[k], used[k] = estimator.run(seq).disparity.astype(np.float32), prior
     model.train()
     return _Targets(out, used)

@@ -55,6 +55,7 @@ from mipstereo.evaluate import (
     warm_up,
     write_failures,
 )
+from mipstereo.fusion import NO_PRIOR, Mode, Noise, get_prior
 from mipstereo.provenance import git_commit
 
 __all__ = ["Condition", "Suite", "SequenceSpec", "SUITES", "FUSIONS", "BenchResult", "run_suite", "aggregate",
@@ -298,7 +299,8 @@ def runnable_fusions(model: torch.nn.Module, fusions: tuple[dict, ...], gp_prior
 
     def runnable(fusion: dict) -> bool:
         kinds = fusion.get("priors", ("gyro",))
-        return fusion.get("noise") != "learned" or all("noise_heads" in priors.get(k, {}) for k in kinds)
+        needs_heads = Noise(fusion.get("noise", Noise.FIXED)).needs_heads
+        return not needs_heads or all("noise_heads" in priors.get(k, {}) for k in kinds)
 
     return tuple(f for f in fusions if runnable(f))
 
@@ -387,7 +389,7 @@ def aggregate(rows: list[dict]) -> list[dict]:
     method's value minus ``none``'s on the same sequence, and its t-interval ``<metric>_vs_none_ci95``:
     the scenes differ far more than the methods, so a difference is judged by this paired interval.
     """
-    none = {(r["condition"], r["sequence"]): r for r in rows if r["method"] == "none"}
+    none = {(r["condition"], r["sequence"]): r for r in rows if r["method"] == NO_PRIOR.name}
     out = []
     for condition, method in dict.fromkeys((r["condition"], r["method"]) for r in rows):
         mine = [r for r in rows if r["condition"] == condition and r["method"] == method]
@@ -413,12 +415,12 @@ def aggregate(rows: list[dict]) -> list[dict]:
 
 
 def _is_fused(row: dict) -> bool:
-    return row["prior"] not in ("none", *BASELINES)
+    return row["prior"] not in BASELINES and get_prior(row["prior"]).fuses
 
 
 def _paired_output_gp(mode: str) -> str:
     """The output-GP row to compare a fused row with: the causal one for a causal mode."""
-    return method_key("output-gp", "filter" if mode == "filter" else "smoother")
+    return method_key("output-gp", Mode.FILTER if Mode(mode).causal else Mode.SMOOTHER)
 
 
 def headline(aggregated: list[dict], metric: str = "epe") -> list[dict]:
@@ -515,8 +517,9 @@ def default_table(aggregated: list[dict]) -> str:
             cells = []
             for metric, _ in _DEFAULT_METRICS:
                 base = None if r["none"] is None else r["none"].get(metric)
-                change = None if role == "none" or a.get(metric) is None or not base else (a[metric] - base) / base
-                cells += [_v(a.get(metric)), "" if role == "none" else _sign(change)]
+                reference = a is r["none"]
+                change = None if reference or a.get(metric) is None or not base else (a[metric] - base) / base
+                cells += [_v(a.get(metric)), "" if reference else _sign(change)]
             lines.append(f"| {r['condition']} | {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

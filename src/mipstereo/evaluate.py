@@ -46,7 +46,19 @@ from tqdm.auto import tqdm
 from mipstereo import baselines, gp, metrics, viz
 from mipstereo.atomic import atomic_path, atomic_write_text
 from mipstereo.data.sequence import Sequence
-from mipstereo.fusion import MODES, PRIORS, FusionConfig, SequenceEstimator, default_prior, get_prior, prior_inputs
+from mipstereo.fusion import (
+    MODES,
+    NO_PRIOR,
+    PRIORS,
+    FusionConfig,
+    Mode,
+    SequenceEstimator,
+    default_prior,
+    get_prior,
+    prior_inputs,
+)
+from mipstereo.fusion import PAPER_FUSION as PAPER_CONFIG
+from mipstereo.fusion.priors import fusing
 from mipstereo.models import input_size_warning
 from mipstereo.rectification import rectification_warning
 from mipstereo.sources import SequenceSource, missing_motion
@@ -57,7 +69,7 @@ __all__ = ["EvaluateConfig", "BASELINES", "PAPER_FUSION", "RESULT_FIELDS", "Sequ
 
 BASELINES = ("output-gp", "output-ema", "sgbm")
 # The fusion configuration of the paper: the latent code only, no motion compensation, a fixed noise.
-PAPER_FUSION = FusionConfig().as_dict()  # the paper's: the latent level, no compensation, fixed noise
+PAPER_FUSION = PAPER_CONFIG.as_dict()  # the paper's: the latent level, no compensation, fixed noise
 OutputsHook = Callable[[Sequence, dict[str, np.ndarray]], None]
 RESULT_FIELDS = ("sequence", "prior", "mode", "levels", "compensate", "noise", "d1_all", "epe", "ssim", "psnr",
                  "tepe", "flicker", "fps", "fps_encoder", "fps_fusion", "fps_decoder", "n_frames")
@@ -104,8 +116,8 @@ def split_fusion(scoped: dict) -> tuple[dict, tuple[str, ...] | None, tuple[str,
 def _defined(prior: str, fusion: dict) -> bool:
     """A dense-only prior (pose-full) has no motion compensation or robust noise: those rows are not run."""
     kind = get_prior(prior)
-    return kind.markovian or (fusion.get("compensate", "none") == "none"
-                              and not FusionConfig(noise=fusion.get("noise", "fixed")).adaptive_noise)
+    config = FusionConfig(**{**PAPER_FUSION, **fusion})
+    return kind.markovian or (not config.compensate.warps and not config.adaptive_noise)
 
 
 def fusion_fields(fusion: dict | None) -> dict[str, str]:
@@ -207,7 +219,7 @@ def evaluate_sequence(model: torch.nn.Module, seq: Sequence, config: EvaluateCon
     rows, outputs, latents, keys = [], {}, {}, []
     n = len(seq)
     skipped = [_missing_motion(seq, p) for p in config.priors if _missing_motion(seq, p)]
-    latent_priors = [p for p in config.priors if p != "none" and not _missing_motion(seq, p)]
+    latent_priors = [p for p in fusing(config.priors) if not _missing_motion(seq, p)]
     base = SequenceEstimator(model, prior="none", batch_size=config.batch_size)
     encoded = base.encode(seq, progress=False)
     try:
@@ -216,10 +228,10 @@ def evaluate_sequence(model: torch.nn.Module, seq: Sequence, config: EvaluateCon
         base.decode_encoded(seq, encoded)
         none = base.decode_encoded(seq, encoded)  # the network alone: the baselines smooth its output
         network_seconds = {"encoder": none.seconds["encoder"], "decoder": none.seconds["decoder"]}
-        outputs["none"] = none.disparity
-        if "none" in config.priors:
-            rows.append(_row(name, "none", "-", None, _score(seq, none.disparity), none.seconds, n))
-            keys.append("none")
+        outputs[NO_PRIOR.name] = none.disparity
+        if NO_PRIOR.name in config.priors:
+            rows.append(_row(name, NO_PRIOR.name, "-", None, _score(seq, none.disparity), none.seconds, n))
+            keys.append(NO_PRIOR.name)
         for scoped in config.fusions:
             fusion, only_priors, only_modes = split_fusion(scoped)
             for mode in (m for m in config.modes if only_modes is None or m in only_modes):
@@ -227,7 +239,8 @@ def evaluate_sequence(model: torch.nn.Module, seq: Sequence, config: EvaluateCon
                               and _defined(p, fusion)):
                     est = SequenceEstimator(model, prior=prior, mode=mode, gp_prior=config.gp_priors.get(prior),
                                             lag=config.lag, batch_size=config.batch_size,
-                                            keep_latents=figures_dir is not None, **fusion)
+                                            keep_latents=figures_dir is not None,
+                                            fusion=FusionConfig(**{**PAPER_FUSION, **fusion}))
                     result = est.decode_encoded(seq, encoded)
                     key = method_key(prior, mode, fusion)
                     outputs[key] = result.disparity
@@ -238,11 +251,11 @@ def evaluate_sequence(model: torch.nn.Module, seq: Sequence, config: EvaluateCon
         encoded.close()
     for baseline in config.baselines:
         for mode in (config.modes if baseline == "output-gp" else ["-"]):
-            if baseline == "output-gp" and mode not in ("smoother", "filter"):
+            if baseline == "output-gp" and Mode(mode) not in (Mode.SMOOTHER, Mode.FILTER):
                 continue  # the output GP has an offline and a causal form only
             start = time.perf_counter()
             if baseline == "output-gp":
-                pred = baselines.output_gp(outputs["none"], _output_gp_inputs(seq), causal=mode == "filter")
+                pred = baselines.output_gp(outputs[NO_PRIOR.name], _output_gp_inputs(seq), causal=Mode(mode).causal)
             elif baseline == "output-ema":
                 pred = baselines.output_ema(outputs["none"], config.ema_alpha)
             else:
@@ -279,11 +292,12 @@ def _missing_motion(seq: Sequence, prior: str) -> str:
 def _figures(seq: Sequence, outputs: dict, latents: dict, out: Path, config: EvaluateConfig) -> None:
     out.mkdir(parents=True, exist_ok=True)
     distances, covariances = {}, {}
-    for prior in ("time", "gyro", "pose", "pose-full"):
-        if not not _missing_motion(seq, prior):
+    for prior in (p for p in PRIORS if get_prior(p).columns < 2 and get_prior(p).fuses):  # one-input kernels
+        if _missing_motion(seq, prior):
             continue
         x = prior_inputs(seq, prior)
-        distance = x if prior == "pose-full" else gp.pairwise_distance(torch.as_tensor(x, dtype=torch.float64)).numpy()
+        distance = x if not get_prior(prior).markovian else gp.pairwise_distance(
+            torch.as_tensor(x, dtype=torch.float64)).numpy()
         given = config.gp_priors.get(prior)
         prior_module = gp.GPPrior.from_dict(given) if given is not None else default_prior(prior)
         with torch.no_grad():
@@ -294,9 +308,10 @@ def _figures(seq: Sequence, outputs: dict, latents: dict, out: Path, config: Eva
     if matrices:
         viz.plot_matrices(matrices, out / "distance_covariance.png", title=f"{seq.name}: distances and covariances",
                           columns=len(distances))
-    first = {p: method_key(p, config.modes[0], split_fusion(config.fusions[0])[0]) for p in config.priors
-             if p != "none"}
-    fused_prior = next((p for p in ("gyro", "pose", "time") if p in latents and latents[p][1] is not None), None)
+    first = {p: method_key(p, config.modes[0], split_fusion(config.fusions[0])[0]) for p in fusing(config.priors)}
+    ranked = sorted((p for p in latents if get_prior(p).figure_rank is not None and latents[p][1] is not None),
+                    key=lambda p: get_prior(p).figure_rank)
+    fused_prior = ranked[0] if ranked else None
     if fused_prior is not None:
         raw, fused = latents[fused_prior]
         viz.plot_latent_correlation(raw, fused, out / "latent_correlation.png")

@@ -73,11 +73,12 @@ def fit_priors(model: nn.Module, seq: Sequence, config: FitPriorConfig,
     model_priors: the model's trained hyperparameters (prior name -> dict), the ``auto``/``model`` start.
     Scores (log marginal likelihood per value) are the latent level's.
     """
-    from mipstereo.fusion import FusionConfig, SequenceEstimator, prior_inputs
+    from mipstereo.fusion import PAPER_FUSION, FusionConfig, SequenceEstimator, prior_inputs
 
     if len(seq) < 2:
         raise ValueError(f"sequence {seq.name!r} has {len(seq)} frame(s); fitting a temporal prior needs at least 2")
-    estimator = SequenceEstimator(model, "time", batch_size=config.batch_size, fusion=FusionConfig(config.levels))
+    fusion = FusionConfig(config.levels, PAPER_FUSION.compensate, PAPER_FUSION.noise)  # the codes as encoded
+    estimator = SequenceEstimator(model, "time", batch_size=config.batch_size, fusion=fusion)
     levels = _level_codes(estimator, seq, config.progress)
     fit = PriorFit(latent_dims=int(levels[estimator.levels[0]].shape[1]))
     for kind in config.priors:

@@ -47,8 +47,8 @@ class InferConfig:
     mode: str = "filter"  # causal and streaming: what a live system would run
     lag: int | None = None  # look-ahead frames for mode "fixed-lag"
     levels: str = DEFAULT_FUSION.as_dict()["levels"]  # the fused levels: "latent", "all" or names
-    compensate: str = DEFAULT_FUSION.compensate  # "rotation": follow the camera's turns between frames
-    noise: str = DEFAULT_FUSION.noise  # "robust"/"learned": distrust faulty frames
+    compensate: str = DEFAULT_FUSION.compensate.value  # "rotation": follow the camera's turns between frames
+    noise: str = DEFAULT_FUSION.noise.value  # "robust"/"pixel"/"learned": distrust faulty frames or pixels
     depth: str | None = None  # "png" (uint16 mm), "npy" (float32 m) or None
     previews: bool = True  # colour PNGs a person can look at
     video: bool = True  # an MP4 of left | disparity

@@ -441,8 +441,8 @@ def test_streaming_and_offline_causal_paths_agree(config, workers):
 def test_all_levels_fuse_every_declared_skip():
     net = tiny_dispnetc()
     seq = make_sequence(n=4, size=(64, 128))
-    latent_only = SequenceEstimator(net, "time", "smoother").run(seq)
-    every = SequenceEstimator(net, "time", "smoother", levels="all").run(seq)
+    latent_only = SequenceEstimator(net, "time", "smoother", levels="latent").run(seq)
+    every = SequenceEstimator(net, "time", "smoother").run(seq)  # every level: the library's default
     assert set(every.level_variance) == set(net.fusion_levels)
     assert set(latent_only.level_variance) == {"conv6b"}
     assert np.abs(every.disparity - latent_only.disparity).max() > 1e-6

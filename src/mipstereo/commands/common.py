@@ -56,14 +56,11 @@ def fusion_config(args: argparse.Namespace, prior: str | None = None):
     it then fuses with fixed noise and says so."""
     from mipstereo.fusion import DEFAULT_FUSION, FusionConfig, get_prior
 
-    compensate, noise = args.compensate, args.noise
     dense_only = prior is not None and get_prior(prior).fuses and not get_prior(prior).markovian
-    if dense_only and (compensate is None or noise is None):
-        if noise is None and DEFAULT_FUSION.noise == "robust":
-            print(f"note: prior {prior!r} is dense-only: fusing with --noise fixed", file=sys.stderr)
-        compensate = "none" if compensate is None else compensate
-        noise = "fixed" if noise is None else noise
-    return FusionConfig(args.levels, compensate or DEFAULT_FUSION.compensate, noise or DEFAULT_FUSION.noise)
+    config = FusionConfig.with_defaults(args.levels, args.compensate, args.noise, markovian=not dense_only)
+    if dense_only and args.noise is None and config.noise != DEFAULT_FUSION.noise:
+        print(f"note: prior {prior!r} is dense-only: fusing with --noise {config.noise}", file=sys.stderr)
+    return config
 
 
 def check_out_folder(out: Path | None, flag: str = "--out", empty: bool = False) -> None:

@@ -1,6 +1,7 @@
 """Fusion: where the vision side meets the GP (paper Sec. ``gp``, Fig. 1).
 
-:mod:`.priors` (prior kinds as objects), :mod:`.engine` (the one fusion engine: offline solve and
+:mod:`.config` (``FusionConfig``, its one default, and the modes, noise models and compensations
+as enums), :mod:`.priors` (prior kinds as objects), :mod:`.engine` (the one fusion engine: offline solve and
 causal stepper over named levels, per-frame noise), :mod:`.compensation` (warps for motion
 compensation), :mod:`.parameters` (per-level priors and noise heads), :mod:`.stages` (the network
 stage runner's parts: levels, the frame store, skip trees, images to tensors), :mod:`.sequence`
@@ -9,23 +10,27 @@ stage runner's parts: levels, the frame store, skip trees, images to tensors), :
 ``StreamedFrame``), :mod:`.ordered` (futures completed in order). The model is in docs/fusion.md.
 """
 
-from mipstereo.fusion.engine import (
+from mipstereo.fusion.config import (
     COMPENSATIONS,
     DEFAULT_FUSION,
     MODES,
     NOISE_MODELS,
+    PAPER_FUSION,
+    Compensation,
     FusionConfig,
-    NoiseHead,
-    fuse_offline,
+    Mode,
+    Noise,
 )
+from mipstereo.fusion.engine import NoiseHead, fuse_offline
 from mipstereo.fusion.parameters import FusionParameters
-from mipstereo.fusion.priors import PRIORS, PriorKind, default_prior, frame_rotations, get_prior, prior_inputs
+from mipstereo.fusion.priors import NO_PRIOR, PRIORS, PriorKind, default_prior, frame_rotations, get_prior, prior_inputs
 from mipstereo.fusion.results import FusionResult, StreamedFrame
 from mipstereo.fusion.sequence import SequenceEstimator
 from mipstereo.fusion.stages import EncodedSequence, network_levels
 from mipstereo.fusion.streaming import StreamingEstimator
 
-__all__ = ["PRIORS", "MODES", "DEFAULT_FUSION", "COMPENSATIONS", "NOISE_MODELS", "FusionConfig", "FusionParameters",
+__all__ = ["PRIORS", "NO_PRIOR", "MODES", "DEFAULT_FUSION", "PAPER_FUSION", "COMPENSATIONS", "NOISE_MODELS",
+           "FusionConfig", "Mode", "Noise", "Compensation", "FusionParameters",
            "NoiseHead", "PriorKind", "EncodedSequence", "FusionResult", "SequenceEstimator", "StreamedFrame",
            "StreamingEstimator", "default_prior", "get_prior", "prior_inputs", "frame_rotations",
            "fuse_offline", "network_levels"]

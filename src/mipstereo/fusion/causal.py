@@ -9,6 +9,7 @@ import torch
 
 from mipstereo import gp
 from mipstereo.fusion.compensation import level_intrinsics, rotation_grid
+from mipstereo.fusion.config import Compensation
 from mipstereo.fusion.engine import CausalStepper, fuse_dense, gap_transition
 
 if TYPE_CHECKING:
@@ -32,7 +33,7 @@ class CausalFusion:
         params = estimator.parameters
         self.priors = {name: params.priors[name] for name in self.levels}
         self.heads = {name: params.heads[name] for name in self.levels if name in params.heads}
-        self.shared = self.config.compensate == "none" and self.config.noise == "fixed"
+        self.shared = self.config.shared_gains
         self.variance = 0.0
         self.noise_var = 0.0
         self.reset()
@@ -69,7 +70,7 @@ class CausalFusion:
                 stepper = self._steppers[name]
                 A, Q = gap_transition(self.priors[name], gap, y.device, torch.float64)
                 warp_t = None
-                if rotation is not None and self.config.compensate == "rotation" and not np.array_equal(
+                if rotation is not None and self.config.compensate is Compensation.ROTATION and not np.array_equal(
                         rotation, np.eye(3)):
                     K_s = level_intrinsics(self.K, self.strides[name])
                     warp_t = rotation_grid(rotation, K_s, *y.shape[-2:], y.device, y.dtype)

@@ -39,7 +39,7 @@ Both equal a dense float64 GP solve with the same (heteroscedastic) noise where 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,16 +48,21 @@ from torch import Tensor, nn
 
 from mipstereo import gp
 from mipstereo.fusion.compensation import LevelWarps, warp
+from mipstereo.fusion.config import (
+    COMPENSATIONS,
+    DEFAULT_FUSION,
+    MODES,
+    NOISE_MODELS,
+    PAPER_FUSION,
+    Compensation,
+    FusionConfig,
+    Mode,
+    Noise,
+)
 
-__all__ = ["MODES", "COMPENSATIONS", "NOISE_MODELS", "DEFAULT_FUSION", "FusionConfig", "LevelPosterior", "LevelWarps",
-           "NoiseHead", "CausalStepper", "fuse_offline", "fuse_dense"]
+__all__ = ["MODES", "COMPENSATIONS", "NOISE_MODELS", "DEFAULT_FUSION", "PAPER_FUSION", "FusionConfig", "Mode", "Noise",
+           "Compensation", "LevelPosterior", "LevelWarps", "NoiseHead", "CausalStepper", "fuse_offline", "fuse_dense"]
 
-MODES = ("smoother", "filter", "fixed-lag", "dense")
-COMPENSATIONS = ("none", "rotation")
-NOISE_MODELS = ("fixed", "robust", "pixel", "learned")
-# The noise models whose weights the causal filter computes from the innovations (they need a
-# Markovian prior, and the frames in order).
-ADAPTIVE_NOISE = ("robust", "pixel")
 # A frame whose standardized innovation exceeds this many times the median of the earlier frames'
 # has its noise inflated by the excess (faulty frames measured 10-38x the median; clean ones < 2x).
 ROBUST_THRESHOLD = 3.0
@@ -66,69 +71,6 @@ ROBUST_THRESHOLD = 3.0
 # prior's, less temporal smoothing (the sweep over 1-9 is in benchmarks/RESULTS.md, "Per-pixel trust").
 PIXEL_JUMP_THRESHOLD = 2.0
 PIXEL_SUPPORT = 3  # px of the level: the box over which a pixel's standardized innovation is averaged
-
-
-@dataclass(frozen=True)
-class FusionConfig:
-    """What is fused and how.
-
-    Attributes:
-        levels: "latent" (the paper: the bottleneck only), "all" (every level the network declares),
-            or level names.
-        compensate: "none", or "rotation" (warp each level's state by the camera rotation between
-            frames, from the gyro or the poses).
-        noise: "fixed" (σ² as trained), "robust" (inflate a frame's σ² from its standardized
-            innovation, causally), "pixel" (per-pixel trust: "robust" judged on the median pixel,
-            and a jump of the state where the frame disagrees locally) or "learned" (a head
-            predicts log σ²_t from the frame's code).
-    """
-
-    levels: str | tuple[str, ...] = "latent"
-    compensate: str = "none"
-    noise: str = "fixed"
-
-    def __post_init__(self) -> None:
-        if isinstance(self.levels, list):
-            object.__setattr__(self, "levels", tuple(self.levels))
-        if isinstance(self.levels, str) and "," in self.levels:
-            object.__setattr__(self, "levels", tuple(s.strip() for s in self.levels.split(",") if s.strip()))
-        if not (self.levels in ("latent", "all") or (isinstance(self.levels, tuple) and self.levels)):
-            raise ValueError(f"levels must be 'latent', 'all' or a list of level names, got {self.levels!r}")
-        if self.compensate not in COMPENSATIONS:
-            raise ValueError(f"unknown compensate {self.compensate!r}; expected one of {', '.join(COMPENSATIONS)}")
-        if self.noise not in NOISE_MODELS:
-            raise ValueError(f"unknown noise model {self.noise!r}; expected one of {', '.join(NOISE_MODELS)}")
-
-    def level_names(self, available: Sequence[str]) -> tuple[str, ...]:
-        """The fused levels among a network's ``available`` ones (latent first)."""
-        if self.levels == "latent":
-            return (available[0],)
-        if self.levels == "all":
-            return tuple(available)
-        names = ("latent" if name == "latent" else name for name in self.levels)
-        chosen = tuple(available[0] if name == "latent" else name for name in names)
-        unknown = [name for name in chosen if name not in available]
-        if unknown:
-            raise ValueError(f"unknown level(s) {', '.join(unknown)}; this network declares "
-                             f"{', '.join(available)} (or use 'latent' / 'all')")
-        return tuple(dict.fromkeys(chosen))
-
-    @property
-    def adaptive_noise(self) -> bool:
-        """True when the causal filter sets the noise from the innovations (needs a Markovian prior)."""
-        return self.noise in ADAPTIVE_NOISE
-
-    @property
-    def is_paper(self) -> bool:
-        return self.levels == "latent" and self.compensate == "none" and self.noise == "fixed"
-
-    def as_dict(self) -> dict[str, str]:
-        levels = self.levels if isinstance(self.levels, str) else ",".join(self.levels)
-        return {"levels": levels, "compensate": self.compensate, "noise": self.noise}
-
-
-# What every command fuses unless told otherwise (the README's "Which fusion" section says why).
-DEFAULT_FUSION = FusionConfig(levels="all", compensate="none", noise="robust")
 
 
 class NoiseHead(nn.Module):
@@ -300,8 +242,9 @@ class CausalStepper:
     noise "pixel" (None otherwise).
     """
 
-    def __init__(self, prior: gp.GPPrior, noise: str = "fixed", head: NoiseHead | None = None) -> None:
-        if noise == "learned" and head is None:
+    def __init__(self, prior: gp.GPPrior, noise: Noise | str = Noise.FIXED, head: NoiseHead | None = None) -> None:
+        noise = Noise.parse(noise, "noise model")
+        if noise.needs_heads and head is None:
             raise ValueError("noise 'learned' needs a trained noise head for this level (train with "
                              "noise = 'learned', or use noise 'fixed' or 'robust')")
         self.prior, self.noise, self.head = prior, noise, head
@@ -338,14 +281,14 @@ class CausalStepper:
         sigma2 = self.prior.noise_var.to(device=field.device, dtype=dtype)
         inference = not torch.is_grad_enabled()  # then the state-sized temporaries are reused or overwritten
         innovation = torch.sub(field, m[0], out=self._innovation_buffer(field)) if inference else field - m[0]
-        if self.noise == "robust":
+        if self.noise is Noise.ROBUST:
             ratio = float(_standardized_innovation(innovation, P, sigma2).detach())
             sigma2 = sigma2 * _robust_weight(ratio, self._history)
             if self._frames > 0:  # frame 0 is judged against the prior, not a prediction: not a reference
                 self._history.append(ratio)
-        elif self.noise == "pixel":
+        elif self.noise is Noise.PIXEL:
             P, sigma2 = self._pixel_trust(innovation, P, sigma2)
-        elif self.noise == "learned":
+        elif self.noise is Noise.LEARNED:
             weight = log_weight if log_weight is not None else self.head(field[None])[0]
             sigma2 = sigma2 * torch.exp(weight)
         predicted = P
@@ -381,21 +324,22 @@ class CausalStepper:
 # offline
 
 
-def _shared_path(y: Tensor, inputs: Tensor, prior: gp.GPPrior, mode: str, lag: int | None,
+def _shared_path(y: Tensor, inputs: Tensor, prior: gp.GPPrior, mode: Mode, lag: int | None,
                  allocate: Callable | None) -> LevelPosterior:
     n = y.shape[0]
     flat = y.reshape(n, -1)
     mean, var = gp.posterior(flat, inputs, prior.kernel, prior.noise_var, method=mode,
-                             lag=lag if mode == "fixed-lag" else None, allocate=allocate)
+                             lag=lag if mode is Mode.FIXED_LAG else None, allocate=allocate)
     noise = prior.noise_var.detach().to(var.dtype).expand(n)
     return LevelPosterior(mean.view(y.shape), var, noise)
 
 
-def _general_path(y: Tensor, A: Tensor, Q: Tensor, prior: gp.GPPrior, mode: str, lag: int | None,
-                  noise: str, head: NoiseHead | None, warps: LevelWarps | None) -> LevelPosterior:
+def _general_path(y: Tensor, A: Tensor, Q: Tensor, prior: gp.GPPrior, mode: Mode | str, lag: int | None,
+                  noise: Noise | str, head: NoiseHead | None, warps: LevelWarps | None) -> LevelPosterior:
     n = y.shape[0]
+    mode, noise = Mode.parse(mode, "mode"), Noise.parse(noise, "noise model")
     stepper = CausalStepper(prior, noise, head)
-    log_weights = head(y if y.dim() == 4 else y.reshape(n, -1)) if noise == "learned" else None
+    log_weights = head(y if y.dim() == 4 else y.reshape(n, -1)) if noise is Noise.LEARNED else None
     means, covs, noise_vars, jumps, trusts = [], [], [], [], []
     for t in range(n):
         warp_t = warps.forward[t] if warps is not None and t > 0 else None
@@ -407,8 +351,8 @@ def _general_path(y: Tensor, A: Tensor, Q: Tensor, prior: gp.GPPrior, mode: str,
         jumps.append(stepper.jump)
         trusts.append(stepper.trust)
     noise_var = torch.stack(noise_vars)
-    trust = _trust_maps(trusts, means[0]) if noise == "pixel" else None
-    if mode == "filter":
+    trust = _trust_maps(trusts, means[0]) if noise is Noise.PIXEL else None
+    if mode.causal:
         mean = torch.stack([m[0] for m in means])
         variance = torch.stack([P[0, 0].mean() for P in covs])
         return LevelPosterior(mean.reshape(y.shape), variance, noise_var, trust)
@@ -423,7 +367,7 @@ def _general_path(y: Tensor, A: Tensor, Q: Tensor, prior: gp.GPPrior, mode: str,
             ms, Ps = _rts_step(means[t], covs[t], ms, Ps, A[t + 1], Q[t + 1], pinf, fwd, bwd, jumps[t + 1])
         return ms, Ps
 
-    if mode == "fixed-lag":
+    if mode is Mode.FIXED_LAG:
         smoothed = [smooth_from(min(t + int(lag), n - 1), t) for t in range(n)]
     else:
         smoothed = [(means[-1], covs[-1])]
@@ -472,9 +416,10 @@ def _rts_step(m: Tensor, P: Tensor, ms_next: Tensor, Ps_next: Tensor, A: Tensor,
             P + torch.einsum("ijhw,jkhw,lkhw->ilhw", G, dP, G))
 
 
-def fuse_offline(levels: Mapping[str, Tensor], inputs: Tensor, priors: Mapping[str, gp.GPPrior], mode: str,
-                 *, lag: int | None = None, noise: str = "fixed", heads: Mapping[str, NoiseHead] | None = None,
-                 warps: Mapping[str, LevelWarps] | None = None, allocate: Callable | None = None
+def fuse_offline(levels: Mapping[str, Tensor], inputs: Tensor, priors: Mapping[str, gp.GPPrior], mode: Mode | str,
+                 *, lag: int | None = None, noise: Noise | str = Noise.FIXED,
+                 heads: Mapping[str, NoiseHead] | None = None, warps: Mapping[str, LevelWarps] | None = None,
+                 allocate: Callable | None = None
                  ) -> dict[str, LevelPosterior]:
     """Posterior of every level given the whole sequence (``smoother``/``fixed-lag``/``dense``) or its
     causal counterpart (``filter``).
@@ -491,14 +436,13 @@ def fuse_offline(levels: Mapping[str, Tensor], inputs: Tensor, priors: Mapping[s
     Returns:
         level name -> :class:`LevelPosterior`.
     """
-    if mode not in MODES:
-        raise ValueError(f"unknown mode {mode!r}; expected one of {', '.join(MODES)}")
-    if mode == "fixed-lag" and (lag is None or int(lag) < 0):
+    mode, noise = Mode.parse(mode, "mode"), Noise.parse(noise, "noise model")
+    if mode is Mode.FIXED_LAG and (lag is None or int(lag) < 0):
         raise ValueError(f"mode 'fixed-lag' needs lag >= 0 frames, got {lag!r}")
-    if mode == "dense":
+    if mode is Mode.DENSE:
         if warps:
             raise ValueError("the dense reference has no motion compensation; use mode smoother or filter")
-        if noise == "pixel":
+        if not noise.dense:
             raise ValueError("the dense reference has no per-pixel trust (noise 'pixel'); use mode smoother, "
                              "fixed-lag or filter")
         return {name: fuse_dense(y, gp.pairwise_distance(_as_inputs(inputs, y)), priors[name], noise=noise,
@@ -506,7 +450,7 @@ def fuse_offline(levels: Mapping[str, Tensor], inputs: Tensor, priors: Mapping[s
     out = {}
     for name, y in levels.items():
         level_warps = (warps or {}).get(name)
-        if level_warps is None and noise == "fixed":
+        if level_warps is None and noise is Noise.FIXED:
             out[name] = _shared_path(y, inputs, priors[name], mode, lag, allocate)
             continue
         A, Q = gp.statespace.transitions(priors[name].kernel, inputs.to(torch.float64))
@@ -519,7 +463,7 @@ def _as_inputs(inputs: Tensor, y: Tensor) -> Tensor:
     return inputs.to(device=y.device, dtype=torch.float64)
 
 
-def fuse_dense(y: Tensor, distance: Tensor, prior: gp.GPPrior, *, noise: str = "fixed",
+def fuse_dense(y: Tensor, distance: Tensor, prior: gp.GPPrior, *, noise: Noise | str = Noise.FIXED,
                head: NoiseHead | None = None, inputs: Tensor | None = None, causal: bool = False
                ) -> LevelPosterior:
     """The dense O(N³) posterior of one level (the reference, and the path of non-Markovian kernels).
@@ -527,26 +471,27 @@ def fuse_dense(y: Tensor, distance: Tensor, prior: gp.GPPrior, *, noise: str = "
     Per-frame noise for ``robust`` is the one the causal filter assigns (it needs Markovian
     ``inputs``); for ``learned`` the head's.
     """
-    if noise == "pixel":
+    noise = Noise.parse(noise, "noise model")
+    if not noise.dense:
         raise ValueError("the dense posterior has no per-pixel trust (noise 'pixel'): it needs a Markovian prior "
                          "in mode smoother, fixed-lag or filter")
     n = y.shape[0]
     flat = y.reshape(n, -1)
     sigma2 = prior.noise_var.to(device=y.device, dtype=y.dtype)
-    if noise == "robust":
+    if noise is Noise.ROBUST:
         if inputs is None:
             raise ValueError("noise 'robust' needs a Markovian prior (its weights come from the filter)")
         A, Q = gp.statespace.transitions(prior.kernel, inputs.to(torch.float64))
-        noise_var = _general_path(y, A.to(y.device), Q.to(y.device), prior, "filter", None, "robust",
+        noise_var = _general_path(y, A.to(y.device), Q.to(y.device), prior, Mode.FILTER, None, Noise.ROBUST,
                                   None, None).noise_var
-    elif noise == "learned":
+    elif noise is Noise.LEARNED:
         if head is None:
             raise ValueError("noise 'learned' needs a trained noise head for this level")
         noise_var = sigma2 * torch.exp(head(y if y.dim() == 4 else flat))
     else:
         noise_var = sigma2.expand(n)
     mean, var = gp.dense_posterior(flat, distance, prior.kernel,
-                                   noise_var if noise != "fixed" else prior.noise_var, causal=causal)
+                                   noise_var if noise is not Noise.FIXED else prior.noise_var, causal=causal)
     return LevelPosterior(mean.view(y.shape), var, noise_var.detach() if not torch.is_grad_enabled() else noise_var)
 
 

@@ -19,6 +19,7 @@ kind           kernel input                                               needs
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,31 +27,42 @@ import numpy as np
 from mipstereo import gp, motion
 from mipstereo.data.sequence import Sequence
 
-__all__ = ["PRIORS", "PriorKind", "GyroBuffer", "default_prior", "get_prior", "prior_inputs",
+__all__ = ["PRIORS", "NO_PRIOR", "PriorKind", "fusing", "GyroBuffer", "default_prior", "get_prior", "prior_inputs",
            "frame_rotations"]
 
 
 @dataclass(frozen=True)
 class PriorKind:
-    """One prior kind.
+    """One prior kind: what it needs and how it makes its kernel input.
 
     Attributes:
         name: its name on the command line and in checkpoints.
         needs: what the sequence must carry besides images and times: "gyro" and/or "poses".
         markovian: the kernel has a state-space form (filter/smoother in O(N)); else only dense.
-        streaming: :class:`mipstereo.fusion.StreamingEstimator` can compute its input frame by frame.
         columns: kernel input columns (1, or 2 for a product kernel); 0 for a distance matrix.
+        kernel_input: sequence -> the kernel input of every frame (None: the kind does not fuse).
+        stream: (elapsed s since the first frame, cumulative rotation distance) -> the newest
+            frame's kernel input while streaming (None: the kind cannot be streamed).
+        figure_rank: order in which evaluation's figures prefer a fused kind (lower first; None: never).
     """
 
     name: str
     needs: tuple[str, ...] = ()
     markovian: bool = True
-    streaming: bool = True
     columns: int = 1
+    kernel_input: Callable[[Sequence], np.ndarray] | None = None
+    stream: Callable[[float, float], float | np.ndarray] | None = None
+    figure_rank: int | None = None
 
     @property
     def fuses(self) -> bool:
-        return self.name != "none"
+        """False for ``none``: the network per frame."""
+        return self.kernel_input is not None
+
+    @property
+    def streaming(self) -> bool:
+        """:class:`mipstereo.fusion.StreamingEstimator` can run it frame by frame (``none`` trivially)."""
+        return self.stream is not None or not self.fuses
 
     def missing(self, seq: Sequence) -> str | None:
         """Why ``seq`` cannot drive this prior (one sentence naming a fallback), or None."""
@@ -77,29 +89,17 @@ class PriorKind:
         """The kernel input of every frame: [N] (s, or rad-like path length), [N, 2] for ``time*gyro``,
         the [N, N] distance matrix for ``pose-full``."""
         if not self.fuses:
-            raise ValueError("prior 'none' has no kernel input")
+            raise ValueError(f"prior {self.name!r} has no kernel input")
         self.check(seq)
-        times = seq.times - seq.times[0]
-        if self.name == "time":
-            return times
-        if self.name == "pose":
-            return motion.cumulative_pose_distance(seq.poses.p, seq.poses.R)
-        if self.name == "pose-full":
-            return motion.pose_distance_matrix(seq.poses.p, seq.poses.R)
-        s = motion.cumulative_rotation_distance(seq.gyro.t, seq.gyro.omega, seq.times)
-        return s if self.name == "gyro" else np.stack([times, s], axis=1)
+        return self.kernel_input(seq)
 
     def stream_input(self, elapsed_s: float, rotation_distance: float) -> float | np.ndarray:
         """The kernel input of the newest frame while streaming, from the time since the first frame
         and the cumulative rotation distance (eq. ``gyrokernel``) up to it."""
-        if not self.streaming or not self.fuses:
-            raise ValueError(f"prior {self.name!r} cannot be streamed; streaming priors: "
-                             f"{', '.join(k for k, p in _KINDS.items() if p.streaming and p.fuses)}")
-        if self.name == "time":
-            return float(elapsed_s)
-        if self.name == "gyro":
-            return float(rotation_distance)
-        return np.array([elapsed_s, rotation_distance])
+        if self.stream is None:
+            raise ValueError(f"prior {self.name!r} has no streamed kernel input; streaming priors: "
+                             f"{', '.join(k for k, p in _KINDS.items() if p.stream is not None)}")
+        return self.stream(float(elapsed_s), float(rotation_distance))
 
     def default_gp_prior(self) -> gp.GPPrior:
         """The public code's published hyperparameters (γ² = 3.1585, ℓ = 1.1634, σ² = 1.2047).
@@ -115,15 +115,30 @@ class PriorKind:
         return gp.GPPrior.from_dict({"kernel": "matern32", **published})
 
 
+def _times(seq: Sequence) -> np.ndarray:
+    return seq.times - seq.times[0]
+
+
+def _rotation_distance(seq: Sequence) -> np.ndarray:
+    return motion.cumulative_rotation_distance(seq.gyro.t, seq.gyro.omega, seq.times)
+
+
 _KINDS = {kind.name: kind for kind in (
     PriorKind("none"),
-    PriorKind("time"),
-    PriorKind("gyro", needs=("gyro",)),
-    PriorKind("pose", needs=("poses",), streaming=False),
-    PriorKind("pose-full", needs=("poses",), markovian=False, streaming=False, columns=0),
-    PriorKind("time*gyro", needs=("gyro",), columns=2),
+    PriorKind("time", kernel_input=_times, stream=lambda elapsed, rotation: elapsed, figure_rank=2),
+    PriorKind("gyro", needs=("gyro",), kernel_input=_rotation_distance, stream=lambda elapsed, rotation: rotation,
+              figure_rank=0),
+    PriorKind("pose", needs=("poses",), kernel_input=lambda seq: motion.cumulative_pose_distance(seq.poses.p,
+                                                                                                 seq.poses.R),
+              figure_rank=1),
+    PriorKind("pose-full", needs=("poses",), markovian=False, columns=0,
+              kernel_input=lambda seq: motion.pose_distance_matrix(seq.poses.p, seq.poses.R)),
+    PriorKind("time*gyro", needs=("gyro",), columns=2,
+              kernel_input=lambda seq: np.stack([_times(seq), _rotation_distance(seq)], axis=1),
+              stream=lambda elapsed, rotation: np.array([elapsed, rotation])),
 )}
 PRIORS = tuple(_KINDS)
+NO_PRIOR = _KINDS["none"]  # the network alone: the baseline every fused row is compared with
 
 
 def get_prior(name: str | PriorKind) -> PriorKind:
@@ -133,6 +148,11 @@ def get_prior(name: str | PriorKind) -> PriorKind:
     if name not in _KINDS:
         raise ValueError(f"unknown prior {name!r}; expected one of {', '.join(PRIORS)}")
     return _KINDS[name]
+
+
+def fusing(names: Iterable[str]) -> list[str]:
+    """The names among ``names`` whose kinds fuse (every kind but ``none``), in order."""
+    return [name for name in names if get_prior(name).fuses]
 
 
 def default_prior(prior: str) -> gp.GPPrior:

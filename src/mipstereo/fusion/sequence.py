@@ -29,7 +29,8 @@ from mipstereo import gp
 from mipstereo.data.sequence import Sequence
 from mipstereo.fusion.causal import CausalFusion
 from mipstereo.fusion.compensation import LevelWarps, level_warps
-from mipstereo.fusion.engine import MODES, FusionConfig, LevelPosterior, fuse_dense, fuse_offline
+from mipstereo.fusion.config import Compensation, FusionConfig, Mode, Noise
+from mipstereo.fusion.engine import LevelPosterior, fuse_dense, fuse_offline
 from mipstereo.fusion.parameters import FusionParameters
 from mipstereo.fusion.priors import PriorKind, frame_rotations, get_prior
 from mipstereo.fusion.results import FusionResult, StreamedFrame
@@ -64,7 +65,7 @@ class SequenceEstimator:
         model: a network implementing the fusable protocol (``encode``/``decode``, ``size_multiple``,
             optionally ``fusion_levels``). Run in eval mode; its own mode is restored after each call.
         prior: one of :data:`PRIORS` (or a :class:`PriorKind`).
-        mode: one of :data:`MODES`.
+        mode: a :class:`Mode` or its spelling ("smoother", "filter", "fixed-lag", "dense").
         gp_prior: the kernel hyperparameters and noise variance: a :class:`mipstereo.gp.GPPrior`, its
             ``to_dict()`` form (which may carry per-level priors and noise heads, see
             :mod:`mipstereo.fusion.parameters`), a :class:`FusionParameters`, or None: then the model's
@@ -79,41 +80,42 @@ class SequenceEstimator:
         spill_dir: when set, latents and skips of offline runs are kept in a temporary folder there
             (memory-mapped) instead of RAM, for long sequences (fused skip levels are gathered in RAM).
         keep_latents: return the raw and fused latents [N, D] in the result (for figures).
-        levels, compensate, noise: the fusion configuration (:class:`FusionConfig`); ``fusion`` gives
-            it as one object instead.
+        levels, compensate, noise: the fusion configuration (:class:`FusionConfig`); each left out
+            takes :data:`DEFAULT_FUSION`'s (:meth:`FusionConfig.with_defaults`); ``fusion`` gives it
+            as one object instead.
         workers: threads that run the network on several batches at once, sharing the torch threads
             (:class:`mipstereo.fusion.workers.NetworkWorkers`; :func:`~mipstereo.fusion.workers.default_workers`
             gives 2 on a multi-core CPU): the same outputs to float32 rounding, more frames/s. The
             causal path then reads (2W - 1) x batch_size frames before its first result.
     """
 
-    def __init__(self, model: torch.nn.Module, prior: str | PriorKind = "gyro", mode: str = "smoother",
+    def __init__(self, model: torch.nn.Module, prior: str | PriorKind = "gyro", mode: Mode | str = Mode.SMOOTHER,
                  gp_prior: gp.GPPrior | dict | FusionParameters | None = None, lag: int | None = None,
                  batch_size: int = 4, device: torch.device | str | None = None, autocast: bool = False,
-                 spill_dir: str | None = None, keep_latents: bool = False, *, levels: str | tuple = "latent",
-                 compensate: str = "none", noise: str = "fixed", fusion: FusionConfig | None = None,
-                 workers: int = 1):
+                 spill_dir: str | None = None, keep_latents: bool = False, *, levels: str | tuple | None = None,
+                 compensate: Compensation | str | None = None, noise: Noise | str | None = None,
+                 fusion: FusionConfig | None = None, workers: int = 1):
         self.kind = get_prior(prior)
-        if mode not in MODES:
-            raise ValueError(f"unknown mode {mode!r}; expected one of {', '.join(MODES)}")
-        if mode == "fixed-lag" and (lag is None or int(lag) < 0):
+        mode = Mode.parse(mode, "mode")
+        if mode is Mode.FIXED_LAG and (lag is None or int(lag) < 0):
             raise ValueError(f"mode 'fixed-lag' needs lag >= 0 frames, got {lag!r}")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.workers = checked_workers(workers)
-        self.config = fusion if fusion is not None else FusionConfig(levels, compensate, noise)
-        if self.kind.fuses and not self.kind.markovian and (self.config.compensate != "none"
+        self.config = fusion if fusion is not None else FusionConfig.with_defaults(
+            levels, compensate, noise, markovian=self.kind.markovian)
+        if self.kind.fuses and not self.kind.markovian and (self.config.compensate.warps
                                                              or self.config.adaptive_noise):
             raise ValueError(f"prior {self.kind.name!r} is not Markovian (dense only): it takes compensate 'none' "
                              "and noise 'fixed' or 'learned'")
-        if self.config.noise == "pixel" and mode == "dense":
+        if not self.config.noise.dense and mode is Mode.DENSE:
             raise ValueError("mode 'dense' has no per-pixel trust (noise 'pixel'); use mode smoother, fixed-lag "
                              "or filter")
         self.model = model
         self.prior, self.mode, self.lag = self.kind.name, mode, (None if lag is None else int(lag))
         self.available_levels = network_levels(model)
         self.levels = self.config.level_names(list(self.available_levels)) if self.kind.fuses else ()
-        if self.config.compensate != "none":
+        if self.config.compensate.warps:
             flat = [name for name in self.levels if self.available_levels[name] is None]
             if flat:
                 raise ValueError(f"compensate {self.config.compensate!r} needs spatial levels; "
@@ -141,7 +143,7 @@ class SequenceEstimator:
         else:
             as_dict = gp_prior.to_dict() if isinstance(gp_prior, gp.GPPrior) else gp_prior
             params = FusionParameters.from_dict(as_dict, self.levels)
-        if self.config.noise == "learned":
+        if self.config.noise.needs_heads:
             missing = [name for name in self.levels if name not in params.heads]
             if missing:
                 raise ValueError(f"noise 'learned' needs trained noise heads, and this model has none for "
@@ -198,7 +200,7 @@ class SequenceEstimator:
             raise ValueError(f"sequence {seq.name!r} has no frames")
         if self.kind.fuses:
             self.kind.check(seq)
-            if self.config.compensate == "rotation" and seq.gyro is None and seq.poses is None:
+            if self.config.compensate is Compensation.ROTATION and seq.gyro is None and seq.poses is None:
                 raise ValueError(f"compensate 'rotation' needs a gyroscope stream or poses, and sequence "
                                  f"{seq.name!r} has neither (use compensate 'none')")
 
@@ -207,7 +209,7 @@ class SequenceEstimator:
     @property
     def is_causal(self) -> bool:
         """True when frame t's output depends only on frames <= t (mode filter, or no prior)."""
-        return not self.kind.fuses or self.mode == "filter"
+        return not self.kind.fuses or self.mode.causal
 
     @torch.no_grad()
     def run(self, seq: Sequence, progress: bool = False) -> FusionResult:
@@ -237,7 +239,7 @@ class SequenceEstimator:
         fuse = None
         if self.kind.fuses:
             inputs = self.kind.inputs(seq)
-            rotations = frame_rotations(seq) if self.config.compensate == "rotation" else None
+            rotations = frame_rotations(seq) if self.config.compensate is Compensation.ROTATION else None
             fuse = CausalFusion(self, seq.calib.K)
         batches = iter(self._batches(len(seq)))
         with eval_mode(self.model), NetworkWorkers(self.workers) as workers:
@@ -407,13 +409,13 @@ class SequenceEstimator:
         priors = {name: params.priors[name] for name in self.levels}
         heads = {name: params.heads[name] for name in self.levels if name in params.heads}
         inputs = torch.as_tensor(self.kind.inputs(seq), dtype=torch.float64)
-        if not self.kind.markovian or self.mode == "dense":
+        if not self.kind.markovian or self.mode is Mode.DENSE:
             distance = inputs if not self.kind.markovian else gp.pairwise_distance(inputs)
             markov_inputs = inputs if self.kind.markovian else None
             return {name: fuse_dense(y, distance, priors[name], noise=self.config.noise, head=heads.get(name),
-                                     inputs=markov_inputs, causal=self.mode == "filter")
+                                     inputs=markov_inputs, causal=self.mode.causal)
                     for name, y in levels.items()}
-        warps = self._warps(seq, levels) if self.config.compensate == "rotation" else None
+        warps = self._warps(seq, levels) if self.config.compensate is Compensation.ROTATION else None
         return fuse_offline(levels, inputs, priors, self.mode, lag=self.lag, noise=self.config.noise,
                             heads=heads, warps=warps, allocate=encoded.store.allocate)
 

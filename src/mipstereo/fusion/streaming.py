@@ -9,6 +9,7 @@ import torch
 
 from mipstereo import gp
 from mipstereo.fusion.causal import CausalFusion
+from mipstereo.fusion.config import Compensation, Mode, Noise
 from mipstereo.fusion.ordered import OrderedDelivery, Ticket
 from mipstereo.fusion.priors import PRIORS, GyroBuffer, get_prior
 from mipstereo.fusion.results import StreamedFrame
@@ -29,8 +30,8 @@ class StreamingEstimator:
     ``push`` waits for the frame's disparity. ``push_async`` returns at once with a future of the
     frame's :class:`StreamedFrame` (disparity, posterior and noise variance): with ``workers`` = 2 on a
     multi-core CPU, frame t + 1 is encoded while frame t is decoded, so the estimator takes more
-    frames per second, each a little later (on a 2-core CPU half the frames dropped at 36 Hz, ~20 ms
-    more latency: ``benchmarks/network_workers.py``); the same outputs to float32 rounding.
+    frames per second, each a little later (``benchmarks/network_workers.py`` measures the trade);
+    the same outputs to float32 rounding.
     Close the estimator (or use it as a context manager) to stop its threads.
 
     Example::
@@ -46,16 +47,18 @@ class StreamingEstimator:
     """
 
     def __init__(self, model: torch.nn.Module, prior: str = "gyro", gp_prior: gp.GPPrior | dict | None = None,
-                 device: torch.device | str | None = None, *, levels: str | tuple = "latent",
-                 compensate: str = "none", noise: str = "fixed", K: np.ndarray | None = None, workers: int = 1):
+                 device: torch.device | str | None = None, *, levels: str | tuple | None = None,
+                 compensate: Compensation | str | None = None, noise: Noise | str | None = None,
+                 K: np.ndarray | None = None, workers: int = 1):
         kind = get_prior(prior)
         if not kind.streaming:
             streaming = ", ".join(name for name in PRIORS if get_prior(name).streaming)
             raise ValueError(f"streaming supports priors {streaming}; got {prior!r}")
-        if compensate != "none" and K is None:
-            raise ValueError("compensate 'rotation' needs the camera intrinsics K [3, 3] (StreamingEstimator(K=...))")
-        self._estimator = SequenceEstimator(model, kind, "filter", gp_prior, batch_size=1, device=device,
+        self._estimator = SequenceEstimator(model, kind, Mode.FILTER, gp_prior, batch_size=1, device=device,
                                             levels=levels, compensate=compensate, noise=noise, workers=workers)
+        if self._estimator.config.compensate.warps and K is None:
+            raise ValueError(f"compensate {self._estimator.config.compensate!r} needs the camera intrinsics K [3, 3] "
+                             "(StreamingEstimator(K=...))")
         self.kind = kind
         self.prior = kind.name
         self._K = None if K is None else np.asarray(K, dtype=np.float64)
@@ -164,7 +167,7 @@ class StreamingEstimator:
         t = float(timestamp)
         if self._t_prev is not None and t < self._t_prev:
             raise ValueError(f"timestamp {t} s is before the previous frame's {self._t_prev} s")
-        uses_gyro = "gyro" in self.kind.needs or est.config.compensate == "rotation"
+        uses_gyro = "gyro" in self.kind.needs or est.config.compensate is Compensation.ROTATION
         if uses_gyro and gyro_since_last is not None:
             self._gyro.add(*gyro_since_last)
         rotation = None

@@ -26,6 +26,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mipstereo.fusion.config import DEFAULT_FUSION
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - Python 3.10
@@ -171,10 +173,11 @@ class Stage2Config:
     # mean square, ℓ from the input spacing: our latent scale is not the published one); or "published"
     init: str = "auto"
     lengthscale_spacings: float = 3.0  # "latents" init: ℓ = this x the median kernel-input gap between frames
-    # the fusion configuration trained (mipstereo.fusion.FusionConfig): "latent" is the paper's
-    levels: list[str] = field(default_factory=lambda: ["latent"])  # or ["all"], or level names
-    compensate: str = "none"  # or "rotation": warp every level's state by the gyro rotation between frames
-    noise: str = "fixed"  # or "robust" / "learned" (a head per level predicts the frame's noise)
+    # the fusion configuration trained (mipstereo.fusion.FusionConfig): by default the one every command
+    # fuses with (DEFAULT_FUSION), so a model is trained as it is used; levels ["latent"] is the paper's
+    levels: list[str] = field(default_factory=lambda: [DEFAULT_FUSION.as_dict()["levels"]])  # or level names
+    compensate: str = DEFAULT_FUSION.compensate.value  # "rotation": warp each level's state by the gyro rotation
+    noise: str = DEFAULT_FUSION.noise.value  # "fixed", "robust", "pixel" or "learned" (a head per level)
     fault_prob: float = 0.0  # probability per frame of an injected glare/dropout: teaches distrust of bad frames
     # False: the network is frozen (and in eval mode) in stage 2; only the priors and noise heads learn,
     # so the per-frame accuracy of stage 1 is kept
@@ -449,7 +452,9 @@ def check_config(config: TrainConfig, source: str = "<config>") -> None:
         fail("stage2", f"fusion configuration: {error}")
     if not 0.0 <= stage2.fault_prob <= 1.0:
         fail("stage2.fault_prob", f"must be a probability in [0, 1], got {stage2.fault_prob}")
-    if not stage2.train_network and "none" in stage2.priors:
+    from mipstereo.fusion.priors import fusing
+
+    if not stage2.train_network and len(fusing(stage2.priors)) < len(stage2.priors):
         fail("stage2.priors", "cannot hold 'none' with stage2.train_network = false: a frozen network "
                               "without a prior has nothing to learn")
     if stage2.init not in ("auto", "latents", "published"):

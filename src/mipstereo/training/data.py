@@ -143,12 +143,10 @@ def _scene(seq: Sequence, priors: list[str], materialise: bool) -> Scene:
 
 
 def _scene_inputs(seq: Sequence, priors: list[str]) -> dict[str, np.ndarray]:
-    from mipstereo.fusion import prior_inputs
+    from mipstereo.fusion.priors import fusing, prior_inputs
 
     out = {}
-    for prior in priors:
-        if prior == "none":
-            continue
+    for prior in fusing(priors):
         try:
             out[prior] = np.asarray(prior_inputs(seq, prior), dtype=np.float64)
         except ValueError as error:
@@ -217,7 +215,9 @@ class SampleStream:
 
     def __init__(self, config: TrainConfig):
         self.config = config
-        self.priors = [p for p in config.stage2.priors if p != "none"] if config.stage2.steps > 0 else []
+        from mipstereo.fusion.priors import fusing
+
+        self.priors = fusing(config.stage2.priors) if config.stage2.steps > 0 else []
         synthetic = config.data.source == "synthetic"
         self._source = (_SyntheticScenes if synthetic else _FolderScenes)(config, self.priors)
         self._cache: OrderedDict[tuple[int, int], Scene] = OrderedDict()

@@ -66,7 +66,8 @@ from tqdm.auto import tqdm
 
 from mipstereo import models
 from mipstereo.atomic import atomic_write_text
-from mipstereo.fusion import FusionConfig, FusionParameters, network_levels
+from mipstereo.fusion import FusionConfig, FusionParameters, get_prior, network_levels
+from mipstereo.fusion.priors import fusing
 from mipstereo.models.checkpoint import read_checkpoint
 from mipstereo.models.stereonet import checked_depth
 from mipstereo.provenance import git_commit
@@ -127,13 +128,13 @@ def _initial_priors(config: TrainConfig, network: nn.Module, trained: dict[str, 
     latent's); new noise heads when ``stage2.noise = "learned"``."""
     from mipstereo.fusion import default_prior
 
-    kinds = [p for p in config.stage2.priors if p != "none"] if config.stage2.steps > 0 else []
+    kinds = fusing(config.stage2.priors) if config.stage2.steps > 0 else []
     trained = trained or {}
     fusion = config.stage2.fusion()
     levels = fusion.level_names(list(network_levels(network)))
-    channels = _level_channels(network, config, levels) if fusion.noise == "learned" else None
+    channels = _level_channels(network, config, levels) if fusion.noise.needs_heads else None
     return {kind: FusionParameters.from_dict(trained[kind] if kind in trained else default_prior(kind).to_dict(),
-                                             levels, channels, with_heads=fusion.noise == "learned")
+                                             levels, channels, with_heads=fusion.noise.needs_heads)
             for kind in kinds}
 
 
@@ -204,7 +205,7 @@ def _validate(network: nn.Module, priors: nn.ModuleDict, sequences: list, kinds:
             encoded = SequenceEstimator(network, "none", device=device).encode(seq)
             try:
                 for kind in kinds:
-                    gp_prior = None if kind == "none" else priors[kind].to_dict()
+                    gp_prior = priors[kind].to_dict() if get_prior(kind).fuses else None
                     result = SequenceEstimator(network, kind, "smoother", gp_prior=gp_prior, device=device,
                                                fusion=fusion).decode_encoded(seq, encoded)
                     predictions[kind].setdefault(group, []).append(result.disparity)
@@ -387,7 +388,7 @@ def _train(config: TrainConfig, resume: bool, command: str | None, layout: Dist)
             if log is not None:
                 log.add(step=run.step, stage=f"stage{stage}", prior=prior, data="train", loss=value, lr=lr,
                         gp_lr=gp_lr if stage == 2 else None, seconds=run.elapsed_s,
-                        **hyper_columns(module.priors[prior] if prior != "none" else None))
+                        **hyper_columns(module.priors[prior] if get_prior(prior).fuses else None))
             bar.set_postfix(stage=stage, prior=prior, loss=f"{value:.3f}", refresh=False)
             bar.update(1)
             every = config.validation.every

@@ -7,7 +7,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from mipstereo.fusion import FusionConfig, FusionParameters, fuse_offline, network_levels
+from mipstereo.fusion import Compensation, FusionConfig, FusionParameters, Mode, fuse_offline, get_prior, network_levels
 from mipstereo.fusion.compensation import level_warps
 from mipstereo.training.losses import multiscale_loss
 
@@ -47,7 +47,7 @@ class TrainingModule(nn.Module):
         loss (0-dim)."""
         b, frames = left.shape[:2]
         latent, skips = self.network.encode(left.flatten(0, 1), right.flatten(0, 1))
-        if prior != "none":
+        if get_prior(prior).fuses:
             latent, skips = self._fuse(latent, skips, inputs, self.priors[prior], b, frames, rotations, intrinsics)
         outputs = self.network.decode(latent, skips, multiscale=True)
         weights = self.weights or (1.0,) * len(outputs)
@@ -64,14 +64,15 @@ class TrainingModule(nn.Module):
         for i in range(b):
             levels = {name: y.view(b, frames, *y.shape[1:])[i] for name, y in observed.items()}
             warps = None
-            if self.fusion.compensate == "rotation":
+            if self.fusion.compensate is Compensation.ROTATION:
                 if not rotations or rotations[i] is None or intrinsics[i] is None:
                     raise ValueError("stage2.compensate = 'rotation' needs training sequences with a gyro or "
                                      "poses and calibration")
                 warps = {name: level_warps(rotations[i], intrinsics[i], self.strides[name], *y.shape[-2:],
                                            y.device, y.dtype) for name, y in levels.items()}
             x = torch.as_tensor(np.asarray(inputs[i]), dtype=torch.float64, device=latent.device)
-            posterior = fuse_offline(levels, x, priors, "smoother", noise=self.fusion.noise, heads=heads, warps=warps)
+            posterior = fuse_offline(levels, x, priors, Mode.SMOOTHER, noise=self.fusion.noise, heads=heads,
+                                     warps=warps)
             for name in self.levels:
                 fused[name].append(posterior[name].mean.to(observed[name].dtype))
         out = {name: torch.stack(fused[name]).reshape(observed[name].shape) for name in self.levels}

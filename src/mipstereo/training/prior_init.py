@@ -15,6 +15,7 @@ import math
 import numpy as np
 
 from mipstereo import gp
+from mipstereo.fusion.priors import get_prior
 
 __all__ = ["median_input_gap", "prior_from_latents"]
 
@@ -38,7 +39,7 @@ def prior_from_latents(kind: str, second_moment: float, inputs: list[np.ndarray]
         gap = median_input_gap(columns)
         return spacings * gap if gap else published["lengthscale"]
 
-    if kind == "time*gyro":
+    if get_prior(kind).columns == 2:  # a product kernel: one factor per input column
         factors = [{"magnitude": math.sqrt(magnitude), "lengthscale": lengthscale([x[:, c] for x in inputs])}
                    for c in (0, 1)]
         return gp.GPPrior.from_dict({"kernel": "product", "factors": factors, "noise_var": noise})

@@ -1,0 +1,172 @@
+"""What is fused and how: the fusion modes, noise models and compensations, and :class:`FusionConfig`.
+
+Each option is an enum whose members are also their command-line spelling (``Mode("filter")``,
+``Noise.PIXEL == "pixel"``) and answer the questions callers ask (``mode.causal``,
+``noise.adaptive``, ``compensation.warps``), so no other module compares option names.
+:data:`DEFAULT_FUSION` is ``FusionConfig()``: the library, the command line, the stress suite and
+training share one default.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import Enum
+
+__all__ = ["Mode", "Noise", "Compensation", "MODES", "NOISE_MODELS", "COMPENSATIONS", "FusionConfig",
+           "DEFAULT_FUSION", "PAPER_FUSION"]
+
+
+class _Option(str, Enum):
+    """An option that is also its spelling: compares equal to it, prints as it, and parses from it."""
+
+    def __str__(self) -> str:
+        return self.value
+
+    def __repr__(self) -> str:  # messages quote the spelling a user types: 'rotation'
+        return repr(self.value)
+
+    def __format__(self, spec: str) -> str:
+        return format(self.value, spec)
+
+    @classmethod
+    def parse(cls, value: str | _Option, what: str):
+        """The member spelled ``value``; ValueError naming ``what`` and the spellings otherwise."""
+        try:
+            return cls(value)
+        except ValueError:
+            raise ValueError(f"unknown {what} {value!r}; expected one of {', '.join(m.value for m in cls)}") from None
+
+
+class Mode(_Option):
+    """How much of the sequence each frame's posterior sees."""
+
+    SMOOTHER = "smoother"  # every frame (RTS smoother)
+    FILTER = "filter"  # the frames up to it: causal, streams (Kalman filter)
+    FIXED_LAG = "fixed-lag"  # up to ``lag`` frames after it
+    DENSE = "dense"  # every frame, by the O(N³) dense solve: the reference of "smoother"
+
+    @property
+    def causal(self) -> bool:
+        """Frame t's output depends only on frames <= t."""
+        return self is Mode.FILTER
+
+
+class Noise(_Option):
+    """The trust in each frame's observation (docs/fusion.md, "Noise models")."""
+
+    FIXED = "fixed"  # σ² as trained (the paper)
+    ROBUST = "robust"  # a frame's σ² inflated from its standardized innovation, causally
+    PIXEL = "pixel"  # per-pixel trust: "robust" on the median pixel, a jump where the frame disagrees locally
+    LEARNED = "learned"  # a head predicts log σ²_t from the frame's code
+
+    @property
+    def adaptive(self) -> bool:
+        """The causal filter sets the noise from the innovations (needs a Markovian prior, frames in order)."""
+        return self in (Noise.ROBUST, Noise.PIXEL)
+
+    @property
+    def needs_heads(self) -> bool:
+        """The model must carry trained noise heads."""
+        return self is Noise.LEARNED
+
+    @property
+    def dense(self) -> bool:
+        """The dense reference solve can take it (per-pixel jumps are a state-space model only)."""
+        return self is not Noise.PIXEL
+
+
+class Compensation(_Option):
+    """Whether a level's state follows the camera's motion between frames."""
+
+    NONE = "none"  # a pixel's GP runs along a fixed image location
+    ROTATION = "rotation"  # along the pixel's track under the camera rotation (gyro, else poses)
+
+    @property
+    def warps(self) -> bool:
+        """The state is resampled between frames."""
+        return self is not Compensation.NONE
+
+
+MODES = tuple(m.value for m in Mode)
+NOISE_MODELS = tuple(m.value for m in Noise)
+COMPENSATIONS = tuple(m.value for m in Compensation)
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """What is fused and how; ``FusionConfig()`` is the default everywhere (:data:`DEFAULT_FUSION`).
+
+    Attributes:
+        levels: "all" (every level the network declares: it halves the temporal error and repairs
+            faulty frames more than the latent alone), "latent" (the paper: the bottleneck only),
+            or level names.
+        compensate: a :class:`Compensation` or its spelling; "none" by default (rotation
+            compensation changed the causal filter's EPE by at most 1 % at a cost in speed).
+        noise: a :class:`Noise` or its spelling; "robust" by default (it repairs glare and dropout
+            frames; benchmarks/RESULTS.md says what "pixel" trades against it).
+    """
+
+    levels: str | tuple[str, ...] = "all"
+    compensate: Compensation = Compensation.NONE
+    noise: Noise = Noise.ROBUST
+
+    def __post_init__(self) -> None:
+        if isinstance(self.levels, list):
+            object.__setattr__(self, "levels", tuple(self.levels))
+        if isinstance(self.levels, str) and "," in self.levels:
+            object.__setattr__(self, "levels", tuple(s.strip() for s in self.levels.split(",") if s.strip()))
+        if not (self.levels in ("latent", "all") or (isinstance(self.levels, tuple) and self.levels)):
+            raise ValueError(f"levels must be 'latent', 'all' or a list of level names, got {self.levels!r}")
+        object.__setattr__(self, "compensate", Compensation.parse(self.compensate, "compensate"))
+        object.__setattr__(self, "noise", Noise.parse(self.noise, "noise model"))
+
+    @classmethod
+    def with_defaults(cls, levels: str | tuple[str, ...] | None = None, compensate: Compensation | str | None = None,
+                      noise: Noise | str | None = None, *, markovian: bool = True) -> FusionConfig:
+        """The options given; each left out (None) :data:`DEFAULT_FUSION`'s — except that a prior without a
+        state-space form (``markovian=False``: pose-full) takes the paper's compensation and noise, the
+        only ones its dense solve has."""
+        fallback = DEFAULT_FUSION if markovian else PAPER_FUSION
+        return cls(DEFAULT_FUSION.levels if levels is None else levels,
+                   fallback.compensate if compensate is None else compensate,
+                   fallback.noise if noise is None else noise)
+
+    def level_names(self, available: Sequence[str]) -> tuple[str, ...]:
+        """The fused levels among a network's ``available`` ones (latent first)."""
+        if self.levels == "latent":
+            return (available[0],)
+        if self.levels == "all":
+            return tuple(available)
+        chosen = tuple(available[0] if name == "latent" else name for name in self.levels)
+        unknown = [name for name in chosen if name not in available]
+        if unknown:
+            raise ValueError(f"unknown level(s) {', '.join(unknown)}; this network declares "
+                             f"{', '.join(available)} (or use 'latent' / 'all')")
+        return tuple(dict.fromkeys(chosen))
+
+    @property
+    def adaptive_noise(self) -> bool:
+        """True when the causal filter sets the noise from the innovations (needs a Markovian prior)."""
+        return self.noise.adaptive
+
+    @property
+    def shared_gains(self) -> bool:
+        """Every value of a level shares the Kalman gains: no compensation and fixed noise."""
+        return not self.compensate.warps and self.noise is Noise.FIXED
+
+    @property
+    def is_paper(self) -> bool:
+        """The paper's fusion (:data:`PAPER_FUSION`)."""
+        return self.levels == "latent" and not self.compensate.warps and self.noise is Noise.FIXED
+
+    def as_dict(self) -> dict[str, str]:
+        """The plain spellings: ``{"levels": ..., "compensate": ..., "noise": ...}``."""
+        levels = self.levels if isinstance(self.levels, str) else ",".join(self.levels)
+        return {"levels": levels, "compensate": self.compensate.value, "noise": self.noise.value}
+
+
+# What every command, the stress suite and training fuse unless told otherwise.
+DEFAULT_FUSION = FusionConfig()
+# The paper's: the latent only, no compensation, fixed noise.
+PAPER_FUSION = FusionConfig(levels="latent", compensate=Compensation.NONE, noise=Noise.FIXED)
