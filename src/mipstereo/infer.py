@@ -237,7 +237,7 @@ def _run(estimator: SequenceEstimator, seq: Sequence, out: Path, config: InferCo
         with tqdm(total=len(seq), initial=done, desc=f"infer {seq.name}", unit="frame",
                   disable=not progress) as bar:
             # Frames before ``done`` are estimated (and recorded: the .rrd is new each run), not rewritten.
-            if estimator.is_causal:
+            if estimator.streams:
                 for frame in estimator.iter_frames(seq):
                     emit(frame.index, frame.disparity, frame.variance)
             else:

@@ -1,13 +1,17 @@
 """Motion compensation: move a fused level's state from one frame's pixel grid into the next.
 
-A camera that only rotates by R = R_{t-1}ᵀ R_t maps the ray through pixel x_t of frame t to pixel
-x_{t-1} ~ K R K⁻¹ x_t of frame t-1 (the infinite homography; exact for points at infinity and for
-pure rotation). For a level of stride s the same map holds with the level's intrinsics K_s, whose
-pixel (i, j) is centred on image pixel ((j + ½)s − ½, (i + ½)s − ½).
+A camera that only rotates (``compensate="rotation"``) by R = R_{t-1}ᵀ R_t maps the ray through
+pixel x_t of frame t to pixel x_{t-1} ~ K R K⁻¹ x_t of frame t-1 (the infinite homography; exact
+for points at infinity and for pure rotation). For a level of stride s the same map holds with the
+level's intrinsics K_s, whose pixel (i, j) is centred on image pixel ((j + ½)s − ½, (i + ½)s − ½).
 
 :func:`rotation_grid` gives, for every pixel of the target grid, where to sample the source grid
 (``grid_sample`` coordinates) and whether that point lies inside the source image; :func:`warp`
-samples bilinearly. What the engine does with them is written down in docs/fusion.md.
+samples bilinearly. A camera that also translates (``compensate="motion"``) moves a pixel by its
+depth: target pixel x with depth Z is the point X = Z K_s⁻¹ x̃, seen by the source camera at
+R X + t (:func:`motion_grid`); a point the source frame saw hidden behind a nearer surface
+(a disocclusion) restarts from the prior, as does one outside the view. What the engine does with
+them is written down in docs/fusion.md.
 """
 
 from __future__ import annotations
@@ -19,7 +23,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["LevelWarps", "level_intrinsics", "level_warps", "rotation_grid", "warp"]
+__all__ = ["LevelWarps", "level_intrinsics", "level_warps", "rotation_grid", "motion_grid", "level_motion_warps",
+           "level_depth", "warp", "OCCLUSION_TOLERANCE"]
+
+# compensate "motion": a target pixel whose point lies this much (relative) behind the surface the source
+# frame saw at its projection was hidden there (a disocclusion) and restarts from the prior.
+OCCLUSION_TOLERANCE = 0.1
 
 
 @dataclass
@@ -99,3 +108,78 @@ def level_warps(rotations: np.ndarray, K: np.ndarray, stride: int, height: int, 
 
     rotations = np.asarray(rotations, dtype=np.float64)
     return LevelWarps([None, *(grid(R) for R in rotations)], [*(grid(R.T) for R in rotations), None])
+
+
+def _pixel_rays(K_s: np.ndarray, height: int, width: int) -> np.ndarray:
+    """K_s⁻¹ x̃ for every pixel, [3, h·w] (row-major)."""
+    ys, xs = np.meshgrid(np.arange(height, dtype=np.float64), np.arange(width, dtype=np.float64), indexing="ij")
+    return np.linalg.inv(K_s) @ np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)])
+
+
+def motion_grid(depth_tgt: np.ndarray, depth_src: np.ndarray, R: np.ndarray, t: np.ndarray, K_s: np.ndarray,
+                device: torch.device, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """Where each pixel of the target grid samples the source grid, for a camera that moved.
+
+    Args:
+        depth_tgt, depth_src: depth [h, w] m of the target and source frames at the level's
+            resolution; 0 = unknown or at infinity (the pixel then moves by the rotation alone).
+        R, t: the target camera's points in the source camera: X_src = R X_tgt + t (R [3, 3],
+            t [3] m; for camera-to-world poses R = R_srcᵀ R_tgt, t = R_srcᵀ (p_tgt − p_src)).
+        K_s: the level's intrinsics [3, 3].
+
+    Returns:
+        grid [1, h, w, 2] (``grid_sample`` coordinates, align_corners=False) and inside [h, w] bool:
+        the point is in front of the source camera, within its image, and was not hidden there
+        behind a surface nearer by more than :data:`OCCLUSION_TOLERANCE` of its depth.
+    """
+    height, width = depth_tgt.shape
+    rays = _pixel_rays(K_s, height, width)
+    z = np.asarray(depth_tgt, dtype=np.float64).ravel()
+    finite = z > 0
+    R, t = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64).reshape(3, 1)
+    points = np.where(finite, R @ (rays * np.where(finite, z, 1.0)) + t, R @ rays)  # a direction at infinity
+    projected = K_s @ points
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = projected[0] / projected[2], projected[1] / projected[2]
+    ahead = points[2] > 0
+    inside = ahead & (u >= -0.5) & (u <= width - 0.5) & (v >= -0.5) & (v <= height - 0.5)
+    nearest_v = np.clip(np.rint(np.where(inside, v, 0)), 0, height - 1).astype(int)
+    nearest_u = np.clip(np.rint(np.where(inside, u, 0)), 0, width - 1).astype(int)
+    seen = np.asarray(depth_src, dtype=np.float64)[nearest_v, nearest_u]
+    hidden = finite & (seen > 0) & (seen < (1.0 - OCCLUSION_TOLERANCE) * points[2])
+    inside &= ~hidden
+    u, v = np.where(ahead, u, -10.0), np.where(ahead, v, -10.0)
+    grid = np.stack([(2.0 * u + 1.0) / width - 1.0, (2.0 * v + 1.0) / height - 1.0], axis=-1)
+    grid = torch.as_tensor(grid.reshape(1, height, width, 2), device=device, dtype=dtype)
+    return grid, torch.as_tensor(inside.reshape(height, width), device=device)
+
+
+def level_depth(disparity_px: np.ndarray, fx_baseline: float, stride: int, height: int, width: int) -> np.ndarray:
+    """Depth [h, w] m of a level of ``stride`` px and size (h, w) from a frame's disparity [H, W] px
+    (the image, before padding: the padded rows and columns repeat the last ones, as the images'
+    padding does): each level pixel averages the disparity of the s x s image pixels it covers;
+    0 where that is not positive (unknown)."""
+    d = np.asarray(disparity_px, dtype=np.float64)
+    padded = np.pad(d, ((0, max(0, height * stride - d.shape[0])), (0, max(0, width * stride - d.shape[1]))),
+                    mode="edge")[:height * stride, :width * stride]
+    mean = padded.reshape(height, stride, width, stride).mean(axis=(1, 3))
+    with np.errstate(divide="ignore"):
+        return np.where(mean > 0, fx_baseline / np.where(mean > 0, mean, 1.0), 0.0)
+
+
+def level_motion_warps(depths: np.ndarray, R_world: np.ndarray, p_world: np.ndarray, K: np.ndarray, stride: int,
+                       device: torch.device, dtype: torch.dtype) -> LevelWarps:
+    """The warps of a level over a sequence whose frame t has depth ``depths[t]`` [h, w] m (at the level's
+    resolution, see :func:`level_depth`) and camera-to-world pose (``R_world[t]`` [3, 3], ``p_world[t]``
+    [3] m); ``K``: the image's intrinsics. Frames that did not move give no warp (None)."""
+    K_s = level_intrinsics(K, stride)
+
+    def grid(tgt: int, src: int) -> tuple[Tensor, Tensor] | None:
+        R = R_world[src].T @ R_world[tgt]
+        t = R_world[src].T @ (p_world[tgt] - p_world[src])
+        if np.array_equal(R, np.eye(3)) and not np.any(t):
+            return None
+        return motion_grid(depths[tgt], depths[src], R, t, K_s, device, dtype)
+
+    n = len(depths)
+    return LevelWarps([None, *(grid(i, i - 1) for i in range(1, n))], [*(grid(i, i + 1) for i in range(n - 1)), None])

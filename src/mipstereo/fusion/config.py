@@ -81,6 +81,12 @@ class Compensation(_Option):
 
     NONE = "none"  # a pixel's GP runs along a fixed image location
     ROTATION = "rotation"  # along the pixel's track under the camera rotation (gyro, else poses)
+    MOTION = "motion"  # along the track of the pixel's 3-D point under the camera's full motion (poses)
+
+    @property
+    def needs_depth(self) -> bool:
+        """The warps move pixels by their depth (the network's disparity of each frame)."""
+        return self is Compensation.MOTION
 
     @property
     def warps(self) -> bool:
@@ -101,8 +107,8 @@ class FusionConfig:
         levels: "all" (every level the network declares: it halves the temporal error and repairs
             faulty frames more than the latent alone), "latent" (the paper: the bottleneck only),
             or level names.
-        compensate: a :class:`Compensation` or its spelling; "none" by default (rotation
-            compensation changed the causal filter's EPE by at most 1 % at a cost in speed).
+        compensate: a :class:`Compensation` or its spelling: "none" by default, "rotation" (the
+            gyro's turns) or "motion" (the poses' full motion, through each frame's depth).
         noise: a :class:`Noise` or its spelling; "robust" by default (it repairs glare and dropout
             frames; benchmarks/RESULTS.md says what "pixel" trades against it).
     """

@@ -28,7 +28,7 @@ from tqdm.auto import tqdm
 from mipstereo import gp
 from mipstereo.data.sequence import Sequence
 from mipstereo.fusion.causal import CausalFusion
-from mipstereo.fusion.compensation import LevelWarps, level_warps
+from mipstereo.fusion.compensation import LevelWarps, level_depth, level_motion_warps, level_warps
 from mipstereo.fusion.config import Compensation, FusionConfig, Mode, Noise
 from mipstereo.fusion.engine import LevelPosterior, fuse_dense, fuse_offline
 from mipstereo.fusion.parameters import FusionParameters
@@ -203,6 +203,9 @@ class SequenceEstimator:
             if self.config.compensate is Compensation.ROTATION and seq.gyro is None and seq.poses is None:
                 raise ValueError(f"compensate 'rotation' needs a gyroscope stream or poses, and sequence "
                                  f"{seq.name!r} has neither (use compensate 'none')")
+            if self.config.compensate is Compensation.MOTION and seq.poses is None:
+                raise ValueError(f"compensate 'motion' needs camera poses, and sequence {seq.name!r} has none "
+                                 "(use compensate 'rotation' with a gyro, or 'none')")
 
     # -- public API -----------------------------------------------------------------------------
 
@@ -211,11 +214,17 @@ class SequenceEstimator:
         """True when frame t's output depends only on frames <= t (mode filter, or no prior)."""
         return not self.kind.fuses or self.mode.causal
 
+    @property
+    def streams(self) -> bool:
+        """True when :meth:`iter_frames` can run: causal, and no compensation that needs each frame's
+        depth first (``motion`` computes its warps offline for now)."""
+        return self.is_causal and not (self.kind.fuses and self.config.compensate.needs_depth)
+
     @torch.no_grad()
     def run(self, seq: Sequence, progress: bool = False) -> FusionResult:
         """Disparity [N, H, W] px for every frame of ``seq``, fused under the estimator's prior/mode."""
         self._check(seq)
-        if self.is_causal:
+        if self.streams:
             return self._run_streaming(seq, progress)
         encoded = self.encode(seq, progress)
         try:
@@ -234,6 +243,9 @@ class SequenceEstimator:
         """
         if not self.is_causal:
             raise ValueError(f"mode {self.mode!r} needs the whole sequence; iter_frames is for mode 'filter'")
+        if not self.streams:
+            raise ValueError(f"compensate {self.config.compensate!r} computes its warps over the whole sequence; "
+                             "use run() (still causal in mode 'filter')")
         self._check(seq)
         clock = clock or _timer(self.device)
         fuse = None
@@ -415,9 +427,39 @@ class SequenceEstimator:
             return {name: fuse_dense(y, distance, priors[name], noise=self.config.noise, head=heads.get(name),
                                      inputs=markov_inputs, causal=self.mode.causal)
                     for name, y in levels.items()}
-        warps = self._warps(seq, levels) if self.config.compensate is Compensation.ROTATION else None
+        warps = None
+        if self.config.compensate is Compensation.ROTATION:
+            warps = self._warps(seq, levels)
+        elif self.config.compensate is Compensation.MOTION:
+            warps = self._motion_warps(seq, encoded, levels)
         return fuse_offline(levels, inputs, priors, self.mode, lag=self.lag, noise=self.config.noise,
                             heads=heads, warps=warps, allocate=encoded.store.allocate)
+
+    def _motion_warps(self, seq: Sequence, encoded: EncodedSequence, levels: Mapping[str, torch.Tensor]
+                      ) -> dict[str, LevelWarps]:
+        """compensate "motion": each frame's depth from the network's own disparity (its codes decoded
+        without fusion: frame t's warp uses frames t - 1 and t only, so the filter stays causal), then
+        every level's warps along the poses (:func:`~mipstereo.fusion.compensation.level_motion_warps`)."""
+        disparity = self._decode_unfused(encoded)
+        fx_baseline = seq.calib.fx * seq.calib.baseline_m
+        out = {}
+        for name, y in levels.items():
+            stride, (h, w) = self.available_levels[name], y.shape[-2:]
+            depths = np.stack([level_depth(d, fx_baseline, stride, h, w) for d in disparity])
+            out[name] = level_motion_warps(depths, seq.poses.R, seq.poses.p, seq.calib.K, stride, y.device, y.dtype)
+        return out
+
+    def _decode_unfused(self, encoded: EncodedSequence) -> np.ndarray:
+        """The network's own disparity [N, H, W] px of every stored frame."""
+        n = encoded.store.n
+        out = []
+        with eval_mode(self.model):
+            for start, stop in self._batches(n):
+                latent = encoded.store.latents[start:stop].to(self.device).view(stop - start, *encoded.latent_shape)
+                skips = skips_to_device(stack_skips([encoded.store.get_skips(i) for i in range(start, stop)]),
+                                        self.device)
+                out.append(self._decode(latent, skips, encoded.pad))
+        return np.concatenate(out)
 
     def _warps(self, seq: Sequence, levels: Mapping[str, torch.Tensor]) -> dict[str, LevelWarps]:
         rotations = frame_rotations(seq)

@@ -447,9 +447,11 @@ def check_config(config: TrainConfig, source: str = "<config>") -> None:
     if stage2.gp_lr <= 0 or stage2.lengthscale_spacings <= 0:
         fail("stage2.gp_lr", "and stage2.lengthscale_spacings must be > 0")
     try:
-        stage2.fusion()
+        trained = stage2.fusion()
     except ValueError as error:
         fail("stage2", f"fusion configuration: {error}")
+    if trained.compensate.needs_depth:
+        fail("stage2.compensate", f"{trained.compensate!r} is not trained yet; use 'none' or 'rotation'")
     if not 0.0 <= stage2.fault_prob <= 1.0:
         fail("stage2.fault_prob", f"must be a probability in [0, 1], got {stage2.fault_prob}")
     from mipstereo.fusion.priors import fusing

@@ -1,0 +1,141 @@
+"""Full-motion compensation (compensate="motion") against references written out here.
+
+The geometry is checked against a scene whose image motion is known by construction: a
+fronto-parallel plane at depth Z seen by a camera translating along x by k Z / f_s per frame moves
+every point by exactly k pixels of a level of focal length f_s, so fusing with compensation must
+equal fusing the field shifted back into frame 0's grid (the pre-aligned field) along every track
+that stays in view; a point behind a nearer surface in the previous frame must restart.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from test_estimators import make_sequence, tiny_dispnetc
+
+from mipstereo import gp
+from mipstereo.data.sequence import Sequence
+from mipstereo.fusion import SequenceEstimator, StreamingEstimator
+from mipstereo.fusion.compensation import level_depth, level_intrinsics, level_motion_warps, motion_grid
+from mipstereo.fusion.engine import fuse_offline
+
+K = np.array([[40.0, 0.0, 19.5], [0.0, 40.0, 11.5], [0.0, 0.0, 1.0]])  # a 40 x 24 image
+STRIDE, H, W, N, DEPTH_M = 4, 6, 10, 5, 2.0
+
+
+def make_prior() -> gp.GPPrior:
+    return gp.GPPrior.from_dict({"kernel": "matern32", "magnitude": 1.7, "lengthscale": 0.8,
+                                 "noise_var": 0.25}).double()
+
+
+def test_zero_motion_samples_every_pixel_at_itself():
+    depth = np.full((H, W), DEPTH_M)
+    grid, inside = motion_grid(depth, depth, np.eye(3), np.zeros(3), level_intrinsics(K, STRIDE),
+                               torch.device("cpu"), torch.float64)
+    u = (grid[0, ..., 0].numpy() + 1.0) * W / 2 - 0.5  # back from grid_sample coordinates
+    v = (grid[0, ..., 1].numpy() + 1.0) * H / 2 - 0.5
+    ys, xs = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
+    np.testing.assert_allclose(u, xs, atol=1e-12)
+    np.testing.assert_allclose(v, ys, atol=1e-12)
+    assert inside.all()
+
+
+@pytest.mark.parametrize("mode", ["filter", "smoother", "fixed-lag"])
+def test_zero_motion_with_motion_warps_equals_no_compensation(mode):
+    depth = np.full((H, W), DEPTH_M)
+    identity = motion_grid(depth, depth, np.eye(3), np.zeros(3), level_intrinsics(K, STRIDE),
+                           torch.device("cpu"), torch.float64)
+    warps = {"l": type(level_motion_warps(np.stack([depth] * 2), np.stack([np.eye(3)] * 2), np.zeros((2, 3)), K,
+                                          STRIDE, torch.device("cpu"), torch.float64))(
+        [None, *[identity] * (N - 1)], [*[identity] * (N - 1), None])}
+    y = torch.randn(N, 2, H, W, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    inputs = torch.as_tensor(np.cumsum(np.full(N, 0.2)))
+    with torch.no_grad():
+        compensated = fuse_offline({"l": y}, inputs, {"l": make_prior()}, mode, lag=2, warps=warps)["l"]
+        plain = fuse_offline({"l": y}, inputs, {"l": make_prior()}, mode, lag=2)["l"]
+    torch.testing.assert_close(compensated.mean, plain.mean, atol=1e-12, rtol=0)
+
+
+def test_a_translation_over_a_plane_moves_every_pixel_by_the_known_shift():
+    k = 2
+    fx_s = level_intrinsics(K, STRIDE)[0, 0]
+    t = np.array([k * DEPTH_M / fx_s, 0.0, 0.0])  # X_src = X_tgt + t: target pixel u sees source u + k
+    depth = np.full((H, W), DEPTH_M)
+    grid, inside = motion_grid(depth, depth, np.eye(3), t, level_intrinsics(K, STRIDE), torch.device("cpu"),
+                               torch.float64)
+    u = (grid[0, ..., 0].numpy() + 1.0) * W / 2 - 0.5
+    ys, xs = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
+    np.testing.assert_allclose(u, xs + k, atol=1e-9)
+    np.testing.assert_array_equal(inside.numpy(), xs + k <= W - 1)
+
+
+@pytest.mark.parametrize("mode", ["filter", "smoother", "fixed-lag"])
+def test_a_field_moved_by_a_known_pose_over_a_known_depth_fuses_like_the_prealigned_field(mode):
+    """Frame t sees world column c = j + t at its pixel j (k = 1): compensation must fuse each column's
+    track as a plain GP over the frames, where the track stayed in view throughout."""
+    fx_s = level_intrinsics(K, STRIDE)[0, 0]
+    step = np.array([DEPTH_M / fx_s, 0.0, 0.0])
+    positions = np.stack([t * step for t in range(N)])  # camera-to-world: p_t = p_{t-1} + t_x
+    rotations = np.stack([np.eye(3)] * N)
+    depths = np.full((N, H, W), DEPTH_M)
+    warps = {"l": level_motion_warps(depths, rotations, positions, K, STRIDE, torch.device("cpu"), torch.float64)}
+    gen = torch.Generator().manual_seed(1)
+    scene = torch.randn(2, H, W + N - 1, generator=gen, dtype=torch.float64)
+    observed = torch.stack([scene[..., t:t + W] for t in range(N)])
+    observed = observed + 0.3 * torch.randn(observed.shape, generator=gen, dtype=torch.float64)
+    aligned = torch.zeros(N, 2, H, W + N - 1, dtype=torch.float64)  # frame 0's grid, widened
+    for t in range(N):
+        aligned[t, ..., t:t + W] = observed[t]
+    inputs = torch.as_tensor(np.cumsum(np.full(N, 0.2)))
+    with torch.no_grad():
+        compensated = fuse_offline({"l": observed}, inputs, {"l": make_prior()}, mode, lag=2, warps=warps)["l"]
+        reference = fuse_offline({"l": aligned}, inputs, {"l": make_prior()}, mode, lag=2)["l"]
+    always_seen = range(N - 1, W)  # world columns in view in every frame
+    for t in range(N):
+        for c in always_seen:
+            torch.testing.assert_close(compensated.mean[t, ..., c - t], reference.mean[t, ..., c], atol=1e-9, rtol=0)
+
+
+def test_a_point_hidden_behind_a_nearer_surface_in_the_previous_frame_restarts():
+    """Background at 4 m; in the source frame a near card at 1 m covers columns 3-5: the target pixels
+    that project there were hidden, and only they restart."""
+    K_s = level_intrinsics(K, STRIDE)
+    target = np.full((H, W), 4.0)
+    source = np.full((H, W), 4.0)
+    source[:, 3:6] = 1.0
+    _, inside = motion_grid(target, source, np.eye(3), np.zeros(3), K_s, torch.device("cpu"), torch.float64)
+    expected = np.ones((H, W), bool)
+    expected[:, 3:6] = False
+    np.testing.assert_array_equal(inside.numpy(), expected)
+    _, seen_in_front = motion_grid(source, target, np.eye(3), np.zeros(3), K_s, torch.device("cpu"), torch.float64)
+    assert seen_in_front.all()  # a nearer point in front of the old background is not hidden
+
+
+def test_level_depth_averages_the_disparity_of_each_cell():
+    disparity = np.arange(8 * 12, dtype=np.float64).reshape(8, 12) + 1.0
+    depth = level_depth(disparity, fx_baseline=6.0, stride=4, height=2, width=3)
+    cell = disparity[4:8, 8:12].mean()
+    assert depth.shape == (2, 3)
+    np.testing.assert_allclose(depth[1, 2], 6.0 / cell)
+    disparity[:4, :4] = 0.0
+    assert level_depth(disparity, 6.0, 4, 2, 3)[0, 0] == 0.0  # no valid disparity: unknown depth
+
+
+def test_the_estimator_fuses_with_motion_causally_and_names_what_is_missing():
+    net = tiny_dispnetc()
+    seq = make_sequence(n=6, size=(64, 128), seed=2)
+    est = SequenceEstimator(net, "time", "filter", compensate="motion", noise="fixed")
+    out = est.run(seq).disparity
+    changed = Sequence(seq.left.copy(), seq.right.copy(), seq.times, seq.calib, gyro=seq.gyro, poses=seq.poses,
+                       name=seq.name)
+    changed.left[4:] = 255 - changed.left[4:]
+    np.testing.assert_array_equal(est.run(changed).disparity[:4], out[:4])
+    assert not np.allclose(est.run(changed).disparity[4:], out[4:])
+    none = SequenceEstimator(net, "time", "filter", compensate="none", noise="fixed").run(seq).disparity
+    assert not np.allclose(out[1:], none[1:])  # the camera moved: the warps changed the fusion
+    no_poses = Sequence(seq.left, seq.right, seq.times, seq.calib, gyro=seq.gyro, name=seq.name)
+    with pytest.raises(ValueError, match="compensate 'motion' needs camera poses"):
+        est.run(no_poses)
+    with pytest.raises(ValueError, match="not available while streaming"):
+        StreamingEstimator(net, "time", compensate="motion", K=seq.calib.K)
