@@ -17,8 +17,8 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["atomic_path", "temporary_name", "atomic_write_text", "atomic_torch_save", "fsync_folder",
-           "remove_stale_temporaries"]
+__all__ = ["atomic_path", "temporary_name", "atomic_write_text", "atomic_write_bytes", "atomic_write_image",
+           "write_image", "atomic_torch_save", "fsync_folder", "remove_stale_temporaries"]
 
 # The temporary names atomic_path hands out: .STEM.PID.HEX8SUFFIX (see _temporary_name).
 _TEMPORARY = re.compile(r"^\.(?P<stem>.*)\.(?P<pid>\d+)\.[0-9a-f]{8}(\.[^.]*)?$")
@@ -52,6 +52,13 @@ def atomic_path(path: str | os.PathLike, durable: bool = False) -> Iterator[Path
             with open(tmp, "rb+") as stream:
                 os.fsync(stream.fileno())
         os.replace(tmp, path)
+    except OSError as error:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        if error.errno is not None and error.filename in (None, str(tmp), os.fspath(tmp)):
+            # "No space left on device" without a file, or naming the hidden temporary: name the target.
+            raise OSError(error.errno, error.strerror or str(error), str(path)) from None
+        raise
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
@@ -65,6 +72,56 @@ def atomic_write_text(path: str | os.PathLike, text: str, durable: bool = False)
     with atomic_path(path, durable=durable) as tmp:
         tmp.write_text(text, encoding="utf-8")
     return Path(path)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes, durable: bool = False) -> Path:
+    """Write ``data`` to ``path`` atomically; a failed write (a full disk) is an OSError naming ``path``."""
+    with atomic_path(path, durable=durable) as tmp:
+        _write_all(tmp, data)
+    return Path(path)
+
+
+def encode_image(path: str | os.PathLike, image, params: tuple[int, ...] = ()) -> bytes:
+    """``image`` (BGR or single-channel, as OpenCV takes it) encoded in the format of ``path``'s suffix."""
+    import cv2
+
+    suffix = Path(path).suffix or ".png"
+    ok, encoded = cv2.imencode(suffix, image, list(params))
+    if not ok:
+        raise ValueError(f"could not encode {path}: OpenCV cannot write a {image.dtype} {image.shape} image "
+                         f"as {suffix}")
+    return encoded.tobytes()
+
+
+def atomic_write_image(path: str | os.PathLike, image, params: tuple[int, ...] = ()) -> Path:
+    """Like ``cv2.imwrite``, atomically, and with the reason of a failed write: ``cv2.imwrite`` only returns
+    False on a full disk, so the image is encoded in memory and written as an ordinary file, whose OSError
+    (ENOSPC, EACCES, ...) names ``path``."""
+    return atomic_write_bytes(path, encode_image(path, image, params))
+
+
+def write_image(path: str | os.PathLike, image, params: tuple[int, ...] = ()) -> Path:
+    """``cv2.imwrite`` with the reason of a failed write (see :func:`atomic_write_image`), not atomic: for
+    files inside a folder that is itself renamed into place when complete."""
+    data = encode_image(path, image, params)
+    try:
+        _write_all(Path(path), data)
+    except OSError as error:
+        if error.errno is None:
+            raise
+        raise OSError(error.errno, error.strerror or str(error), str(path)) from None
+    return Path(path)
+
+
+def _write_all(path: Path, data: bytes) -> None:
+    """``data`` into a new file ``path`` with plain ``os.write`` calls, so that a full disk surfaces as ENOSPC."""
+    descriptor = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_BINARY", 0), 0o666)
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(descriptor, view):]
+    finally:
+        os.close(descriptor)
 
 
 def atomic_torch_save(obj: object, path: str | os.PathLike) -> Path:

@@ -30,7 +30,7 @@ import torch
 from tqdm.auto import tqdm
 
 from mipstereo import viz
-from mipstereo.atomic import atomic_path, remove_stale_temporaries
+from mipstereo.atomic import atomic_path, atomic_write_image, remove_stale_temporaries
 from mipstereo.bag_writer import bag_output, check_bag_target
 from mipstereo.data.disparity_png import read_disparity_png, write_disparity_png
 from mipstereo.data.sequence import Sequence
@@ -66,10 +66,10 @@ def _atomic_write(path: Path, write) -> None:
         write(str(tmp))
 
 
-def _imwrite(path: str, image: np.ndarray) -> None:
-    if not cv2.imwrite(path, image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2BGR),
-                       [cv2.IMWRITE_PNG_COMPRESSION, 1]):
-        raise OSError(f"could not write {path}")
+def _write_png(path: Path, image: np.ndarray) -> None:
+    """An RGB or single-channel PNG, atomically; a full disk is an OSError naming ``path``."""
+    atomic_write_image(path, image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2BGR),
+                       (cv2.IMWRITE_PNG_COMPRESSION, 1))
 
 
 # The colour scale is fixed for the whole run (no flicker) and taken from the predictions, not the
@@ -116,13 +116,13 @@ class _Writer:
         write_disparity_png(self.out / "disparity" / f"{name}.png", disparity)
         if self.config.depth == "png":
             depth_mm = np.clip(np.round(self.seq.calib.depth_from_disparity(disparity) * 1000.0), 0, 65535)
-            _atomic_write(self.out / "depth" / f"{name}.png", lambda t: _imwrite(t, depth_mm.astype(np.uint16)))
+            _write_png(self.out / "depth" / f"{name}.png", depth_mm.astype(np.uint16))
         elif self.config.depth == "npy":
             depth = self.seq.calib.depth_from_disparity(disparity).astype(np.float32)
             _atomic_write(self.out / "depth" / f"{name}.npy", lambda t: np.save(t, depth))
         if self.config.previews:
             color = viz.disparity_to_color(disparity, vmax=self.vmax)
-            _atomic_write(self.out / "preview" / f"{name}.png", lambda t: _imwrite(t, color))
+            _write_png(self.out / "preview" / f"{name}.png", color)
 
     def video(self) -> Path:
         def frames():

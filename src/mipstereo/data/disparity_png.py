@@ -40,12 +40,9 @@ def decode_disparity(code: np.ndarray, where: str) -> np.ndarray:
 
 def write_disparity_png(path: Path, disparity_px: np.ndarray) -> None:
     """Write ``encode_disparity(disparity_px)`` to ``path`` atomically (a crash leaves no half PNG)."""
-    from mipstereo.atomic import atomic_path
+    from mipstereo.atomic import atomic_write_image
 
-    code = encode_disparity(disparity_px)
-    with atomic_path(path) as tmp:
-        if not cv2.imwrite(str(tmp), code, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
-            raise OSError(f"could not write {path}")
+    atomic_write_image(path, encode_disparity(disparity_px), (cv2.IMWRITE_PNG_COMPRESSION, 1))
 
 
 def read_disparity_png(path: Path) -> np.ndarray:

@@ -550,8 +550,9 @@ def _rgb_to_bgr(image: np.ndarray, size: tuple[int, int], what: str) -> np.ndarr
 
 
 def _write_png(file: Path, image: np.ndarray) -> None:
-    if not cv2.imwrite(str(file), image):
-        raise OSError(f"could not write {file}")
+    from mipstereo.atomic import write_image
+
+    write_image(file, image)  # cv2.imwrite would only return False on a full disk
 
 
 def _write_numeric_csv(file: Path, header: tuple[str, ...], data: np.ndarray) -> None:

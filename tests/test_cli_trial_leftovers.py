@@ -1,0 +1,71 @@
+"""The new-user trial's last defects through the CLI: each error is one line naming the file, topic,
+line or flag and what was expected, without a traceback; nothing on disk is lost, and the retry runs."""
+
+from __future__ import annotations
+
+import errno
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+from mipstereo import models
+from mipstereo.cli import main
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+SEQ = "synthetic:handheld:0:4:32x64"
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    torch.manual_seed(0)
+    return models.save_checkpoint(tmp_path_factory.mktemp("model") / "tiny.pt",
+                                  models.build("dispnetc", width=0.0625, max_displacement=8))
+
+
+def fails(capsys, argv: list[str], *expected: str) -> str:
+    """Exit 2, one error line of the command holding every ``expected`` text, no traceback."""
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    lines = [line for line in err.splitlines() if "error:" in line]
+    assert len(lines) == 1, err
+    assert lines[0].startswith(f"mipstereo {argv[0]}: error: "), err
+    for text in expected:
+        assert text in lines[0], (text, lines[0])
+    return lines[0]
+
+
+def full_disk_under(monkeypatch, folder: Path) -> None:
+    """Every ``os.write`` into a file under ``folder`` fails as the kernel does on a full disk (ENOSPC)."""
+    real_write = os.write
+
+    def write(descriptor, data):
+        try:
+            target = os.readlink(f"/proc/self/fd/{descriptor}")
+        except OSError:
+            target = ""
+        if target.startswith(str(folder)):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_write(descriptor, data)
+
+    monkeypatch.setattr(os, "write", write)
+
+
+# ------------------------------------------------------------------ 1: infer on a full disk
+
+
+@pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc to fake a full disk")
+def test_infer_on_a_full_disk_says_no_space_left_naming_the_file(checkpoint, tmp_path, capsys, monkeypatch):
+    out = tmp_path / "run"
+    argv = ["infer", SEQ, "--model", str(checkpoint), "--device", "cpu", "--prior", "time", "--no-video",
+            "--out", str(out)]
+    full_disk_under(monkeypatch, tmp_path)
+    line = fails(capsys, argv, "No space left on device", str(out / "disparity" / "000000.png"))
+    assert f".{os.getpid()}." not in line  # the user's file, not the hidden temporary
+    assert not out.exists()  # a run that wrote no frame removes what it made: nothing blocks the retry
+    monkeypatch.undo()
+    assert main(argv) == 0  # the retry, once there is room
+    assert sorted(p.name for p in (out / "disparity").iterdir()) == [f"{i:06d}.png" for i in range(4)]
