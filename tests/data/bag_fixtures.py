@@ -36,6 +36,7 @@ class BagSpec:
     raw: tuple | None = None  # ((K, D, R, P) left, (K, D, R, P) right) for CameraInfo of raw images
     imu_from_camera: np.ndarray | None = None  # R [3, 3]: write the IMU in a rotated frame, with /tf_static
     step_padding: int = 0  # extra bytes per image row
+    imu_recorded: dict[int, tuple[float, float, float]] | None = None  # sample index -> angular velocity as written
 
 
 def _ts(kind: str):
@@ -142,7 +143,8 @@ def write_bag(path: Path, seq, spec: BagSpec, images: tuple[np.ndarray, np.ndarr
         R = np.eye(3) if spec.imu_from_camera is None else spec.imu_from_camera
         vector = ts.types["geometry_msgs/msg/Vector3"]
         quat = ts.types["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)
-        for t, omega in zip(seq.gyro.t, seq.gyro.omega @ R.T, strict=True):
+        for k, (t, omega) in enumerate(zip(seq.gyro.t, seq.gyro.omega @ R.T, strict=True)):
+            omega = (spec.imu_recorded or {}).get(k, omega)
             stamp = T0_NS + int(round(t * 1e9))
             msg = ts.types["sensor_msgs/msg/Imu"](
                 header=_header(ts, kind, stamp, "imu_link"), orientation=quat, orientation_covariance=np.zeros(9),

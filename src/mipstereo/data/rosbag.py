@@ -463,6 +463,14 @@ def _gyro(imu_rows: list[tuple[int, float, float, float]], imu_frame: str, topic
     stamps, omega = stamps[order], omega[order]
     keep = np.r_[True, np.diff(stamps) > 0]
     stamps, omega = stamps[keep], omega[keep]
+    bad = np.flatnonzero(~np.all(np.isfinite(omega), axis=1))
+    if bad.size:  # named here, with the values as recorded: after the rotation below a NaN spreads to all axes
+        k = int(bad[0])
+        stamp = int(stamps[k])
+        more = f" ({bad.size - 1} more such samples)" if bad.size > 1 else ""
+        raise ValueError(f"{topic}: the IMU sample stamped {stamp // 10**9}.{stamp % 10**9:09d} s has angular "
+                         f"velocity {omega[k].tolist()}{more}; expected finite rad/s (or read the bag without its IMU: "
+                         "'BAG?imu=none' and --prior time)")
     if imu_to_camera is not None:
         R, used = np.asarray(imu_to_camera, dtype=np.float64), "the extrinsic given (imu_to_camera)"
     elif geometry.imu_to_camera is not None:
@@ -595,7 +603,8 @@ def _load(path: Path, reader: Any, given: BagTopics, no_imu: bool, calib: Path |
     if topics.imu is not None:
         if not kept[topics.imu]:
             raise ValueError(f"{path}: IMU topic {topics.imu} has no readable message")
-        imu_ns, omega, used = _gyro(imu_rows, str(kept[topics.imu][0].header.frame_id), topics.imu, geometry,
+        imu_ns, omega, used = _gyro(imu_rows, str(kept[topics.imu][0].header.frame_id), f"{path}: {topics.imu}",
+                                    geometry,
                                     str(first_left.header.frame_id), kept["/tf_static"], imu_to_camera)
         t_imu = (imu_ns - t0) / 1e9
         check_stream_covers(t_imu, times, f"{path}: {topics.imu}", what="IMU stamps")

@@ -7,11 +7,15 @@ import errno
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
+from bag_fixtures import T0_NS, BagSpec, write_bag
+from scipy.spatial.transform import Rotation
 
 from mipstereo import models
 from mipstereo.cli import main
+from mipstereo.data import synthetic
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -69,3 +73,22 @@ def test_infer_on_a_full_disk_says_no_space_left_naming_the_file(checkpoint, tmp
     monkeypatch.undo()
     assert main(argv) == 0  # the retry, once there is room
     assert sorted(p.name for p in (out / "disparity").iterdir()) == [f"{i:06d}.png" for i in range(4)]
+
+
+# ------------------------------------------------------------------ 2: a NaN or inf IMU sample in a bag
+
+
+def test_a_non_finite_imu_sample_names_bag_topic_stamp_and_the_recorded_values(tmp_path, capsys):
+    seq = synthetic.render("handheld", 4, size=(32, 64), seed=3)
+    tilted = Rotation.from_euler("xyz", [10, -20, 30], degrees=True).as_matrix()  # IMU axes off the camera's
+    # one axis bad: the rotation into the camera frame would make it [nan, nan, nan]
+    spec = BagSpec(imu_from_camera=tilted, imu_recorded={30: (np.inf, 0.25, -0.5)})
+    bag = write_bag(tmp_path / "walk", seq, spec)
+    before = {p.name: p.read_bytes() for p in bag.iterdir()}
+    stamp = T0_NS + int(round(seq.gyro.t[30] * 1e9))  # as bag_fixtures stamps the sample
+    out = tmp_path / "seq"
+    line = fails(capsys, ["convert", str(bag), "--out", str(out)], str(bag), "/imu0",
+                 f"{stamp // 10**9}.{stamp % 10**9:09d}", "[inf, 0.25, -0.5]")
+    assert "nan" not in line  # the values as recorded, not after the rotation
+    assert not out.exists() and {p.name: p.read_bytes() for p in bag.iterdir()} == before
+    assert main(["convert", f"{bag}?imu=none", "--out", str(out)]) == 0  # the way out the message names
