@@ -103,7 +103,10 @@ def test_a_failed_run_does_not_block_a_fresh_retry(tmp_path, one_torch_thread, m
     with pytest.raises(_Interrupt):
         adapt(models.load(BASE), [middlebury.load(ALOE)], out, config, progress=False)
     monkeypatch.setattr(adapt_module, "loss_terms", original)
-    assert main(["adapt", str(ALOE), "--out", str(out), "--steps", "1"]) == 0  # no --resume: starts afresh
+    # without --resume the checkpoints are kept (as train and infer keep theirs); --force starts afresh
+    assert main(["adapt", str(ALOE), "--out", str(out), "--steps", "1"]) == 2
+    assert "pass --resume to continue it, or pass --force" in capsys.readouterr().err
+    assert main(["adapt", str(ALOE), "--out", str(out), "--steps", "1", "--force"]) == 0
     assert "discarding the checkpoints of an earlier run" in capsys.readouterr().err
     assert models.load(out).metadata["adapt"]["steps"] == 1
 

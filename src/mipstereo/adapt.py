@@ -20,7 +20,7 @@ target: it asks each frame's estimate to agree with what its neighbours in time 
 
 Runs are resumable: every ``config.checkpoint_every`` steps a checkpoint pair is written atomically
 into ``OUT.adapt/`` (the format of :mod:`mipstereo.training.run_state`); ``resume=True`` continues
-from the newest one, and a run without ``resume`` clears what a failed run left there. The frame of
+from the newest one; a run without ``resume`` refuses to discard them unless ``force`` is given. The frame of
 each step is drawn from a generator seeded by ``(seed, step)``, so a resumed run sees the frames an
 uninterrupted one would. (The fused targets of sequences are recomputed from the resumed network,
 so there a resumed run can differ slightly from an uninterrupted one.)
@@ -250,7 +250,9 @@ def loss_terms(model: nn.Module, left: Tensor, right: Tensor, target: Tensor | N
 # the run
 
 
-def _prepare(out: Path, resume: bool, force: bool) -> Path:
+def _prepare(out: Path, resume: bool, force: bool, online: bool = False) -> Path:
+    """The run's ``OUT.adapt/`` folder, after refusing to replace ``out`` without ``force``, and to discard
+    the resumable checkpoints of an interrupted run without ``force`` (as ``train`` and ``infer`` refuse)."""
     if out.suffix == ".md":
         raise ValueError(f"adapt: --out {out} would be overwritten by its own card; give a .pt path")
     if out.exists() and not force:
@@ -260,8 +262,11 @@ def _prepare(out: Path, resume: bool, force: bool) -> Path:
     folder = work_folder(out)
     if not resume and folder.exists():
         if checkpoints.list_checkpoints(folder):
-            print(f"adapt: discarding the checkpoints of an earlier run in {folder} (pass --resume to continue it)",
-                  file=sys.stderr)
+            if not force:
+                how = "" if online else "pass --resume to continue it, or "
+                raise FileExistsError(f"{folder} holds the checkpoints of an interrupted run writing {out}; {how}"
+                                      "pass --force to discard them and start afresh")
+            print(f"adapt: --force: discarding the checkpoints of an earlier run in {folder}", file=sys.stderr)
         shutil.rmtree(folder)
     return folder
 
@@ -377,7 +382,7 @@ def adapt_online(model: nn.Module, sequences: list[Sequence], config: AdaptConfi
     if steps_per_frame < 0:
         raise ValueError(f"steps_per_frame must be >= 0, got {steps_per_frame}")
     if out is not None:
-        _prepare(Path(out), resume=False, force=force)
+        _prepare(Path(out), resume=False, force=force, online=True)
     device = next(model.parameters()).device
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     forward = _padded_forward(model)

@@ -92,3 +92,33 @@ def test_a_non_finite_imu_sample_names_bag_topic_stamp_and_the_recorded_values(t
     assert "nan" not in line  # the values as recorded, not after the rotation
     assert not out.exists() and {p.name: p.read_bytes() for p in bag.iterdir()} == before
     assert main(["convert", f"{bag}?imu=none", "--out", str(out)]) == 0  # the way out the message names
+
+
+# ------------------------------------------------------------------ 3: adapt again after Ctrl-C, without --resume
+
+
+def test_adapt_rerun_after_ctrl_c_without_resume_keeps_the_checkpoints(checkpoint, tmp_path, capsys, monkeypatch):
+    from mipstereo import adapt as adapt_module
+
+    out = tmp_path / "a.pt"
+    argv = ["adapt", SEQ, "--model", str(checkpoint), "--device", "cpu", "--steps", "3", "--checkpoint-every", "1",
+            "--out", str(out)]
+    real_loss, calls = adapt_module.loss_terms, []
+
+    def ctrl_c_at_step_3(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real_loss(*args, **kwargs)
+
+    monkeypatch.setattr(adapt_module, "loss_terms", ctrl_c_at_step_3)
+    assert main(argv) == 130
+    monkeypatch.setattr(adapt_module, "loss_terms", real_loss)
+    work = adapt_module.work_folder(out)
+    kept = {p.name: p.read_bytes() for p in work.iterdir()}
+    assert any(name.startswith("step-") for name in kept)
+    capsys.readouterr()
+    fails(capsys, argv, str(work), "interrupted run", "--resume", "--force")
+    assert {p.name: p.read_bytes() for p in work.iterdir()} == kept and not out.exists()
+    assert main([*argv, "--resume"]) == 0
+    assert models.load(out).metadata["adapt"]["steps"] == 3

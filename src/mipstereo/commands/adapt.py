@@ -45,7 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "--steps-per-frame steps on each incoming frame; --steps is then unused")
     parser.add_argument("--steps-per-frame", type=positive_int, default=1, help="Adam steps per frame with --online")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run writing --out")
-    parser.add_argument("--force", action="store_true", help="replace an existing --out")
+    parser.add_argument("--force", action="store_true",
+                        help="replace an existing --out; discard the checkpoints of an interrupted run (OUT.adapt/) "
+                             "and start afresh instead of --resume")
     parser.add_argument("--kitti-depth", default=None, metavar="DIR", help=argparse.SUPPRESS)
 
 
