@@ -12,8 +12,9 @@ A *source* is one of:
   &imu=/imu0&calib=mav0`` (keys: see :data:`BAG_OPTIONS`; topics left out are discovered);
 - ``kitti-val:RAW_ROOT`` — the paper's KITTI validation split (13 drives, 15 segments), ground
   truth from ``kitti_depth_root``;
-- a single stereo pair in a Middlebury layout (``im0.png``/``im1.png``[/``disp0.pfm``/``calib.txt``]
-  or OpenCV's ``NAMEL.jpg``/``NAMER.jpg``[/``NAMEGT.png``]) as a one-frame sequence, at full size, or
+- a single stereo pair in a Middlebury layout (``im0.png``/``im1.png``[/``disp0.pfm``/``calib.txt``],
+  OpenCV's ``NAMEL.jpg``/``NAMER.jpg``[/``NAMEGT.png``] or ``left.png``/``right.png``) as a one-frame
+  sequence, at full size, or
   ``middlebury:PAIR_DIR:SCALE`` resized by SCALE (e.g. ``middlebury:aloe:0.25``).
 
 Each source yields ``(name, load)`` pairs where ``load()`` builds the :class:`Sequence`, so that a
@@ -223,7 +224,8 @@ def _resolve_path(path: Path, kitti_depth_root: str | None) -> list[SequenceSour
     found = [src for child in children for src in _resolve_child(child, kitti_depth_root)]
     if not found:
         raise ValueError(f"{path} is not a sequence folder (no frames.csv), a KITTI drive (no image_02), "
-                         "a EuRoC mav0, a stereo pair (im0.png + im1.png), a ROS 2 bag (no metadata.yaml), "
+                         "a EuRoC mav0, a stereo pair (im0.png + im1.png or left.png + right.png), a ROS 2 bag "
+                         "(no metadata.yaml), "
                          "or a folder of those")
     return found
 
@@ -252,8 +254,10 @@ def _middlebury_spec(spec: str) -> SequenceSource:
         folder, scale = body, 1.0
     path = Path(folder)
     if not _is_pair_folder(path):
-        raise FileNotFoundError(f"{spec}: {path} holds no stereo pair (expected im0.png + im1.png, or "
-                                "NAMEL.jpg + NAMER.jpg); the form is middlebury:PAIR_DIR[:SCALE]")
+        from mipstereo.data.middlebury import PAIR_NAMES
+
+        raise FileNotFoundError(f"{spec}: {path} holds no stereo pair (expected {PAIR_NAMES}); the form is "
+                                "middlebury:PAIR_DIR[:SCALE]")
     if not 0 < scale <= 8:
         raise ValueError(f"{spec}: SCALE must be in (0, 8], e.g. 0.25; got {tail!r}")
     return f"{path.name}@{scale:g}", lambda: _load_middlebury(path, scale)

@@ -122,3 +122,38 @@ def test_adapt_rerun_after_ctrl_c_without_resume_keeps_the_checkpoints(checkpoin
     assert {p.name: p.read_bytes() for p in work.iterdir()} == kept and not out.exists()
     assert main([*argv, "--resume"]) == 0
     assert models.load(out).metadata["adapt"]["steps"] == 3
+
+
+# ------------------------------------------------------------------ 4: one stereo pair as left.png / right.png
+
+
+def test_a_left_png_right_png_pair_runs_with_the_default_prior_as_no_prior(checkpoint, tmp_path, capsys):
+    import json
+
+    import cv2
+
+    seq = synthetic.render("handheld", 1, size=(32, 64), seed=3)
+    pair = tmp_path / "pair"
+    pair.mkdir()
+    for name, image in (("left.png", seq.left[0]), ("right.png", seq.right[0])):
+        cv2.imwrite(str(pair / name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    before = {p.name: p.read_bytes() for p in pair.iterdir()}
+    out = tmp_path / "out"
+    assert main(["infer", str(pair), "--model", str(checkpoint), "--device", "cpu", "--no-video",
+                 "--out", str(out)]) == 0  # the default --prior gyro: a single pair has no gyro
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "error:" not in err
+    notes = [line for line in err.splitlines() if "single stereo pair" in line]
+    assert len(notes) == 1 and "--prior none" in notes[0], err
+    assert json.loads((out / "run.json").read_text())["prior"] == "none"
+    assert sorted(p.name for p in (out / "disparity").iterdir()) == ["000000.png"]
+    assert {p.name: p.read_bytes() for p in pair.iterdir()} == before
+
+
+@pytest.mark.parametrize("command", ["infer", "evaluate", "adapt"])
+def test_seq_help_names_single_pairs_and_middlebury_scale(capsys, command):
+    with pytest.raises(SystemExit):
+        main([command, "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for form in ("im0.png + im1.png", "left.png + right.png", "middlebury:DIR:SCALE", "ROS bag"):
+        assert form in text, (form, text)

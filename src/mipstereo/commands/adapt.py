@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from mipstereo.commands.common import (
+    SEQ_HELP,
     add_model_arguments,
     check_out_file,
     load_model_and_priors,
@@ -21,8 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     defaults = AdaptConfig()
     parser.add_argument("sources", nargs="+", metavar="SEQ",
-                        help="what to adapt on: folder-format sequences, KITTI drives, EuRoC mav0s, stereo pairs "
-                             "(im0.png + im1.png, or middlebury:DIR:SCALE), synthetic:PRESET...; GT is never read")
+                        help="what to adapt on, one or more of: " + SEQ_HELP + "; ground truth is never read")
     add_model_arguments(parser)
     parser.add_argument("--out", type=Path, required=True, help="the adapted checkpoint to write (M2.pt); "
                         "its card goes beside it (M2.md)")

@@ -11,6 +11,13 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     import torch
 
+# What a SEQ argument may be (mipstereo.sources), for the sub-commands' help.
+SEQ_HELP = ("a folder-format sequence, a KITTI drive, a EuRoC mav0, a ROS bag (.bag, .mcap, ROS 2 folder; "
+            "options as 'BAG?left=TOPIC&calib=DIR'), a single stereo pair (a folder with im0.png + im1.png, "
+            "left.png + right.png, or NAMEL.jpg + NAMER.jpg; middlebury:DIR:SCALE resizes it), or "
+            "synthetic:PRESET[:SEED[:FRAMES[:HxW]]]")
+
+
 def add_model_arguments(parser: argparse.ArgumentParser, batch_size: int | None = 4,
                         batch_size_help: str = "%(default)s") -> None:
     """--model, --checkpoint, --prior-file, --device, --batch-size (default ``batch_size``; None lets the

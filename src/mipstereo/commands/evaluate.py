@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from mipstereo.commands.common import (
+    SEQ_HELP,
     add_fusion_arguments,
     add_model_arguments,
     check_out_folder,
@@ -17,9 +18,8 @@ from mipstereo.commands.common import (
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("sources", nargs="+", metavar="SEQ_OR_DATASET",
-                        help="folder-format sequence(s), a folder of them, a KITTI drive, a EuRoC mav0, a ROS bag "
-                             "(.bag, .mcap, ROS 2 folder; 'BAG?left=TOPIC&calib=DIR'), "
-                             "or synthetic:PRESET[:SEED[:FRAMES[:HxW]]]")
+                        help="one or more of: " + SEQ_HELP + "; a folder of those; kitti-val:RAW_ROOT (the "
+                             "paper's KITTI split, with --kitti-depth)")
     add_model_arguments(parser)
     parser.add_argument("--priors", default="none,time,gyro,time*gyro,pose,output-gp,output-ema,sgbm",
                         help="comma-separated priors and baselines (default: Table 1 plus the baselines)")

@@ -17,8 +17,9 @@ from mipstereo.fit_prior import FITTABLE, INITS
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("sequence", metavar="SEQ",
-                        help="a sequence folder, KITTI drive, EuRoC mav0, ROS bag ('BAG?left=TOPIC&calib=DIR') or "
-                             "synthetic:PRESET[:SEED[:FRAMES[:HxW]]]")
+                        help="a folder-format sequence, a KITTI drive, a EuRoC mav0, a ROS bag (.bag, .mcap, "
+                             "ROS 2 folder; 'BAG?left=TOPIC&calib=DIR') or synthetic:PRESET[:SEED[:FRAMES[:HxW]]] "
+                             "(a sequence: a single pair has no time to fit)")
     add_model_arguments(parser)
     parser.add_argument("--prior", default="gyro",
                         help=f"prior kind(s), comma-separated: {', '.join(FITTABLE)} (default: %(default)s)")

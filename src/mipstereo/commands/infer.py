@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from mipstereo.commands.common import (
+    SEQ_HELP,
     add_fusion_arguments,
     add_model_arguments,
     check_new_file,
@@ -18,12 +20,11 @@ from mipstereo.commands.common import (
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("source", metavar="SEQ",
-                        help="a folder-format sequence, a KITTI drive, a EuRoC mav0, a ROS bag (.bag, .mcap, "
-                             "ROS 2 folder; options as 'BAG?left=TOPIC&calib=DIR'), or synthetic:PRESET[:SEED...]")
+    parser.add_argument("source", metavar="SEQ", help=SEQ_HELP)
     add_model_arguments(parser, batch_size=None, batch_size_help="4 / --workers")
     parser.add_argument("--prior", default="gyro",
-                        help="none, time, gyro, time*gyro, pose, pose-full (default: %(default)s)")
+                        help="none, time, gyro, time*gyro, pose, pose-full (default: %(default)s; a single pair runs "
+                             "with none)")
     parser.add_argument("--mode", default="filter", choices=["filter", "smoother", "fixed-lag", "dense"],
                         help="filter is causal and streams (default: %(default)s)")
     parser.add_argument("--lag", type=int, default=None, help="look-ahead frames for --mode fixed-lag (required there)")
@@ -94,6 +95,12 @@ def run(args: argparse.Namespace) -> int:
                          bag_out=args.bag_out)
     _, load = sources[0]
     seq = load()
+    if len(seq) == 1 and args.prior != "none":
+        # one pair: nothing to fuse across time (a 'time' prior would only shrink it towards the prior mean)
+        print(f"note: {seq.name} is a single stereo pair: no temporal prior to fuse, running with --prior none",
+              file=sys.stderr)
+        args.prior = "none"
+        config = replace(config, prior="none", **fusion_config(args, "none").as_dict())
     reason = missing_motion(seq, args.prior)
     if reason is not None:
         raise ValueError(reason)

@@ -1,6 +1,6 @@
 """Single rectified stereo pairs in the Middlebury layouts, loaded as a one-frame :class:`Sequence`.
 
-Two layouts are recognised (see docs/datasets.md)::
+Three layouts are recognised (see docs/datasets.md)::
 
     PAIR/im0.png  PAIR/im1.png        Middlebury 2014: left and right view (8-bit RGB or grey)
     PAIR/disp0.pfm                    optional: left-view disparity px, float PFM, inf = unknown
@@ -8,6 +8,8 @@ Two layouts are recognised (see docs/datasets.md)::
 
     PAIR/NAMEL.jpg  PAIR/NAMER.jpg    OpenCV's sample names (e.g. aloeL/aloeR/aloeGT; .png also read)
     PAIR/NAMEGT.png                   optional: left-view disparity px, 8-bit, 0 = unknown
+
+    PAIR/left.png   PAIR/right.png    plain names (.jpg, .jpeg, .ppm also read); optional calib.txt
 
 Without a ``calib.txt`` the calibration is that of the Middlebury 2005/2006 rig at full size
 (f = 3740 px, baseline 160 mm, principal point at the image centre), scaled with the images; depths
@@ -31,7 +33,7 @@ import numpy as np
 
 from mipstereo.data.sequence import Calibration, Sequence
 
-__all__ = ["MIDDLEBURY_2006_FOCAL_PX", "MIDDLEBURY_2006_BASELINE_M", "PairFiles", "find_pair", "load",
+__all__ = ["MIDDLEBURY_2006_FOCAL_PX", "MIDDLEBURY_2006_BASELINE_M", "PAIR_NAMES", "PairFiles", "find_pair", "load",
            "read_calib_txt", "read_pfm"]
 
 # The Middlebury 2005/2006 rig at full size (vision.middlebury.edu/stereo/data/scenes2006).
@@ -51,7 +53,7 @@ class PairFiles:
 
 
 def find_pair(folder: str | Path) -> PairFiles | None:
-    """The pair files of ``folder`` in one of the two layouts, or None when it holds neither."""
+    """The pair files of ``folder`` in one of the layouts, or None when it holds none."""
     folder = Path(folder)
     if (folder / "im0.png").is_file() and (folder / "im1.png").is_file():
         disparity, calib = folder / "disp0.pfm", folder / "calib.txt"
@@ -68,7 +70,16 @@ def find_pair(folder: str | Path) -> PairFiles | None:
         if right is not None:
             gt = left.with_name(stem[:-1] + "GT.png")
             return PairFiles(left, right, gt if gt.is_file() else None, None)
+    for suffix in _IMAGE_SUFFIXES:
+        left, right = folder / f"left{suffix}", folder / f"right{suffix}"
+        if left.is_file() and right.is_file():
+            calib = folder / "calib.txt"
+            return PairFiles(left, right, None, calib if calib.is_file() else None)
     return None
+
+
+# What find_pair recognises, for error messages.
+PAIR_NAMES = "im0.png + im1.png, left.png + right.png, or NAMEL.jpg + NAMER.jpg"
 
 
 def load(folder: str | Path, scale: float = 1.0) -> Sequence:
@@ -84,7 +95,7 @@ def load(folder: str | Path, scale: float = 1.0) -> Sequence:
         raise ValueError(f"scale must be a number in (0, 8], got {scale!r}")
     files = find_pair(folder)
     if files is None:
-        raise FileNotFoundError(f"{folder}: no stereo pair (expected im0.png + im1.png, or NAMEL.jpg + NAMER.jpg)")
+        raise FileNotFoundError(f"{folder}: no stereo pair (expected {PAIR_NAMES})")
     left, right = _read_rgb(files.left), _read_rgb(files.right)
     if left.shape != right.shape:
         raise ValueError(f"{files.right} is {right.shape[0]}x{right.shape[1]} (HxW) but {files.left} is "
