@@ -569,6 +569,23 @@ def test_corrupt_checkpoint_is_refused_and_the_previous_one_used(reference_run, 
         ckpt.load_training_checkpoint(out / "checkpoints", 7)
 
 
+def test_train_resume_warns_in_one_line_naming_the_refused_checkpoint_and_its_corrupt_name(reference_run,
+                                                                                             config_file, tmp_path):
+    out = tmp_path / "run"
+    shutil.copytree(reference_run, out)
+    (out / "model.pt").unlink()
+    newest = out / "checkpoints" / "step-00000007.pt"
+    truncated = newest.read_bytes()[: newest.stat().st_size // 2]
+    newest.write_bytes(truncated)
+    err = cli("train", "--config", str(config_file), "--out", str(out), "--resume").stderr
+    assert "Traceback" not in err and "RuntimeWarning" not in err
+    lines = [line for line in err.splitlines() if "refused checkpoint" in line]
+    assert len(lines) == 1 and lines[0].startswith("mipstereo train: warning: "), err
+    assert f"{newest} -> step-00000007.pt.corrupt" in lines[0]
+    assert (out / "checkpoints" / "step-00000007.pt.corrupt").read_bytes() == truncated  # kept, not deleted
+    assert (out / "model.pt").is_file()
+
+
 def test_refuses_to_overwrite_a_run_and_to_resume_nothing(reference_run, config_file, tmp_path):
     config = load_config(config_file, [f"out='{reference_run}'"])
     with pytest.raises(FileExistsError, match="already holds checkpoints"):

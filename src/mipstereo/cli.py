@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import warnings
+from pathlib import Path
 
 # name -> (module under mipstereo.commands, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -44,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     command = next((a for a in argv if not a.startswith("-")), None)
     args = build_parser(command).parse_args(argv)
+    original_format = warnings.formatwarning
+    warnings.formatwarning = _warning_line(args.command, original_format)
     try:
         return int(args._run(args) or 0)
     except KeyboardInterrupt:
@@ -52,6 +56,22 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ImportError, ValueError) as error:
         _error_line(f"mipstereo {args.command}: error: {_describe(error)}")
         return 2
+    finally:
+        warnings.formatwarning = original_format
+
+
+def _warning_line(command: str, original):
+    """``warnings.formatwarning`` for the CLI: a warning of mipstereo's own (a refused checkpoint renamed
+    ``*.corrupt``, ...) as one line "mipstereo COMMAND: warning: ...", not Python's file:line and source
+    line; other libraries' warnings as Python shows them."""
+    package = str(Path(__file__).resolve().parent)
+
+    def format_warning(message, category, filename, lineno, line=None):
+        if str(Path(filename).resolve()).startswith(package):
+            return f"mipstereo {command}: warning: {message}\n"
+        return original(message, category, filename, lineno, line)
+
+    return format_warning
 
 
 def _describe(error: BaseException) -> str:

@@ -116,9 +116,12 @@ def load_latest(folder: Path) -> TrainingCheckpoint:
             return load_training_checkpoint(folder, step)
         except CheckpointError as error:
             refused.append(str(error))
+            renamed = []
             for path in _paths(folder, step):
                 if path.exists():
                     os.replace(path, path.with_name(path.name + ".corrupt"))
-            warnings.warn(f"refused checkpoint of step {step}: {error}; renamed it to *.corrupt and trying the "
-                          "previous one", RuntimeWarning, stacklevel=2)
+                    renamed.append(f"{path} -> {path.name}.corrupt")
+            message = (f"refused checkpoint of step {step}: {error}; renamed {' and '.join(renamed)} (kept for "
+                       "inspection); trying the previous one")
+            warnings.warn(message, RuntimeWarning, stacklevel=2)
     raise CheckpointError(f"no loadable checkpoint in {folder}: " + "; ".join(refused))
