@@ -124,3 +124,45 @@ def test_adapt_on_a_full_disk_says_so_and_leaves_neither_card_nor_checkpoint(che
     monkeypatch.setattr(shutil, "disk_usage", real_usage)
     assert main(argv) == 0  # the retry, once there is room
     assert out.is_file() and out.with_suffix(".md").is_file()
+
+
+@pytest.fixture(scope="module")
+def train_config(tmp_path_factory):
+    from train_fixtures import toml_config, write_sequences
+
+    root = tmp_path_factory.mktemp("train")
+    path = root / "tiny.toml"
+    path.write_text(toml_config(root / "unused", write_sequences(root / "data"), stage2={"steps": 1}))
+    return path
+
+
+def test_train_out_unwritable_is_refused_before_any_work(train_config, tmp_path, capsys, monkeypatch):
+    readonly = tmp_path / "readonly"
+    readonly.mkdir()
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda path, mode: False if Path(path) == readonly else real_access(path, mode))
+    out = readonly / "run"
+    fails(capsys, ["train", "--config", str(train_config), "--out", str(out)],
+          f"--out {out}: cannot write in {readonly}", "permission")
+    assert list(readonly.iterdir()) == []
+
+
+def test_train_on_a_full_disk_says_so_naming_the_file_and_the_retry_runs(train_config, tmp_path, capsys,
+                                                                        monkeypatch):
+    import shutil
+    from collections import namedtuple
+
+    def full_disk_save(obj, stream, *args, **kwargs):
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 64 vs 0")
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(torch, "save", full_disk_save)
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(2**30, 2**30, 0))
+    out = tmp_path / "run"
+    argv = ["train", "--config", str(train_config), "--out", str(out)]
+    line = fails(capsys, argv, "No space left on device", str(out / "checkpoints" / "step-00000002"))
+    assert "enforce fail" not in line and f".{os.getpid()}." not in line
+    assert not (out / "checkpoints").exists() or list((out / "checkpoints").iterdir()) == []  # no half file
+    monkeypatch.undo()
+    assert main(argv) == 0  # the retry, once there is room: nothing the failed run left blocks it
+    assert (out / "model.pt").is_file()

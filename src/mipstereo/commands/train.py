@@ -24,12 +24,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from mipstereo.commands.common import check_out_folder
     from mipstereo.training import load_config, train
 
     overrides = list(args.overrides)
     if args.out is not None:
         overrides.append(f"out={_toml_string(args.out)}")
     config = load_config(args.config, overrides)
+    flag = "--out" if args.out is not None else f"out (of {args.config})"
+    check_out_folder(Path(config.out), flag)  # a file or an unwritable folder: refused before any work
     command = shlex.join(["mipstereo", *sys.argv[1:]]) if os.environ.get("WORLD_SIZE", "1") == "1" else shlex.join(
         ["torchrun", f"--nproc_per_node={os.environ.get('LOCAL_WORLD_SIZE', '?')}", "-m", "mipstereo", *sys.argv[1:]])
     path = train(config, resume=args.resume, command=command)
