@@ -13,6 +13,10 @@ import sys
 import warnings
 from pathlib import Path
 
+# What `mipstereo --help` says first: plain text (the module docstring is for the reader of the code).
+DESCRIPTION = ("mipstereo: temporally consistent deep stereo, a Gaussian-process prior fused into stereo "
+               "networks. 'mipstereo COMMAND --help' lists a command's options and their defaults.")
+
 # name -> (module under mipstereo.commands, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("demo", "run the main job on the built-in synthetic default"),
@@ -31,7 +35,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The parser; only ``command``'s module is imported (the others just list their help line)."""
-    parser = argparse.ArgumentParser(prog="mipstereo", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="mipstereo", description=DESCRIPTION)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module_name, help_text) in COMMANDS.items():
         command_parser = sub.add_parser(name, help=help_text, description=help_text)

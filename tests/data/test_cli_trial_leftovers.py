@@ -157,3 +157,56 @@ def test_seq_help_names_single_pairs_and_middlebury_scale(capsys, command):
     text = " ".join(capsys.readouterr().out.split())
     for form in ("im0.png + im1.png", "left.png + right.png", "middlebury:DIR:SCALE", "ROS bag"):
         assert form in text, (form, text)
+
+
+# ------------------------------------------------------------------ 7: --help texts
+
+
+def _sub_parser(name: str):
+    from mipstereo.cli import build_parser
+
+    parser = build_parser(name)
+    return next(a for a in parser._actions if a.dest == "command").choices[name]
+
+
+def _commands() -> list[str]:
+    from mipstereo.cli import COMMANDS
+
+    return list(COMMANDS)
+
+
+@pytest.mark.parametrize("command", _commands())
+def test_every_option_has_help_that_shows_its_default(command):
+    import argparse
+
+    for action in _sub_parser(command)._actions:
+        if action.help == argparse.SUPPRESS or isinstance(action, argparse._HelpAction):
+            continue
+        name = "/".join(action.option_strings) or action.dest
+        assert action.help and action.help.strip(), f"{command} {name} has no help text"
+        silent = action.default is None or action.default is False or action.required or action.default == []
+        if not silent:
+            assert "default" in action.help, f"{command} {name}: default {action.default!r} not in its help"
+
+
+@pytest.mark.parametrize("argv", [[], *([name] for name in _commands())])
+def test_help_shows_no_rst_markup(capsys, argv):
+    import re
+
+    with pytest.raises(SystemExit) as exit_info:
+        main([*argv, "--help"])
+    assert exit_info.value.code == 0
+    text = capsys.readouterr().out
+    assert not re.search(r"``|:(mod|func|class|data|meth):|`[^`\n]+`", text), text
+
+
+def test_demo_help_gives_its_defaults(capsys):
+    from mipstereo.demo import DemoConfig
+
+    with pytest.raises(SystemExit):
+        main(["demo", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    default = DemoConfig()
+    for shown in (f"default: {default.frames}", f"default: {default.size[0]}x{default.size[1]}",
+                  f"default: {default.seed}", f"default: {default.model}"):
+        assert shown in text, (shown, text)

@@ -33,17 +33,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"stereo pairs per Adam step (default {defaults.pairs_per_step})")
     parser.add_argument("--crop", type=size_argument, default=None, metavar="HxW",
                         help="train on random crops of this size")
-    parser.add_argument("--smoothness-weight", type=non_negative_float, default=defaults.smoothness_weight)
+    parser.add_argument("--smoothness-weight", type=non_negative_float, default=defaults.smoothness_weight,
+                        help="weight of the edge-aware disparity smoothness loss (0 = off) "
+                             f"(default {defaults.smoothness_weight:g})")
     parser.add_argument("--temporal-weight", type=non_negative_float, default=defaults.temporal_weight,
-                        help="weight of the GP-fused temporal target (sequences only; 0 = off)")
+                        help="weight of the GP-fused temporal target (sequences only; 0 = off) "
+                             f"(default {defaults.temporal_weight:g})")
     parser.add_argument("--checkpoint-every", type=positive_int, default=defaults.checkpoint_every, metavar="K",
                         help=f"write a resumable checkpoint every K steps (default {defaults.checkpoint_every})")
-    parser.add_argument("--seed", type=int, default=defaults.seed)
+    parser.add_argument("--seed", type=int, default=defaults.seed,
+                        help="seeds the frames and crops drawn at each step, so a resumed run draws what an "
+                             f"uninterrupted one would (default {defaults.seed})")
     parser.add_argument("--threads", type=positive_int, default=None, help="CPU threads for torch (default: torch's)")
     parser.add_argument("--online", action="store_true",
                         help="adapt while inferring (MADNet-style): one pass over each sequence in order, "
                              "--steps-per-frame steps on each incoming frame; --steps is then unused")
-    parser.add_argument("--steps-per-frame", type=positive_int, default=1, help="Adam steps per frame with --online")
+    parser.add_argument("--steps-per-frame", type=positive_int, default=1, help="Adam steps per frame with --online (default %(default)s)")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run writing --out")
     parser.add_argument("--force", action="store_true",
                         help="replace an existing --out; discard the checkpoints of an interrupted run (OUT.adapt/) "

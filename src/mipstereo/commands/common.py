@@ -32,7 +32,7 @@ def add_model_arguments(parser: argparse.ArgumentParser, batch_size: int | None 
                         help="a weights file for --model ARCHITECTURE: an official PSMNet or RAFT-Stereo release "
                              "(e.g. raftstereo-middlebury.pth, raftstereo-realtime.pth) or a mipstereo checkpoint")
     parser.add_argument("--prior-file", type=Path, default=None,
-                        help="hyperparameters from `mipstereo fit-prior` (override the model's)")
+                        help="hyperparameters from 'mipstereo fit-prior' (override the model's)")
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1, ... (default: cuda if available)")
     parser.add_argument("--batch-size", type=positive_int, default=batch_size,
                         help=f"frames per network batch (default: {batch_size_help})")

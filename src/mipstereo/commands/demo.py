@@ -27,11 +27,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("mipstereo-demo"),
                         help="where results, figures and the video go (default: ./mipstereo-demo)")
     parser.add_argument("--model", default=default.model, help=f"model to run (default: {default.model})")
-    parser.add_argument("--frames", type=int, default=default.frames, help="frames per sequence")
+    parser.add_argument("--frames", type=int, default=default.frames, help="frames per sequence (default: %(default)s)")
     parser.add_argument("--size", type=size_argument, default=default.size, metavar="HxW",
-                        help="rendered image size (default: %(default)s, a size the bundled model was trained at)")
-    parser.add_argument("--seed", type=_test_seed, default=default.seed, help="test seed (0-999; training uses >= 1e6)")
-    parser.add_argument("--quick", action="store_true", help="6 frames per sequence: a smoke test")
+                        help=f"rendered image size (default: {default.size[0]}x{default.size[1]}, a size the bundled "
+                             "model was trained at)")
+    parser.add_argument("--seed", type=_test_seed, default=default.seed, help="test seed (0-999; training uses >= 1e6) (default: %(default)s)")
+    parser.add_argument("--quick", action="store_true", help="6 frames per sequence instead of --frames: a smoke test")
     parser.add_argument("--force", action="store_true", help="replace a non-empty --out that is not an earlier demo's")
 
 

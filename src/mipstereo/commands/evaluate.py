@@ -24,7 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--priors", default="none,time,gyro,time*gyro,pose,output-gp,output-ema,sgbm",
                         help="comma-separated priors and baselines (default: Table 1 plus the baselines)")
     parser.add_argument("--mode", default="smoother",
-                        help="smoother, filter, fixed-lag, dense; comma-separated for several (e.g. smoother,filter)")
+                        help="smoother, filter, fixed-lag, dense; comma-separated for several (e.g. smoother,filter) "
+                             "(default: %(default)s)")
     parser.add_argument("--out", type=Path, default=None,
                         help="a new or empty folder for results.json, results.csv, failures.json, figures")
     parser.add_argument("--kitti-depth", default=None, metavar="DIR",

@@ -16,7 +16,7 @@ import sys
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", required=True,
                         help="a TOML training config, e.g. configs/dispnetc-small-synthetic.toml")
-    parser.add_argument("--out", default=None, help="run folder (default: the config's `out`)")
+    parser.add_argument("--out", default=None, help="run folder (default: the config's 'out')")
     parser.add_argument("--resume", action="store_true",
                         help="continue from the newest loadable checkpoint in the run folder")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
