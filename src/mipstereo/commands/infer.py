@@ -23,8 +23,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("source", metavar="SEQ", help=SEQ_HELP)
     add_model_arguments(parser, batch_size=None, batch_size_help="4 / --workers")
     parser.add_argument("--prior", default="gyro",
-                        help="none, time, gyro, time*gyro, pose, pose-full (default: %(default)s; a single pair runs "
-                             "with none)")
+                        help="none, time, gyro, time*gyro, pose, pose-full; a single stereo pair runs with none "
+                             "(default: %(default)s)")
     parser.add_argument("--mode", default="filter", choices=["filter", "smoother", "fixed-lag", "dense"],
                         help="filter is causal and streams (default: %(default)s)")
     parser.add_argument("--lag", type=int, default=None, help="look-ahead frames for --mode fixed-lag (required there)")
