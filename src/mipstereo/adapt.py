@@ -406,8 +406,16 @@ def adapt_online(model: nn.Module, sequences: list[Sequence], config: AdaptConfi
         metadata = _metadata(model, config, sequences, base_name, log, time.perf_counter() - start, command,
                              _Targets({}, {}))
         metadata["adapt"]["online_steps_per_frame"] = steps_per_frame
+        # only the settings a causal pass uses: its steps are frames x steps_per_frame, on whole frames in order
+        metadata["adapt"]["config"] = {k: v for k, v in metadata["adapt"]["config"].items()
+                                       if k not in _UNUSED_ONLINE}
         _write_result(Path(out), model, dict(getattr(model, "priors", {}) if priors is None else priors), metadata)
     return results
+
+
+# AdaptConfig fields adapt_online ignores (it takes steps_per_frame steps on each whole frame, in order,
+# without a temporal target or checkpoints), left off its card and metadata.
+_UNUSED_ONLINE = ("steps", "pairs_per_step", "crop", "temporal_weight", "target_every", "checkpoint_every", "seed")
 
 
 def _write_result(out: Path, model: nn.Module, priors: dict, metadata: dict) -> None:

@@ -595,7 +595,8 @@ def _bar_figure(aggregated: list[dict], condition: str, path: Path) -> Path:
     network = [a["epe_ci95"][1] if a["epe_ci95"] else a["epe"] for a in mine if a["prior"] != "sgbm"]
     clip = 1.3 * max(network) if network else None  # SGBM's bar may exceed it: cut and labelled
     n = mine[0]["n_sequences"] if mine else 0
-    return viz.plot_bars(values, path, xlabel="EPE (px), mean over sequences, 95 % t-interval",
+    xlabel = "EPE (px), mean over sequences, 95 % t-interval" if n >= 2 else "EPE (px), one sequence: no interval"
+    return viz.plot_bars(values, path, xlabel=xlabel,
                          title=f"{condition}: {n} sequence{'s' if n != 1 else ''}", clip_at=clip)
 
 

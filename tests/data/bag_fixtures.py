@@ -36,6 +36,7 @@ class BagSpec:
     raw: tuple | None = None  # ((K, D, R, P) left, (K, D, R, P) right) for CameraInfo of raw images
     imu_from_camera: np.ndarray | None = None  # R [3, 3]: write the IMU in a rotated frame, with /tf_static
     step_padding: int = 0  # extra bytes per image row
+    imu_frame: str = "imu_link"  # header.frame_id of the Imu messages
     imu_recorded: dict[int, tuple[float, float, float]] | None = None  # sample index -> angular velocity as written
 
 
@@ -147,7 +148,7 @@ def write_bag(path: Path, seq, spec: BagSpec, images: tuple[np.ndarray, np.ndarr
             omega = (spec.imu_recorded or {}).get(k, omega)
             stamp = T0_NS + int(round(t * 1e9))
             msg = ts.types["sensor_msgs/msg/Imu"](
-                header=_header(ts, kind, stamp, "imu_link"), orientation=quat, orientation_covariance=np.zeros(9),
+                header=_header(ts, kind, stamp, spec.imu_frame), orientation=quat, orientation_covariance=np.zeros(9),
                 angular_velocity=vector(x=float(omega[0]), y=float(omega[1]), z=float(omega[2])),
                 angular_velocity_covariance=np.zeros(9), linear_acceleration=vector(x=0.0, y=0.0, z=9.81),
                 linear_acceleration_covariance=np.zeros(9))

@@ -210,3 +210,40 @@ def test_demo_help_gives_its_defaults(capsys):
     for shown in (f"default: {default.frames}", f"default: {default.size[0]}x{default.size[1]}",
                   f"default: {default.seed}", f"default: {default.model}"):
         assert shown in text, (shown, text)
+
+
+# ------------------------------------------------------------------ 8: what adapt --online, bags and figures say
+
+
+def test_adapt_online_card_lists_no_unused_steps(checkpoint, tmp_path, capsys):
+    out = tmp_path / "online.pt"
+    assert main(["adapt", SEQ, "--online", "--model", str(checkpoint), "--device", "cpu", "--out", str(out)]) == 0
+    card = out.with_suffix(".md").read_text()
+    assert "- steps = " not in card and "checkpoint_every" not in card  # --steps is unused with --online
+    assert "online (one causal pass, 1 step(s) per frame), steps: 4" in card  # 4 frames x 1 step
+    assert "steps" not in models.load(out).metadata["adapt"]["config"]
+
+
+def test_a_bag_whose_imu_is_in_the_camera_frame_names_no_tf_static(tmp_path, capsys):
+    seq = synthetic.render("handheld", 4, size=(32, 64), seed=3)
+    bag = write_bag(tmp_path / "walk", seq, BagSpec(imu_frame="cam_left"))  # no /tf_static in it
+    assert main(["convert", str(bag), "--out", str(tmp_path / "seq")]) == 0
+    said = [line for line in capsys.readouterr().err.splitlines() if "gyro rotated" in line]
+    assert len(said) == 1 and "/tf_static" not in said[0] and "identity" in said[0], said
+
+
+def test_bench_bar_figure_of_one_sequence_claims_no_interval(checkpoint, tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    from mipstereo import bench, viz
+
+    small = replace(bench.V1, conditions=bench.V1.conditions[:1], priors=("none", "time"), modes=("smoother",),
+                    fusions=({},), baselines=())
+    monkeypatch.setitem(bench.SUITES, "v1", small)
+    labels, real_plot_bars = [], viz.plot_bars
+    monkeypatch.setattr(viz, "plot_bars", lambda *a, **k: labels.append(k["xlabel"]) or real_plot_bars(*a, **k))
+    out = tmp_path / "b"
+    assert main(["bench", "--quick", "--model", str(checkpoint), "--device", "cpu", "--size", "32x64",
+                 "--frames", "4", "--out", str(out)]) == 0
+    assert labels == ["EPE (px), one sequence: no interval"]  # --quick: one sequence per condition
+    assert (out / "figures" / "clean_epe_bars.png").is_file()

@@ -475,6 +475,8 @@ def _gyro(imu_rows: list[tuple[int, float, float, float]], imu_frame: str, topic
         R, used = np.asarray(imu_to_camera, dtype=np.float64), "the extrinsic given (imu_to_camera)"
     elif geometry.imu_to_camera is not None:
         R, used = geometry.imu_to_camera, f"T_BS of {geometry.source.split(' ')[0]}"
+    elif imu_frame.lstrip("/") == camera_frame.lstrip("/"):  # not a /tf_static transform: none is needed
+        R, used = np.eye(3), f"identity: the IMU messages are in the camera's frame {camera_frame!r}"
     elif (R_tf := _tf_rotation(tf_messages, imu_frame, camera_frame)) is not None:
         R, used = R_tf, f"/tf_static {imu_frame!r} -> {camera_frame!r}"
     else:
