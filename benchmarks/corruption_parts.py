@@ -19,6 +19,7 @@ import torch
 
 from checkout_rows import machine_line
 from mipstereo import metrics, models
+from mipstereo.commands.common import positive_int
 from mipstereo.data import synthetic
 from mipstereo.fusion import SequenceEstimator
 from mipstereo.sources import parse_size
@@ -47,7 +48,7 @@ def main() -> None:
     parser.add_argument("--seeds", default="101,102", help="held-out test seeds (0-999)")
     parser.add_argument("--frames", type=int, default=8)
     parser.add_argument("--size", default="128x256")
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=positive_int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     names = args.models.split(",")

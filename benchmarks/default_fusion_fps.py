@@ -26,6 +26,7 @@ import torch
 
 from checkout_rows import header, row
 from mipstereo import models
+from mipstereo.commands.common import positive_int
 from mipstereo.data import synthetic
 from mipstereo.fusion import DEFAULT_FUSION, SequenceEstimator
 from mipstereo.fusion.workers import default_batch_size, default_workers
@@ -51,7 +52,7 @@ def main() -> None:
     parser.add_argument("--size", default="256x512", help="HxW of the rendered sequence")
     parser.add_argument("--frames", type=int, default=30)
     parser.add_argument("--repeats", type=int, default=3, help="interleaved runs; the best of each is reported")
-    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--threads", type=positive_int, default=torch.get_num_threads())
     parser.add_argument("--workers", type=int, default=None, help="network workers (default: as mipstereo infer)")
     parser.add_argument("--batch-size", type=int, default=None, help="frames per batch (default: 4 / workers)")
     parser.add_argument("--header", action="store_true", help="print the machine and the table header first")

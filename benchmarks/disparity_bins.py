@@ -17,6 +17,7 @@ import torch
 
 from checkout_rows import machine_line
 from mipstereo import models
+from mipstereo.commands.common import positive_int
 from mipstereo.data import synthetic
 from mipstereo.fusion import SequenceEstimator
 from mipstereo.sources import parse_size
@@ -36,7 +37,7 @@ def main() -> None:
     parser.add_argument("--size", default="128x256")
     parser.add_argument("--frames", type=int, default=8)
     parser.add_argument("--bins", default="0,3,6,9,12,24,48,96,192", help="bin edges, px")
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=positive_int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     edges = [float(e) for e in args.bins.split(",")]

@@ -157,6 +157,17 @@ def _available_bytes() -> int | None:
         return None
 
 
+def _threads(text: str) -> int:
+    """argparse type of --threads: an integer >= 0 (0: torch's default)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return value
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu")
@@ -167,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3, help="smoother/streaming: best of this many runs")
     parser.add_argument("--dense-repeats", type=int, default=1, help="dense: best of this many runs")
     parser.add_argument("--stream-frames", type=int, default=200)
-    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    parser.add_argument("--threads", type=_threads, default=0, help="torch threads (0: torch's default)")
     parser.add_argument("--worker", choices=["smoother", "dense"], help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.threads:

@@ -21,6 +21,7 @@ import torch
 
 from checkout_rows import header, row
 from mipstereo import models
+from mipstereo.commands.common import positive_int
 from mipstereo.sources import parse_size
 
 
@@ -41,7 +42,7 @@ def main() -> None:
     parser.add_argument("--size", default="256x512", help="HxW of the pairs")
     parser.add_argument("--batch-size", type=int, default=4, help="pairs per step (the recipes' stage 1: 4)")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--threads", type=positive_int, default=torch.get_num_threads())
     parser.add_argument("--header", action="store_true", help="print the machine and the table header first")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)

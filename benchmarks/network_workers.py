@@ -31,6 +31,7 @@ import torch
 from checkout_rows import header, row
 from default_fusion_fps import matmul_gflops
 from mipstereo import models
+from mipstereo.commands.common import positive_int
 from mipstereo.data import synthetic
 from mipstereo.data.sequence import Sequence
 from mipstereo.fusion import DEFAULT_FUSION, SequenceEstimator, StreamingEstimator
@@ -59,7 +60,7 @@ def main() -> None:
     parser.add_argument("--configs", default="1x4,2x1,2x2,2x4", type=parse_configs,
                         help="WORKERSxBATCH, comma-separated; the first is the reference (default: %(default)s)")
     parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds (default: %(default)s)")
-    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--threads", type=positive_int, default=torch.get_num_threads())
     parser.add_argument("--camera-hz", type=float, default=30.0, help="the paced camera's rate (default: %(default)s)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)

@@ -21,6 +21,7 @@ import torch
 
 from mipstereo import metrics, models
 from mipstereo.adapt import AdaptConfig, adapt_online
+from mipstereo.commands.common import positive_int
 from mipstereo.data import synthetic
 from mipstereo.fusion import SequenceEstimator
 from mipstereo.sources import parse_size
@@ -40,7 +41,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=30)
     parser.add_argument("--size", default="256x512")
     parser.add_argument("--steps-per-frame", default="1,2")
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=positive_int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     seq = synthetic.render(args.preset, args.frames, size=parse_size(args.size), seed=args.seed)

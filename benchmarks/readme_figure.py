@@ -24,6 +24,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from mipstereo import bench, metrics, models, viz
+from mipstereo.commands.common import positive_int
 from mipstereo.fusion import DEFAULT_FUSION, SequenceEstimator
 from mipstereo.infer import InferConfig
 from mipstereo.provenance import git_commit
@@ -50,7 +51,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=5, help="held-out test seed (0-999)")
     parser.add_argument("--frames", type=int, default=24, help="frames (< 30: no near occluder)")
     parser.add_argument("--size", type=parse_size, default=(256, 512), help="HxW, a trained size of the model")
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=positive_int, default=2)
     parser.add_argument("--dpi", type=int, default=72)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)

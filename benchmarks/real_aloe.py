@@ -47,6 +47,7 @@ import torch
 from mipstereo import metrics, models, viz
 from mipstereo.adapt import AdaptConfig, adapt
 from mipstereo.baselines import sgbm as run_sgbm
+from mipstereo.commands.common import positive_int
 from mipstereo.data import middlebury
 from mipstereo.data.sequence import Calibration, Sequence
 from mipstereo.fusion import SequenceEstimator
@@ -114,7 +115,7 @@ def main() -> None:
     parser.add_argument("--scales", default="0.25,0.5")
     parser.add_argument("--steps", type=int, default=AdaptConfig().steps)
     parser.add_argument("--lr", type=float, default=AdaptConfig().lr)
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=positive_int, default=1)
     parser.add_argument("--figure", type=Path, help="also write a PNG of the disparities and error maps")
     parser.add_argument("--dy", default="", help="also score the model with the right view shifted down by "
                         "each of these px, e.g. -1,-0.5,0,0.5,1")

@@ -23,6 +23,7 @@ import torch
 
 from checkout_rows import machine_line
 from mipstereo import metrics, models
+from mipstereo.commands.common import positive_int
 from mipstereo.data import synthetic
 from mipstereo.fusion import DEFAULT_FUSION, SequenceEstimator
 from mipstereo.models import StereoNet, weights_of
@@ -64,7 +65,7 @@ def main() -> None:
     parser.add_argument("--size", default="256x512", help="HxW of the rendered sequence")
     parser.add_argument("--frames", type=int, default=30)
     parser.add_argument("--rounds", type=int, default=4)
-    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--threads", type=positive_int, default=torch.get_num_threads())
     parser.add_argument("--accuracy", action="store_true", help="also D1-all of each depth before any fine-tune")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)

@@ -17,6 +17,7 @@ import torch.nn.functional as F
 
 from checkout_rows import machine_line
 from mipstereo import models
+from mipstereo.commands.common import positive_int
 from mipstereo.models.stereonet import fine_cost_volume, group_cosine_cost_volume, soft_argmin
 from mipstereo.sources import parse_size
 
@@ -36,7 +37,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default="stereonet-flying-noise")
     parser.add_argument("--size", default="256x512", help="HxW, multiples of 8")
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=positive_int, default=1)
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)

@@ -247,3 +247,34 @@ def test_bench_bar_figure_of_one_sequence_claims_no_interval(checkpoint, tmp_pat
                  "--frames", "4", "--out", str(out)]) == 0
     assert labels == ["EPE (px), one sequence: no interval"]  # --quick: one sequence per condition
     assert (out / "figures" / "clean_epe_bars.png").is_file()
+
+
+# ------------------------------------------------------------------ 9: a YAML error in one line
+
+
+def test_a_calib_yaml_that_does_not_parse_is_one_line_naming_file_and_line(tmp_path, capsys):
+    from mipstereo.data import folder
+
+    seq = folder.save(synthetic.render("handheld", 4, size=(32, 64), seed=3), tmp_path / "seq")
+    calib = seq / "calib.yaml"
+    lines = calib.read_text().splitlines()
+    lines[2] = lines[2] + ": : ["  # line 3 broken, as a hand edit might
+    calib.write_text("\n".join(lines) + "\n")
+    before = calib.read_bytes()
+    out = tmp_path / "copy"
+    assert main(["convert", str(seq), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err  # PyYAML's own message ran to five lines
+    assert err[0].startswith(f"mipstereo convert: error: {calib}: not valid YAML at line 3, column "), err
+    assert calib.read_bytes() == before and not out.exists()
+
+
+def test_a_sensor_yaml_that_does_not_parse_is_one_line_naming_file_and_line(tmp_path):
+    from mipstereo.data import euroc
+
+    path = tmp_path / "sensor.yaml"
+    path.write_text("%YAML:1.0\nsensor_type: camera\nrate_hz: [20\nresolution: [752, 480]\n")
+    with pytest.raises(ValueError) as info:
+        euroc.read_sensor_yaml(path)
+    message = str(info.value)
+    assert "\n" not in message and message.startswith(f"{path}: not valid YAML at line ")

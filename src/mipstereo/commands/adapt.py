@@ -48,7 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--online", action="store_true",
                         help="adapt while inferring (MADNet-style): one pass over each sequence in order, "
                              "--steps-per-frame steps on each incoming frame; --steps is then unused")
-    parser.add_argument("--steps-per-frame", type=positive_int, default=1, help="Adam steps per frame with --online (default %(default)s)")
+    parser.add_argument("--steps-per-frame", type=positive_int, default=1,
+                        help="Adam steps per frame with --online (default %(default)s)")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run writing --out")
     parser.add_argument("--force", action="store_true",
                         help="replace an existing --out; discard the checkpoints of an interrupted run (OUT.adapt/) "

@@ -31,8 +31,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--size", type=size_argument, default=default.size, metavar="HxW",
                         help=f"rendered image size (default: {default.size[0]}x{default.size[1]}, a size the bundled "
                              "model was trained at)")
-    parser.add_argument("--seed", type=_test_seed, default=default.seed, help="test seed (0-999; training uses >= 1e6) (default: %(default)s)")
-    parser.add_argument("--quick", action="store_true", help="6 frames per sequence instead of --frames: a smoke test")
+    parser.add_argument("--seed", type=_test_seed, default=default.seed,
+                        help="test seed (0-999; training uses >= 1e6) (default: %(default)s)")
+    parser.add_argument("--quick", action="store_true",
+                        help="6 frames per sequence instead of --frames: a smoke test")
     parser.add_argument("--force", action="store_true", help="replace a non-empty --out that is not an earlier demo's")
 
 

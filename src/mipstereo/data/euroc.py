@@ -96,7 +96,9 @@ def read_sensor_yaml(path: Path) -> dict[str, Any]:
     try:
         data = yaml.load("\n".join(lines), Loader=_SensorYamlLoader)  # a SafeLoader subclass
     except yaml.YAMLError as exc:
-        raise ValueError(f"{path}: not valid YAML: {exc}") from None
+        from mipstereo.data.yaml_errors import yaml_error_line
+
+        raise ValueError(yaml_error_line(path, exc)) from None
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a mapping of sensor fields, got {type(data).__name__}")
     return data

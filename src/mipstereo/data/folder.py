@@ -165,7 +165,9 @@ def _read_calib(file: Path) -> Calibration:
     try:
         data = yaml.safe_load(file.read_text())
     except yaml.YAMLError as error:
-        raise ValueError(f"{file}: not valid YAML ({error})") from error
+        from mipstereo.data.yaml_errors import yaml_error_line
+
+        raise ValueError(yaml_error_line(file, error)) from None
     if not isinstance(data, dict):
         raise ValueError(f"{file}: expected a mapping with keys {', '.join(CALIBRATION_KEYS)}")
     missing = [key for key in CALIBRATION_KEYS if key not in data]
