@@ -278,3 +278,13 @@ def test_a_sensor_yaml_that_does_not_parse_is_one_line_naming_file_and_line(tmp_
         euroc.read_sensor_yaml(path)
     message = str(info.value)
     assert "\n" not in message and message.startswith(f"{path}: not valid YAML at line ")
+
+
+def test_a_ros2_metadata_yaml_that_does_not_parse_is_one_line_naming_its_line(tmp_path, capsys):
+    bag = write_bag(tmp_path / "walk", synthetic.render("handheld", 3, size=(32, 64), seed=3), BagSpec())
+    metadata = bag / "metadata.yaml"
+    lines = metadata.read_text().splitlines()
+    lines[2] += ": : ["
+    metadata.write_text("\n".join(lines) + "\n")
+    line = fails(capsys, ["bag-info", str(bag)], str(bag), "metadata.yaml: not valid YAML at line 3, column")
+    assert "^" not in line and "<unicode string>" not in line

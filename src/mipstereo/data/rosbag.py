@@ -112,6 +112,14 @@ def _open_reader(path: Path) -> Any:
 
 
 def _one_line(error: BaseException) -> str:
+    cause, seen = error.__cause__ or error.__context__, 0
+    while cause is not None and getattr(cause, "problem_mark", None) is None and seen < 8:
+        cause, seen = cause.__cause__ or cause.__context__, seen + 1
+    if cause is not None and getattr(cause, "problem_mark", None) is not None:
+        # rosbags quotes the YAML parser's message of metadata.yaml, caret drawing and all
+        from mipstereo.data.yaml_errors import yaml_error_line
+
+        return yaml_error_line("metadata.yaml", cause)
     text = " ".join(str(error).split()) or type(error).__name__
     return text if len(text) < 300 else text[:297] + "..."
 
