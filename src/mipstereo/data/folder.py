@@ -165,7 +165,9 @@ def _read_calib(file: Path) -> Calibration:
     try:
         data = yaml.safe_load(file.read_text())
     except yaml.YAMLError as error:
-        raise ValueError(f"{file}: not valid YAML ({error})") from error
+        from mipstereo.data.yaml_errors import yaml_error_line
+
+        raise ValueError(yaml_error_line(file, error)) from None
     if not isinstance(data, dict):
         raise ValueError(f"{file}: expected a mapping with keys {', '.join(CALIBRATION_KEYS)}")
     missing = [key for key in CALIBRATION_KEYS if key not in data]
@@ -550,8 +552,9 @@ def _rgb_to_bgr(image: np.ndarray, size: tuple[int, int], what: str) -> np.ndarr
 
 
 def _write_png(file: Path, image: np.ndarray) -> None:
-    if not cv2.imwrite(str(file), image):
-        raise OSError(f"could not write {file}")
+    from mipstereo.atomic import write_image
+
+    write_image(file, image)  # cv2.imwrite would only return False on a full disk
 
 
 def _write_numeric_csv(file: Path, header: tuple[str, ...], data: np.ndarray) -> None:

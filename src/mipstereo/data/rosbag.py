@@ -112,6 +112,14 @@ def _open_reader(path: Path) -> Any:
 
 
 def _one_line(error: BaseException) -> str:
+    cause, seen = error.__cause__ or error.__context__, 0
+    while cause is not None and getattr(cause, "problem_mark", None) is None and seen < 8:
+        cause, seen = cause.__cause__ or cause.__context__, seen + 1
+    if cause is not None and getattr(cause, "problem_mark", None) is not None:
+        # rosbags quotes the YAML parser's message of metadata.yaml, caret drawing and all
+        from mipstereo.data.yaml_errors import yaml_error_line
+
+        return yaml_error_line("metadata.yaml", cause)
     text = " ".join(str(error).split()) or type(error).__name__
     return text if len(text) < 300 else text[:297] + "..."
 
@@ -463,10 +471,20 @@ def _gyro(imu_rows: list[tuple[int, float, float, float]], imu_frame: str, topic
     stamps, omega = stamps[order], omega[order]
     keep = np.r_[True, np.diff(stamps) > 0]
     stamps, omega = stamps[keep], omega[keep]
+    bad = np.flatnonzero(~np.all(np.isfinite(omega), axis=1))
+    if bad.size:  # named here, with the values as recorded: after the rotation below a NaN spreads to all axes
+        k = int(bad[0])
+        stamp = int(stamps[k])
+        more = f" ({bad.size - 1} more such samples)" if bad.size > 1 else ""
+        raise ValueError(f"{topic}: the IMU sample stamped {stamp // 10**9}.{stamp % 10**9:09d} s has angular "
+                         f"velocity {omega[k].tolist()}{more}; expected finite rad/s (or read the bag without its IMU: "
+                         "'BAG?imu=none' and --prior time)")
     if imu_to_camera is not None:
         R, used = np.asarray(imu_to_camera, dtype=np.float64), "the extrinsic given (imu_to_camera)"
     elif geometry.imu_to_camera is not None:
         R, used = geometry.imu_to_camera, f"T_BS of {geometry.source.split(' ')[0]}"
+    elif imu_frame.lstrip("/") == camera_frame.lstrip("/"):  # not a /tf_static transform: none is needed
+        R, used = np.eye(3), f"identity: the IMU messages are in the camera's frame {camera_frame!r}"
     elif (R_tf := _tf_rotation(tf_messages, imu_frame, camera_frame)) is not None:
         R, used = R_tf, f"/tf_static {imu_frame!r} -> {camera_frame!r}"
     else:
@@ -595,7 +613,8 @@ def _load(path: Path, reader: Any, given: BagTopics, no_imu: bool, calib: Path |
     if topics.imu is not None:
         if not kept[topics.imu]:
             raise ValueError(f"{path}: IMU topic {topics.imu} has no readable message")
-        imu_ns, omega, used = _gyro(imu_rows, str(kept[topics.imu][0].header.frame_id), topics.imu, geometry,
+        imu_ns, omega, used = _gyro(imu_rows, str(kept[topics.imu][0].header.frame_id), f"{path}: {topics.imu}",
+                                    geometry,
                                     str(first_left.header.frame_id), kept["/tf_static"], imu_to_camera)
         t_imu = (imu_ns - t0) / 1e9
         check_stream_covers(t_imu, times, f"{path}: {topics.imu}", what="IMU stamps")
