@@ -57,7 +57,8 @@ def toml_config(out: Path, data: Path, validation: Path | None = None, **section
         "data": {"source": "folders", "folders": [str(data)], "crop_size": list(SIZE)},
         "stage1": {"steps": 2, "batch_size": 2, "warmup_steps": 1, "lr": 1e-3},
         "stage2": {"steps": 5, "batch_size": 2, "warmup_steps": 1, "max_gap": 3,
-                   "priors": ["none", "time", "gyro", "time*gyro", "pose"], "gp_lr": 0.05},
+                   "priors": ["none", "time", "gyro", "time*gyro", "pose"], "gp_lr": 0.05,
+                   "levels": ["latent"], "compensate": "none", "noise": "fixed"},  # the paper's fusion
         "validation": {"every": 4, "frames": 4, "sequences": 1 if validation else 0,
                        "folders": [str(validation)] if validation else []},
     }
