@@ -449,7 +449,7 @@ def test_fusion_in_training_is_the_gp_posterior_mean(levels):
     prior = gp.GPPrior(gp.Matern32(0.7, 0.3), 0.2).double()
     skip_prior = gp.GPPrior(gp.Matern32(1.3, 0.5), 0.1).double()
     module = TrainingModule(_TwoLevels(), {"time": FusionParameters({"latent": prior, "skip": skip_prior})}, "l1",
-                            FusionConfig(levels))
+                            FusionConfig(levels, noise="fixed"))  # the GP of eq. gp-regression: one noise
     y = torch.randn(2 * 3, 4, 1, 1, dtype=torch.float64)
     skip = torch.randn(2 * 3, 2, 2, 2, dtype=torch.float64)
     inputs = [np.array([0.0, 0.1, 0.4]), np.array([0.0, 0.25, 0.3])]
