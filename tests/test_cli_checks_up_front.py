@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from cli_testing import fails
 from mipstereo import models
 from mipstereo.cli import main
 
@@ -36,15 +37,6 @@ def parse_error(capsys, argv: list[str], *expected: str) -> None:
         assert text in line, (text, err)
 
 
-def fails(capsys, argv: list[str], *expected: str) -> str:
-    assert main(argv) == 2
-    err = capsys.readouterr().err
-    assert "Traceback" not in err
-    lines = [line for line in err.splitlines() if "error:" in line]
-    assert len(lines) == 1, err
-    for text in expected:
-        assert text in lines[0], (text, lines[0])
-    return lines[0]
 
 
 @pytest.mark.parametrize("command", [["bench", "--quick"], ["evaluate", SEQ], ["infer", SEQ]])

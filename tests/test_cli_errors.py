@@ -17,6 +17,7 @@ import pytest
 import torch
 from matplotlib import colormaps
 
+from cli_testing import fails
 from mipstereo import models
 from mipstereo.cli import main
 from mipstereo.data import folder, synthetic
@@ -42,17 +43,6 @@ def seq_copy(tiny, tmp_path):
     return Path(shutil.copytree(tiny[1], tmp_path / "seq"))
 
 
-def fails(capsys, argv: list[str], *expected: str) -> str:
-    """Run the CLI, expect exit 2 and one error line holding every ``expected`` text, no traceback."""
-    assert main(argv) == 2
-    err = capsys.readouterr().err
-    assert "Traceback" not in err
-    lines = [line for line in err.splitlines() if "error:" in line]
-    assert len(lines) == 1, err
-    assert lines[0].startswith(f"mipstereo {argv[0]}: error: "), err  # its own line, not the progress bar's
-    for text in expected:
-        assert text in lines[0], (text, lines[0])
-    return lines[0]
 
 
 def evaluate_reports(capsys, argv: list[str], *expected: str) -> None:

@@ -13,6 +13,7 @@ import torch
 from bag_fixtures import T0_NS, BagSpec, write_bag
 from scipy.spatial.transform import Rotation
 
+from cli_testing import fails
 from mipstereo import models
 from mipstereo.cli import main
 from mipstereo.data import synthetic
@@ -29,17 +30,6 @@ def checkpoint(tmp_path_factory):
                                   models.build("dispnetc", width=0.0625, max_displacement=8))
 
 
-def fails(capsys, argv: list[str], *expected: str) -> str:
-    """Exit 2, one error line of the command holding every ``expected`` text, no traceback."""
-    assert main(argv) == 2
-    err = capsys.readouterr().err
-    assert "Traceback" not in err
-    lines = [line for line in err.splitlines() if "error:" in line]
-    assert len(lines) == 1, err
-    assert lines[0].startswith(f"mipstereo {argv[0]}: error: "), err
-    for text in expected:
-        assert text in lines[0], (text, lines[0])
-    return lines[0]
 
 
 def full_disk_under(monkeypatch, folder: Path) -> None:

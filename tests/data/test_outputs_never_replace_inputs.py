@@ -16,6 +16,7 @@ import torch
 from bag_fixtures import BagSpec, write_bag
 from fake_trees import kitti_timestamp, make_euroc, make_kitti_drive
 
+from cli_testing import fails
 from mipstereo import models
 from mipstereo.cli import main
 from mipstereo.data import folder, synthetic
@@ -39,17 +40,6 @@ def infer_args(tiny, seq, out, *extra: str) -> list[str]:
             "--no-previews", "--out", str(out), *extra]
 
 
-def fails(capsys, argv: list[str], *expected: str) -> str:
-    """Exit 2, one error line holding every ``expected`` text, no traceback."""
-    assert main(argv) == 2
-    err = capsys.readouterr().err
-    assert "Traceback" not in err
-    lines = [line for line in err.splitlines() if "error:" in line]
-    assert len(lines) == 1, err
-    assert lines[0].startswith(f"mipstereo {argv[0]}: error: "), err
-    for text in expected:
-        assert text in lines[0], (text, lines[0])
-    return lines[0]
 
 
 def digest(path: Path) -> dict[str, str]:
