@@ -17,7 +17,8 @@ import torch
 
 from mipstereo import gp
 from mipstereo.fusion import engine
-from mipstereo.fusion.engine import FusionConfig, fuse_offline
+from mipstereo.fusion.config import FusionConfig
+from mipstereo.fusion.engine import fuse_offline
 
 MAGNITUDE, LENGTHSCALE, NOISE = 1.7, 0.8, 0.25
 N = 10

@@ -48,20 +48,9 @@ from torch import Tensor, nn
 
 from mipstereo import gp
 from mipstereo.fusion.compensation import LevelWarps, warp
-from mipstereo.fusion.config import (
-    COMPENSATIONS,
-    DEFAULT_FUSION,
-    MODES,
-    NOISE_MODELS,
-    PAPER_FUSION,
-    Compensation,
-    FusionConfig,
-    Mode,
-    Noise,
-)
+from mipstereo.fusion.config import Mode, Noise
 
-__all__ = ["MODES", "COMPENSATIONS", "NOISE_MODELS", "DEFAULT_FUSION", "PAPER_FUSION", "FusionConfig", "Mode", "Noise",
-           "Compensation", "LevelPosterior", "LevelWarps", "NoiseHead", "CausalStepper", "fuse_offline", "fuse_dense"]
+__all__ = ["LevelPosterior", "LevelWarps", "NoiseHead", "CausalStepper", "fuse_offline", "fuse_dense"]
 
 # A frame whose standardized innovation exceeds this many times the median of the earlier frames'
 # has its noise inflated by the excess (faulty frames measured 10-38x the median; clean ones < 2x).

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mipstereo.fusion.engine import FusionConfig
+from mipstereo.fusion.config import FusionConfig
 
 __all__ = ["FusionResult", "StreamedFrame"]
 
