@@ -24,7 +24,18 @@ from mipstereo.models.protocol import (
 )
 from mipstereo.models.psmnet import PSMNET_MULTISCALE_WEIGHTS, PSMNet, concat_cost_volume
 from mipstereo.models.raft_stereo import RAFTStereo
-from mipstereo.models.registry import available_models, build, load, load_checkpoint
+from mipstereo.models.registry import (
+    ARCHITECTURES,
+    ArchitectureOptions,
+    ModelEntry,
+    available_models,
+    build,
+    load,
+    load_checkpoint,
+    model_entry,
+    register_model,
+    trainable_architectures,
+)
 from mipstereo.models.stereonet import (
     STEREONET_MULTISCALE_WEIGHTS,
     DisparityConv,
@@ -44,13 +55,16 @@ from mipstereo.models.weights import (
 )
 
 __all__ = [
+    "ARCHITECTURES",
     "BUNDLED_WEIGHTS",
     "DEFAULT_MODEL",
     "DISPNETC_MULTISCALE_WEIGHTS",
     "PSMNET_MULTISCALE_WEIGHTS",
     "STEREONET_MULTISCALE_WEIGHTS",
+    "ArchitectureOptions",
     "BundledWeights",
     "CheckpointError",
+    "ModelEntry",
     "ModelWeights",
     "DispNetC",
     "DisparityConv",
@@ -71,10 +85,13 @@ __all__ = [
     "input_size_warning",
     "load",
     "load_checkpoint",
+    "model_entry",
     "pad_to_multiple",
     "read_checkpoint",
+    "register_model",
     "save_checkpoint",
     "soft_argmin",
+    "trainable_architectures",
     "trained_priors",
     "weights_of",
 ]

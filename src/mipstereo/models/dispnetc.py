@@ -50,12 +50,14 @@ pr6 (1/4 ... 1/64 resolution), all in pixels of the input resolution, with loss 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mipstereo.models.blocks import check_stereo_pair, imagenet_normalize, scale_channels
+from mipstereo.models.registry import ArchitectureOptions, register_model
 
 __all__ = ["DISPNETC_MULTISCALE_WEIGHTS", "DispNetC", "correlation1d"]
 
@@ -135,6 +137,26 @@ def _upsample_disparity(disparity: Tensor) -> Tensor:
     return 2.0 * F.interpolate(disparity, scale_factor=2, mode="bilinear", align_corners=False)
 
 
+@dataclass
+class DispNetCOptions(ArchitectureOptions):
+    """``[model]`` options of ``mipstereo train`` for ``name = "dispnetc"``."""
+
+    # channel multiplier; 0 = TRAINING_WIDTH: a quarter of the channels (2.8 M parameters) trains on a 2-core CPU
+    width: float = 0.0
+    max_displacement: int = 40  # correlation range at 1/4 res: 40 -> 160 px at full resolution (paper)
+    correlation_skip: bool = False  # the decoder also reads the correlation at 1/4 res (ours; off as the paper)
+
+    TRAINING_WIDTH = 0.25  # what width 0 builds (not a field: a constant of the recipe)
+
+    def check(self) -> None:
+        if self.width < 0:
+            raise ValueError(f"width must be > 0, or 0 for the architecture's default, got {self.width}")
+
+    def resolved(self) -> DispNetCOptions:
+        return DispNetCOptions(self.width or self.TRAINING_WIDTH, self.max_displacement, self.correlation_skip)
+
+
+@register_model("dispnetc", options=DispNetCOptions, loss="l1")  # L1: the DispNet paper's loss
 class DispNetC(nn.Module):
     """DispNetC with the fusable-network protocol (see :mod:`mipstereo.models.protocol`).
 

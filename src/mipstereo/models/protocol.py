@@ -27,18 +27,24 @@ an ``nn.Module`` that provides:
 Attributes:
 
 ``name: str``
-    the registry name (``"dispnetc"``, ``"psmnet"``, or your own).
+    the registry name (``"dispnetc"``, ``"psmnet"``, or your own; see
+    :func:`mipstereo.models.registry.register_model`).
 ``config: dict``
     the constructor keyword arguments, JSON-serialisable; ``type(model)(**model.config)``
     rebuilds the architecture, which is how checkpoints store it.
 ``size_multiple: int``
     H and W must be multiples of it; the caller pads (:func:`pad_to_multiple`,
-    :func:`crop_padding`).
-``multiscale_weights: tuple[float, ...]`` (optional)
-    loss weight of each ``multiscale=True`` output, same order; equal weights if absent.
-``fusion_levels: dict[str, int]`` (optional)
+    :func:`crop_padding`). Required: there is no default.
+``multiscale_weights: tuple[float, ...]`` (optional; default: weight 1 for every output)
+    loss weight of each ``multiscale=True`` output, same order (it may depend on the mode, as
+    RAFT-Stereo's one per training iteration); :func:`multiscale_weights_of` applies the default.
+``fusion_levels: dict[str, int | None]`` (optional; default: ``{"latent": None}``, the latent only)
     the tensors fusion may fuse, latent first and then keys of ``skips``, each with its stride in
-    input pixels (for motion compensation); absent = the latent only (see docs/fusion.md).
+    input pixels (for motion compensation; None: not spatial); see docs/fusion.md.
+    :func:`fusion_levels_of` applies the default.
+``maxdisp: int`` (optional; default: no limit)
+    the training loss ignores ground truth at or beyond it (a cost volume's range);
+    :func:`loss_max_disparity_of` applies the default.
 
 In eval mode the batch elements must not interact (no batch statistics), so that frames can be
 batched through the encoder and decoder. :func:`check_fusable` tests all of the above on random
@@ -75,7 +81,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Mapping
-from typing import Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import torch
 import torch.nn.functional as F
@@ -83,16 +89,26 @@ from torch import Tensor, nn
 
 from mipstereo.models.blocks import check_stereo_pair
 
-__all__ = ["FusableStereoNetwork", "check_fusable", "check_stereo_pair", "crop_padding", "pad_to_multiple"]
+__all__ = ["FusableStereoNetwork", "check_fusable", "check_stereo_pair", "crop_padding", "fusion_levels_of",
+           "loss_max_disparity_of", "multiscale_weights_of", "pad_to_multiple"]
 
 
 @runtime_checkable
 class FusableStereoNetwork(Protocol):
-    """Typing view of the protocol described in the module docstring."""
+    """Typing view of the protocol described in the module docstring.
+
+    ``isinstance`` checks the required members only; the optional attributes are declared for type
+    checkers, and read through :func:`fusion_levels_of`, :func:`multiscale_weights_of` and
+    :func:`loss_max_disparity_of`, which apply their documented defaults.
+    """
 
     name: str
     config: dict[str, Any]
-    size_multiple: int
+    size_multiple: int  # required, no default
+    if TYPE_CHECKING:  # optional: not part of the runtime isinstance check
+        fusion_levels: dict[str, int | None]  # default {"latent": None}: the latent only
+        multiscale_weights: tuple[float, ...]  # default: 1.0 for every multiscale output
+        maxdisp: int  # default: the loss keeps every ground-truth disparity
 
     def encode(self, left: Tensor, right: Tensor) -> tuple[Tensor, dict[str, Tensor]]: ...
 
@@ -101,6 +117,35 @@ class FusableStereoNetwork(Protocol):
     ) -> Tensor | list[Tensor]: ...
 
     def __call__(self, left: Tensor, right: Tensor) -> Tensor: ...
+
+
+def fusion_levels_of(model: nn.Module) -> dict[str, int | None]:
+    """``model.fusion_levels`` (level -> stride in input px, latent first), or ``{"latent": None}`` if absent."""
+    declared = getattr(model, "fusion_levels", None)
+    if not declared:
+        return {"latent": None}
+    return {str(name): (None if stride is None else int(stride)) for name, stride in dict(declared).items()}
+
+
+def multiscale_weights_of(model: nn.Module, outputs: int) -> tuple[float, ...]:
+    """Loss weights of ``model``'s ``outputs`` multiscale outputs: ``model.multiscale_weights``, or 1.0 each.
+
+    ValueError if the model declares a different number of weights (for its current mode).
+    """
+    weights = getattr(model, "multiscale_weights", None)
+    if weights is None:
+        return (1.0,) * outputs
+    weights = tuple(float(w) for w in weights)
+    if len(weights) != outputs:
+        raise ValueError(f"{getattr(model, 'name', type(model).__name__)}: {len(weights)} multiscale_weights "
+                         f"for {outputs} multiscale outputs")
+    return weights
+
+
+def loss_max_disparity_of(model: nn.Module) -> float | None:
+    """px: ground truth at or beyond it is left out of the training loss (``model.maxdisp``); None if absent."""
+    maxdisp = getattr(model, "maxdisp", None)
+    return None if maxdisp is None else float(maxdisp)
 
 
 def pad_to_multiple(x: Tensor, multiple: int) -> tuple[Tensor, tuple[int, int]]:

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -52,6 +53,7 @@ from mipstereo.models.blocks import (
     imagenet_normalize,
     scale_channels,
 )
+from mipstereo.models.registry import ArchitectureOptions, register_model
 
 __all__ = ["PSMNET_MULTISCALE_WEIGHTS", "PSMNet", "concat_cost_volume", "disparity_regression"]
 
@@ -233,6 +235,24 @@ def _classifier(channels: int) -> nn.Sequential:
     )
 
 
+@dataclass
+class PSMNetOptions(ArchitectureOptions):
+    """``[model]`` options of ``mipstereo train`` for ``name = "psmnet"``."""
+
+    maxdisp: int = 192  # disparity range in px at full resolution: the official value
+    width: float = 0.0  # channel multiplier; 0 = 1.0, the official size (the weights of the releases fit it)
+    spp_pool_sizes: list[int] = field(default_factory=lambda: [64, 32, 16, 8])  # the official SPP pools
+
+    def check(self) -> None:
+        if self.width < 0:
+            raise ValueError(f"width must be > 0, or 0 for the architecture's default, got {self.width}")
+
+    def resolved(self) -> PSMNetOptions:
+        return PSMNetOptions(self.maxdisp, self.width or 1.0, list(self.spp_pool_sizes))
+
+
+# smooth L1: the official training code's loss
+@register_model("psmnet", options=PSMNetOptions, loss="smooth_l1")
 class PSMNet(nn.Module):
     """PSMNet (stacked hourglass) with the fusable-network protocol (:mod:`mipstereo.models.protocol`).
 

@@ -49,18 +49,22 @@ Faithfulness notes:
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mipstereo.models.blocks import check_stereo_pair
+from mipstereo.models.blocks import check_stereo_pair, scale_channels
 from mipstereo.models.raft_corr import CorrelationPyramid1D, convex_upsample
+from mipstereo.models.registry import ArchitectureOptions, register_model
 
 __all__ = [
     "RAFT_STEREO_GAMMA",
     "RAFTStereo",
+    "RAFTStereoOptions",
+    "RAFTStereoRealtimeOptions",
     "build_raft_stereo",
     "build_raft_stereo_realtime",
     "raft_stereo_config_from_state_dict",
@@ -120,6 +124,12 @@ def _trunk_strides(n_downsample: int) -> tuple[int, int, int]:
     return 1 + (n_downsample > 2), 1 + (n_downsample > 1), 1 + (n_downsample > 0)
 
 
+def encoder_channels(width: float) -> tuple[int, int, int, int]:
+    """Channels of the encoders' stages (64, 96, 128 at ``width`` 1, the official) and of the matching
+    features (256), each scaled by ``width`` and at least 8."""
+    return tuple(scale_channels(n, width) for n in (64, 96, 128, _FEATURE_CHANNELS))
+
+
 def _init_encoder(module: nn.Module) -> None:
     """The official initialisation of the encoders: He-normal (fan-out) convolutions, unit norms."""
     for layer in module.modules():
@@ -131,18 +141,22 @@ def _init_encoder(module: nn.Module) -> None:
 
 
 class FeatureEncoder(nn.Module):
-    """The matching-feature encoder (``fnet``): RGB [B, 3, H, W] -> [B, 256, H/f, W/f], instance norm."""
+    """The matching-feature encoder (``fnet``): RGB [B, 3, H, W] -> [B, 256 w, H/f, W/f], instance norm.
 
-    def __init__(self, n_downsample: int, out_channels: int = _FEATURE_CHANNELS, norm: str = "instance"):
+    width: channel multiplier of every layer (:func:`encoder_channels`; 1 = official).
+    """
+
+    def __init__(self, n_downsample: int, norm: str = "instance", width: float = 1.0):
         super().__init__()
         stride1, stride2, stride3 = _trunk_strides(n_downsample)
-        self.norm1 = _norm(norm, 64)
-        self.conv1 = nn.Conv2d(3, 64, 7, stride=stride1, padding=3)
+        c1, c2, c3, out_channels = encoder_channels(width)
+        self.norm1 = _norm(norm, c1)
+        self.conv1 = nn.Conv2d(3, c1, 7, stride=stride1, padding=3)
         self.relu1 = nn.ReLU(inplace=True)
-        self.layer1 = _stage(64, 64, norm, 1)
-        self.layer2 = _stage(64, 96, norm, stride2)
-        self.layer3 = _stage(96, 128, norm, stride3)
-        self.conv2 = nn.Conv2d(128, out_channels, 1)
+        self.layer1 = _stage(c1, c1, norm, 1)
+        self.layer2 = _stage(c1, c2, norm, stride2)
+        self.layer3 = _stage(c2, c3, norm, stride3)
+        self.conv2 = nn.Conv2d(c3, out_channels, 1)
         _init_encoder(self)
 
     def forward(self, x: Tensor) -> Tensor:
@@ -156,32 +170,34 @@ class ContextEncoder(nn.Module):
     At each of the three levels one head per output group (the hidden-state and the context
     groups): at 1/f and 2/f a residual block + conv3x3 (``outputs08``, ``outputs16``), at 4/f a conv3x3
     (``outputs32``). ``forward`` returns the heads of the first ``levels`` levels and the trunk.
+    width: channel multiplier of the trunk and the heads' blocks (:func:`encoder_channels`; 1 = official).
     """
 
-    def __init__(self, head_channels: Sequence[Sequence[int]], norm: str, n_downsample: int):
+    def __init__(self, head_channels: Sequence[Sequence[int]], norm: str, n_downsample: int, width: float = 1.0):
         super().__init__()
         stride1, stride2, stride3 = _trunk_strides(n_downsample)
-        self.norm1 = _norm(norm, 64)
-        self.conv1 = nn.Conv2d(3, 64, 7, stride=stride1, padding=3)
+        c1, c2, c3, _ = encoder_channels(width)
+        self.norm1 = _norm(norm, c1)
+        self.conv1 = nn.Conv2d(3, c1, 7, stride=stride1, padding=3)
         self.relu1 = nn.ReLU(inplace=True)
-        self.layer1 = _stage(64, 64, norm, 1)
-        self.layer2 = _stage(64, 96, norm, stride2)
-        self.layer3 = _stage(96, 128, norm, stride3)
-        self.layer4 = _stage(128, 128, norm, 2)
-        self.layer5 = _stage(128, 128, norm, 2)
+        self.layer1 = _stage(c1, c1, norm, 1)
+        self.layer2 = _stage(c1, c2, norm, stride2)
+        self.layer3 = _stage(c2, c3, norm, stride3)
+        self.layer4 = _stage(c3, c3, norm, 2)
+        self.layer5 = _stage(c3, c3, norm, 2)
         self.outputs08 = nn.ModuleList(
-            nn.Sequential(ResidualBlock(128, 128, norm, 1), nn.Conv2d(128, dims[0], 3, padding=1))
+            nn.Sequential(ResidualBlock(c3, c3, norm, 1), nn.Conv2d(c3, dims[0], 3, padding=1))
             for dims in head_channels
         )
         self.outputs16 = nn.ModuleList(
-            nn.Sequential(ResidualBlock(128, 128, norm, 1), nn.Conv2d(128, dims[1], 3, padding=1))
+            nn.Sequential(ResidualBlock(c3, c3, norm, 1), nn.Conv2d(c3, dims[1], 3, padding=1))
             for dims in head_channels
         )
-        self.outputs32 = nn.ModuleList(nn.Conv2d(128, dims[2], 3, padding=1) for dims in head_channels)
+        self.outputs32 = nn.ModuleList(nn.Conv2d(c3, dims[2], 3, padding=1) for dims in head_channels)
         _init_encoder(self)
 
     def trunk(self, x: Tensor) -> Tensor:
-        """RGB [B, 3, H, W] -> the 1/f trunk [B, 128, H/f, W/f]."""
+        """RGB [B, 3, H, W] -> the 1/f trunk [B, 128 w, H/f, W/f]."""
         x = self.relu1(self.norm1(self.conv1(x)))
         return self.layer3(self.layer2(self.layer1(x)))
 
@@ -293,20 +309,28 @@ class MultiLevelUpdate(nn.Module):
         coarser = [_resize_to(hidden[1], hidden[0])] if self.n_gru_layers > 1 else []
         hidden[0] = self.gru08(hidden[0], context[0], motion, *coarser)
 
-    def heads(self, h: Tensor) -> tuple[Tensor, Tensor]:
-        """Finest hidden state -> (flow update [B, 2, h, w], upsampling mask logits [B, 9 f^2, h, w])."""
-        return self.flow_head(h), 0.25 * self.mask(h)
+    def heads(self, h: Tensor, with_mask: bool = True) -> tuple[Tensor, Tensor | None]:
+        """Finest hidden state -> (flow update [B, 2, h, w], upsampling mask logits [B, 9 f^2, h, w]).
+
+        with_mask=False skips the mask (None): an iteration whose estimate is not upsampled needs none,
+        and the mask head costs about as much as the flow head.
+        """
+        return self.flow_head(h), (0.25 * self.mask(h) if with_mask else None)
 
 
 class RAFTStereo(nn.Module):
     """RAFT-Stereo split for the prior (module docstring); the defaults are the standard release.
 
-    hidden_dims: GRU hidden sizes per level, finest first (three, all built). n_gru_layers: levels
+    hidden_dims: GRU hidden sizes per level, finest first (all three levels are built; fewer than
+    three sizes repeat the last, so ``[64, 64]`` is a two-level model's). n_gru_layers: levels
     used (1-3). n_downsample: the correlation and finest GRU at 1/2**n_downsample. corr_levels,
     corr_radius: the correlation pyramid. context_norm: "batch", "instance" or "none".
     shared_backbone: matching features from the context encoder's trunk (realtime) instead of a
     separate feature encoder. slow_fast_gru: coarse GRUs updated more often. iters: iterations of
-    ``decode`` unless told otherwise (an attribute, ``model.iters = 12`` changes it).
+    ``decode`` in eval mode unless told otherwise (an attribute, ``model.iters = 12`` changes it).
+    train_iters: iterations of ``decode`` in training mode (RAFT-Stereo trains with fewer than it
+    tests: 22 and 32); None = ``iters``. encoder_width: channel multiplier of both encoders (and of the
+    256 matching features), 1 = official; below it a CPU can train the network.
     """
 
     name = "raft-stereo"
@@ -322,15 +346,30 @@ class RAFTStereo(nn.Module):
         shared_backbone: bool = False,
         slow_fast_gru: bool = False,
         iters: int = 32,
+        train_iters: int | None = None,
+        encoder_width: float = 1.0,
     ):
         super().__init__()
         dims = [int(d) for d in hidden_dims]
+        dims = dims + dims[-1:] * (3 - len(dims)) if 0 < len(dims) < 3 else dims
         _check_options(dims, n_gru_layers, n_downsample, corr_levels, corr_radius, context_norm, iters)
+        if train_iters is not None and (isinstance(train_iters, bool) or int(train_iters) < 1):
+            raise ValueError(f"raft-stereo: train_iters must be >= 1 (or None = iters), got {train_iters!r}")
+        if not encoder_width > 0:
+            raise ValueError(f"raft-stereo: encoder_width must be > 0, got {encoder_width!r}")
         self.config: dict[str, Any] = {
             "hidden_dims": dims, "n_gru_layers": int(n_gru_layers), "n_downsample": int(n_downsample),
             "corr_levels": int(corr_levels), "corr_radius": int(corr_radius), "context_norm": context_norm,
             "shared_backbone": bool(shared_backbone), "slow_fast_gru": bool(slow_fast_gru), "iters": int(iters),
         }
+        # only when used: the official layouts' configs (and their checkpoints) stay as they were
+        if train_iters is not None:
+            self.config["train_iters"] = int(train_iters)
+        if float(encoder_width) != 1.0:
+            self.config["encoder_width"] = float(encoder_width)
+        self.train_iters = int(train_iters) if train_iters is not None else None
+        channels = encoder_channels(float(encoder_width))
+        self.feature_channels = channels[3]
         self.n_gru_layers = int(n_gru_layers)
         self.factor = 2 ** int(n_downsample)
         self.corr_levels, self.corr_radius = int(corr_levels), int(corr_radius)
@@ -343,7 +382,7 @@ class RAFTStereo(nn.Module):
             **{f"hidden{i}": self.factor * 2**i for i in range(self.n_gru_layers)},
         }
 
-        self.cnet = ContextEncoder([dims, dims], context_norm, int(n_downsample))
+        self.cnet = ContextEncoder([dims, dims], context_norm, int(n_downsample), float(encoder_width))
         self.update_block = MultiLevelUpdate(dims, self.n_gru_layers, self.corr_levels * (2 * corr_radius + 1),
                                              self.factor)
         self.context_zqr_convs = nn.ModuleList(
@@ -351,15 +390,22 @@ class RAFTStereo(nn.Module):
         )
         if self.shared_backbone:
             self.conv2 = nn.Sequential(
-                ResidualBlock(128, 128, "instance", 1), nn.Conv2d(128, _FEATURE_CHANNELS, 3, padding=1)
+                ResidualBlock(channels[2], channels[2], "instance", 1),
+                nn.Conv2d(channels[2], self.feature_channels, 3, padding=1),
             )
         else:
-            self.fnet = FeatureEncoder(int(n_downsample))
+            self.fnet = FeatureEncoder(int(n_downsample), width=float(encoder_width))
+
+    @property
+    def default_iters(self) -> int:
+        """Iterations of ``decode`` without ``iters=``: ``train_iters`` in training mode (if set), else ``iters``."""
+        return self.train_iters if self.training and self.train_iters is not None else self.iters
 
     @property
     def multiscale_weights(self) -> tuple[float, ...]:
-        """Loss weights of the ``multiscale=True`` outputs (final first): ``0.9**k`` for k iterations back."""
-        return tuple(RAFT_STEREO_GAMMA**k for k in range(self.iters))
+        """Loss weights of the ``multiscale=True`` outputs (final first): ``0.9**k`` for k iterations back
+        (RAFT's sequence loss), one per iteration of :attr:`default_iters`."""
+        return tuple(RAFT_STEREO_GAMMA**k for k in range(self.default_iters))
 
     # -- protocol -------------------------------------------------------------------------------
 
@@ -394,12 +440,12 @@ class RAFTStereo(nn.Module):
     ) -> Tensor | list[Tensor]:
         """Latent and skips -> disparity [B, H, W] in px of the input, H = f * latent height.
 
-        iters: iterations (default ``self.iters``). init_disparity: a warm start [B, H/f, W/f] in
+        iters: iterations (default :attr:`default_iters`). init_disparity: a warm start [B, H/f, W/f] in
         *input* px (positive, as the output), e.g. the previous frame's estimate downsampled; may
         also come as ``skips["init_disparity"]`` (not both); default 0 everywhere, as the official.
         multiscale: every iteration's upsampled estimate, the final one first (``multiscale_weights``).
         """
-        iters = self.iters if iters is None else int(iters)
+        iters = self.default_iters if iters is None else int(iters)
         if iters < 1:
             raise ValueError(f"{self.name}.decode: iters must be >= 1, got {iters}")
         context, hidden, corr = self._decoder_inputs(latent, skips)
@@ -410,8 +456,9 @@ class RAFTStereo(nn.Module):
             flow = flow - init_disparity.to(flow.dtype)[:, None] / self.factor
         outputs: list[Tensor] = []
         for iteration in range(iters):
-            flow, mask = self._iterate(hidden, context, corr, flow.detach(), base)
-            if multiscale or iteration == iters - 1:
+            upsampled = multiscale or iteration == iters - 1
+            flow, mask = self._iterate(hidden, context, corr, flow.detach(), base, with_mask=upsampled)
+            if upsampled:
                 outputs.append(-convex_upsample(flow, mask.to(flow.dtype), self.factor)[:, 0])
         return outputs[::-1] if multiscale else outputs[-1]
 
@@ -423,9 +470,10 @@ class RAFTStereo(nn.Module):
 
     def _iterate(
         self, hidden: list[Tensor], context: list[list[Tensor]], corr: CorrelationPyramid1D, flow: Tensor,
-        base: Tensor,
-    ) -> tuple[Tensor, Tensor]:
-        """One RAFT iteration: flow [B, 1, h, w] -> (updated flow, upsampling mask); ``hidden`` updated in place."""
+        base: Tensor, with_mask: bool = True,
+    ) -> tuple[Tensor, Tensor | None]:
+        """One RAFT iteration: flow [B, 1, h, w] -> (updated flow, upsampling mask or None without
+        ``with_mask``); ``hidden`` updated in place."""
         correlation = corr(base + flow[:, 0]).to(hidden[0].dtype)
         flow_xy = torch.cat([flow, torch.zeros_like(flow)], dim=1).to(hidden[0].dtype)
         block = self.update_block
@@ -435,7 +483,7 @@ class RAFTStereo(nn.Module):
             block.update_coarse(hidden, context, level2=self.n_gru_layers == 3, level1=True)
         block.update_coarse(hidden, context, level2=self.n_gru_layers == 3, level1=self.n_gru_layers >= 2)
         block.update_fine(hidden, context, correlation, flow_xy)
-        delta, mask = block.heads(hidden[0])
+        delta, mask = block.heads(hidden[0], with_mask)
         return flow + delta[:, :1].to(flow.dtype), mask  # the y update is dropped (zeroed in the official)
 
     def _decoder_inputs(
@@ -450,7 +498,7 @@ class RAFTStereo(nn.Module):
             for key in keys:
                 expected[key] = _checked_skip(skips, key, size, self.name)
         for key in ("fmap_left", "fmap_right"):
-            _checked_skip(skips, key, (batch, _FEATURE_CHANNELS, height, width), self.name)
+            _checked_skip(skips, key, (batch, self.feature_channels, height, width), self.name)
         context = [
             list(conv(expected[f"context{i}"]).chunk(3, dim=1)) for i, conv in enumerate(self.context_zqr_convs)
         ]
@@ -503,24 +551,11 @@ def _check_options(
         raise ValueError(f"raft-stereo: iters must be >= 1, got {iters!r}")
 
 
-# -- registry builders ------------------------------------------------------------------------------
+# -- registration ----------------------------------------------------------------------------------
 
 REALTIME_OPTIONS: dict[str, Any] = {
     "shared_backbone": True, "n_downsample": 3, "n_gru_layers": 2, "slow_fast_gru": True, "iters": 7,
 }
-
-
-def build_raft_stereo(**config: Any) -> RAFTStereo:
-    """The standard release (raftstereo-sceneflow/-middlebury/-eth3d; iraftstereo_rvc with
-    ``context_norm="instance"``); ``config`` overrides :class:`RAFTStereo`'s options."""
-    return RAFTStereo(**config)
-
-
-def build_raft_stereo_realtime(**config: Any) -> RAFTStereo:
-    """The realtime release (raftstereo-realtime): shared backbone, 1/8, two GRU levels, slow-fast, 7 iterations."""
-    model = RAFTStereo(**{**REALTIME_OPTIONS, **config})
-    model.name = "raft-stereo-realtime"
-    return model
 
 
 def raft_stereo_config_from_state_dict(state_dict: Mapping[str, Tensor]) -> dict[str, Any]:
@@ -535,3 +570,69 @@ def raft_stereo_config_from_state_dict(state_dict: Mapping[str, Tensor]) -> dict
 def raft_stereo_variant_of(state_dict: Mapping[str, Tensor]) -> str:
     """The registry name whose layout an official file has: the realtime one has ``conv2`` (shared backbone)."""
     return "raft-stereo-realtime" if "conv2.1.weight" in state_dict else "raft-stereo"
+
+
+@dataclass
+class RAFTStereoOptions(ArchitectureOptions):
+    """``[model]`` options of ``mipstereo train`` for ``name = "raft-stereo"`` (defaults: the standard release).
+
+    ``iters`` is what the trained model runs at test time (stored in its checkpoint), ``train_iters``
+    what the training loss unrolls.
+    """
+
+    hidden_dims: list[int] = field(default_factory=lambda: [128, 128, 128])  # the release's GRU sizes, finest first
+    n_gru_layers: int = 3  # GRU levels at 1/f, 2/f, 4/f: the standard release
+    n_downsample: int = 2  # correlation and finest GRU at 1/4: the standard release (3 = 1/8, realtime)
+    corr_levels: int = 4  # correlation pyramid levels: the release's
+    corr_radius: int = 4  # lookup radius per level, coarse px: the release's
+    # "batch" as the releases (whose training froze it); "instance" or "none": frames do not interact
+    context_norm: str = "batch"
+    shared_backbone: bool = False  # True: matching features from the context trunk (realtime), one encoder less
+    slow_fast_gru: bool = False  # coarse GRUs stepped more often: the realtime release's trick
+    iters: int = 32  # test-time iterations: the paper's evaluation setting
+    train_iters: int = 22  # iterations unrolled in training: RAFT-Stereo's 22 (fewer than at test time)
+    encoder_width: float = 1.0  # channel multiplier of both encoders; 1 = the release's (its weights fit)
+
+    def check(self) -> None:
+        if not 1 <= len(self.hidden_dims) <= 3:
+            raise ValueError(f"hidden_dims must list 1-3 sizes (finest first), got {self.hidden_dims}")
+        if self.train_iters < 1:
+            raise ValueError(f"train_iters must be >= 1, got {self.train_iters}")
+        try:
+            _check_options(list(self.hidden_dims) + self.hidden_dims[-1:] * (3 - len(self.hidden_dims)),
+                           self.n_gru_layers, self.n_downsample, self.corr_levels, self.corr_radius,
+                           self.context_norm, self.iters)
+        except ValueError as error:
+            raise ValueError(str(error).removeprefix("raft-stereo: ")) from None
+        if not self.encoder_width > 0:
+            raise ValueError(f"encoder_width must be > 0, got {self.encoder_width}")
+
+
+@dataclass
+class RAFTStereoRealtimeOptions(RAFTStereoOptions):
+    """``[model]`` options for ``name = "raft-stereo-realtime"`` (defaults: the realtime release)."""
+
+    n_gru_layers: int = 2  # two GRU levels (1/8, 1/16): the realtime release
+    n_downsample: int = 3  # correlation and finest GRU at 1/8: the realtime release
+    shared_backbone: bool = True  # no separate matching encoder: the realtime release
+    slow_fast_gru: bool = True  # the realtime release
+    iters: int = 7  # the realtime release's test iterations
+    train_iters: int = 7  # as many as at test time: unrolling more costs a CPU step time linearly
+
+
+# L1 on every iteration's estimate with weights 0.9**k (multiscale_weights): RAFT's sequence loss
+@register_model("raft-stereo", options=RAFTStereoOptions, loss="l1",
+                config_from_weights=raft_stereo_config_from_state_dict, variant_of_weights=raft_stereo_variant_of)
+def build_raft_stereo(**config: Any) -> RAFTStereo:
+    """The standard release (raftstereo-sceneflow/-middlebury/-eth3d; iraftstereo_rvc with
+    ``context_norm="instance"``); ``config`` overrides :class:`RAFTStereo`'s options."""
+    return RAFTStereo(**config)
+
+
+@register_model("raft-stereo-realtime", options=RAFTStereoRealtimeOptions, loss="l1",
+                config_from_weights=raft_stereo_config_from_state_dict, variant_of_weights=raft_stereo_variant_of)
+def build_raft_stereo_realtime(**config: Any) -> RAFTStereo:
+    """The realtime release (raftstereo-realtime): shared backbone, 1/8, two GRU levels, slow-fast, 7 iterations."""
+    model = RAFTStereo(**{**REALTIME_OPTIONS, **config})
+    model.name = "raft-stereo-realtime"
+    return model

@@ -1,5 +1,11 @@
 """Building networks by name and loading weights: ours, bundled ones, and official PSMNet / RAFT-Stereo files.
 
+Each network module registers itself with :func:`register_model` (torchvision-style): its name, its
+config dataclass (an :class:`ArchitectureOptions`: the ``[model]`` options of ``mipstereo train``, each
+default explained) and what training and loading need to know (the stage-1 loss, what an official
+weights file's keys say). :data:`ARCHITECTURES` and everything below are derived from those
+registrations, so a new network touches its own module (and its import in ``models/__init__.py``).
+
 ``build(name, **config)`` makes a randomly initialised network; ``load(name_or_path,
 checkpoint=None)`` makes a trained one from
 
@@ -20,10 +26,12 @@ still set as well, for code that has not moved to ``weights_of`` yet.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
 from torch import nn
@@ -35,53 +43,124 @@ from mipstereo.models.checkpoint import (
     read_checkpoint,
     read_weights_file,
 )
-from mipstereo.models.dispnetc import DispNetC
-from mipstereo.models.psmnet import PSMNet
-from mipstereo.models.raft_stereo import (
-    build_raft_stereo,
-    build_raft_stereo_realtime,
-    raft_stereo_config_from_state_dict,
-    raft_stereo_variant_of,
-)
-from mipstereo.models.stereonet import StereoNet
 from mipstereo.models.weights import BUNDLED_WEIGHTS, BundledWeights, ModelWeights, remember_weights
 
 __all__ = [
     "ARCHITECTURES",
+    "ArchitectureOptions",
+    "ModelEntry",
     "available_models",
     "build",
     "load",
     "load_checkpoint",
+    "model_entry",
+    "register_model",
+    "trainable_architectures",
 ]
 
-ARCHITECTURES: dict[str, Callable[..., nn.Module]] = {
-    "dispnetc": DispNetC,
-    "psmnet": PSMNet,
-    "raft-stereo": build_raft_stereo,
-    "raft-stereo-realtime": build_raft_stereo_realtime,
-    "stereonet": StereoNet,
-}
 
-# Options that an official weights file's keys pin down, per architecture: state_dict (``module.``
-# stripped) -> config entries, used unless the caller passes them (RAFT-Stereo's context norm).
-_CONFIG_FROM_WEIGHTS: dict[str, Callable[[dict[str, torch.Tensor]], dict[str, Any]]] = {
-    "raft-stereo": raft_stereo_config_from_state_dict,
-    "raft-stereo-realtime": raft_stereo_config_from_state_dict,
-}
-# The architecture whose layout a weights file has, to name it when the file does not fit the one asked for.
-_ARCHITECTURE_OF_WEIGHTS: dict[str, Callable[[dict[str, torch.Tensor]], str]] = {
-    "raft-stereo": raft_stereo_variant_of,
-    "raft-stereo-realtime": raft_stereo_variant_of,
-}
+@dataclass
+class ArchitectureOptions:
+    """Base of a network's config dataclass: its ``[model]`` options in ``mipstereo train``.
+
+    A subclass is a ``@dataclass`` whose fields are the options a training config may set (plain TOML
+    types: bool, int, float, str, lists and tables of them), each with a one-line comment saying why its
+    default is what it is. By default every field is a keyword argument of the network's builder.
+    """
+
+    def check(self) -> None:
+        """Raise ValueError ``"<field> <what is wrong>"`` for a value the network cannot take (default: none)."""
+
+    def resolved(self) -> ArchitectureOptions:
+        """These options with every default that stands for another value made explicit (e.g. width 0 =
+        the architecture's training width): two runs whose resolved options are equal train the same
+        network, which is what resuming checks."""
+        return self
+
+    def build_kwargs(self) -> dict[str, Any]:
+        """The builder's keyword arguments: every field of :meth:`resolved`."""
+        return dataclasses.asdict(self.resolved())
+
+
+@dataclass(frozen=True)
+class ModelEntry:
+    """What one registered network tells the rest of mipstereo (see :func:`register_model`)."""
+
+    name: str  # the registry name: build(name), a checkpoint's "model", [model] name
+    builder: Callable[..., nn.Module]  # builder(**config) -> a randomly initialised network
+    options: type[ArchitectureOptions] | None  # its [model] options in training; None: inference only
+    loss: str  # stage 1's per-output loss when [stage1] loss = "auto": "l1" or "smooth_l1"
+    # an official weights file's state_dict -> the options its keys pin down (None: the file says nothing)
+    config_from_weights: Callable[[dict[str, torch.Tensor]], dict[str, Any]] | None
+    # an official weights file's state_dict -> the registry name whose layout it has (to say which to use)
+    variant_of_weights: Callable[[dict[str, torch.Tensor]], str] | None
+
+    @property
+    def trainable(self) -> bool:
+        """Whether ``mipstereo train`` builds it (it registered its options)."""
+        return self.options is not None
+
+
+_REGISTRY: dict[str, ModelEntry] = {}
+# name -> builder of every registered network, derived from the registrations (torchvision's BUILTIN_MODELS)
+ARCHITECTURES: dict[str, Callable[..., nn.Module]] = {}
+
+_Builder = TypeVar("_Builder", bound=Callable[..., nn.Module])
+
+
+def register_model(
+    name: str,
+    *,
+    options: type[ArchitectureOptions] | None = None,
+    loss: str = "l1",
+    config_from_weights: Callable[[dict[str, torch.Tensor]], dict[str, Any]] | None = None,
+    variant_of_weights: Callable[[dict[str, torch.Tensor]], str] | None = None,
+) -> Callable[[_Builder], _Builder]:
+    """Decorator that registers a network class or builder function under ``name`` (torchvision-style).
+
+    options: its config dataclass (a subclass of :class:`ArchitectureOptions`); with it ``mipstereo
+    train`` accepts ``[model] name = name`` and reads the table's other keys into it. loss: stage 1's
+    loss kind for ``loss = "auto"``. config_from_weights / variant_of_weights: see :class:`ModelEntry`.
+    The decorated object is returned unchanged; a name registered twice is an error::
+
+        @register_model("mynet", options=MyNetOptions)
+        class MyNet(nn.Module):
+            name, size_multiple = "mynet", 8
+            ...
+    """
+    if loss not in ("l1", "smooth_l1"):
+        raise ValueError(f"register_model({name!r}): loss must be 'l1' or 'smooth_l1', got {loss!r}")
+    if options is not None and not (dataclasses.is_dataclass(options) and issubclass(options, ArchitectureOptions)):
+        raise TypeError(f"register_model({name!r}): options must be an ArchitectureOptions dataclass, got {options!r}")
+
+    def register(builder: _Builder) -> _Builder:
+        if name in _REGISTRY:
+            raise ValueError(f"register_model: {name!r} is already registered (by {_REGISTRY[name].builder!r})")
+        _REGISTRY[name] = ModelEntry(name, builder, options, loss, config_from_weights, variant_of_weights)
+        ARCHITECTURES[name] = builder
+        return builder
+
+    return register
+
+
+def model_entry(name: str) -> ModelEntry:
+    """The registration of architecture ``name``; ValueError listing the registered ones if none."""
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown architecture {name!r}; available: {', '.join(sorted(_REGISTRY))}")
+    return _REGISTRY[name]
+
+
+def trainable_architectures() -> tuple[str, ...]:
+    """Names ``mipstereo train`` builds (those registered with options), sorted."""
+    return tuple(sorted(name for name, entry in _REGISTRY.items() if entry.trainable))
+
 
 _OFFICIAL_PREFIX = "module."  # nn.DataParallel's wrapper name in the official checkpoints
 
 
 def build(name: str, **config: Any) -> nn.Module:
     """A randomly initialised network: ``build("dispnetc", width=0.25)``, ``build("psmnet", maxdisp=192)``."""
-    if name not in ARCHITECTURES:
-        raise ValueError(f"unknown architecture {name!r}; available: {', '.join(sorted(ARCHITECTURES))}")
-    return ARCHITECTURES[name](**config)
+    return model_entry(name).builder(**config)
 
 
 def available_models() -> dict[str, list[str]]:
@@ -191,13 +270,14 @@ def _load_architecture_weights(
             raise CheckpointError(f"{path} holds a {checked['model']!r} model, not {name!r}")
         return _build_from_checkpoint(checked, path, map_location), _weights(str(path), checked)
     state_dict = _bare_state_dict(content, path)
-    if name in _CONFIG_FROM_WEIGHTS:
-        config = {**_CONFIG_FROM_WEIGHTS[name](state_dict), **config}
+    entry = model_entry(name)
+    if entry.config_from_weights is not None:
+        config = {**entry.config_from_weights(state_dict), **config}
     model = build(name, **config)
     try:
         load_state_dict_checked(model, state_dict, source=str(path), allowed_missing=("num_batches_tracked",))
     except CheckpointError as error:
-        found = _ARCHITECTURE_OF_WEIGHTS[name](state_dict) if name in _ARCHITECTURE_OF_WEIGHTS else name
+        found = entry.variant_of_weights(state_dict) if entry.variant_of_weights is not None else name
         if found == name:
             raise
         raise CheckpointError(f"{error}; the file has the layout of {found!r}: load it with --model {found} "

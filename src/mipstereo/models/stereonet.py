@@ -45,6 +45,8 @@ and the 1/8 soft argmin, all in px of the input, with loss weights
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -57,6 +59,7 @@ from mipstereo.models.blocks import (
     imagenet_normalize,
     scale_channels,
 )
+from mipstereo.models.registry import ArchitectureOptions, register_model
 
 __all__ = ["DEFAULT_DEPTH", "STEREONET_MULTISCALE_WEIGHTS", "DisparityConv", "StereoNet", "checked_depth",
            "depth_problem", "fine_cost_volume", "group_cosine_cost_volume", "soft_argmin"]
@@ -223,6 +226,38 @@ class _Refinement(nn.Module):
         return disparity + self.scale * self.out(self.blocks(self.head(x)))
 
 
+@dataclass
+class StereoNetOptions(ArchitectureOptions):
+    """``[model]`` options of ``mipstereo train`` for ``name = "stereonet"``."""
+
+    maxdisp: int = 192  # disparity range in px at full resolution: 24 cost levels at 1/8, as PSMNet's range
+    width: float = 0.0  # channel multiplier; 0 = 1.0, the size its tests and bundled models were measured at
+    groups: int = 8  # channel groups of the cosine cost volume: GwcNet's choice for 32 feature channels
+    fine_radius: int = 0  # r > 0 adds the narrow 1/4 cost volume (2r + 1 candidates); 0 = StereoNet's refinement
+    # tower blocks, aggregation layers and refinement blocks per stage, e.g. {tower = 2, aggregation = 3};
+    # {} = DEFAULT_DEPTH; a shallower one can start from a deeper init (mipstereo.training.growth)
+    depth: dict[str, int] = field(default_factory=dict)
+
+    def check(self) -> None:
+        if self.width < 0:
+            raise ValueError(f"width must be > 0, or 0 for the architecture's default, got {self.width}")
+        if self.fine_radius < 0:
+            raise ValueError(f"fine_radius must be >= 0, got {self.fine_radius}")
+        problem = depth_problem(self.depth)
+        if problem:
+            stage, message = problem
+            raise ValueError(f"depth.{stage} {message}" if stage else f"depth has {message}")
+
+    def resolved(self) -> StereoNetOptions:
+        return StereoNetOptions(self.maxdisp, self.width or 1.0, self.groups, self.fine_radius,
+                                checked_depth(self.depth))
+
+    def build_kwargs(self) -> dict[str, Any]:
+        """As the base, but ``depth`` as given (the network merges it into DEFAULT_DEPTH itself)."""
+        return {**super().build_kwargs(), "depth": dict(self.depth)}
+
+
+@register_model("stereonet", options=StereoNetOptions, loss="l1")  # L1, as DispNetC (StereoNet: robust L1)
 class StereoNet(nn.Module):
     """The cost-volume network with the fusable-network protocol (:mod:`mipstereo.models.protocol`).
 
