@@ -119,9 +119,13 @@ def _assert_same_curve(rows, reference, rtol: float) -> None:
      r"bad\.toml: model\.depth\.aggregation must be an integer >= 2, got 1"),
     ("[model]\nname = 'stereonet'\ndepth = { stem = 1 }\n",
      r"bad\.toml: model\.depth has unknown depth stage\(s\) \['stem'\]"),
-    ("[model]\nname = 'raft-stereo'\n",
-     r"bad\.toml: model\.name must be one of dispnetc, psmnet, stereonet \(the architectures training supports\), "
-     r"got 'raft-stereo'"),
+    ("[model]\nname = 'raft-stereo-huge'\n",
+     r"bad\.toml: model\.name must be one of dispnetc, psmnet, raft-stereo, raft-stereo-realtime, stereonet "
+     r"\(the architectures training supports\), got 'raft-stereo-huge'"),
+    ("[model]\nname = 'stereonet'\nmax_dispz = 3\n", r"bad\.toml: unknown key 'model\.max_dispz' \(known in \[model\] "
+     r"for stereonet: name, depth, fine_radius, groups, maxdisp, width, init\)"),
+    ("[model]\nname = 'raft-stereo'\nhidden_dims = [64, 64, 64, 64]\n",
+     r"bad\.toml: model\.hidden_dims must list 1-3 sizes"),
     ("[stage1\n", r"bad\.toml: not valid TOML"),
 ])
 def test_a_bad_config_names_the_file_the_key_and_what_was_expected(tmp_path, text, message):

@@ -26,6 +26,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mipstereo.models.registry import ArchitectureOptions, model_entry, trainable_architectures
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - Python 3.10
@@ -52,52 +54,50 @@ TEST_SEEDS = range(0, 1000)  # what evaluate/demo render as held-out test sequen
 VALIDATION_SEED_START = 100_000  # validation sequences: 100_000 + k, k < 1000
 TRAIN_SEED_START = 1_000_000  # every training scene seed is >= this
 
-# [model] width = 0 builds these: the DispNetC at a quarter of its channels (trainable on a 2-core
-# CPU), the cost-volume networks at their own
-DEFAULT_WIDTHS = {"dispnetc": 0.25, "psmnet": 1.0, "stereonet": 1.0}
-# the architectures `mipstereo train` builds ([model] name); the others of the registry (raft-stereo,
-# raft-stereo-realtime) load official weights for inference only
-TRAINABLE_ARCHITECTURES = ("dispnetc", "psmnet", "stereonet")
 STAGE2_PRIORS = ("none", "time", "gyro", "pose", "time*gyro")  # pose-full is dense-only: not trained
 
 
 @dataclass
 class ModelConfig:
-    """The network to train (``mipstereo.models.build(name, ...)``)."""
+    """The network to train: ``[model] name`` and that architecture's own options.
 
-    name: str = "dispnetc"  # the paper's cheaper architecture; "psmnet" works too (batch norm: see loop.py)
-    # channel multiplier; 0 = the architecture's training default (DEFAULT_WIDTHS): dispnetc 0.25 (2.8 M
-    # parameters, trainable on a 2-core CPU), psmnet and stereonet 1.0 (their own sizes)
-    width: float = 0.0
-    max_displacement: int = 40  # dispnetc only: correlation range at 1/4 res, 40 -> 160 px (paper)
-    correlation_skip: bool = False  # dispnetc only: the decoder also reads the correlation at 1/4 res (ours)
-    maxdisp: int = 192  # psmnet and stereonet: disparity range in px at full resolution (psmnet's official value)
-    groups: int = 8  # stereonet only: channel groups of its cosine cost volume
-    # stereonet only: r > 0 adds the narrow 1/4 cost volume (2r + 1 candidates) to its refinement
-    fine_radius: int = 0
-    # stereonet only: tower blocks, aggregation layers and refinement blocks per stage, e.g. {tower = 2,
-    # aggregation = 3} (StereoNet's ``depth``; {} = the default); a shallower one can start from a deeper init
-    depth: dict[str, int] = field(default_factory=dict)
-    spp_pool_sizes: list[int] = field(default_factory=lambda: [64, 32, 16, 8])  # psmnet only: official
+    The table's other keys are the options of the registered network (its
+    :class:`~mipstereo.models.registry.ArchitectureOptions` dataclass, each default explained there, e.g.
+    :class:`mipstereo.models.stereonet.StereoNetOptions`); they read as attributes
+    (``config.model.width``). Which architectures train, and with which options, is what the networks
+    registered (:func:`mipstereo.models.registry.register_model`): nothing here names one.
+    """
+
+    name: str = "dispnetc"  # the paper's cheaper architecture; any registered one with options trains
     init: str = ""  # a mipstereo checkpoint or bundled model to fine-tune (weights and priors); "" = from scratch
+    options: ArchitectureOptions | None = None  # None = the defaults of ``name``'s options
+
+    def __post_init__(self) -> None:
+        if self.options is None and self.name in trainable_architectures():
+            self.options = model_entry(self.name).options()
+
+    def __getattr__(self, key: str) -> Any:
+        # the architecture's options read as attributes of the [model] table (only for names not found here)
+        if key.startswith("__") or key == "options":
+            raise AttributeError(key)
+        options = self.__dict__.get("options")
+        if options is not None and hasattr(options, key):
+            return getattr(options, key)
+        raise AttributeError(f"[model] of {self.__dict__.get('name')!r} has no option {key!r}")
 
     @property
     def resolved_width(self) -> float:
-        """``width``, or for 0 the architecture's default (:data:`DEFAULT_WIDTHS`, else 1.0)."""
-        return self.width if self.width > 0 else DEFAULT_WIDTHS.get(self.name, 1.0)
+        """The resolved ``width`` option (0 = the architecture's training default); for reports."""
+        return float(getattr(self.options.resolved(), "width", 1.0))
 
     def build_kwargs(self) -> dict[str, Any]:
-        """The keyword arguments of ``models.build`` for this architecture."""
-        width = self.resolved_width
-        if self.name == "dispnetc":
-            return {"width": width, "max_displacement": self.max_displacement,
-                    "correlation_skip": self.correlation_skip}
-        if self.name == "psmnet":
-            return {"maxdisp": self.maxdisp, "width": width, "spp_pool_sizes": list(self.spp_pool_sizes)}
-        if self.name == "stereonet":
-            return {"maxdisp": self.maxdisp, "width": width, "groups": self.groups, "fine_radius": self.fine_radius,
-                    "depth": dict(self.depth)}
-        return {"width": width}
+        """The keyword arguments of ``models.build`` for this architecture (from its registered options)."""
+        return self.options.build_kwargs()
+
+    def to_dict(self) -> dict[str, Any]:
+        """The flat ``[model]`` table: name, the options' fields, init."""
+        options = dataclasses.asdict(self.options) if self.options is not None else {}
+        return {"name": self.name, **options, "init": self.init}
 
 
 @dataclass
@@ -148,7 +148,8 @@ class Stage1Config:
     warmup_steps: int = 50  # linear warm-up: Adam's first steps are large on a fresh network
     weight_decay: float = 0.0  # DispNet and PSMNet train without it
     grad_clip: float = 10.0  # max gradient norm; guards against the rare large early gradients
-    loss: str = "auto"  # "auto" = l1 for dispnetc, smooth_l1 for psmnet (their papers); or "l1", "smooth_l1"
+    # "auto" = the loss the network registered (dispnetc l1, psmnet smooth_l1: their papers); or "l1", "smooth_l1"
+    loss: str = "auto"
 
 
 @dataclass
@@ -247,6 +248,7 @@ def apply_overrides(data: dict[str, Any], overrides: list[str] | tuple[str, ...]
     """
     out = _deep_copy(data)
     defaults = config_to_dict(TrainConfig())
+    _drop_other_architectures_options(out, overrides)
     for item in overrides:
         key, sep, text = item.partition("=")
         key = key.strip()
@@ -268,6 +270,23 @@ def apply_overrides(data: dict[str, Any], overrides: list[str] | tuple[str, ...]
     return out
 
 
+def _drop_other_architectures_options(data: dict[str, Any], overrides: list[str] | tuple[str, ...]) -> None:
+    """An override of ``model.name`` switches the architecture: the file's ``[model]`` keys that are not
+    options of the new one are dropped (in place), so that ``--set model.name='stereonet'`` works on a
+    dispnetc config; keys the new architecture shares (``width``) and ``init`` are kept."""
+    names = [item.partition("=")[2].strip() for item in overrides if item.partition("=")[0].strip() == "model.name"]
+    if not names or not isinstance(data.get("model"), dict):
+        return
+    try:
+        name = tomllib.loads(f"v = {names[-1]}")["v"]
+    except tomllib.TOMLDecodeError:
+        name = names[-1]
+    if name == data["model"].get("name", ModelConfig.name) or name not in trainable_architectures():
+        return
+    own = {f.name for f in dataclasses.fields(model_entry(name).options)} | {"name", "init"}
+    data["model"] = {key: value for key, value in data["model"].items() if key in own}
+
+
 def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> TrainConfig:
     """Build and check a :class:`TrainConfig` from plain data (as read from TOML)."""
     top = {}
@@ -276,7 +295,7 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> TrainConfi
         if key in _TABLES:
             if not isinstance(value, dict):
                 raise ValueError(f"{source}: {key!r} must be a table [{key}], got {value!r}")
-            tables[key] = _build(_TABLES[key], value, source, key)
+            tables[key] = _build_model(value, source) if key == "model" else _build(_TABLES[key], value, source, key)
         else:
             top[key] = value
     config = _build(TrainConfig, top, source, "", skip=set(_TABLES))
@@ -288,7 +307,60 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> TrainConfi
 
 def config_to_dict(config: TrainConfig) -> dict[str, Any]:
     """Plain data (the TOML structure) of a config; ``config_from_dict`` reads it back."""
-    return dataclasses.asdict(config)
+    out = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+    return {key: value.to_dict() if key == "model" else dataclasses.asdict(value) if dataclasses.is_dataclass(value)
+            else _deep_copy(value) for key, value in out.items()}
+
+
+def _build_model(values: dict[str, Any], source: str) -> ModelConfig:
+    """The ``[model]`` table -> :class:`ModelConfig`: ``name``, ``init``, and the rest read into the registered
+    options of ``name``.
+
+    A key of *another* registered architecture at that architecture's default is ignored: configs and run
+    states written while ``[model]`` was one flat table list every architecture's options at their
+    defaults. Any other key is an error naming the file and the key.
+    """
+    name = values.get("name", ModelConfig.name)
+    if not isinstance(name, str):
+        raise ValueError(f"{source}: model.name must be a string, got {name!r}")
+    trainable = trainable_architectures()
+    if name not in trainable:
+        raise ValueError(f"{source}: model.name must be one of {', '.join(trainable)} (the architectures training "
+                         f"supports), got {name!r}")
+    init = _coerce(values.get("init", ""), str, f"{source}: model.init")
+    options_type = model_entry(name).options
+    hints = typing.get_type_hints(options_type)
+    own = {f.name for f in dataclasses.fields(options_type)}
+    kwargs = {}
+    for key, value in values.items():
+        if key in ("name", "init"):
+            continue
+        if key in own:
+            kwargs[key] = _coerce(value, hints[key], f"{source}: model.{key}")
+            continue
+        owners = [other for other in trainable if other != name and _is_default_option(other, key, value) is not None]
+        if owners and all(_is_default_option(other, key, value) for other in owners):
+            continue  # a flat table's entry for another architecture, at its default
+        if owners:
+            raise ValueError(f"{source}: model.{key} is a {', '.join(owners)} option; model.name is {name!r}")
+        raise ValueError(f"{source}: unknown key 'model.{key}' (known in [model] for {name}: "
+                         f"{', '.join(['name', *sorted(own), 'init'])})")
+    options = options_type(**kwargs)
+    try:
+        options.check()
+    except ValueError as error:
+        raise ValueError(f"{source}: model.{error}") from None
+    return ModelConfig(name=name, init=init, options=options)
+
+
+def _is_default_option(architecture: str, key: str, value: Any) -> bool | None:
+    """None if ``key`` is not an option of ``architecture``; else whether ``value`` is its default."""
+    fields = {f.name: f for f in dataclasses.fields(model_entry(architecture).options)}
+    if key not in fields:
+        return None
+    f = fields[key]
+    default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+    return value == default
 
 
 def _deep_copy(data: Any) -> Any:
@@ -358,26 +430,13 @@ def check_config(config: TrainConfig, source: str = "<config>") -> None:
         fail("device", f"must be auto, cpu or cuda[:N], got {config.device!r}")
     if config.threads < 0:
         fail("threads", f"must be >= 0, got {config.threads}")
-    if config.model.name not in TRAINABLE_ARCHITECTURES:
-        fail("model.name", f"must be one of {', '.join(TRAINABLE_ARCHITECTURES)} (the architectures training "
+    if config.model.name not in trainable_architectures():
+        fail("model.name", f"must be one of {', '.join(trainable_architectures())} (the architectures training "
              f"supports), got {config.model.name!r}")
-    if config.model.width < 0:
-        fail("model.width", f"must be > 0, or 0 for the architecture's default, got {config.model.width}")
-    if config.model.correlation_skip and config.model.name != "dispnetc":
-        fail("model.correlation_skip", f"is a dispnetc option; model.name is {config.model.name!r}")
-    if config.model.fine_radius and config.model.name != "stereonet":
-        fail("model.fine_radius", f"is a stereonet option; model.name is {config.model.name!r}")
-    if config.model.fine_radius < 0:
-        fail("model.fine_radius", f"must be >= 0, got {config.model.fine_radius}")
-    if config.model.depth:
-        if config.model.name != "stereonet":
-            fail("model.depth", f"is a stereonet option; model.name is {config.model.name!r}")
-        from mipstereo.models.stereonet import depth_problem
-
-        problem = depth_problem(config.model.depth)
-        if problem:
-            stage, message = problem
-            fail(f"model.depth.{stage}" if stage else "model.depth", message if stage else f"has {message}")
+    try:
+        config.model.options.check()
+    except ValueError as error:
+        fail("model", f"option {error}")
     data = config.data
     if data.source not in ("synthetic", "folders"):
         fail("data.source", f"must be 'synthetic' or 'folders', got {data.source!r}")

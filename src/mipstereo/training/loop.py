@@ -68,7 +68,6 @@ from mipstereo import models
 from mipstereo.atomic import atomic_write_text
 from mipstereo.fusion import FusionConfig, FusionParameters, network_levels
 from mipstereo.models.checkpoint import read_checkpoint
-from mipstereo.models.stereonet import checked_depth
 from mipstereo.provenance import git_commit
 from mipstereo.training import run_state as checkpoints
 from mipstereo.training.config import (
@@ -253,9 +252,8 @@ def _check_resumable(config: TrainConfig, saved: dict[str, Any], where: Path) ->
     saved_config = config_from_dict(saved, source=str(where))
     for key in ("seed", "model", "data"):
         theirs, ours = getattr(saved_config, key), getattr(config, key)
-        if key == "model":  # a width or depth left out builds the architecture's default: the same network
-            theirs, ours = (replace(m, width=m.resolved_width, depth=checked_depth(m.depth) if m.name == "stereonet"
-                                    else m.depth) for m in (theirs, ours))
+        if key == "model":  # an option left out builds the architecture's default (width 0): the same network
+            theirs, ours = (replace(m, options=m.options.resolved()) for m in (theirs, ours))
         if theirs != ours:
             raise ValueError(f"cannot resume {where}: {key} differs from the run's own config "
                              f"({theirs!r} vs {ours!r}); resume with --config RUNDIR/config.toml")
@@ -334,8 +332,7 @@ def _train(config: TrainConfig, resume: bool, command: str | None, layout: Dist)
     if any(s % multiple for size in (config.data.crop_size, *config.data.extra_crop_sizes) for s in size):
         raise ValueError(f"data.crop_size {config.data.crop_size} and data.extra_crop_sizes must be multiples "
                          f"of {multiple} for {config.model.name}")
-    loss_kind = config.stage1.loss if config.stage1.loss != "auto" else (
-        "smooth_l1" if config.model.name == "psmnet" else "l1")
+    loss_kind = config.stage1.loss if config.stage1.loss != "auto" else models.model_entry(config.model.name).loss
     module = TrainingModule(network, _initial_priors(config, network, trained_priors), loss_kind,
                             config.stage2.fusion()).to(layout.device)
     optimizer = torch.optim.Adam([{"params": list(module.network.parameters())},

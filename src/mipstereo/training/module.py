@@ -9,6 +9,7 @@ from torch import Tensor, nn
 
 from mipstereo.fusion import FusionConfig, FusionParameters, fuse_offline, network_levels
 from mipstereo.fusion.compensation import level_warps
+from mipstereo.models.protocol import loss_max_disparity_of, multiscale_weights_of
 from mipstereo.training.losses import multiscale_loss
 
 __all__ = ["TrainingModule"]
@@ -31,9 +32,13 @@ class TrainingModule(nn.Module):
         self.fusion = fusion or FusionConfig()
         self.strides = network_levels(network)
         self.levels = self.fusion.level_names(list(self.strides))
-        weights = getattr(network, "multiscale_weights", None)
-        self.weights = tuple(weights) if weights is not None else None
-        self.max_disparity = getattr(network, "maxdisp", None)
+        self.max_disparity = loss_max_disparity_of(network)
+
+    @property
+    def weights(self) -> tuple[float, ...] | None:
+        """The network's multiscale loss weights in its current mode (None: equal weights)."""
+        weights = getattr(self.network, "multiscale_weights", None)
+        return None if weights is None else tuple(float(w) for w in weights)
 
     def prior_dicts(self) -> dict[str, dict]:
         """Every trained prior kind's fusion parameters as plain dicts, as a checkpoint stores them."""
@@ -50,7 +55,7 @@ class TrainingModule(nn.Module):
         if prior != "none":
             latent, skips = self._fuse(latent, skips, inputs, self.priors[prior], b, frames, rotations, intrinsics)
         outputs = self.network.decode(latent, skips, multiscale=True)
-        weights = self.weights or (1.0,) * len(outputs)
+        weights = multiscale_weights_of(self.network, len(outputs))  # per call: they may depend on the mode
         per_frame = multiscale_loss(outputs, disparity.flatten(0, 1), weights, self.loss_kind, self.max_disparity)
         return per_frame.view(b, frames).mean(dim=1).mean()
 
