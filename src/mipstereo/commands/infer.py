@@ -65,6 +65,7 @@ def _workers(text: str) -> int:
 
 def run(args: argparse.Namespace) -> int:
     from mipstereo.bag_writer import check_bag_target
+    from mipstereo.fusion import NO_PRIOR, get_prior
     from mipstereo.fusion.workers import default_batch_size, default_workers
     from mipstereo.infer import InferConfig, infer
     from mipstereo.models import input_size_warning
@@ -95,12 +96,12 @@ def run(args: argparse.Namespace) -> int:
                          bag_out=args.bag_out)
     _, load = sources[0]
     seq = load()
-    if len(seq) == 1 and args.prior != "none":
+    if len(seq) == 1 and get_prior(args.prior).fuses:
         # one pair: nothing to fuse across time (a 'time' prior would only shrink it towards the prior mean)
-        print(f"note: {seq.name} is a single stereo pair: no temporal prior to fuse, running with --prior none",
-              file=sys.stderr)
-        args.prior = "none"
-        config = replace(config, prior="none", **fusion_config(args, "none").as_dict())
+        print(f"note: {seq.name} is a single stereo pair: no temporal prior to fuse, running with "
+              f"--prior {NO_PRIOR.name}", file=sys.stderr)
+        args.prior = NO_PRIOR.name
+        config = replace(config, prior=NO_PRIOR.name, **fusion_config(args, NO_PRIOR.name).as_dict())
     reason = missing_motion(seq, args.prior)
     if reason is not None:
         raise ValueError(reason)
