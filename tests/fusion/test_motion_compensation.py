@@ -16,7 +16,7 @@ from test_estimators import make_sequence, tiny_dispnetc
 
 from mipstereo import gp
 from mipstereo.data.sequence import Sequence
-from mipstereo.fusion import SequenceEstimator, StreamingEstimator
+from mipstereo.fusion import SequenceEstimator, StreamingEstimator, engine
 from mipstereo.fusion.compensation import level_depth, level_intrinsics, level_motion_warps, motion_grid
 from mipstereo.fusion.engine import fuse_offline
 
@@ -31,21 +31,21 @@ def make_prior() -> gp.GPPrior:
 
 def test_zero_motion_samples_every_pixel_at_itself():
     depth = np.full((H, W), DEPTH_M)
-    grid, inside = motion_grid(depth, depth, np.eye(3), np.zeros(3), level_intrinsics(K, STRIDE),
-                               torch.device("cpu"), torch.float64)
+    grid, inside, scale = motion_grid(depth, depth, np.eye(3), np.zeros(3), level_intrinsics(K, STRIDE),
+                                      torch.device("cpu"), torch.float64)
     u = (grid[0, ..., 0].numpy() + 1.0) * W / 2 - 0.5  # back from grid_sample coordinates
     v = (grid[0, ..., 1].numpy() + 1.0) * H / 2 - 0.5
     ys, xs = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
     np.testing.assert_allclose(u, xs, atol=1e-12)
     np.testing.assert_allclose(v, ys, atol=1e-12)
-    assert inside.all()
+    assert inside.all() and (scale == 1.0).all()
 
 
 @pytest.mark.parametrize("mode", ["filter", "smoother", "fixed-lag"])
 def test_zero_motion_with_motion_warps_equals_no_compensation(mode):
     depth = np.full((H, W), DEPTH_M)
     identity = motion_grid(depth, depth, np.eye(3), np.zeros(3), level_intrinsics(K, STRIDE),
-                           torch.device("cpu"), torch.float64)
+                           torch.device("cpu"), torch.float64)[:2]
     warps = {"l": type(level_motion_warps(np.stack([depth] * 2), np.stack([np.eye(3)] * 2), np.zeros((2, 3)), K,
                                           STRIDE, torch.device("cpu"), torch.float64))(
         [None, *[identity] * (N - 1)], [*[identity] * (N - 1), None])}
@@ -62,8 +62,8 @@ def test_a_translation_over_a_plane_moves_every_pixel_by_the_known_shift():
     fx_s = level_intrinsics(K, STRIDE)[0, 0]
     t = np.array([k * DEPTH_M / fx_s, 0.0, 0.0])  # X_src = X_tgt + t: target pixel u sees source u + k
     depth = np.full((H, W), DEPTH_M)
-    grid, inside = motion_grid(depth, depth, np.eye(3), t, level_intrinsics(K, STRIDE), torch.device("cpu"),
-                               torch.float64)
+    grid, inside, _ = motion_grid(depth, depth, np.eye(3), t, level_intrinsics(K, STRIDE), torch.device("cpu"),
+                                  torch.float64)
     u = (grid[0, ..., 0].numpy() + 1.0) * W / 2 - 0.5
     ys, xs = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
     np.testing.assert_allclose(u, xs + k, atol=1e-9)
@@ -104,11 +104,12 @@ def test_a_point_hidden_behind_a_nearer_surface_in_the_previous_frame_restarts()
     target = np.full((H, W), 4.0)
     source = np.full((H, W), 4.0)
     source[:, 3:6] = 1.0
-    _, inside = motion_grid(target, source, np.eye(3), np.zeros(3), K_s, torch.device("cpu"), torch.float64)
+    _, inside, _ = motion_grid(target, source, np.eye(3), np.zeros(3), K_s, torch.device("cpu"), torch.float64)
     expected = np.ones((H, W), bool)
     expected[:, 3:6] = False
     np.testing.assert_array_equal(inside.numpy(), expected)
-    _, seen_in_front = motion_grid(source, target, np.eye(3), np.zeros(3), K_s, torch.device("cpu"), torch.float64)
+    _, seen_in_front, _ = motion_grid(source, target, np.eye(3), np.zeros(3), K_s, torch.device("cpu"),
+                                      torch.float64)
     assert seen_in_front.all()  # a nearer point in front of the old background is not hidden
 
 
@@ -139,3 +140,34 @@ def test_the_estimator_fuses_with_motion_causally_and_names_what_is_missing():
         est.run(no_poses)
     with pytest.raises(ValueError, match="not available while streaming"):
         StreamingEstimator(net, "time", compensate="motion", K=seq.calib.K)
+
+
+def test_a_cost_volume_moved_towards_the_camera_shifts_its_disparity_axis():
+    """The camera advances 0.5 m towards a plane 2.5 m away: the pixel at the principal point stays put, and
+    its disparity grows by 2.5 / 2.0, so the moved cost profile at hypothesis c is the old one at
+    c · 2.0 / 2.5 (NumPy's linear interpolation); a level without a disparity axis keeps its channels."""
+    K_pp = np.array([[40.0, 0.0, 17.5], [0.0, 40.0, 9.5], [0.0, 0.0, 1.0]])  # level principal point (4, 2)
+    K_s = level_intrinsics(K_pp, STRIDE)
+    assert K_s[0, 2] == 4.0 and K_s[1, 2] == 2.0
+    target, source = np.full((H, W), 2.0), np.full((H, W), 2.5)
+    grid, inside, scale = motion_grid(target, source, np.eye(3), np.array([0.0, 0.0, 0.5]), K_s,
+                                      torch.device("cpu"), torch.float64)
+    np.testing.assert_allclose(scale[2, 4].item(), 0.8)
+    D = 12
+    m = torch.randn(2, D, H, W, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    P = torch.eye(2, dtype=torch.float64)[:, :, None, None].expand(2, 2, H, W).clone()
+    A, Q, pinf = torch.eye(2, dtype=torch.float64), torch.zeros(2, 2, dtype=torch.float64), torch.eye(2)
+    moved, _ = engine._predict(m, P, A, Q, pinf.double(), (grid, inside, scale))
+    expected = np.interp(np.arange(D) * 0.8, np.arange(D), m[0, :, 2, 4].numpy())
+    np.testing.assert_allclose(moved[0, :, 2, 4].numpy(), expected, atol=1e-12)
+    kept, _ = engine._predict(m, P, A, Q, pinf.double(), (grid, inside))
+    np.testing.assert_allclose(kept[0, :, 2, 4].numpy(), m[0, :, 2, 4].numpy(), atol=1e-12)
+
+
+def test_the_default_models_cost_volume_is_declared_a_disparity_axis():
+    from mipstereo import models
+    from mipstereo.models.protocol import disparity_levels_of, fusion_levels_of
+
+    net = models.build("stereonet")
+    assert disparity_levels_of(net) == ("cost",) and "cost" in fusion_levels_of(net)
+    assert disparity_levels_of(tiny_dispnetc()) == ()

@@ -37,7 +37,8 @@ class LevelWarps:
 
     forward[t]: (grid [1, h, w, 2], inside [h, w]) sampling frame t-1's grid at frame t's pixels
     (t = 1..N-1; index 0 unused). backward[t]: sampling frame t+1's grid at frame t's pixels
-    (t = 0..N-2), for the smoother.
+    (t = 0..N-2), for the smoother. A third element, a disparity scale [h, w], resamples the
+    channels of a level whose channels are a disparity axis (:func:`level_motion_warps`).
     """
 
     forward: list[tuple[Tensor, Tensor] | None]
@@ -117,7 +118,7 @@ def _pixel_rays(K_s: np.ndarray, height: int, width: int) -> np.ndarray:
 
 
 def motion_grid(depth_tgt: np.ndarray, depth_src: np.ndarray, R: np.ndarray, t: np.ndarray, K_s: np.ndarray,
-                device: torch.device, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+                device: torch.device, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
     """Where each pixel of the target grid samples the source grid, for a camera that moved.
 
     Args:
@@ -128,9 +129,11 @@ def motion_grid(depth_tgt: np.ndarray, depth_src: np.ndarray, R: np.ndarray, t: 
         K_s: the level's intrinsics [3, 3].
 
     Returns:
-        grid [1, h, w, 2] (``grid_sample`` coordinates, align_corners=False) and inside [h, w] bool:
-        the point is in front of the source camera, within its image, and was not hidden there
-        behind a surface nearer by more than :data:`OCCLUSION_TOLERANCE` of its depth.
+        grid [1, h, w, 2] (``grid_sample`` coordinates, align_corners=False); inside [h, w] bool: the
+        point is in front of the source camera, within its image, and was not hidden there behind a
+        surface nearer by more than :data:`OCCLUSION_TOLERANCE` of its depth; and disparity_scale
+        [h, w]: the point's depth in the target over its depth in the source (its disparity in the
+        source is its target disparity times this; 1 where the depth is unknown).
     """
     height, width = depth_tgt.shape
     rays = _pixel_rays(K_s, height, width)
@@ -148,10 +151,13 @@ def motion_grid(depth_tgt: np.ndarray, depth_src: np.ndarray, R: np.ndarray, t: 
     seen = np.asarray(depth_src, dtype=np.float64)[nearest_v, nearest_u]
     hidden = finite & (seen > 0) & (seen < (1.0 - OCCLUSION_TOLERANCE) * points[2])
     inside &= ~hidden
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = np.where(finite & ahead, z / np.where(ahead, points[2], 1.0), 1.0)
     u, v = np.where(ahead, u, -10.0), np.where(ahead, v, -10.0)
     grid = np.stack([(2.0 * u + 1.0) / width - 1.0, (2.0 * v + 1.0) / height - 1.0], axis=-1)
     grid = torch.as_tensor(grid.reshape(1, height, width, 2), device=device, dtype=dtype)
-    return grid, torch.as_tensor(inside.reshape(height, width), device=device)
+    return (grid, torch.as_tensor(inside.reshape(height, width), device=device),
+            torch.as_tensor(scale.reshape(height, width), device=device, dtype=dtype))
 
 
 def level_depth(disparity_px: np.ndarray, fx_baseline: float, stride: int, height: int, width: int) -> np.ndarray:
@@ -168,10 +174,14 @@ def level_depth(disparity_px: np.ndarray, fx_baseline: float, stride: int, heigh
 
 
 def level_motion_warps(depths: np.ndarray, R_world: np.ndarray, p_world: np.ndarray, K: np.ndarray, stride: int,
-                       device: torch.device, dtype: torch.dtype) -> LevelWarps:
+                       device: torch.device, dtype: torch.dtype, disparity_axis: bool = False) -> LevelWarps:
     """The warps of a level over a sequence whose frame t has depth ``depths[t]`` [h, w] m (at the level's
     resolution, see :func:`level_depth`) and camera-to-world pose (``R_world[t]`` [3, 3], ``p_world[t]``
-    [3] m); ``K``: the image's intrinsics. Frames that did not move give no warp (None)."""
+    [3] m); ``K``: the image's intrinsics. Frames that did not move give no warp (None).
+
+    ``disparity_axis``: the level's channels are disparity hypotheses (a cost volume's, channel c at
+    disparity proportional to c): each warp then also carries the disparity scale of
+    :func:`motion_grid`, by which the engine resamples the channels of a moved state."""
     K_s = level_intrinsics(K, stride)
 
     def grid(tgt: int, src: int) -> tuple[Tensor, Tensor] | None:
@@ -179,7 +189,8 @@ def level_motion_warps(depths: np.ndarray, R_world: np.ndarray, p_world: np.ndar
         t = R_world[src].T @ (p_world[tgt] - p_world[src])
         if np.array_equal(R, np.eye(3)) and not np.any(t):
             return None
-        return motion_grid(depths[tgt], depths[src], R, t, K_s, device, dtype)
+        grid, inside, scale = motion_grid(depths[tgt], depths[src], R, t, K_s, device, dtype)
+        return (grid, inside, scale) if disparity_axis else (grid, inside)
 
     n = len(depths)
     return LevelWarps([None, *(grid(i, i - 1) for i in range(1, n))], [*(grid(i, i + 1) for i in range(n - 1)), None])

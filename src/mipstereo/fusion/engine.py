@@ -140,8 +140,10 @@ def _predict(m: Tensor, P: Tensor, A: Tensor, Q: Tensor, pinf: Tensor,
     jump: process noise [h, w] added to the value state only (noise "pixel"), or None.
     """
     if warp_t is not None:
-        grid, inside = warp_t
+        grid, inside, *disparity_scale = warp_t
         m = warp(m, grid) * inside
+        if disparity_scale:
+            m = _rescale_disparity_axis(m, disparity_scale[0])
         P = P.expand(*P.shape[:2], *inside.shape) if P.shape[-2:] != inside.shape else P
         P = torch.where(inside, warp(P, grid), pinf[:, :, None, None])
     m = _transition(A, m)
@@ -152,6 +154,18 @@ def _predict(m: Tensor, P: Tensor, A: Tensor, Q: Tensor, pinf: Tensor,
     if jump is not None:
         P = _with_jump(P, jump)
     return m, P
+
+
+def _rescale_disparity_axis(m: Tensor, scale: Tensor) -> Tensor:
+    """States m [s, D, h, w] of a level whose channel c is disparity hypothesis c (proportional, from 0)
+    after a move that scales each pixel's disparity: the moved state at hypothesis c is the source's at
+    c · scale [h, w] (linear between hypotheses; beyond the last one, the last one)."""
+    D = m.shape[1]
+    position = (torch.arange(D, dtype=m.dtype, device=m.device)[:, None, None] * scale.to(m.dtype)).clamp(0, D - 1)
+    low = position.floor().long()
+    high = (low + 1).clamp(max=D - 1)
+    lead = (m.shape[0], -1, -1, -1)
+    return torch.lerp(m.gather(1, low.expand(lead)), m.gather(1, high.expand(lead)), (position - low)[None])
 
 
 def _with_jump(P: Tensor, jump: Tensor) -> Tensor:
@@ -398,8 +412,10 @@ def _rts_step(m: Tensor, P: Tensor, ms_next: Tensor, Ps_next: Tensor, A: Tensor,
         restarted = ~fwd[1]
         dm, dP = dm.masked_fill(restarted, 0.0), dP.masked_fill(restarted, 0.0)
     if bwd is not None:
-        grid, inside = bwd
+        grid, inside, *disparity_scale = bwd
         dm = warp(dm, grid) * inside
+        if disparity_scale:
+            dm = _rescale_disparity_axis(dm, disparity_scale[0])
         dP = warp(dP.expand(*dP.shape[:2], *inside.shape), grid) * inside
     return (m + torch.einsum("ijhw,jchw->ichw", G, dm),
             P + torch.einsum("ijhw,jkhw,lkhw->ilhw", G, dP, G))

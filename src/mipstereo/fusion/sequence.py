@@ -45,7 +45,7 @@ from mipstereo.fusion.stages import (
     stack_skips,
 )
 from mipstereo.fusion.workers import NetworkWorkers, checked_workers
-from mipstereo.models.protocol import crop_padding, pad_to_multiple
+from mipstereo.models.protocol import crop_padding, disparity_levels_of, pad_to_multiple
 from mipstereo.models.weights import trained_priors
 from mipstereo.timing import StageTimer
 
@@ -441,12 +441,14 @@ class SequenceEstimator:
         without fusion: frame t's warp uses frames t - 1 and t only, so the filter stays causal), then
         every level's warps along the poses (:func:`~mipstereo.fusion.compensation.level_motion_warps`)."""
         disparity = self._decode_unfused(encoded)
+        disparity_levels = disparity_levels_of(self.model)
         fx_baseline = seq.calib.fx * seq.calib.baseline_m
         out = {}
         for name, y in levels.items():
             stride, (h, w) = self.available_levels[name], y.shape[-2:]
             depths = np.stack([level_depth(d, fx_baseline, stride, h, w) for d in disparity])
-            out[name] = level_motion_warps(depths, seq.poses.R, seq.poses.p, seq.calib.K, stride, y.device, y.dtype)
+            out[name] = level_motion_warps(depths, seq.poses.R, seq.poses.p, seq.calib.K, stride, y.device, y.dtype,
+                                           disparity_axis=name in disparity_levels)
         return out
 
     def _decode_unfused(self, encoded: EncodedSequence) -> np.ndarray:

@@ -42,6 +42,10 @@ Attributes:
     the tensors fusion may fuse, latent first and then keys of ``skips``, each with its stride in
     input pixels (for motion compensation; None: not spatial); see docs/fusion.md.
     :func:`fusion_levels_of` applies the default.
+``disparity_levels: tuple[str, ...]`` (optional; default: none)
+    the fusion levels whose channels are disparity hypotheses (a cost volume ``[B, D, h, w]``, channel
+    c at a disparity proportional to c): full-motion compensation resamples their channels as a
+    moving point's disparity changes. :func:`disparity_levels_of` applies the default.
 ``maxdisp: int`` (optional; default: no limit)
     the training loss ignores ground truth at or beyond it (a cost volume's range);
     :func:`loss_max_disparity_of` applies the default.
@@ -89,8 +93,8 @@ from torch import Tensor, nn
 
 from mipstereo.models.blocks import check_stereo_pair
 
-__all__ = ["FusableStereoNetwork", "check_fusable", "check_stereo_pair", "crop_padding", "fusion_levels_of",
-           "loss_max_disparity_of", "multiscale_weights_of", "pad_to_multiple"]
+__all__ = ["FusableStereoNetwork", "check_fusable", "check_stereo_pair", "crop_padding", "disparity_levels_of",
+           "fusion_levels_of", "loss_max_disparity_of", "multiscale_weights_of", "pad_to_multiple"]
 
 
 @runtime_checkable
@@ -109,6 +113,7 @@ class FusableStereoNetwork(Protocol):
         fusion_levels: dict[str, int | None]  # default {"latent": None}: the latent only
         multiscale_weights: tuple[float, ...]  # default: 1.0 for every multiscale output
         maxdisp: int  # default: the loss keeps every ground-truth disparity
+        disparity_levels: tuple[str, ...]  # default (): no level's channels are disparities
 
     def encode(self, left: Tensor, right: Tensor) -> tuple[Tensor, dict[str, Tensor]]: ...
 
@@ -125,6 +130,11 @@ def fusion_levels_of(model: nn.Module) -> dict[str, int | None]:
     if not declared:
         return {"latent": None}
     return {str(name): (None if stride is None else int(stride)) for name, stride in dict(declared).items()}
+
+
+def disparity_levels_of(model: nn.Module) -> tuple[str, ...]:
+    """``model.disparity_levels`` (fusion levels whose channels are disparity hypotheses), or () if absent."""
+    return tuple(str(name) for name in getattr(model, "disparity_levels", ()))
 
 
 def multiscale_weights_of(model: nn.Module, outputs: int) -> tuple[float, ...]:

@@ -283,6 +283,7 @@ class StereoNet(nn.Module):
     multiscale_weights = STEREONET_MULTISCALE_WEIGHTS
     # the tensors fusion may fuse, latent first, with their stride in input pixels
     fusion_levels = {"cost": 8, "guide4": 4, "guide2": 2}
+    disparity_levels = ("cost",)  # its channels: the D = maxdisp / 8 disparity hypotheses, 8 px apart
     # features[:tower_stem] are the three strided convolutions; the residual blocks and a convolution follow
     tower_stem = 3
 
