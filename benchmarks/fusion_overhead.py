@@ -109,7 +109,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2, help="runs per configuration; the best is reported")
     args = parser.parse_args()
     sizes = [parse_size(s) for s in args.sizes.split(",")]
-    widths = [float(w) for w in args.widths.split(",")]
+    widths = [float(w) for w in args.widths.split(",") if w]
     print(f"# fusion overhead — {machine()}")
     print(f"# handheld sequences of {args.frames} frames, batch {args.batch_size}, device {args.device}, prior gyro, "
           f"best of {args.repeats} interleaved runs; ratios are fps / no-prior fps\n")
@@ -131,9 +131,11 @@ def main() -> None:
             rates = throughputs(model, s, args.batch_size, args.device, args.repeats)
             none = rates[0][0]
             cells = " | ".join(f"{fps / none:.3f}" for fps, _ in rates[1:])
-            default_fps = rates[-1][0]
+            default_fps = rates[[label for label, *_ in CONFIGS].index("default filter")][0]
             print(f"| {name} | {size[0]}x{size[1]} | {len(s)} | {none:.2f} | {cells} | {default_fps:.2f} |", flush=True)
-    lengths = [int(n) for n in args.memory_frames.split(",")]
+    lengths = [int(n) for n in args.memory_frames.split(",") if n]
+    if not lengths or not widths:
+        return
     size = sizes[0]
     print(f"\n| filter mode, all levels + rotation, dispnetc w={widths[-1]}, {size[0]}x{size[1]} | "
           + " | ".join(f"N={n}" for n in lengths) + " | ratio |")
