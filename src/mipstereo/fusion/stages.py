@@ -19,19 +19,16 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from mipstereo.models.protocol import fusion_levels_of
+
 __all__ = ["EncodedSequence", "FrameStore", "eval_mode", "images_to_tensor", "network_levels", "skips_to_device",
            "split_skips", "stack_skips"]
 
 
 def network_levels(model: torch.nn.Module) -> dict[str, int | None]:
-    """The levels a network lets fusion fuse, latent first -> stride in input px (None: not spatial).
-
-    From the network's ``fusion_levels``; a network that declares none offers its latent only.
-    """
-    declared = getattr(model, "fusion_levels", None)
-    if not declared:
-        return {"latent": None}
-    return {str(name): (None if stride is None else int(stride)) for name, stride in dict(declared).items()}
+    """The levels a network lets fusion fuse, latent first -> stride in input px (None: not spatial):
+    :func:`mipstereo.models.protocol.fusion_levels_of` (a network that declares none offers its latent)."""
+    return fusion_levels_of(model)
 
 
 @contextlib.contextmanager
