@@ -74,7 +74,7 @@ def parse_size(text: str) -> tuple[int, int]:
     return h, w
 
 
-def _synthetic(spec: str) -> SequenceSource:
+def _synthetic(spec: str, lazy: bool = False) -> SequenceSource:
     parts = spec.split(":")[1:]
     if not parts or len(parts) > 4:
         raise ValueError(f"synthetic source must look like synthetic:PRESET[:SEED[:FRAMES[:HxW]]], got {spec!r}")
@@ -86,7 +86,7 @@ def _synthetic(spec: str) -> SequenceSource:
     def load() -> Sequence:
         from mipstereo.data import synthetic
 
-        return synthetic.render(preset, frames, size=size, seed=seed)
+        return synthetic.render(preset, frames, size=size, seed=seed, lazy=lazy)
 
     return f"{preset}-s{seed}", load
 
@@ -103,12 +103,16 @@ def _spec_int(spec: str, field: str, text: str, minimum: int) -> int:
     return value
 
 
-def resolve_sources(specs: list[str], kitti_depth_root: str | None = None) -> list[SequenceSource]:
-    """Expand each spec into named lazy loaders; a path that is none of the known kinds is an error."""
+def resolve_sources(specs: list[str], kitti_depth_root: str | None = None, streamed: bool = False
+                    ) -> list[SequenceSource]:
+    """Expand each spec into named lazy loaders; a path that is none of the known kinds is an error.
+
+    ``streamed``: the caller reads each frame in order (``infer``), so a synthetic sequence renders each
+    frame when it is read (constant memory; :func:`mipstereo.data.synthetic.render`'s ``lazy``)."""
     sources: list[SequenceSource] = []
     for spec in specs:
         if spec.startswith("synthetic:"):
-            sources.append(_synthetic(spec))
+            sources.append(_synthetic(spec, lazy=streamed))
             continue
         if spec.startswith("middlebury:"):
             sources.append(_middlebury_spec(spec))

@@ -455,3 +455,38 @@ def test_synth_rejects_a_bad_size(tmp_path, capsys):
         cli.main(["synth", "--size", "64", "--out", str(tmp_path / "x")])
     assert exit_info.value.code == 2
     assert "HxW" in capsys.readouterr().err
+
+
+def test_a_lazy_render_renders_no_frame_until_one_is_read_and_then_the_eager_frames(monkeypatch):
+    """Defect: ``infer synthetic:handheld:0:100000:64x128`` rendered the whole sequence first. Lazily, building
+    the sequence renders nothing, a frame is rendered when read (left, right and disparity once), and
+    its pixels are the eager render's."""
+    from mipstereo.data.sequence import LazyFrames
+    from mipstereo.data.synthetic import generate
+
+    eager = render("handheld", 4, size=(32, 64), seed=3)
+    calls = []
+    real = generate.render_frame
+    monkeypatch.setattr(generate, "render_frame", lambda *a, **k: calls.append(1) or real(*a, **k))
+    lazy = render("handheld", 100_000, size=(32, 64), seed=3, lazy=True)
+    assert isinstance(lazy.left, LazyFrames) and len(lazy) == 100_000 and not calls
+    for i in (2, 0):
+        np.testing.assert_array_equal(lazy.left[i], eager.left[i])
+        np.testing.assert_array_equal(lazy.right[i], eager.right[i])
+        np.testing.assert_array_equal(lazy.disparity[i], eager.disparity[i])
+    assert len(calls) == 2
+
+
+def test_infer_streams_a_synthetic_source_frame_by_frame(tmp_path, monkeypatch):
+    from mipstereo import sources
+
+    (name, load), = sources.resolve_sources(["synthetic:handheld:3:5:32x64"], streamed=True)
+    from mipstereo.data.sequence import LazyFrames
+
+    assert isinstance(load().left, LazyFrames)
+    (name, load), = sources.resolve_sources(["synthetic:handheld:3:5:32x64"])
+    assert isinstance(load().left, np.ndarray)  # evaluate and bench keep every frame
+    out = tmp_path / "out"
+    assert cli.main(["infer", "synthetic:handheld:3:5:32x64", "--prior", "time", "--out", str(out), "--no-video",
+                     "--no-previews", "--device", "cpu"]) == 0
+    assert len(list((out / "disparity").glob("*.png"))) == 5

@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     if args.bag_out is not None:
         check_bag_target(args.bag_out, overwrite=args.force)
     check_new_file(args.rerun, "--rerun", args.force)
-    sources = resolve_sources([args.source], kitti_depth_root=args.kitti_depth)
+    sources = resolve_sources([args.source], kitti_depth_root=args.kitti_depth, streamed=True)
     if len(sources) != 1:
         raise ValueError(f"{args.source} holds {len(sources)} sequences; infer takes one (pick a sub-folder)")
     fusion = fusion_config(args, args.prior)  # a bad fusion option fails before the model is read

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from mipstereo.data.sequence import Calibration, Poses, Sequence
+from mipstereo.data.sequence import Calibration, LazyFrames, Poses, Sequence
 from mipstereo.data.synthetic.camera_path import CameraPath
 from mipstereo.data.synthetic.corruptions import (
     Corruptions,
@@ -197,7 +197,7 @@ def _check_frames(n_frames: int) -> int:
 
 
 def render(preset: str | Preset, n_frames: int, size: tuple[int, int] = (256, 512), seed: int = 0,
-           clean: bool = False, progress: bool = False, **overrides: Any) -> Sequence:
+           clean: bool = False, progress: bool = False, lazy: bool = False, **overrides: Any) -> Sequence:
     """Render a synthetic rectified stereo sequence with exact ground truth and a gyro stream.
 
     Args:
@@ -207,6 +207,11 @@ def render(preset: str | Preset, n_frames: int, size: tuple[int, int] = (256, 51
         seed: the scene, path, gyro noise and corruptions are deterministic functions of it.
         clean: no image corruptions and a noise-free gyro.
         progress: show a progress bar over frames.
+        lazy: render each frame when it is read (images, disparity and occlusion as
+            :class:`~mipstereo.data.sequence.LazyFrames`): constant memory for any N, for a caller
+            that reads frames in order. A frame read twice is rendered twice (but its left, right
+            and disparity once), and "bad_kind" holds the planned glare/dropout only: whether an
+            occluder card is in view is known once a frame is rendered.
         **overrides: fields of :class:`Preset` (fps, imu_rate_hz, focal_ratio, baseline_m,
             gyro_noise, corruptions, world), see :func:`resolve_preset`.
 
@@ -239,29 +244,52 @@ def render(preset: str | Preset, n_frames: int, size: tuple[int, int] = (256, 51
                                 np.random.default_rng([int(seed), _STREAM_CORRUPTIONS]))
     cards = list(range(len(scene) - _n_occluders(config), len(scene)))
     kinds = [f.kind for f in plan]
-
-    h, w = calib.height, calib.width
-    left = np.empty((n_frames, h, w, 3), np.uint8)
-    right = np.empty_like(left)
-    disparity = np.empty((n_frames, h, w), np.float32)
-    occlusion = np.empty((n_frames, h, w), bool)
     surfaces = Surfaces.of(scene, texture_atlas())
-    for i in tqdm(range(n_frames), desc=f"rendering {config.name}", unit="frame", disable=not progress):
+
+    def render_one(i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+        """Frame i: left, right, disparity, occlusion, and whether an occluder card is in view."""
         frame = render_frame(scene.at(float(times[i])), calib, rotations[i], positions[i], surfaces)
         views = (frame.left, frame.right)
-        if cards and not kinds[i] and any(np.isin(view.plane, cards).any() for view in views):
-            kinds[i] = "occluder"
+        card_in_view = bool(cards) and any(np.isin(view.plane, cards).any() for view in views)
 
         def flows(view: int, exposure_s: float, t: float = float(times[i]), views=views):
             return exposure_flows(calib, views[view], path, t, exposure_s, calib.baseline_m if view else 0.0)
 
-        left[i], right[i] = apply_corruptions((frame.left.image, frame.right.image), plan[i], flows)
-        disparity[i], occlusion[i] = frame.disparity, frame.occlusion
-    extras = {
-        "occlusion": occlusion,
-        "bad_frames": np.array([kind != "" for kind in kinds], bool),
-        "bad_kind": np.array(kinds, dtype="<U8"),
-        "exposure_gain": np.array([f.gains for f in plan], np.float64).reshape(n_frames, 2),
-    }
+        left_i, right_i = apply_corruptions((frame.left.image, frame.right.image), plan[i], flows)
+        return left_i, right_i, frame.disparity, frame.occlusion, card_in_view
+
+    h, w = calib.height, calib.width
+    extras = {"exposure_gain": np.array([f.gains for f in plan], np.float64).reshape(n_frames, 2)}
+    if lazy:
+        left, right, disparity, extras["occlusion"] = _lazy_frames(render_one, n_frames, (h, w))
+    else:
+        left = np.empty((n_frames, h, w, 3), np.uint8)
+        right = np.empty_like(left)
+        disparity = np.empty((n_frames, h, w), np.float32)
+        extras["occlusion"] = np.empty((n_frames, h, w), bool)
+        for i in tqdm(range(n_frames), desc=f"rendering {config.name}", unit="frame", disable=not progress):
+            left[i], right[i], disparity[i], extras["occlusion"][i], card_in_view = render_one(i)
+            if card_in_view and not kinds[i]:
+                kinds[i] = "occluder"
+    extras["bad_frames"] = np.array([kind != "" for kind in kinds], bool)
+    extras["bad_kind"] = np.array(kinds, dtype="<U8")
     return Sequence(left=left, right=right, times=times, calib=calib, disparity=disparity, gyro=gyro,
                     poses=Poses(positions, rotations), name=f"{config.name}-s{int(seed)}", extras=extras)
+
+
+def _lazy_frames(render_one, n_frames: int, size: tuple[int, int]) -> tuple[LazyFrames, ...]:
+    """left, right, disparity, occlusion as :class:`LazyFrames` over ``render_one(i)``; the last frame
+    rendered is kept, so reading its left image, right image and disparity renders it once."""
+    last: dict[int, tuple] = {}
+
+    def part(k: int):
+        def load(i: int) -> np.ndarray:
+            if i not in last:
+                last.clear()
+                last[i] = render_one(i)
+            return last[i][k]
+        return load
+
+    h, w = size
+    return (LazyFrames(part(0), n_frames, (h, w, 3), np.uint8), LazyFrames(part(1), n_frames, (h, w, 3), np.uint8),
+            LazyFrames(part(2), n_frames, (h, w), np.float32), LazyFrames(part(3), n_frames, (h, w), bool))
