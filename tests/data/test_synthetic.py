@@ -464,17 +464,19 @@ def test_a_lazy_render_renders_no_frame_until_one_is_read_and_then_the_eager_fra
     from mipstereo.data.sequence import LazyFrames
     from mipstereo.data.synthetic import generate
 
-    eager = render("handheld", 4, size=(32, 64), seed=3)
+    eager = render("handheld", 6, size=(32, 64), seed=3)
     calls = []
     real = generate.render_frame
     monkeypatch.setattr(generate, "render_frame", lambda *a, **k: calls.append(1) or real(*a, **k))
-    lazy = render("handheld", 100_000, size=(32, 64), seed=3, lazy=True)
-    assert isinstance(lazy.left, LazyFrames) and len(lazy) == 100_000 and not calls
-    for i in (2, 0):
+    long = render("handheld", 100_000, size=(32, 64), seed=3, lazy=True)
+    assert isinstance(long.left, LazyFrames) and len(long) == 100_000 and not calls
+    lazy = render("handheld", 6, size=(32, 64), seed=3, lazy=True)
+    for i in (4, 0):
         np.testing.assert_array_equal(lazy.left[i], eager.left[i])
         np.testing.assert_array_equal(lazy.right[i], eager.right[i])
         np.testing.assert_array_equal(lazy.disparity[i], eager.disparity[i])
     assert len(calls) == 2
+    np.testing.assert_array_equal(long.left[99_999].shape, (32, 64, 3))
 
 
 def test_infer_streams_a_synthetic_source_frame_by_frame(tmp_path, monkeypatch):
