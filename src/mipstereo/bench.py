@@ -73,6 +73,7 @@ FUSIONS: tuple[dict, ...] = (
     {"levels": "all", "compensate": "rotation", **_ENGINE_SCOPE},
     {"levels": "all", "noise": "robust", **_ENGINE_SCOPE},
     {"levels": "all", "noise": "pixel", **_ENGINE_SCOPE},
+    {"levels": "all", "compensate": "motion", "noise": "pixel", **_ENGINE_SCOPE},
     {"levels": "all", "noise": "learned", **_ENGINE_SCOPE},
     {"levels": "latent", "noise": "robust", **_ENGINE_SCOPE},
 )
