@@ -102,6 +102,9 @@ def main() -> None:
     parser.add_argument("--memory-frames", default="20,200", help="sequence lengths for the filter memory check")
     parser.add_argument("--models", default="", help="bundled models (or checkpoints) to add, comma-separated, "
                         "e.g. dispnetc-small-flying-wise: the real-time figure of issue 12")
+    parser.add_argument("--build", default="", help="architectures to add with random weights (speed only), "
+                        "comma-separated, e.g. raft-stereo")
+    parser.add_argument("--build-frames", type=int, default=12, help="frames of their sequence")
     parser.add_argument("--no-psmnet", action="store_true")
     parser.add_argument("--psmnet-width", type=float, default=0.25, help="PSMNet width (1.0 = official)")
     parser.add_argument("--psmnet-maxdisp", type=int, default=64, help="PSMNet disparity levels (192 = official)")
@@ -121,6 +124,8 @@ def main() -> None:
         seq = synthetic.render("handheld", args.frames, size=size, seed=0)
         nets = [(f"dispnetc w={w}", models.build("dispnetc", width=w), seq) for w in widths]
         nets += [(name, models.load(name), seq) for name in filter(None, args.models.split(","))]
+        nets += [(f"{name} (random weights)", models.build(name), seq[: min(args.build_frames, len(seq))])
+                 for name in filter(None, args.build.split(","))]
         if not args.no_psmnet:
             short = seq[: min(args.psmnet_frames, len(seq))]
             pools = [64, 32, 16, 8] if min(size) >= 4 * 64 else [8, 4, 2, 1]  # smallest side >= 4x the largest pool
