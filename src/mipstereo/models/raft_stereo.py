@@ -140,6 +140,21 @@ def _init_encoder(module: nn.Module) -> None:
             nn.init.zeros_(layer.bias)
 
 
+def _add_trunk(encoder: nn.Module, n_downsample: int, norm: str, width: float) -> tuple[int, int]:
+    """The residual trunk both encoders start with, as the official layout names it (``norm1``, ``conv1``,
+    ``layer1``-``layer3``, registered in this order): RGB -> 1/f. Returns (its channels, the feature
+    encoder's output channels)."""
+    stride1, stride2, stride3 = _trunk_strides(n_downsample)
+    c1, c2, c3, out_channels = encoder_channels(width)
+    encoder.norm1 = _norm(norm, c1)
+    encoder.conv1 = nn.Conv2d(3, c1, 7, stride=stride1, padding=3)
+    encoder.relu1 = nn.ReLU(inplace=True)
+    encoder.layer1 = _stage(c1, c1, norm, 1)
+    encoder.layer2 = _stage(c1, c2, norm, stride2)
+    encoder.layer3 = _stage(c2, c3, norm, stride3)
+    return c3, out_channels
+
+
 class FeatureEncoder(nn.Module):
     """The matching-feature encoder (``fnet``): RGB [B, 3, H, W] -> [B, 256 w, H/f, W/f], instance norm.
 
@@ -148,14 +163,7 @@ class FeatureEncoder(nn.Module):
 
     def __init__(self, n_downsample: int, norm: str = "instance", width: float = 1.0):
         super().__init__()
-        stride1, stride2, stride3 = _trunk_strides(n_downsample)
-        c1, c2, c3, out_channels = encoder_channels(width)
-        self.norm1 = _norm(norm, c1)
-        self.conv1 = nn.Conv2d(3, c1, 7, stride=stride1, padding=3)
-        self.relu1 = nn.ReLU(inplace=True)
-        self.layer1 = _stage(c1, c1, norm, 1)
-        self.layer2 = _stage(c1, c2, norm, stride2)
-        self.layer3 = _stage(c2, c3, norm, stride3)
+        c3, out_channels = _add_trunk(self, n_downsample, norm, width)
         self.conv2 = nn.Conv2d(c3, out_channels, 1)
         _init_encoder(self)
 
@@ -175,14 +183,7 @@ class ContextEncoder(nn.Module):
 
     def __init__(self, head_channels: Sequence[Sequence[int]], norm: str, n_downsample: int, width: float = 1.0):
         super().__init__()
-        stride1, stride2, stride3 = _trunk_strides(n_downsample)
-        c1, c2, c3, _ = encoder_channels(width)
-        self.norm1 = _norm(norm, c1)
-        self.conv1 = nn.Conv2d(3, c1, 7, stride=stride1, padding=3)
-        self.relu1 = nn.ReLU(inplace=True)
-        self.layer1 = _stage(c1, c1, norm, 1)
-        self.layer2 = _stage(c1, c2, norm, stride2)
-        self.layer3 = _stage(c2, c3, norm, stride3)
+        c3, _ = _add_trunk(self, n_downsample, norm, width)
         self.layer4 = _stage(c3, c3, norm, 2)
         self.layer5 = _stage(c3, c3, norm, 2)
         self.outputs08 = nn.ModuleList(
