@@ -171,3 +171,21 @@ def test_the_default_models_cost_volume_is_declared_a_disparity_axis():
     net = models.build("stereonet")
     assert disparity_levels_of(net) == ("cost",) and "cost" in fusion_levels_of(net)
     assert disparity_levels_of(tiny_dispnetc()) == ()
+
+
+def test_motion_compensation_frame_by_frame_equals_the_offline_filter():
+    """iter_frames (batch by batch, constant memory) and the offline filter make the same warps from the same
+    depths: the same disparity."""
+    from mipstereo import models
+
+    torch.manual_seed(0)
+    net = models.build("stereonet", maxdisp=32).double()
+    seq = make_sequence(n=5, size=(32, 64), seed=4)
+    est = SequenceEstimator(net, "time", "filter", compensate="motion", noise="pixel", batch_size=2)
+    frames = np.stack([f.disparity for f in est.iter_frames(seq)])
+    encoded = est.encode(seq)
+    offline = est.decode_encoded(seq, encoded).disparity
+    encoded.close()
+    np.testing.assert_allclose(frames, offline, atol=1e-9, rtol=0)
+    none = SequenceEstimator(net, "time", "filter", compensate="none", noise="pixel", batch_size=2).run(seq)
+    assert not np.allclose(frames[1:], none.disparity[1:])

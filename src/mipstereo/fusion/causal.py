@@ -49,12 +49,14 @@ class CausalFusion:
                               for name in self.levels}
         self._last_input = None
 
-    def update(self, frame: dict[str, torch.Tensor], inputs, index: int, rotation: np.ndarray | None
-               ) -> dict[str, torch.Tensor]:
+    def update(self, frame: dict[str, torch.Tensor], inputs, index: int, rotation: np.ndarray | None,
+               warps: dict[str, tuple] | None = None) -> dict[str, torch.Tensor]:
         """Fuse one frame: level name -> observation (one frame, no batch dim) -> fused value.
 
         ``inputs``: the sequence's kernel inputs (indexed by ``index``) or this frame's input alone
-        (``index`` < 0); ``rotation``: R_prevᵀ R_t for compensation (None on the first frame).
+        (``index`` < 0); ``rotation``: R_prevᵀ R_t for compensation (None on the first frame);
+        ``warps``: level name -> this frame's warp from the previous one, made by the caller
+        (``compensate="motion"``; None: none, or the rotation's).
         """
         x = inputs if index < 0 else inputs[index]
         if not self.kind.markovian:
@@ -69,7 +71,7 @@ class CausalFusion:
             else:
                 stepper = self._steppers[name]
                 A, Q = gap_transition(self.priors[name], gap, y.device, torch.float64)
-                warp_t = None
+                warp_t = None if warps is None else warps.get(name)
                 if rotation is not None and self.config.compensate is Compensation.ROTATION and not np.array_equal(
                         rotation, np.eye(3)):
                     K_s = level_intrinsics(self.K, self.strides[name])

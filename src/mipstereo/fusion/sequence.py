@@ -216,9 +216,9 @@ class SequenceEstimator:
 
     @property
     def streams(self) -> bool:
-        """True when :meth:`iter_frames` can run: causal, and no compensation that needs each frame's
-        depth first (``motion`` computes its warps offline for now)."""
-        return self.is_causal and not (self.kind.fuses and self.config.compensate.needs_depth)
+        """True when :meth:`iter_frames` can run: the causal modes (``motion`` compensation too: each
+        batch's depth comes from decoding its codes without fusion first)."""
+        return self.is_causal
 
     @torch.no_grad()
     def run(self, seq: Sequence, progress: bool = False) -> FusionResult:
@@ -243,9 +243,6 @@ class SequenceEstimator:
         """
         if not self.is_causal:
             raise ValueError(f"mode {self.mode!r} needs the whole sequence; iter_frames is for mode 'filter'")
-        if not self.streams:
-            raise ValueError(f"compensate {self.config.compensate!r} computes its warps over the whole sequence; "
-                             "use run() (still causal in mode 'filter')")
         self._check(seq)
         clock = clock or _timer(self.device)
         fuse = None
@@ -253,6 +250,7 @@ class SequenceEstimator:
             inputs = self.kind.inputs(seq)
             rotations = frame_rotations(seq) if self.config.compensate is Compensation.ROTATION else None
             fuse = CausalFusion(self, seq.calib.K)
+            moving = _FrameMotion(self, seq) if self.config.compensate.needs_depth else None
         batches = iter(self._batches(len(seq)))
         with eval_mode(self.model), NetworkWorkers(self.workers) as workers:
             encoding: deque = deque()  # ((start, stop), future of (latent, skips, pad))
@@ -273,6 +271,7 @@ class SequenceEstimator:
                 variance, noise_var = [0.0] * (stop - start), [0.0] * (stop - start)
                 if fuse is not None:
                     with clock.stage("fusion"), workers.threads():
+                        depths = None if moving is None else moving.depths(latent, skips, pad)
                         fused_latent = torch.empty_like(latent)
                         for name in self.levels[1:]:
                             fused_skips[name] = torch.empty_like(skips[name])
@@ -281,7 +280,8 @@ class SequenceEstimator:
                             frame = {name: (latent if k == 0 else skips[name])[j]
                                      for k, name in enumerate(self.levels)}
                             rotation = rotations[i - 1] if rotations is not None and i > 0 else None
-                            out = fuse.update(frame, inputs, i, rotation)
+                            out = fuse.update(frame, inputs, i, rotation,
+                                              None if moving is None else moving.warps(i, depths[j], frame))
                             for k, name in enumerate(self.levels):
                                 (fused_latent if k == 0 else fused_skips[name])[j] = out[name]
                             variance[j], noise_var[j] = fuse.variance, fuse.noise_var
@@ -478,3 +478,34 @@ class _Decoding(NamedTuple):
     variance: list[float]  # per frame, the latent level's posterior variance
     noise_var: list[float]  # per frame, its noise variance
     disparity: Future  # of [B, H, W] px
+
+
+class _FrameMotion:
+    """compensate "motion" frame by frame (:meth:`SequenceEstimator.iter_frames`): each frame's depth per
+    level from the network's own disparity, and the warp of each level from the previous frame."""
+
+    def __init__(self, estimator: SequenceEstimator, seq: Sequence):
+        self.estimator, self.seq = estimator, seq
+        self.fx_baseline = seq.calib.fx * seq.calib.baseline_m
+        self.disparity_levels = disparity_levels_of(estimator.model)
+        self.previous: dict[str, np.ndarray] = {}
+
+    def depths(self, latent: torch.Tensor, skips, pad) -> np.ndarray:
+        """A batch's own disparity [B, H, W] px (its codes decoded without fusion)."""
+        return self.estimator._decode(latent, skips, pad)
+
+    def warps(self, index: int, disparity: np.ndarray, frame: Mapping[str, torch.Tensor]) -> dict[str, tuple]:
+        """Frame ``index``'s warp from frame ``index - 1`` per level (none for the first frame)."""
+        R, p = self.seq.poses.R, self.seq.poses.p
+        out = {}
+        for name, y in frame.items():
+            stride, (h, w) = self.estimator.available_levels[name], y.shape[-2:]
+            depth = level_depth(disparity, self.fx_baseline, stride, h, w)
+            if index > 0 and name in self.previous:
+                grid = level_motion_warps(np.stack([self.previous[name], depth]), R[index - 1:index + 1],
+                                          p[index - 1:index + 1], self.seq.calib.K, stride, y.device, y.dtype,
+                                          disparity_axis=name in self.disparity_levels).forward[1]
+                if grid is not None:
+                    out[name] = grid
+            self.previous[name] = depth
+        return out

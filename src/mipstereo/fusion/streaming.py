@@ -56,9 +56,10 @@ class StreamingEstimator:
             raise ValueError(f"streaming supports priors {streaming}; got {prior!r}")
         self._estimator = SequenceEstimator(model, kind, Mode.FILTER, gp_prior, batch_size=1, device=device,
                                             levels=levels, compensate=compensate, noise=noise, workers=workers)
-        if not self._estimator.streams:
+        if self._estimator.config.compensate.needs_depth:
             raise ValueError(f"compensate {self._estimator.config.compensate!r} is not available while streaming "
-                             "yet (its warps need every frame's depth); use 'rotation' or 'none'")
+                             "yet (push takes no camera poses); use 'rotation' or 'none', or "
+                             "SequenceEstimator.iter_frames on a sequence with poses")
         if self._estimator.config.compensate.warps and K is None:
             raise ValueError(f"compensate {self._estimator.config.compensate!r} needs the camera intrinsics K [3, 3] "
                              "(StreamingEstimator(K=...))")
