@@ -41,7 +41,7 @@ def level_shapes(size: tuple[int, int]) -> dict[str, tuple[int, ...]]:
     model = models.load(models.DEFAULT_MODEL)
     est = SequenceEstimator(model, "none")
     h, w = size
-    latent, skips, _ = est._encode(np.zeros((1, h, w, 3), np.uint8), np.zeros((1, h, w, 3), np.uint8))
+    latent, skips, _ = est.encode_pairs(np.zeros((1, h, w, 3), np.uint8), np.zeros((1, h, w, 3), np.uint8))
     names = list(network_levels(model))
     return {name: tuple((latent if k == 0 else skips[name]).shape[1:]) for k, name in enumerate(names)}
 

@@ -162,8 +162,9 @@ class SequenceEstimator:
         dtype = torch.float16 if self.device.type == "cuda" else torch.bfloat16
         return torch.autocast(self.device.type, dtype=dtype, enabled=self.autocast)
 
-    def _encode(self, left: np.ndarray, right: np.ndarray):
-        """Encode uint8 pairs [B, H, W, 3]: latents [B, ...], skips, and the padding used."""
+    def encode_pairs(self, left: np.ndarray, right: np.ndarray) -> tuple[torch.Tensor, dict, tuple[int, int]]:
+        """The network stage before fusion: uint8 pairs [B, H, W, 3] -> latents [B, ...], skips, and the
+        padding used (the model's device and dtype; under ``autocast`` when asked)."""
         left = images_to_tensor(left, self.device, self.dtype)
         right = images_to_tensor(right, self.device, self.dtype)
         left, pad = pad_to_multiple(left, self.model.size_multiple)
@@ -172,7 +173,9 @@ class SequenceEstimator:
             latent, skips = self.model.encode(left, right)
         return latent.to(self.dtype), skips, pad
 
-    def _decode(self, latent: torch.Tensor, skips, pad) -> np.ndarray:
+    def decode_codes(self, latent: torch.Tensor, skips, pad: tuple[int, int]) -> np.ndarray:
+        """The network stage after fusion: (fused) latents [B, ...] and skips -> disparity [B, H, W] px,
+        the padding of :meth:`encode_pairs` cropped."""
         with self._autocast():
             disparity = self.model.decode(latent, skips)
         return crop_padding(disparity.to(self.dtype), pad).cpu().numpy()
@@ -286,7 +289,7 @@ class SequenceEstimator:
                                 (fused_latent if k == 0 else fused_skips[name])[j] = out[name]
                             variance[j], noise_var[j] = fuse.variance, fuse.noise_var
                 decoding.append(_Decoding(start, latent, fused_latent, variance, noise_var,
-                                          workers.submit(self._timed, clock, "decoder", self._decode, fused_latent,
+                                          workers.submit(self._timed, clock, "decoder", self.decode_codes, fused_latent,
                                                          fused_skips, pad)))
                 if len(decoding) >= workers.workers:  # the oldest batch's frames, before more work is queued
                     yield from self._streamed(decoding.popleft())
@@ -310,7 +313,7 @@ class SequenceEstimator:
 
     def _encode_frames(self, seq: Sequence, start: int, stop: int):
         """Frames start..stop-1 of ``seq``, read and encoded (:meth:`_encode`)."""
-        return self._encode(*self._pairs(seq, start, stop))
+        return self.encode_pairs(*self._pairs(seq, start, stop))
 
     def _run_streaming(self, seq: Sequence, progress: bool) -> FusionResult:
         n = len(seq)
@@ -378,7 +381,7 @@ class SequenceEstimator:
             if len(self.levels) > 1:
                 skips = {**skips, **{name: posteriors[name].mean[start:stop].to(self.device)
                                      for name in self.levels[1:]}}
-            return self._decode(latent, skips, encoded.pad)
+            return self.decode_codes(latent, skips, encoded.pad)
 
         batches = list(self._batches(n))
         jobs = ((self._timed, clock, "decoder", decode, start, stop) for start, stop in batches)
@@ -460,7 +463,7 @@ class SequenceEstimator:
                 latent = encoded.store.latents[start:stop].to(self.device).view(stop - start, *encoded.latent_shape)
                 skips = skips_to_device(stack_skips([encoded.store.get_skips(i) for i in range(start, stop)]),
                                         self.device)
-                out.append(self._decode(latent, skips, encoded.pad))
+                out.append(self.decode_codes(latent, skips, encoded.pad))
         return np.concatenate(out)
 
     def _warps(self, seq: Sequence, levels: Mapping[str, torch.Tensor]) -> dict[str, LevelWarps]:
@@ -492,7 +495,7 @@ class _FrameMotion:
 
     def depths(self, latent: torch.Tensor, skips, pad) -> np.ndarray:
         """A batch's own disparity [B, H, W] px (its codes decoded without fusion)."""
-        return self.estimator._decode(latent, skips, pad)
+        return self.estimator.decode_codes(latent, skips, pad)
 
     def warps(self, index: int, disparity: np.ndarray, frame: Mapping[str, torch.Tensor]) -> dict[str, tuple]:
         """Frame ``index``'s warp from frame ``index - 1`` per level (none for the first frame)."""

@@ -104,9 +104,9 @@ class StreamingEstimator:
         x, rotation = self._advance(timestamp, gyro_since_last)
         est = self._estimator
         with eval_mode(est.model):
-            latent, skips, pad = est._encode(np.asarray(left)[None], np.asarray(right)[None])
+            latent, skips, pad = est.encode_pairs(np.asarray(left)[None], np.asarray(right)[None])
             latent, skips = self._fuse(latent, skips, x, rotation)
-            return est._decode(latent, skips, pad)[0]
+            return est.decode_codes(latent, skips, pad)[0]
 
     def push_async(self, left: np.ndarray, right: np.ndarray, timestamp: float,
                    gyro_since_last: tuple[np.ndarray, np.ndarray] | None = None) -> Future[StreamedFrame]:
@@ -131,7 +131,7 @@ class StreamingEstimator:
         est.model.eval()
         delivery = self._delivery.ticket()
         try:
-            encoded = self._workers.submit(est._encode, left, right)
+            encoded = self._workers.submit(est.encode_pairs, left, right)
             self._fusion_thread.submit(self._fuse_and_decode, self._frames - 1, encoded, x, rotation, delivery)
         except BaseException as error:  # the ticket is filled, so the later frames are not held up
             self._delivery.put(delivery, error=error)
@@ -207,7 +207,7 @@ class StreamingEstimator:
             latent, skips = self._fuse(latent, skips, x, rotation)
             fusion = self._fusion
             variance, noise_var = (0.0, 0.0) if fusion is None else (fusion.variance, fusion.noise_var)
-            decoded = self._workers.submit(self._estimator._decode, latent, skips, pad)
+            decoded = self._workers.submit(self._estimator.decode_codes, latent, skips, pad)
         except BaseException as error:  # delivered to the frame's future
             self._delivery.put(delivery, error=error)
             return
