@@ -35,3 +35,13 @@ def one_torch_thread():
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(0)
+
+
+@pytest.fixture(scope="session")
+def checkpoint(tmp_path_factory):
+    """A random tiny DispNetC saved as a mipstereo checkpoint: the CLI tests' --model."""
+    from mipstereo import models
+
+    torch.manual_seed(0)
+    return models.save_checkpoint(tmp_path_factory.mktemp("model") / "tiny.pt",
+                                  models.build("dispnetc", width=0.0625, max_displacement=8))

@@ -10,19 +10,11 @@ import pytest
 import torch
 
 from cli_testing import fails
-from mipstereo import models
 from mipstereo.cli import main
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 SEQ = "synthetic:handheld:0:4:32x64"
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    torch.manual_seed(0)
-    return models.save_checkpoint(tmp_path_factory.mktemp("model") / "tiny.pt",
-                                  models.build("dispnetc", width=0.0625, max_displacement=8))
 
 
 def parse_error(capsys, argv: list[str], *expected: str) -> None:

@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from bag_fixtures import T0_NS, BagSpec, write_bag
 from scipy.spatial.transform import Rotation
 
@@ -21,13 +20,6 @@ from mipstereo.data import synthetic
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 SEQ = "synthetic:handheld:0:4:32x64"
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    torch.manual_seed(0)
-    return models.save_checkpoint(tmp_path_factory.mktemp("model") / "tiny.pt",
-                                  models.build("dispnetc", width=0.0625, max_displacement=8))
 
 
 
