@@ -49,8 +49,8 @@ BAG_OPTIONS = {
 
 def missing_motion(seq: Sequence, prior: str) -> str | None:
     """Why ``seq`` cannot drive ``prior`` (the prior's own sentence), or None; where the loader knows
-    which file lacked the motion (``extras["poses_missing"]``, e.g. an empty EuRoC ground truth, and
-    ``extras["gyro_source"]``, e.g. a KITTI oxts folder), the sentence names that file."""
+    which file lacked the poses (``extras["poses_missing"]``, e.g. an empty EuRoC ground truth), the
+    sentence names that file (the gyro's source, ``extras["gyro_source"]``, the prior kind names itself)."""
     from mipstereo.fusion import get_prior
 
     reason = get_prior(prior).missing(seq)
@@ -58,8 +58,6 @@ def missing_motion(seq: Sequence, prior: str) -> str | None:
         return None
     if "poses" in get_prior(prior).needs and seq.poses is None and seq.extras.get("poses_missing"):
         reason = f"{reason}: {seq.extras['poses_missing']}"
-    if seq.extras.get("gyro_source"):
-        reason = reason.replace("(imu.csv)", f"({seq.extras['gyro_source']})")
     return reason
 
 

@@ -73,7 +73,8 @@ class PriorKind:
             t, frames = seq.gyro.t, seq.times
             if len(t) == 0 or t[0] > frames[0] or t[-1] < frames[-1]:
                 covered = f"[{t[0]:.6g}, {t[-1]:.6g}] s" if len(t) else "nothing"
-                return (f"prior {self.name!r}: the gyroscope stream of sequence {seq.name!r} (imu.csv) covers "
+                source = seq.extras.get("gyro_source", "imu.csv")  # the file or folder the loader read it from
+                return (f"prior {self.name!r}: the gyroscope stream of sequence {seq.name!r} ({source}) covers "
                         f"{covered} but the frames span [{frames[0]:.6g}, {frames[-1]:.6g}] s (use prior 'time')")
         if "poses" in self.needs and seq.poses is None:
             return (f"prior {self.name!r} needs camera poses, and sequence {seq.name!r} has none "
