@@ -44,6 +44,7 @@ from mipstereo.fusion.stages import (
     split_skips,
     stack_skips,
 )
+from mipstereo.fusion.warm_start import WarmStart, checked_warm_start, sequence_motion
 from mipstereo.fusion.workers import NetworkWorkers, checked_workers
 from mipstereo.models.protocol import crop_padding, disparity_levels_of, pad_to_multiple
 from mipstereo.models.weights import trained_priors
@@ -87,6 +88,12 @@ class SequenceEstimator:
             (:class:`mipstereo.fusion.workers.NetworkWorkers`; :func:`~mipstereo.fusion.workers.default_workers`
             gives 2 on a multi-core CPU): the same outputs to float32 rounding, more frames/s. The
             causal path then reads (2W - 1) x batch_size frames before its first result.
+        iters: iterations of an iterative decoder (a network that declares ``warm_start_stride``,
+            RAFT-Stereo); None: the network's own.
+        warm_start: in the causal path, start each frame's iterations from the previous frame's output
+            moved by the camera (:mod:`mipstereo.fusion.warm_start`); None: :data:`WARM_START_DEFAULT`
+            for networks that declare it (off otherwise and off outside the causal path); True for a
+            network that cannot, or outside the causal path, is a ValueError.
     """
 
     def __init__(self, model: torch.nn.Module, prior: str | PriorKind = "gyro", mode: Mode | str = Mode.SMOOTHER,
@@ -94,7 +101,8 @@ class SequenceEstimator:
                  batch_size: int = 4, device: torch.device | str | None = None, autocast: bool = False,
                  spill_dir: str | None = None, keep_latents: bool = False, *, levels: str | tuple | None = None,
                  compensate: Compensation | str | None = None, noise: Noise | str | None = None,
-                 fusion: FusionConfig | None = None, workers: int = 1):
+                 fusion: FusionConfig | None = None, workers: int = 1, iters: int | None = None,
+                 warm_start: bool | None = None):
         self.kind = get_prior(prior)
         mode = Mode.parse(mode, "mode")
         if mode is Mode.FIXED_LAG and (lag is None or int(lag) < 0):
@@ -129,6 +137,11 @@ class SequenceEstimator:
         self.autocast = autocast
         self.spill_dir = spill_dir
         self.keep_latents = keep_latents
+        self.warm_start, self.iters = checked_warm_start(model, warm_start, iters)
+        if warm_start and not self.is_causal:
+            raise ValueError(f"a warm start runs in the causal path (mode 'filter' or prior 'none'), not mode "
+                             f"{self.mode!r}")
+        self.warm_start = self.warm_start and self.is_causal
 
     def _fusion_parameters(self, gp_prior) -> FusionParameters:
         if gp_prior is None:
@@ -177,7 +190,8 @@ class SequenceEstimator:
         """The network stage after fusion: (fused) latents [B, ...] and skips -> disparity [B, H, W] px,
         the padding of :meth:`encode_pairs` cropped."""
         with self._autocast():
-            disparity = self.model.decode(latent, skips)
+            disparity = (self.model.decode(latent, skips) if self.iters is None
+                         else self.model.decode(latent, skips, iters=self.iters))
         return crop_padding(disparity.to(self.dtype), pad).cpu().numpy()
 
     @property
@@ -254,6 +268,9 @@ class SequenceEstimator:
             rotations = frame_rotations(seq) if self.config.compensate is Compensation.ROTATION else None
             fuse = CausalFusion(self, seq.calib.K)
             moving = _FrameMotion(self, seq) if self.config.compensate.needs_depth else None
+        warm = WarmStart(self.model, seq.calib.K, seq.calib.fx * seq.calib.baseline_m) if self.warm_start else None
+        motion = sequence_motion(seq, self.config.compensate.needs_depth) if warm is not None else None
+        last_decode = None
         batches = iter(self._batches(len(seq)))
         with eval_mode(self.model), NetworkWorkers(self.workers) as workers:
             encoding: deque = deque()  # ((start, stop), future of (latent, skips, pad))
@@ -288,9 +305,11 @@ class SequenceEstimator:
                             for k, name in enumerate(self.levels):
                                 (fused_latent if k == 0 else fused_skips[name])[j] = out[name]
                             variance[j], noise_var[j] = fuse.variance, fuse.noise_var
-                decoding.append(_Decoding(start, latent, fused_latent, variance, noise_var,
-                                          workers.submit(self._timed, clock, "decoder", self.decode_codes, fused_latent,
-                                                         fused_skips, pad)))
+                decode = ((self.decode_codes, fused_latent, fused_skips, pad) if warm is None else
+                          (warm.decode, self, fused_latent, fused_skips, pad,
+                           [motion(i) if i > 0 else None for i in range(start, stop)], last_decode))
+                last_decode = workers.submit(self._timed, clock, "decoder", *decode)
+                decoding.append(_Decoding(start, latent, fused_latent, variance, noise_var, last_decode))
                 if len(decoding) >= workers.workers:  # the oldest batch's frames, before more work is queued
                     yield from self._streamed(decoding.popleft())
                 encode_next()

@@ -15,6 +15,7 @@ from mipstereo.fusion.priors import PRIORS, GyroBuffer, get_prior
 from mipstereo.fusion.results import StreamedFrame
 from mipstereo.fusion.sequence import SequenceEstimator
 from mipstereo.fusion.stages import eval_mode
+from mipstereo.fusion.warm_start import WarmStart
 from mipstereo.fusion.workers import NetworkWorkers, set_thread_count
 
 __all__ = ["StreamingEstimator"]
@@ -49,13 +50,15 @@ class StreamingEstimator:
     def __init__(self, model: torch.nn.Module, prior: str = "gyro", gp_prior: gp.GPPrior | dict | None = None,
                  device: torch.device | str | None = None, *, levels: str | tuple | None = None,
                  compensate: Compensation | str | None = None, noise: Noise | str | None = None,
-                 K: np.ndarray | None = None, workers: int = 1):
+                 K: np.ndarray | None = None, workers: int = 1, iters: int | None = None,
+                 warm_start: bool | None = None):
         kind = get_prior(prior)
         if not kind.streaming:
             streaming = ", ".join(name for name in PRIORS if get_prior(name).streaming)
             raise ValueError(f"streaming supports priors {streaming}; got {prior!r}")
         self._estimator = SequenceEstimator(model, kind, Mode.FILTER, gp_prior, batch_size=1, device=device,
-                                            levels=levels, compensate=compensate, noise=noise, workers=workers)
+                                            levels=levels, compensate=compensate, noise=noise, workers=workers,
+                                            iters=iters, warm_start=warm_start)
         if self._estimator.config.compensate.needs_depth:
             raise ValueError(f"compensate {self._estimator.config.compensate!r} is not available while streaming "
                              "yet (push takes no camera poses); use 'rotation' or 'none', or "
@@ -86,6 +89,9 @@ class StreamingEstimator:
         self.wait()
         self._fusion = CausalFusion(self._estimator, self._K) if self.kind.fuses else None
         self._frames = 0  # pushed since the last reset
+        # warm start (mipstereo.fusion.warm_start): the previous output moved by the gyro's rotation (K needed)
+        self._warm = WarmStart(self._estimator.model, self._K) if self._estimator.warm_start else None
+        self._last_decode: Future | None = None
         self._delivery = OrderedDelivery()
         self._t0: float | None = None
         self._t_prev: float | None = None
@@ -106,7 +112,7 @@ class StreamingEstimator:
         with eval_mode(est.model):
             latent, skips, pad = est.encode_pairs(np.asarray(left)[None], np.asarray(right)[None])
             latent, skips = self._fuse(latent, skips, x, rotation)
-            return est.decode_codes(latent, skips, pad)[0]
+            return self._decode(latent, skips, pad, rotation)[0]
 
     def push_async(self, left: np.ndarray, right: np.ndarray, timestamp: float,
                    gyro_since_last: tuple[np.ndarray, np.ndarray] | None = None) -> Future[StreamedFrame]:
@@ -198,6 +204,15 @@ class StreamingEstimator:
             skips = {**skips, **{name: out[name][None] for name in est.levels[1:]}}
         return out[est.levels[0]][None], skips
 
+    def _decode(self, latent: torch.Tensor, skips: dict, pad, rotation: np.ndarray | None,
+                after: Future | None = None) -> np.ndarray:
+        """One frame's (fused) codes -> disparity [1, H, W] px; warm-started (after the previous frame's decode,
+        ``after``) when the estimator warm-starts."""
+        if self._warm is None:
+            return self._estimator.decode_codes(latent, skips, pad)
+        return self._warm.decode(self._estimator, latent, skips, pad, [None if rotation is None else (rotation, None)],
+                                 after)
+
     @torch.no_grad()
     def _fuse_and_decode(self, index: int, encoded: Future, x, rotation, delivery: Ticket) -> None:
         """On the fusion thread: wait for frame ``index``'s codes, fuse them, hand the decode to a
@@ -207,7 +222,8 @@ class StreamingEstimator:
             latent, skips = self._fuse(latent, skips, x, rotation)
             fusion = self._fusion
             variance, noise_var = (0.0, 0.0) if fusion is None else (fusion.variance, fusion.noise_var)
-            decoded = self._workers.submit(self._estimator.decode_codes, latent, skips, pad)
+            decoded = self._workers.submit(self._decode, latent, skips, pad, rotation, self._last_decode)
+            self._last_decode = decoded
         except BaseException as error:  # delivered to the frame's future
             self._delivery.put(delivery, error=error)
             return

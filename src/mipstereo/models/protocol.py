@@ -46,6 +46,11 @@ Attributes:
     the fusion levels whose channels are disparity hypotheses (a cost volume ``[B, D, h, w]``, channel
     c at a disparity proportional to c): full-motion compensation resamples their channels as a
     moving point's disparity changes. :func:`disparity_levels_of` applies the default.
+``warm_start_stride: int`` (optional; default: none, no warm start)
+    declares that ``decode`` also takes ``iters=`` (the iterations of an iterative decoder) and
+    ``init_disparity=`` (a warm start ``[B, H/s, W/s]`` in *input* px, s = this stride; None: the cold
+    start), as RAFT-Stereo's; the causal path then starts frame t's iterations from frame t - 1's output
+    moved by the camera (:mod:`mipstereo.fusion.warm_start`). :func:`warm_start_stride_of` reads it.
 ``maxdisp: int`` (optional; default: no limit)
     the training loss ignores ground truth at or beyond it (a cost volume's range);
     :func:`loss_max_disparity_of` applies the default.
@@ -94,7 +99,8 @@ from torch import Tensor, nn
 from mipstereo.models.blocks import check_stereo_pair
 
 __all__ = ["FusableStereoNetwork", "check_fusable", "check_stereo_pair", "crop_padding", "disparity_levels_of",
-           "fusion_levels_of", "loss_max_disparity_of", "multiscale_weights_of", "pad_to_multiple"]
+           "fusion_levels_of", "loss_max_disparity_of", "multiscale_weights_of", "pad_to_multiple",
+           "warm_start_stride_of"]
 
 
 @runtime_checkable
@@ -114,6 +120,7 @@ class FusableStereoNetwork(Protocol):
         multiscale_weights: tuple[float, ...]  # default: 1.0 for every multiscale output
         maxdisp: int  # default: the loss keeps every ground-truth disparity
         disparity_levels: tuple[str, ...]  # default (): no level's channels are disparities
+        warm_start_stride: int  # default: absent, decode takes no iters= / init_disparity=
 
     def encode(self, left: Tensor, right: Tensor) -> tuple[Tensor, dict[str, Tensor]]: ...
 
@@ -135,6 +142,18 @@ def fusion_levels_of(model: nn.Module) -> dict[str, int | None]:
 def disparity_levels_of(model: nn.Module) -> tuple[str, ...]:
     """``model.disparity_levels`` (fusion levels whose channels are disparity hypotheses), or () if absent."""
     return tuple(str(name) for name in getattr(model, "disparity_levels", ()))
+
+
+def warm_start_stride_of(model: nn.Module) -> int | None:
+    """``model.warm_start_stride`` (px: the stride of ``decode``'s ``init_disparity``), or None when the
+    network declares no warm start (its ``decode`` takes no ``iters=`` / ``init_disparity=``)."""
+    stride = getattr(model, "warm_start_stride", None)
+    if stride is None:
+        return None
+    if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+        raise TypeError(f"{getattr(model, 'name', type(model).__name__)}.warm_start_stride must be a positive int "
+                        f"(px), got {stride!r}")
+    return stride
 
 
 def multiscale_weights_of(model: nn.Module, outputs: int) -> tuple[float, ...]:

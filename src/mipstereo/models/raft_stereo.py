@@ -377,6 +377,7 @@ class RAFTStereo(nn.Module):
         self.shared_backbone, self.slow_fast_gru = bool(shared_backbone), bool(slow_fast_gru)
         self.iters = int(iters)
         self.size_multiple = max(32, self.factor * 2 ** (self.n_gru_layers - 1))
+        self.warm_start_stride = self.factor  # decode takes iters= and init_disparity= [B, H/f, W/f] (protocol)
         self.hidden_dims = dims
         self.fusion_levels = {
             **{f"context{i}": self.factor * 2**i for i in range(self.n_gru_layers)},
