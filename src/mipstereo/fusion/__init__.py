@@ -20,6 +20,7 @@ from mipstereo.fusion.config import (
     FusionConfig,
     Mode,
     Noise,
+    WarmStart,
 )
 from mipstereo.fusion.engine import NoiseHead, fuse_offline
 from mipstereo.fusion.parameters import FusionParameters
@@ -30,7 +31,7 @@ from mipstereo.fusion.stages import EncodedSequence, network_levels
 from mipstereo.fusion.streaming import StreamingEstimator
 
 __all__ = ["PRIORS", "NO_PRIOR", "MODES", "DEFAULT_FUSION", "PAPER_FUSION", "COMPENSATIONS", "NOISE_MODELS",
-           "FusionConfig", "Mode", "Noise", "Compensation", "FusionParameters",
+           "FusionConfig", "Mode", "Noise", "Compensation", "WarmStart", "FusionParameters",
            "NoiseHead", "PriorKind", "EncodedSequence", "FusionResult", "SequenceEstimator", "StreamedFrame",
            "StreamingEstimator", "default_prior", "get_prior", "prior_inputs", "frame_rotations",
            "fuse_offline", "network_levels"]

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
 
-__all__ = ["Mode", "Noise", "Compensation", "MODES", "NOISE_MODELS", "COMPENSATIONS", "FusionConfig",
+__all__ = ["Mode", "Noise", "Compensation", "WarmStart", "MODES", "NOISE_MODELS", "COMPENSATIONS", "FusionConfig",
            "DEFAULT_FUSION", "PAPER_FUSION"]
 
 
@@ -92,6 +92,19 @@ class Compensation(_Option):
     def warps(self) -> bool:
         """The state is resampled between frames."""
         return self is not Compensation.NONE
+
+
+class WarmStart(_Option):
+    """How the causal path starts an iterative decoder's iterations (mipstereo.fusion.warm_start)."""
+
+    OFF = "off"  # cold, as the network was trained: disparity 0, the (fused) initial GRU state
+    DISPARITY = "disparity"  # from the previous frame's disparity, moved by the camera; the GRU state as OFF
+    STATE = "state"  # from the previous frame's disparity and final GRU state, both moved by the camera
+
+    @property
+    def carries_state(self) -> bool:
+        """The decoder's recurrent state is carried from the previous frame."""
+        return self is WarmStart.STATE
 
 
 MODES = tuple(m.value for m in Mode)

@@ -29,7 +29,7 @@ from mipstereo import gp
 from mipstereo.data.sequence import Sequence
 from mipstereo.fusion.causal import CausalFusion
 from mipstereo.fusion.compensation import LevelWarps, level_depth, level_motion_warps, level_warps
-from mipstereo.fusion.config import Compensation, FusionConfig, Mode, Noise
+from mipstereo.fusion.config import Compensation, FusionConfig, Mode, Noise, WarmStart
 from mipstereo.fusion.engine import LevelPosterior, fuse_dense, fuse_offline
 from mipstereo.fusion.parameters import FusionParameters
 from mipstereo.fusion.priors import PriorKind, frame_rotations, get_prior
@@ -44,7 +44,7 @@ from mipstereo.fusion.stages import (
     split_skips,
     stack_skips,
 )
-from mipstereo.fusion.warm_start import WarmStart, checked_warm_start, sequence_motion
+from mipstereo.fusion.warm_start import WarmStarter, checked_warm_start, sequence_motion
 from mipstereo.fusion.workers import NetworkWorkers, checked_workers
 from mipstereo.models.protocol import crop_padding, disparity_levels_of, pad_to_multiple
 from mipstereo.models.weights import trained_priors
@@ -90,9 +90,10 @@ class SequenceEstimator:
             causal path then reads (2W - 1) x batch_size frames before its first result.
         iters: iterations of an iterative decoder (a network that declares ``warm_start_stride``,
             RAFT-Stereo); None: the network's own.
-        warm_start: in the causal path, start each frame's iterations from the previous frame's output
-            moved by the camera (:mod:`mipstereo.fusion.warm_start`); None: :data:`WARM_START_DEFAULT`
-            for networks that declare it (off otherwise and off outside the causal path); True for a
+        warm_start: in the causal path, start each frame's iterations from the previous frame's result
+            moved by the camera (a :class:`WarmStart` or its spelling, True: ``WARM_START_ON``;
+            :mod:`mipstereo.fusion.warm_start`); None: ``WARM_START_DEFAULT`` for networks that declare
+            ``warm_start_stride`` (off otherwise, and off outside the causal path); a warm start for a
             network that cannot, or outside the causal path, is a ValueError.
     """
 
@@ -102,7 +103,7 @@ class SequenceEstimator:
                  spill_dir: str | None = None, keep_latents: bool = False, *, levels: str | tuple | None = None,
                  compensate: Compensation | str | None = None, noise: Noise | str | None = None,
                  fusion: FusionConfig | None = None, workers: int = 1, iters: int | None = None,
-                 warm_start: bool | None = None):
+                 warm_start: WarmStart | str | bool | None = None):
         self.kind = get_prior(prior)
         mode = Mode.parse(mode, "mode")
         if mode is Mode.FIXED_LAG and (lag is None or int(lag) < 0):
@@ -138,10 +139,11 @@ class SequenceEstimator:
         self.spill_dir = spill_dir
         self.keep_latents = keep_latents
         self.warm_start, self.iters = checked_warm_start(model, warm_start, iters)
-        if warm_start and not self.is_causal:
+        if warm_start is not None and self.warm_start is not WarmStart.OFF and not self.is_causal:
             raise ValueError(f"a warm start runs in the causal path (mode 'filter' or prior 'none'), not mode "
                              f"{self.mode!r}")
-        self.warm_start = self.warm_start and self.is_causal
+        if not self.is_causal:
+            self.warm_start = WarmStart.OFF
 
     def _fusion_parameters(self, gp_prior) -> FusionParameters:
         if gp_prior is None:
@@ -268,7 +270,8 @@ class SequenceEstimator:
             rotations = frame_rotations(seq) if self.config.compensate is Compensation.ROTATION else None
             fuse = CausalFusion(self, seq.calib.K)
             moving = _FrameMotion(self, seq) if self.config.compensate.needs_depth else None
-        warm = WarmStart(self.model, seq.calib.K, seq.calib.fx * seq.calib.baseline_m) if self.warm_start else None
+        warm = (WarmStarter(self.model, self.warm_start, seq.calib.K, seq.calib.fx * seq.calib.baseline_m)
+                if self.warm_start is not WarmStart.OFF else None)
         motion = sequence_motion(seq, self.config.compensate.needs_depth) if warm is not None else None
         last_decode = None
         batches = iter(self._batches(len(seq)))

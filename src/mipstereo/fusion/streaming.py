@@ -9,13 +9,13 @@ import torch
 
 from mipstereo import gp
 from mipstereo.fusion.causal import CausalFusion
-from mipstereo.fusion.config import Compensation, Mode, Noise
+from mipstereo.fusion.config import Compensation, Mode, Noise, WarmStart
 from mipstereo.fusion.ordered import OrderedDelivery, Ticket
 from mipstereo.fusion.priors import PRIORS, GyroBuffer, get_prior
 from mipstereo.fusion.results import StreamedFrame
 from mipstereo.fusion.sequence import SequenceEstimator
 from mipstereo.fusion.stages import eval_mode
-from mipstereo.fusion.warm_start import WarmStart
+from mipstereo.fusion.warm_start import WarmStarter
 from mipstereo.fusion.workers import NetworkWorkers, set_thread_count
 
 __all__ = ["StreamingEstimator"]
@@ -51,7 +51,7 @@ class StreamingEstimator:
                  device: torch.device | str | None = None, *, levels: str | tuple | None = None,
                  compensate: Compensation | str | None = None, noise: Noise | str | None = None,
                  K: np.ndarray | None = None, workers: int = 1, iters: int | None = None,
-                 warm_start: bool | None = None):
+                 warm_start: WarmStart | str | bool | None = None):
         kind = get_prior(prior)
         if not kind.streaming:
             streaming = ", ".join(name for name in PRIORS if get_prior(name).streaming)
@@ -90,7 +90,8 @@ class StreamingEstimator:
         self._fusion = CausalFusion(self._estimator, self._K) if self.kind.fuses else None
         self._frames = 0  # pushed since the last reset
         # warm start (mipstereo.fusion.warm_start): the previous output moved by the gyro's rotation (K needed)
-        self._warm = WarmStart(self._estimator.model, self._K) if self._estimator.warm_start else None
+        self._warm = (WarmStarter(self._estimator.model, self._estimator.warm_start, self._K)
+                      if self._estimator.warm_start is not WarmStart.OFF else None)
         self._last_decode: Future | None = None
         self._delivery = OrderedDelivery()
         self._t0: float | None = None

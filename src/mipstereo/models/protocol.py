@@ -47,10 +47,13 @@ Attributes:
     c at a disparity proportional to c): full-motion compensation resamples their channels as a
     moving point's disparity changes. :func:`disparity_levels_of` applies the default.
 ``warm_start_stride: int`` (optional; default: none, no warm start)
-    declares that ``decode`` also takes ``iters=`` (the iterations of an iterative decoder) and
+    declares that ``decode`` also takes ``iters=`` (the iterations of an iterative decoder),
     ``init_disparity=`` (a warm start ``[B, H/s, W/s]`` in *input* px, s = this stride; None: the cold
-    start), as RAFT-Stereo's; the causal path then starts frame t's iterations from frame t - 1's output
-    moved by the camera (:mod:`mipstereo.fusion.warm_start`). :func:`warm_start_stride_of` reads it.
+    start) and ``return_state=True`` (then it returns ``(disparity, state)``: ``state["disparity"]``
+    ``[B, H/s, W/s]`` input px, the estimate before upsampling, and under a skip's name the decoder's final
+    recurrent state that started from that skip, shaped as it), as RAFT-Stereo's; the causal path then
+    starts frame t's iterations from frame t - 1's moved by the camera (:mod:`mipstereo.fusion.warm_start`).
+    :func:`warm_start_stride_of` reads it.
 ``maxdisp: int`` (optional; default: no limit)
     the training loss ignores ground truth at or beyond it (a cost volume's range);
     :func:`loss_max_disparity_of` applies the default.

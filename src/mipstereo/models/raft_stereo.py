@@ -439,13 +439,17 @@ class RAFTStereo(nn.Module):
         multiscale: bool = False,
         iters: int | None = None,
         init_disparity: Tensor | None = None,
-    ) -> Tensor | list[Tensor]:
+        return_state: bool = False,
+    ) -> Tensor | list[Tensor] | tuple[Tensor | list[Tensor], dict[str, Tensor]]:
         """Latent and skips -> disparity [B, H, W] in px of the input, H = f * latent height.
 
         iters: iterations (default :attr:`default_iters`). init_disparity: a warm start [B, H/f, W/f] in
         *input* px (positive, as the output), e.g. the previous frame's estimate downsampled; may
         also come as ``skips["init_disparity"]`` (not both); default 0 everywhere, as the official.
         multiscale: every iteration's upsampled estimate, the final one first (``multiscale_weights``).
+        return_state: also return the decoder's final state (the protocol's warm start): ``"disparity"``
+        [B, H/f, W/f], the last estimate before upsampling in input px, and ``"hidden{i}"``, each level's
+        final GRU state (shaped as the skip it started from).
         """
         iters = self.default_iters if iters is None else int(iters)
         if iters < 1:
@@ -462,7 +466,11 @@ class RAFTStereo(nn.Module):
             flow, mask = self._iterate(hidden, context, corr, flow.detach(), base, with_mask=upsampled)
             if upsampled:
                 outputs.append(-convex_upsample(flow, mask.to(flow.dtype), self.factor)[:, 0])
-        return outputs[::-1] if multiscale else outputs[-1]
+        result = outputs[::-1] if multiscale else outputs[-1]
+        if not return_state:
+            return result
+        state = {"disparity": -self.factor * flow[:, 0], **{f"hidden{i}": h for i, h in enumerate(hidden)}}
+        return result, state
 
     def forward(self, left: Tensor, right: Tensor) -> Tensor:
         """Disparity [B, H, W] in px of the left image; ``decode(*encode(left, right))``."""
