@@ -55,6 +55,8 @@ class InferConfig:
     fps: float = 10.0  # frame rate of the video
     batch_size: int = 4  # frames per network batch
     workers: int = 1  # network threads on batches at once (mipstereo.fusion.workers); 2 suit a multi-core CPU
+    iters: int | None = None  # iterations of an iterative decoder (RAFT-Stereo); None: the model's own
+    warm_start: str | None = None  # "off", "disparity", "state" (mipstereo.fusion.WarmStart); None: the default
     resume: bool = False  # continue an interrupted run in OUT
     force: bool = False  # write into a non-empty OUT that is not a run to resume
     rerun: Path | None = None  # a .rrd file for the Rerun viewer; optional: needs the rerun-sdk package
@@ -189,7 +191,8 @@ def infer(model: torch.nn.Module, seq: Sequence, out: Path, config: InferConfig,
     # Made first, so a bad prior, mode or lag fails before OUT is touched.
     estimator = SequenceEstimator(model, prior=config.prior, mode=config.mode, gp_prior=gp_prior,
                                   lag=config.lag, batch_size=config.batch_size, workers=config.workers,
-                                  fusion=FusionConfig(config.levels, config.compensate, config.noise))
+                                  fusion=FusionConfig(config.levels, config.compensate, config.noise),
+                                  iters=config.iters, warm_start=config.warm_start)
     was_empty = not out.exists() or not any(out.iterdir())
     created = not out.exists()
     record = {**run_info, "config": asdict(config), "frames_done": done}

@@ -29,6 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="filter is causal and streams (default: %(default)s)")
     parser.add_argument("--lag", type=int, default=None, help="look-ahead frames for --mode fixed-lag (required there)")
     add_fusion_arguments(parser)
+    _add_decoder_arguments(parser)
     parser.add_argument("--out", type=Path, required=True,
                         help="output folder (never the input, inside it, or holding it)")
     parser.add_argument("--depth", choices=["png", "npy"], default=None,
@@ -52,6 +53,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true",
                         help="write into a non-empty --out; replace an existing --bag-out or --rerun")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
+
+
+def _add_decoder_arguments(parser: argparse.ArgumentParser) -> None:
+    """--iters, --warm-start / --no-warm-start: an iterative decoder's (a network declaring warm_start_stride)."""
+    from mipstereo.fusion import WarmStart
+    from mipstereo.fusion.warm_start import WARM_START_DEFAULT, WARM_START_ON
+
+    kinds = [kind.value for kind in WarmStart if kind is not WarmStart.OFF]
+    parser.add_argument("--iters", type=_iterations, default=None, metavar="N",
+                        help="iterations of an iterative decoder (RAFT-Stereo) (default: the model's own)")
+    parser.add_argument("--warm-start", nargs="?", const=WARM_START_ON.value, default=None, choices=kinds,
+                        metavar="{" + ",".join(kinds) + "}",
+                        help="in the causal path (--mode filter or --prior none), start each frame's iterations "
+                             "from the previous frame's result moved by the camera: disparity (the estimate), "
+                             f"state (the estimate and the GRU's state; bare --warm-start: {WARM_START_ON}); an "
+                             "iterative decoder only (default: "
+                             f"{WARM_START_DEFAULT} for networks that support it)")
+    parser.add_argument("--no-warm-start", dest="warm_start", action="store_const", const=WarmStart.OFF.value,
+                        help="start every frame's iterations cold, as the network was trained")
+
+
+def _iterations(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
 
 
 def _workers(text: str) -> int:
@@ -91,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
                          depth=args.depth,
                          previews=not args.no_previews, video=not args.no_video,
                          batch_size=args.batch_size if args.batch_size is not None else default_batch_size(workers),
-                         workers=workers,
+                         workers=workers, iters=args.iters, warm_start=args.warm_start,
                          resume=args.resume, force=args.force, rerun=args.rerun,
                          bag_out=args.bag_out)
     _, load = sources[0]
