@@ -138,15 +138,15 @@ def test_a_warm_start_is_causal(sequence):
     assert not np.allclose(outputs[0][4:], outputs[1][4:])
 
 
-@pytest.mark.parametrize("kind", ["disparity", "state"])
-def test_warm_frames_start_from_the_previous_frame_and_streaming_agrees(sequence, kind):
+@pytest.mark.parametrize("kind, prior", [("disparity", "gyro"), ("state", "gyro"), ("state", "none")])
+def test_warm_frames_start_from_the_previous_frame_and_streaming_agrees(sequence, kind, prior):
     model = tiny_raft(seed=2)
-    cold = SequenceEstimator(model, "gyro", "filter", batch_size=1, iters=1, warm_start=False).run(sequence)
-    warm = SequenceEstimator(model, "gyro", "filter", batch_size=3, iters=1, warm_start=kind).run(sequence)
+    cold = SequenceEstimator(model, prior, "filter", batch_size=1, iters=1, warm_start=False).run(sequence)
+    warm = SequenceEstimator(model, prior, "filter", batch_size=3, iters=1, warm_start=kind).run(sequence)
     # frame 0 has no previous frame (batches of 3 and 1 frames through the encoder: float32 rounding)
     np.testing.assert_allclose(warm.disparity[0], cold.disparity[0], atol=1e-5, rtol=0)
     assert not np.allclose(warm.disparity[1:], cold.disparity[1:], atol=1e-3)
-    with StreamingEstimator(model, "gyro", K=sequence.calib.K, iters=1, warm_start=kind, workers=2) as stream:
+    with StreamingEstimator(model, prior, K=sequence.calib.K, iters=1, warm_start=kind, workers=2) as stream:
         pushed = [stream.push_async(sequence.left[i], sequence.right[i], sequence.times[i], gyro)
                   for i, gyro in enumerate(gyro_since_last(sequence))]
         pushed = np.stack([p.result().disparity for p in pushed])

@@ -89,7 +89,8 @@ class StreamingEstimator:
         self.wait()
         self._fusion = CausalFusion(self._estimator, self._K) if self.kind.fuses else None
         self._frames = 0  # pushed since the last reset
-        # warm start (mipstereo.fusion.warm_start): the previous output moved by the gyro's rotation (K needed)
+        # warm start (mipstereo.fusion.warm_start): the previous result moved by the gyro's rotation (given K and
+        # gyro samples; else in place)
         self._warm = (WarmStarter(self._estimator.model, self._estimator.warm_start, self._K)
                       if self._estimator.warm_start is not WarmStart.OFF else None)
         self._last_decode: Future | None = None
@@ -179,7 +180,8 @@ class StreamingEstimator:
         if self._t_prev is not None and t < self._t_prev:
             raise ValueError(f"timestamp {t} s is before the previous frame's {self._t_prev} s")
         uses_gyro = "gyro" in self.kind.needs or est.config.compensate is Compensation.ROTATION
-        if uses_gyro and gyro_since_last is not None:
+        warm_turns = self._warm is not None and self._K is not None  # a warm start moved by the gyro, if given
+        if (uses_gyro or warm_turns) and gyro_since_last is not None:
             self._gyro.add(*gyro_since_last)
         rotation = None
         if self._t0 is None:
@@ -187,7 +189,7 @@ class StreamingEstimator:
                 raise ValueError(f"prior {self.prior!r} needs gyro samples at or before the first frame; pass "
                                  "gyro_since_last=(t [M] s, omega [M, 3] rad/s)")
             self._t0 = t
-        elif uses_gyro:
+        elif uses_gyro or (warm_turns and not self._gyro.empty):
             step, rotation = self._gyro.step(self._t_prev, t)
             self._s += step
         self._t_prev = t
