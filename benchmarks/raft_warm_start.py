@@ -16,9 +16,10 @@ Columns: D1-all %, EPE px, TEPE px, EPE of the frames the crossing object is in 
 glare/dropout frames; means over the seeds.
 
 Table `iters` (clean, per preset): no prior and the gyro prior (`filter`, every level), cold (`off`) and
-warm-started (`disparity`: the previous estimate only; `state`: also the GRU's final state; both moved
-by the gyro's rotation), at each of `--iters` iterations: D1-all %, EPE px, TEPE px and frames/s of the
-whole causal run (encode, fuse, decode) at `--size` on `--threads` torch threads.
+warm-started (`disparity`: the previous estimate only; `state`: also the GRU's final state; moved by
+the gyro's rotation, or with `/motion` by the poses' full motion), at each of `--iters` iterations:
+D1-all %, EPE px, TEPE px and frames/s of the whole causal run (encode, fuse, decode) at `--size` on
+`--threads` torch threads.
 
     OMP_NUM_THREADS=1 PYTHONPATH=src python benchmarks/raft_warm_start.py --model runs/raft/best.pt
     OMP_NUM_THREADS=1 PYTHONPATH=src python benchmarks/raft_warm_start.py --tables iters --presets handheld
@@ -136,16 +137,17 @@ def iters_table(model, args, size) -> list[tuple[tuple[str, ...], dict]]:
         priors = calibrated_priors(model, preset, args.frames, size, args.model_priors)
         for seed in (int(s) for s in args.seeds.split(",")):
             seq = bench.SequenceSpec(clean, preset, seed, args.frames, size).render()
-            for prior, warms in (("none", ("off", "disparity", "state")), ("gyro", ("off", "state"))):
+            for prior, warms in (("none", args.warms.split(",")), ("gyro", args.gyro_warms.split(","))):
                 for iters in (int(i) for i in args.iters.split(",")):
-                    for warm in warms:
+                    for label in (w for w in warms if w):
+                        warm, _, compensate = label.partition("/")
                         est = SequenceEstimator(model, prior, "filter", gp_prior=priors if prior == "gyro" else None,
-                                                iters=iters, warm_start=warm)
+                                                iters=iters, warm_start=warm, compensate=compensate or None)
                         start = time.perf_counter()
                         pred = est.run(seq).disparity
                         fps = len(seq) / (time.perf_counter() - start)
                         row = {**scores(pred, seq), "fps": fps}
-                        table.setdefault((preset, prior, str(iters), warm), []).append(row)
+                        table.setdefault((preset, prior, str(iters), label), []).append(row)
     return list(table.items())
 
 
@@ -165,6 +167,9 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=30)
     parser.add_argument("--size", default="256x512", help="HxW px")
     parser.add_argument("--iters", default="1,2,3,4,7,12", help="of the iters table")
+    parser.add_argument("--warms", default="off,disparity,state,state/motion",
+                        help="of the iters table, prior none: WARM[/COMPENSATION] (motion: the poses' full motion)")
+    parser.add_argument("--gyro-warms", default="off,state", help="of the iters table, prior gyro (as --warms)")
     parser.add_argument("--model-priors", action="store_true", help="the checkpoint's priors, not the latents init")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
