@@ -12,7 +12,7 @@ from models_testing import randomise, stereo_pair
 
 import mipstereo.models as models
 from mipstereo.models import CheckpointError, build, check_fusable, load
-from mipstereo.models.raft_corr import CorrelationPyramid1D, convex_upsample
+from mipstereo.models.raft_corr import CorrelationOnTheFly1D, CorrelationPyramid1D, convex_upsample, correlation_pyramid
 from mipstereo.models.raft_stereo import RAFTStereo
 
 REFERENCE_TSV = Path(__file__).resolve().parent.parent / "data" / "raft_stereo_state_dicts.tsv"
@@ -150,14 +150,15 @@ def numpy_correlation_lookup(left: np.ndarray, right: np.ndarray, match_x: np.nd
     return out
 
 
-def test_correlation_pyramid_matches_a_numpy_reference_including_out_of_range():
+@pytest.mark.parametrize("lookup", [CorrelationPyramid1D, CorrelationOnTheFly1D])
+def test_correlation_pyramid_matches_a_numpy_reference_including_out_of_range(lookup):
     rng = np.random.default_rng(0)
     left, right = rng.standard_normal((2, 2, 5, 3, 13))  # odd width: pooling drops the last column
     # fractional positions well inside, near the borders and outside on both sides
     match_x = rng.uniform(-6.0, 19.0, size=(2, 3, 13))
     match_x[0, 0, :3] = [-0.5, 12.25, 30.0]
     levels, radius = 4, 2
-    pyramid = CorrelationPyramid1D(torch.from_numpy(left), torch.from_numpy(right), levels, radius)
+    pyramid = lookup(torch.from_numpy(left), torch.from_numpy(right), levels, radius)
     looked_up = pyramid(torch.from_numpy(match_x)).numpy()
     assert looked_up.shape == (2, levels * (2 * radius + 1), 3, 13) and pyramid.channels == levels * (2 * radius + 1)
     np.testing.assert_allclose(looked_up, numpy_correlation_lookup(left, right, match_x, levels, radius),
@@ -165,12 +166,37 @@ def test_correlation_pyramid_matches_a_numpy_reference_including_out_of_range():
     assert np.all(looked_up[0, :, 0, 2] == 0)  # every position of every level far beyond the right edge
 
 
-def test_correlation_pyramid_rejects_bad_shapes():
+@pytest.mark.parametrize("lookup", [CorrelationPyramid1D, CorrelationOnTheFly1D])
+def test_correlation_pyramid_rejects_bad_shapes(lookup):
     with pytest.raises(ValueError, match="one shape"):
-        CorrelationPyramid1D(torch.zeros(1, 4, 2, 8), torch.zeros(1, 4, 2, 9))
-    pyramid = CorrelationPyramid1D(torch.zeros(1, 4, 2, 8), torch.zeros(1, 4, 2, 8))
+        lookup(torch.zeros(1, 4, 2, 8), torch.zeros(1, 4, 2, 9))
+    pyramid = lookup(torch.zeros(1, 4, 2, 8), torch.zeros(1, 4, 2, 8))
     with pytest.raises(ValueError, match="positions"):
         pyramid(torch.zeros(1, 2, 7))
+
+
+def test_auto_takes_the_volume_until_its_budget_then_the_memory_light_lookup(monkeypatch):
+    features = torch.zeros(1, 4, 2, 8)
+    assert isinstance(correlation_pyramid(features, features), CorrelationPyramid1D)
+    monkeypatch.setattr("mipstereo.models.raft_corr.VOLUME_BUDGET_BYTES", 4 * 2 * 8 * 8 - 1)  # one byte short
+    assert isinstance(correlation_pyramid(features, features), CorrelationOnTheFly1D)
+    assert isinstance(correlation_pyramid(features, features, implementation="volume"), CorrelationPyramid1D)
+    with pytest.raises(ValueError, match="on-the-fly"):
+        correlation_pyramid(features, features, implementation="alt")
+
+
+@pytest.mark.parametrize("name", [name for _, name in VARIANTS])
+def test_the_memory_light_lookup_gives_the_volumes_disparity(name):
+    # float64: in float32 the two summation orders differ by ~1e-6, which random weights amplify
+    torch.manual_seed(0)
+    model = randomise(build(name)).eval().double()
+    left, right = stereo_pair(SIZE, dtype=torch.float64)
+    with torch.no_grad():
+        model.corr_implementation = "volume"
+        volume = model.decode(*model.encode(left, right), iters=FEW_ITERS)
+        model.corr_implementation = "on-the-fly"
+        on_the_fly = model.decode(*model.encode(left, right), iters=FEW_ITERS)
+    torch.testing.assert_close(on_the_fly, volume, rtol=1e-8, atol=1e-8)
 
 
 # -- convex upsampling -----------------------------------------------------------------------------

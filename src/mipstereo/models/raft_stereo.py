@@ -57,7 +57,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mipstereo.models.blocks import check_stereo_pair, scale_channels
-from mipstereo.models.raft_corr import CorrelationPyramid1D, convex_upsample
+from mipstereo.models.raft_corr import Correlation1D, convex_upsample, correlation_pyramid
 from mipstereo.models.registry import ArchitectureOptions, register_model
 
 __all__ = [
@@ -329,6 +329,9 @@ class RAFTStereo(nn.Module):
     shared_backbone: matching features from the context encoder's trunk (realtime) instead of a
     separate feature encoder. slow_fast_gru: coarse GRUs updated more often. iters: iterations of
     ``decode`` in eval mode unless told otherwise (an attribute, ``model.iters = 12`` changes it).
+    ``corr_implementation`` (an attribute, not saved): ``"auto"`` (default: the full correlation volume
+    while it fits 1 GiB, else the memory-light lookup), ``"volume"`` or ``"on-the-fly"``
+    (:mod:`mipstereo.models.raft_corr`).
     train_iters: iterations of ``decode`` in training mode (RAFT-Stereo trains with fewer than it
     tests: 22 and 32); None = ``iters``. encoder_width: channel multiplier of both encoders (and of the
     256 matching features), 1 = official; below it a CPU can train the network.
@@ -376,6 +379,7 @@ class RAFTStereo(nn.Module):
         self.corr_levels, self.corr_radius = int(corr_levels), int(corr_radius)
         self.shared_backbone, self.slow_fast_gru = bool(shared_backbone), bool(slow_fast_gru)
         self.iters = int(iters)
+        self.corr_implementation = "auto"
         self.size_multiple = max(32, self.factor * 2 ** (self.n_gru_layers - 1))
         self.hidden_dims = dims
         self.fusion_levels = {
@@ -451,7 +455,7 @@ class RAFTStereo(nn.Module):
             raise ValueError(f"{self.name}.decode: iters must be >= 1, got {iters}")
         context, hidden, corr = self._decoder_inputs(latent, skips)
         init_disparity = self._init_disparity(init_disparity, skips, hidden[0])
-        base = torch.arange(hidden[0].shape[-1], device=latent.device, dtype=corr.pyramid[0].dtype)
+        base = torch.arange(hidden[0].shape[-1], device=latent.device, dtype=corr.dtype)
         flow = torch.zeros_like(hidden[0][:, :1], dtype=base.dtype)  # x flow [B, 1, h, w], coarse px
         if init_disparity is not None:
             flow = flow - init_disparity.to(flow.dtype)[:, None] / self.factor
@@ -470,7 +474,7 @@ class RAFTStereo(nn.Module):
     # -- decoder parts --------------------------------------------------------------------------
 
     def _iterate(
-        self, hidden: list[Tensor], context: list[list[Tensor]], corr: CorrelationPyramid1D, flow: Tensor,
+        self, hidden: list[Tensor], context: list[list[Tensor]], corr: Correlation1D, flow: Tensor,
         base: Tensor, with_mask: bool = True,
     ) -> tuple[Tensor, Tensor | None]:
         """One RAFT iteration: flow [B, 1, h, w] -> (updated flow, upsampling mask or None without
@@ -489,7 +493,7 @@ class RAFTStereo(nn.Module):
 
     def _decoder_inputs(
         self, latent: Tensor, skips: Mapping[str, Tensor]
-    ) -> tuple[list[list[Tensor]], list[Tensor], CorrelationPyramid1D]:
+    ) -> tuple[list[list[Tensor]], list[Tensor], Correlation1D]:
         """Checked skips -> (per-level z/r/q context biases, initial hidden states, correlation pyramid)."""
         batch, _, height, width = _check_map(latent, "latent", self.hidden_dims[0], self.name)
         expected = {"context0": latent}
@@ -504,7 +508,8 @@ class RAFTStereo(nn.Module):
             list(conv(expected[f"context{i}"]).chunk(3, dim=1)) for i, conv in enumerate(self.context_zqr_convs)
         ]
         hidden = [expected[f"hidden{i}"] for i in range(self.n_gru_layers)]
-        corr = CorrelationPyramid1D(skips["fmap_left"], skips["fmap_right"], self.corr_levels, self.corr_radius)
+        corr = correlation_pyramid(skips["fmap_left"], skips["fmap_right"], self.corr_levels, self.corr_radius,
+                                   self.corr_implementation)
         return context, hidden, corr
 
     def _init_disparity(self, given: Tensor | None, skips: Mapping[str, Tensor], finest: Tensor) -> Tensor | None:
