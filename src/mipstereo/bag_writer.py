@@ -7,7 +7,10 @@ header stamp and the bag's log time):
   baseline m; invalid pixels -1, below ``min_disparity`` = 0);
 - ``/mipstereo/depth``: ``sensor_msgs/Image`` 32FC1 in metres, NaN where invalid (REP 118);
 - ``/mipstereo/posterior_variance``: ``std_msgs/Float64``, the frame's mean posterior variance of
-  the latent (its time is the bag log time, as Float64 has no header).
+  the latent (its time is the bag log time, as Float64 has no header);
+- ``/mipstereo/trust`` (only with ``trust=True``: a per-pixel noise model): ``sensor_msgs/Image``
+  32FC1, the frame's trust in the prior in (0, 1] at the image's size (1: the prior kept, near 0:
+  the frame's own observation taken over), with the disparity's header.
 
 The format follows the file name: ``.bag`` is a ROS 1 bag, ``.mcap`` a single MCAP file (ROS 2
 CDR messages, as Foxglove and ``ros2 bag`` read), a name without a suffix a ROS 2 bag folder with
@@ -35,13 +38,14 @@ import numpy as np
 from mipstereo.data.sequence import Calibration, Sequence
 
 __all__ = ["BagWriter", "bag_output", "check_bag_target", "frame_stamps_ns", "DISPARITY_TOPIC", "DEPTH_TOPIC",
-           "VARIANCE_TOPIC"]
+           "VARIANCE_TOPIC", "TRUST_TOPIC"]
 
 DISPARITY_TOPIC = "/mipstereo/disparity"
 DEPTH_TOPIC = "/mipstereo/depth"
 VARIANCE_TOPIC = "/mipstereo/posterior_variance"
+TRUST_TOPIC = "/mipstereo/trust"
 _TYPES = {DISPARITY_TOPIC: "stereo_msgs/msg/DisparityImage", DEPTH_TOPIC: "sensor_msgs/msg/Image",
-          VARIANCE_TOPIC: "std_msgs/msg/Float64"}
+          VARIANCE_TOPIC: "std_msgs/msg/Float64", TRUST_TOPIC: "sensor_msgs/msg/Image"}
 
 
 _FILE_SUFFIXES = (".bag", ".mcap")
@@ -71,13 +75,15 @@ def check_bag_target(path: Path | str, overwrite: bool = False, flag: str = "--b
 
 
 class BagWriter:
-    """Write one frame at a time: ``with BagWriter(path, calib) as bag: bag.write(stamp_ns, d, v)``."""
+    """Write one frame at a time: ``with BagWriter(path, calib) as bag: bag.write(stamp_ns, d, v)``;
+    with ``trust=True`` every frame also takes its trust map (``bag.write(stamp_ns, d, v, trust)``)."""
 
     def __init__(self, path: Path | str, calib: Calibration, frame_id: str = "left_camera",
-                 overwrite: bool = False):
+                 overwrite: bool = False, trust: bool = False):
         self.path = Path(path)
         self.calib = calib
         self.frame_id = frame_id
+        self.trust = trust
         self.ros1 = self.path.suffix == ".bag"
         check_bag_target(self.path, overwrite)
         # A hidden folder beside the target; the bag is written inside it under the target's own name, so
@@ -105,15 +111,24 @@ class BagWriter:
                 self._writer = Writer2(self._tmp, version=9, storage_plugin=StoragePlugin.MCAP)
             self._writer.open()
             for topic, msgtype in _TYPES.items():
+                if topic == TRUST_TOPIC and not self.trust:
+                    continue
                 self._connections[topic] = self._writer.add_connection(topic, msgtype, typestore=self.typestore)
         except BaseException:
             self._discard()
             raise
         return self
 
-    def write(self, stamp_ns: int, disparity_px: np.ndarray, variance: float) -> None:
-        """One frame: disparity [H, W] px (<= 0 or NaN = invalid), the frame's posterior variance."""
+    def write(self, stamp_ns: int, disparity_px: np.ndarray, variance: float, trust: np.ndarray | None = None) -> None:
+        """One frame: disparity [H, W] px (<= 0 or NaN = invalid), the frame's posterior variance and, for a
+        writer made with ``trust=True`` (else None), its trust map [H, W] in [0, 1]."""
         d = np.asarray(disparity_px, dtype=np.float32)
+        if (trust is not None) != self.trust:
+            raise ValueError(f"frame {self.frames}: " + ("a trust map is needed: the bag was opened with trust=True"
+                                                         if self.trust else "a trust map was given, but the bag was "
+                                                         "opened without trust=True"))
+        if trust is not None and np.shape(trust) != d.shape:
+            raise ValueError(f"frame {self.frames}: trust is {np.shape(trust)}, expected the disparity's {d.shape}")
         valid = np.isfinite(d) & (d > 0)
         depth = self.calib.depth_from_disparity(d).astype(np.float32)
         depth[~valid] = np.nan
@@ -128,6 +143,8 @@ class BagWriter:
         self._emit(DISPARITY_TOPIC, int(stamp_ns), disparity_msg)
         self._emit(DEPTH_TOPIC, int(stamp_ns), self._image(types, header, depth))
         self._emit(VARIANCE_TOPIC, int(stamp_ns), types["std_msgs/msg/Float64"](data=float(variance)))
+        if trust is not None:
+            self._emit(TRUST_TOPIC, int(stamp_ns), self._image(types, header, np.asarray(trust, dtype=np.float32)))
         self.frames += 1
 
     def _header(self, types: dict[str, Any], stamp_ns: int) -> Any:
@@ -196,14 +213,15 @@ def frame_stamps_ns(seq: Sequence) -> np.ndarray:
 
 
 @contextmanager
-def bag_output(path: Path | None, seq: Sequence,
-               overwrite: bool = False) -> Iterator[Callable[[int, np.ndarray, float], None]]:
-    """``record(i, disparity_px [H, W], variance)`` writing frame ``i`` of ``seq`` into the bag ``path``
-    (stamped like the frame), or a no-op when ``path`` is None. The bag appears when the block ends."""
+def bag_output(path: Path | None, seq: Sequence, overwrite: bool = False, trust: bool = False
+               ) -> Iterator[Callable[[int, np.ndarray, float, np.ndarray | None], None]]:
+    """``record(i, disparity_px [H, W], variance, trust [H, W] or None)`` writing frame ``i`` of ``seq`` into
+    the bag ``path`` (stamped like the frame; ``trust``: every frame has a trust map), or a no-op when
+    ``path`` is None. The bag appears when the block ends."""
     if path is None:
-        yield lambda i, disparity, variance: None
+        yield lambda i, disparity, variance, trust_map=None: None
         return
     stamps = frame_stamps_ns(seq)
     with BagWriter(path, seq.calib, frame_id=str(seq.extras.get("frame_id", "left_camera")),
-                   overwrite=overwrite) as bag:
-        yield lambda i, disparity, variance: bag.write(int(stamps[i]), disparity, variance)
+                   overwrite=overwrite, trust=trust) as bag:
+        yield lambda i, disparity, variance, trust_map=None: bag.write(int(stamps[i]), disparity, variance, trust_map)

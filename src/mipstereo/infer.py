@@ -4,9 +4,15 @@
 
     disparity/000000.png   uint16, disparity_px * 256, 0 = invalid (the KITTI convention)
     depth/000000.png       uint16 depth in mm, 0 = invalid   (or depth/000000.npy float32 metres)
-    preview/000000.png     colour-mapped disparity
-    video.mp4              left image | disparity, side by side
+    preview/000000.png     colour-mapped disparity (| trust, with its colour bar, when there is a trust map)
+    trust/000000.png       per-pixel noise models only: uint16, trust in the prior * 65535 (read_trust_png)
+    video.mp4              left image | disparity (| trust), side by side
     run.json               what produced it (model, prior, mode, frames done, colour range)
+
+A per-pixel noise model (``noise="pixel"``: the estimator's :attr:`~SequenceEstimator.gives_trust`)
+gives each frame a trust map in (0, 1] (:func:`mipstereo.fusion.trust.image_trust`: the minimum over
+the fused levels at the image's size); it is written to every output (trust/, previews, video,
+``/mipstereo/trust`` in the bag, ``fusion/trust`` in the recording). Other noise models write none.
 
 with ``bag_out=FILE.mcap`` (or ``.bag``, or a folder) a ROS bag of the fused disparity, depth and
 posterior variance stamped like the input frames (see :mod:`mipstereo.bag_writer`), and, with
@@ -35,8 +41,11 @@ from mipstereo.bag_writer import bag_output, check_bag_target
 from mipstereo.data.disparity_png import read_disparity_png, write_disparity_png
 from mipstereo.data.sequence import Sequence
 from mipstereo.fusion import DEFAULT_FUSION, FusionConfig, SequenceEstimator
+from mipstereo.fusion.trust import image_trust
 
-__all__ = ["InferConfig", "colour_range_px", "infer"]
+__all__ = ["InferConfig", "colour_range_px", "infer", "read_trust_png", "TRUST_PNG_SCALE"]
+
+TRUST_PNG_SCALE = 65535  # codes per unit of trust: trust 1 is the largest uint16 code, steps of 1.5e-5
 
 
 @dataclass
@@ -72,6 +81,23 @@ def _write_png(path: Path, image: np.ndarray) -> None:
                        (cv2.IMWRITE_PNG_COMPRESSION, 1))
 
 
+def _write_trust_png(path: Path, trust: np.ndarray) -> None:
+    """A trust map [H, W] in [0, 1] as uint16 round(trust * :data:`TRUST_PNG_SCALE`), atomically."""
+    code = np.round(np.clip(np.nan_to_num(np.asarray(trust, np.float64), nan=0.0), 0.0, 1.0) * TRUST_PNG_SCALE)
+    _write_png(path, code.astype(np.uint16))
+
+
+def read_trust_png(path: str | os.PathLike) -> np.ndarray:
+    """A trust map [H, W] float32 in [0, 1] from ``OUT/trust/NNNNNN.png`` (uint16 trust * 65535)."""
+    code = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if code is None:
+        raise FileNotFoundError(f"trust map {path} is missing or not an image")
+    if code.dtype != np.uint16 or code.ndim != 2:
+        raise ValueError(f"{path} is {code.dtype} with shape {code.shape}; expected a single-channel uint16 PNG "
+                         f"(trust * {TRUST_PNG_SCALE})")
+    return (code.astype(np.float64) / TRUST_PNG_SCALE).astype(np.float32)
+
+
 # The colour scale is fixed for the whole run (no flicker) and taken from the predictions, not the
 # ground truth: the 99.5th percentile of frame 0's valid disparities, with 25 % headroom for nearer
 # surfaces later on. Frame 0 is estimated again on resume, so a resumed run keeps the same scale.
@@ -93,27 +119,35 @@ def colour_range_px(disparity_px: np.ndarray, width_px: int) -> float:
 
 
 class _Writer:
-    """Writes one frame's outputs; the video is built at the end from the disparity PNGs on disk."""
+    """Writes one frame's outputs; the video is built at the end from the disparity (and trust) PNGs on
+    disk. ``trust``: every frame comes with a trust map [H, W]."""
 
-    def __init__(self, out: Path, seq: Sequence, config: InferConfig):
-        self.out, self.seq, self.config = out, seq, config
+    def __init__(self, out: Path, seq: Sequence, config: InferConfig, trust: bool = False):
+        self.out, self.seq, self.config, self.trust = out, seq, config, trust
         self.vmax: float | None = None
-        for sub in ["disparity"] + (["depth"] if config.depth else []) + (["preview"] if config.previews else []):
+        for sub in (["disparity"] + (["trust"] if trust else []) + (["depth"] if config.depth else [])
+                    + (["preview"] if config.previews else [])):
             (out / sub).mkdir(parents=True, exist_ok=True)
 
     def complete(self, i: int) -> bool:
         """Whether every file of frame ``i`` is on disk (a resumed run rewrites a frame that lost one)."""
         name = f"{i:06d}"
         files = [self.out / "disparity" / f"{name}.png"]
+        if self.trust:
+            files.append(self.out / "trust" / f"{name}.png")
         if self.config.depth:
             files.append(self.out / "depth" / f"{name}.{'png' if self.config.depth == 'png' else 'npy'}")
         if self.config.previews:
             files.append(self.out / "preview" / f"{name}.png")
         return all(f.is_file() for f in files)
 
-    def write(self, i: int, disparity: np.ndarray) -> None:
+    def write(self, i: int, disparity: np.ndarray, trust: np.ndarray | None = None) -> None:
         name = f"{i:06d}"
+        if self.trust and trust is None:
+            raise ValueError(f"frame {i} has no trust map, though the noise model gives one for every frame")
         write_disparity_png(self.out / "disparity" / f"{name}.png", disparity)
+        if self.trust:
+            _write_trust_png(self.out / "trust" / f"{name}.png", trust)
         if self.config.depth == "png":
             depth_mm = np.clip(np.round(self.seq.calib.depth_from_disparity(disparity) * 1000.0), 0, 65535)
             _write_png(self.out / "depth" / f"{name}.png", depth_mm.astype(np.uint16))
@@ -121,15 +155,19 @@ class _Writer:
             depth = self.seq.calib.depth_from_disparity(disparity).astype(np.float32)
             _atomic_write(self.out / "depth" / f"{name}.npy", lambda t: np.save(t, depth))
         if self.config.previews:
-            color = viz.disparity_to_color(disparity, vmax=self.vmax)
-            _write_png(self.out / "preview" / f"{name}.png", color)
+            _write_png(self.out / "preview" / f"{name}.png", self._panels(disparity, trust if self.trust else None))
+
+    def _panels(self, disparity: np.ndarray, trust: np.ndarray | None) -> np.ndarray:
+        """Colour-mapped disparity [H, W, 3], with the trust panel and its colour bar beside it when given."""
+        color = viz.disparity_to_color(disparity, vmax=self.vmax)
+        return color if trust is None else np.concatenate([color, viz.trust_panel(trust)], axis=1)
 
     def video(self) -> Path:
         def frames():
             for i in range(len(self.seq)):
                 disparity = read_disparity_png(self.out / "disparity" / f"{i:06d}.png")
-                color = viz.disparity_to_color(disparity, vmax=self.vmax)
-                yield np.concatenate([np.asarray(self.seq.left[i]), color], axis=1)
+                trust = read_trust_png(self.out / "trust" / f"{i:06d}.png") if self.trust else None
+                yield np.concatenate([np.asarray(self.seq.left[i]), self._panels(disparity, trust)], axis=1)
 
         path = self.out / "video.mp4"
         viz.write_video(frames(), path, fps=self.config.fps)
@@ -206,44 +244,50 @@ def _run(estimator: SequenceEstimator, seq: Sequence, out: Path, config: InferCo
          progress: bool) -> None:
     done = record["frames_done"]
     # Opened first, so a missing rerun-sdk fails before OUT is touched.
-    with _open_recording(config, seq) as rerun_frame, bag_output(config.bag_out, seq,
-                                                                          overwrite=config.force) as bag_frame:
-        def recording(i: int, disparity: np.ndarray, variance: float, vmax: float) -> None:
-            rerun_frame(i, disparity, variance, vmax)
-            bag_frame(i, disparity, variance)
+    trust = estimator.gives_trust
+    if trust:
+        record["trust_maps"] = True
+    with _open_recording(config, seq, trust) as rerun_frame, bag_output(config.bag_out, seq, overwrite=config.force,
+                                                                         trust=trust) as bag_frame:
+        def recording(i: int, disparity: np.ndarray, variance: float, vmax: float,
+                      trust_map: np.ndarray | None) -> None:
+            rerun_frame(i, disparity, variance, vmax, trust_map)
+            bag_frame(i, disparity, variance, trust_map)
 
         out.mkdir(parents=True, exist_ok=True)
         for folder in [out, *(p for p in out.iterdir() if p.is_dir())]:
             remove_stale_temporaries(folder)  # left by a run killed while writing a file
-        writer = _Writer(out, seq, config)
+        writer = _Writer(out, seq, config, trust)
 
         def mark(frames_done: int) -> None:
             record["frames_done"] = frames_done
             text = json.dumps(record, indent=1, default=str)  # default=str: the Path of config.rerun
             _atomic_write(out / "run.json", lambda t: Path(t).write_text(text))
 
-        def emit(i: int, disparity: np.ndarray, variance: float) -> None:
+        def emit(i: int, disparity: np.ndarray, variance: float, level_trust: dict[str, np.ndarray]) -> None:
             _check_usable(disparity, i, seq.name, record["model"])
             if writer.vmax is None:
                 writer.vmax = record["colour_range_px"] = colour_range_px(disparity, seq.calib.width)
-            recording(i, disparity, variance, writer.vmax)
+            trust_map = image_trust(level_trust, estimator.available_levels, seq.size) if level_trust else None
+            recording(i, disparity, variance, writer.vmax, trust_map)
             if i >= done:
-                writer.write(i, disparity)
+                writer.write(i, disparity, trust_map)
                 mark(i + 1)
                 bar.update(1)
             elif not writer.complete(i):  # resumed over a folder that lost a file of an earlier frame
-                writer.write(i, disparity)
+                writer.write(i, disparity, trust_map)
 
         with tqdm(total=len(seq), initial=done, desc=f"infer {seq.name}", unit="frame",
                   disable=not progress) as bar:
             # Frames before ``done`` are estimated (and recorded: the .rrd is new each run), not rewritten.
             if estimator.streams:
                 for frame in estimator.iter_frames(seq):
-                    emit(frame.index, frame.disparity, frame.variance)
+                    emit(frame.index, frame.disparity, frame.variance, frame.trust)
             else:
                 result = estimator.run(seq)
                 for i in range(len(seq)):
-                    emit(i, result.disparity[i], float(result.variance[i]))
+                    emit(i, result.disparity[i], float(result.variance[i]),
+                         {name: maps[i] for name, maps in result.level_trust.items()})
     if config.video:
         record["video"] = str(writer.video().name)
         mark(len(seq))
@@ -274,20 +318,21 @@ def _remove_what_we_made(out: Path, created: bool) -> None:
 
 
 @contextmanager
-def _open_recording(config: InferConfig,
-                    seq: Sequence) -> Iterator[Callable[[int, np.ndarray, float, float], None]]:
-    """``record(i, disparity, variance, vmax_px)`` into ``config.rerun`` (with the gyro stream), or a no-op."""
+def _open_recording(config: InferConfig, seq: Sequence, trust: bool = False
+                    ) -> Iterator[Callable[[int, np.ndarray, float, float, np.ndarray | None], None]]:
+    """``record(i, disparity, variance, vmax_px, trust)`` into ``config.rerun`` (with the gyro stream), or a
+    no-op; ``trust``: the frames come with trust maps (the recording's layout shows them)."""
     if config.rerun is None:
-        yield lambda i, disparity, variance, vmax: None
+        yield lambda i, disparity, variance, vmax, trust_map: None
         return
     from mipstereo.recording import RerunRecorder
 
-    with RerunRecorder(config.rerun, seq.calib, poses=seq.poses) as recorder:
+    with RerunRecorder(config.rerun, seq.calib, poses=seq.poses, trust=trust) as recorder:
         if seq.gyro is not None:
             recorder.log_gyro(seq.gyro.t, seq.gyro.omega)
 
-        def record(i: int, disparity: np.ndarray, variance: float, vmax: float) -> None:
+        def record(i: int, disparity: np.ndarray, variance: float, vmax: float, trust_map: np.ndarray | None) -> None:
             recorder.vmax_px = vmax
-            recorder.log_frame(i, float(seq.times[i]), np.asarray(seq.left[i]), disparity, variance)
+            recorder.log_frame(i, float(seq.times[i]), np.asarray(seq.left[i]), disparity, variance, trust=trust_map)
 
         yield record

@@ -11,6 +11,9 @@ Entities::
     world/camera/image/depth      depth image in metres, 0 = invalid; the viewer back-projects it
     world/camera/points           3-D points in the camera frame, subsampled, coloured by the left image
     fusion/variance               latent posterior variance per frame, when given
+    fusion/trust                  per-pixel trust in the prior [H, W] in (0, 1], when given (a per-pixel
+                                  noise model): a float32 DepthImage (meter 1, range 0..1, viridis) only for
+                                  its colour map; outside the camera, so the viewer does not back-project it
     gyro/x, gyro/y, gyro/z        angular rates in rad/s (rectified left-camera frame)
 
 Frames are logged on two timelines: ``frame`` (the sequence index) and ``time`` (seconds, as a
@@ -37,6 +40,7 @@ __all__ = ["RerunRecorder", "backproject"]
 
 MISSING_RERUN = "--rerun needs the rerun-sdk package: pip install 'mipstereo[rerun]'"
 
+TRUST_ENTITY = "fusion/trust"
 _GYRO_AXES = (("x", (230, 80, 60)), ("y", (80, 180, 80)), ("z", (70, 120, 230)))
 
 
@@ -85,13 +89,14 @@ class RerunRecorder:
             about 29 000 points a frame).
         jpeg_quality: JPEG quality for the left and colour images (JPEG is ~25x smaller than raw);
             None stores them losslessly.
+        trust: the frames come with trust maps (:meth:`log_frame`'s ``trust``): the layout shows them.
     Raises:
         ImportError: rerun-sdk is not installed.
     """
 
     def __init__(self, path: str | os.PathLike, calib: Calibration, application_id: str = "mipstereo", *,
                  poses: Poses | None = None, vmax_px: float | None = None, point_stride: int = 4,
-                 jpeg_quality: int | None = 90):
+                 jpeg_quality: int | None = 90, trust: bool = False):
         self.path = Path(path)
         if self.path.suffix != ".rrd":
             raise ValueError(f"Rerun recording {self.path}: the file name must end in .rrd")
@@ -100,7 +105,7 @@ class RerunRecorder:
         rr = _import_rerun()
         self._rr = rr
         self.calib, self.poses, self.vmax_px = calib, poses, vmax_px
-        self.point_stride, self.jpeg_quality = point_stride, jpeg_quality
+        self.point_stride, self.jpeg_quality, self.trust = point_stride, jpeg_quality, trust
         self.path.parent.mkdir(parents=True, exist_ok=True)
         # Not mkstemp, whose 0600 mode would stick to the recording: rerun creates the file (umask's mode).
         self._tmp: Path | None = temporary_name(self.path)
@@ -120,6 +125,7 @@ class RerunRecorder:
             rrb.Vertical(
                 rrb.Spatial2DView(origin=image, contents="$origin/left", name="left"),
                 rrb.Spatial2DView(origin=image, contents="$origin/disparity", name="disparity"),
+                *([rrb.Spatial2DView(origin=TRUST_ENTITY, name="trust in the prior")] if self.trust else []),
                 rrb.TimeSeriesView(origin="gyro", name="gyro (rad/s)"),
             ),
             column_shares=[3, 2],
@@ -147,13 +153,15 @@ class RerunRecorder:
         return self._rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg")
 
     def log_frame(self, index: int, timestamp_s: float, left: np.ndarray, disparity: np.ndarray,
-                  variance: float | None = None) -> None:
+                  variance: float | None = None, trust: np.ndarray | None = None) -> None:
         """Log frame ``index`` at ``timestamp_s`` (s).
 
         Args:
             left: left image [H, W, 3] uint8.
             disparity: estimated disparity [H, W] px; <= 0 or not finite = invalid.
             variance: the latent posterior variance of the frame, logged as a time series.
+            trust: the frame's trust in the prior [H, W] in [0, 1] (:func:`mipstereo.fusion.trust.image_trust`),
+                logged under ``fusion/trust``.
         """
         rr, c = self._rr, self.calib
         left = np.asarray(left)
@@ -164,6 +172,8 @@ class RerunRecorder:
         if disparity.shape != (c.height, c.width):
             raise ValueError(f"frame {index}: disparity must be [{c.height}, {c.width}], "
                              f"got {disparity.shape}")
+        if trust is not None and np.shape(trust) != (c.height, c.width):
+            raise ValueError(f"frame {index}: trust must be [{c.height}, {c.width}], got {np.shape(trust)}")
         if self.poses is not None and not 0 <= index < len(self.poses):
             raise ValueError(f"frame {index}: no pose (the sequence has {len(self.poses)})")
         stream = self._open_stream()
@@ -181,6 +191,9 @@ class RerunRecorder:
         stream.log("world/camera/points", rr.Points3D(points, colors=left[pixels[:, 0], pixels[:, 1]]))
         if variance is not None:
             stream.log("fusion/variance", rr.Scalars(float(variance)))
+        if trust is not None:
+            stream.log(TRUST_ENTITY, rr.DepthImage(np.asarray(trust, dtype=np.float32), meter=1.0,
+                                                   colormap=viz.TRUST_CMAP, depth_range=(0.0, 1.0)))
 
     def log_gyro(self, t: np.ndarray, omega: np.ndarray) -> None:
         """Log a gyroscope stream: ``t`` [M] s and ``omega`` [M, 3] rad/s, one series per axis."""

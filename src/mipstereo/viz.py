@@ -6,6 +6,7 @@ temporary file in the target folder, then :func:`os.replace`), creates missing p
 returns the path it wrote.
 
 * :func:`disparity_to_color`, :func:`error_to_color` -- uint8 RGB images of disparity / error maps.
+* :func:`trust_to_color`, :func:`trust_panel` -- a per-pixel trust map in (0, 1], alone / with its colour bar.
 * :func:`plot_matrices` -- distance / covariance matrices per kernel (the paper's Fig. 2b/c, Fig. 3).
 * :func:`plot_latent_correlation` -- frame-to-frame latent correlation without / with the prior (Fig. 2d/e).
 * :func:`plot_per_frame` -- per-frame metric curves of a few methods, marked frames shaded.
@@ -39,6 +40,8 @@ def _atomic_path(path: str | os.PathLike):
 __all__ = [
     "disparity_to_color",
     "error_to_color",
+    "trust_to_color",
+    "trust_panel",
     "frame_correlation",
     "plot_matrices",
     "plot_latent_correlation",
@@ -46,12 +49,16 @@ __all__ = [
     "frame_strip",
     "write_video",
     "DISPARITY_CMAP",
+    "TRUST_CMAP",
     "KITTI_ERROR_BINS",
 ]
 
 # Perceptually uniform, and its darkest colour (dark blue) stays distinguishable from invalid black.
 DISPARITY_CMAP = "plasma"
 MATRIX_CMAP = "viridis"
+# Trust in the prior, 0..1: not plasma, so it is never mistaken for the disparity beside it; dark where
+# the frame's own observation was taken over (a moving object, a disocclusion), yellow where the prior held.
+TRUST_CMAP = "viridis"
 CORRELATION_CMAP = "RdBu_r"  # diverging: correlation runs from -1 to 1 around 0
 # The KITTI devkit's error colours (devkit/cpp/io_disp.h, errorImage): upper bound of the normalised
 # error E = min(err / 3 px, err / (5 % of gt)) and the RGB colour of each bin. E <= 1 means "not a D1
@@ -149,6 +156,56 @@ def error_to_color(pred: Any, gt: Any, valid: Any | None = None) -> np.ndarray:
     out = np.zeros((*gt.shape, 3), np.uint8)
     out[mask] = colours[np.searchsorted(upper, normalised, side="left")]  # bins are (lower, upper]
     return out
+
+
+def trust_to_color(trust: Any) -> np.ndarray:
+    """Colour a trust map with :data:`TRUST_CMAP` from 0 (dark: the frame's observation taken over) to
+    1 (yellow: the prior kept); values outside [0, 1] are clipped, non-finite pixels are black.
+
+    Args:
+        trust: trust in the prior [H, W] (numpy or tensor), e.g. :func:`mipstereo.fusion.trust.image_trust`.
+    Returns:
+        uint8 RGB image [H, W, 3].
+    """
+    t = _numpy(trust, "trust", 2).astype(np.float64)
+    finite = np.isfinite(t)
+    out = np.zeros((*t.shape, 3), np.uint8)
+    out[finite] = colormaps[TRUST_CMAP](np.clip(t[finite], 0.0, 1.0), bytes=True)[:, :3]
+    return out
+
+
+def _colour_bar(height: int, cmap: str, ticks: Sequence[float]) -> np.ndarray:
+    """A vertical colour bar [height, width, 3] uint8 for values 0 (bottom row) to 1 (top row) under
+    ``cmap``, the ``ticks`` (in [0, 1]) written in white to its right on black (labelled_row's font)."""
+    import cv2
+
+    scale = max(0.3, min(0.6, height / 300))
+    labels = [f"{tick:g}" for tick in ticks]
+    text_w = max(cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] for label in labels) + 6
+    text_h = cv2.getTextSize("0", cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][1]
+    gradient_w = max(6, height // 16)
+    gradient = colormaps[cmap](np.linspace(1.0, 0.0, height), bytes=True)[:, :3]  # top row: 1
+    out = np.zeros((height, 2 + gradient_w + text_w, 3), np.uint8)
+    out[:, 2:2 + gradient_w] = gradient[:, None, :]
+    for tick, label in zip(ticks, labels, strict=True):
+        row = int(round((1.0 - tick) * (height - 1)))
+        baseline = min(max(row + text_h // 2, text_h), height - 1)  # the text stays inside the bar
+        cv2.putText(out, label, (4 + gradient_w, baseline), cv2.FONT_HERSHEY_SIMPLEX, scale,
+                    (255, 255, 255), 1, cv2.LINE_AA)
+    return out
+
+
+def trust_panel(trust: Any) -> np.ndarray:
+    """A trust map coloured by :func:`trust_to_color` with its colour bar on the right (1 at the top,
+    0 at the bottom, ticks 0, 0.5 and 1): the panel previews and videos put beside the disparity.
+
+    Args:
+        trust: trust in the prior [H, W] in [0, 1].
+    Returns:
+        uint8 RGB image [H, W + bar, 3]; the first W columns are ``trust_to_color(trust)``.
+    """
+    colour = trust_to_color(trust)
+    return np.concatenate([colour, _colour_bar(colour.shape[0], TRUST_CMAP, (0.0, 0.5, 1.0))], axis=1)
 
 
 # ----------------------------------------------------------------------------------------------------

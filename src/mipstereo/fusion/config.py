@@ -71,6 +71,12 @@ class Noise(_Option):
         return self is Noise.LEARNED
 
     @property
+    def per_pixel(self) -> bool:
+        """Each fused frame gets a per-pixel trust map 1/λ_t(p) in (0, 1] per level
+        (``FusionResult.level_trust``, ``StreamedFrame.trust``)."""
+        return self is Noise.PIXEL
+
+    @property
     def dense(self) -> bool:
         """The dense reference solve can take it (per-pixel jumps are a state-space model only)."""
         return self is not Noise.PIXEL

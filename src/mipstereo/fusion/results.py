@@ -26,7 +26,8 @@ class FusionResult:
         prior, mode, config: what produced it.
         level_variance, level_noise_var: the same per fused level.
         level_trust: for noise "pixel", per fused level its trust in the prior [N, h, w] at the level's
-            resolution, in (0, 1]: low where a frame disagreed locally and was followed (offline runs).
+            resolution, in (0, 1]: low where a frame disagreed locally and was followed (offline and causal
+            runs); :func:`mipstereo.fusion.trust.image_trust` gives one map per frame at the image's size.
         latents, fused_latents: the encoder's codes and what the decoder read, [N, D], when the
             estimator was made with ``keep_latents=True``.
     """
@@ -55,3 +56,5 @@ class StreamedFrame:
     latent: np.ndarray | None  # [D] encoder output, when keep_latents
     fused_latent: np.ndarray | None  # [D] what the decoder read, when keep_latents
     noise_var: float = 0.0  # the latent level's noise variance used for this frame
+    # per fused level its trust map [h, w] in (0, 1] for a per-pixel noise model (as FusionResult.level_trust)
+    trust: dict[str, np.ndarray] = field(default_factory=dict)

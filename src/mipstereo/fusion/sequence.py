@@ -218,6 +218,12 @@ class SequenceEstimator:
         return not self.kind.fuses or self.mode.causal
 
     @property
+    def gives_trust(self) -> bool:
+        """The results carry per-pixel trust maps (``FusionResult.level_trust``, ``StreamedFrame.trust``):
+        a fused prior under a per-pixel noise model (:attr:`Noise.per_pixel`)."""
+        return self.kind.fuses and self.config.noise.per_pixel
+
+    @property
     def streams(self) -> bool:
         """True when :meth:`iter_frames` can run: the causal modes (``motion`` compensation too: each
         batch's depth comes from decoding its codes without fusion first)."""
@@ -272,6 +278,7 @@ class SequenceEstimator:
                 latent, skips, pad = job.result()
                 fused_latent, fused_skips = latent, (dict(skips) if len(self.levels) > 1 else skips)
                 variance, noise_var = [0.0] * (stop - start), [0.0] * (stop - start)
+                trust: list[dict[str, torch.Tensor]] = [{} for _ in range(stop - start)]
                 if fuse is not None:
                     with clock.stage("fusion"), workers.threads():
                         depths = None if moving is None else moving.depths(latent, skips, pad)
@@ -288,7 +295,8 @@ class SequenceEstimator:
                             for k, name in enumerate(self.levels):
                                 (fused_latent if k == 0 else fused_skips[name])[j] = out[name]
                             variance[j], noise_var[j] = fuse.variance, fuse.noise_var
-                decoding.append(_Decoding(start, latent, fused_latent, variance, noise_var,
+                            trust[j] = fuse.trust(frame)
+                decoding.append(_Decoding(start, latent, fused_latent, variance, noise_var, trust,
                                           workers.submit(self._timed, clock, "decoder", self.decode_codes, fused_latent,
                                                          fused_skips, pad)))
                 if len(decoding) >= workers.workers:  # the oldest batch's frames, before more work is queued
@@ -309,7 +317,8 @@ class SequenceEstimator:
             yield StreamedFrame(batch.start + j, disparity[j], batch.variance[j],
                                 batch.latent[j].reshape(-1).cpu().numpy() if keep else None,
                                 batch.fused_latent[j].reshape(-1).cpu().numpy() if keep else None,
-                                batch.noise_var[j])
+                                batch.noise_var[j],
+                                {name: t.cpu().numpy().astype(self._numpy_dtype) for name, t in batch.trust[j].items()})
 
     def _encode_frames(self, seq: Sequence, start: int, stop: int):
         """Frames start..stop-1 of ``seq``, read and encoded (:meth:`_encode`)."""
@@ -321,15 +330,17 @@ class SequenceEstimator:
         disparity = np.empty((n, *seq.size), dtype=self._numpy_dtype)
         variance = np.zeros(n, dtype=self._numpy_dtype)
         noise_var = np.zeros(n, dtype=self._numpy_dtype)
-        raw, fused = [], []
+        raw, fused, trust = [], [], []
         for frame in tqdm(self.iter_frames(seq, clock), total=n, desc=f"{self.prior}/{self.mode}", unit="frame",
                           disable=not progress, leave=False):
             disparity[frame.index], variance[frame.index] = frame.disparity, frame.variance
             noise_var[frame.index] = frame.noise_var
             raw.append(frame.latent)
             fused.append(frame.fused_latent)
+            trust.append(frame.trust)
         keep = self.keep_latents
         return FusionResult(disparity, variance, clock.seconds, self.prior, self.mode, noise_var, self.config,
+                            level_trust={name: np.stack([t[name] for t in trust]) for name in trust[0]},
                             latents=np.stack(raw) if keep else None,
                             fused_latents=np.stack(fused) if keep else None)
 
@@ -480,6 +491,7 @@ class _Decoding(NamedTuple):
     fused_latent: torch.Tensor  # what the decoder reads [B, ...]
     variance: list[float]  # per frame, the latent level's posterior variance
     noise_var: list[float]  # per frame, its noise variance
+    trust: list[dict[str, torch.Tensor]]  # per frame, level -> its trust map [h, w] (per-pixel noise; else {})
     disparity: Future  # of [B, H, W] px
 
 

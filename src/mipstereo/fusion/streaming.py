@@ -28,7 +28,7 @@ class StreamingEstimator:
     ``time``, ``gyro``, ``time*gyro``); any levels, compensation and noise model.
 
     ``push`` waits for the frame's disparity. ``push_async`` returns at once with a future of the
-    frame's :class:`StreamedFrame` (disparity, posterior and noise variance): with ``workers`` = 2 on a
+    frame's :class:`StreamedFrame` (disparity, posterior and noise variance, trust maps): with ``workers`` = 2 on a
     multi-core CPU, frame t + 1 is encoded while frame t is decoded, so the estimator takes more
     frames per second, each a little later (``benchmarks/network_workers.py`` measures the trade);
     the same outputs to float32 rounding.
@@ -81,10 +81,23 @@ class StreamingEstimator:
         """The latent level's noise variance used for the last frame fused (inflated on a distrusted frame)."""
         return 0.0 if self._fusion is None else self._fusion.noise_var
 
+    @property
+    def trust(self) -> dict[str, np.ndarray]:
+        """Per fused level, the trust map [h, w] in (0, 1] of the last frame fused, for a per-pixel noise
+        model ({} otherwise); :func:`mipstereo.fusion.trust.image_trust` with :attr:`level_strides` turns it
+        into one map at the image's size."""
+        return self._trust
+
+    @property
+    def level_strides(self) -> dict[str, int | None]:
+        """The network's levels -> stride in input px (None: not spatial)."""
+        return dict(self._estimator.available_levels)
+
     def reset(self) -> None:
         """Forget all frames pushed so far (e.g. after a cut in the video); waits for frames in flight."""
         self.wait()
         self._fusion = CausalFusion(self._estimator, self._K) if self.kind.fuses else None
+        self._trust: dict[str, np.ndarray] = {}
         self._frames = 0  # pushed since the last reset
         self._delivery = OrderedDelivery()
         self._t0: float | None = None
@@ -194,6 +207,7 @@ class StreamingEstimator:
         est = self._estimator
         frame = {name: (latent if k == 0 else skips[name])[0] for k, name in enumerate(est.levels)}
         out = self._fusion.update(frame, x, -1, rotation)
+        self._trust = {name: t.cpu().numpy() for name, t in self._fusion.trust(frame).items()}
         if len(est.levels) > 1:
             skips = {**skips, **{name: out[name][None] for name in est.levels[1:]}}
         return out[est.levels[0]][None], skips
@@ -207,6 +221,7 @@ class StreamingEstimator:
             latent, skips = self._fuse(latent, skips, x, rotation)
             fusion = self._fusion
             variance, noise_var = (0.0, 0.0) if fusion is None else (fusion.variance, fusion.noise_var)
+            trust = self._trust
             decoded = self._workers.submit(self._estimator.decode_codes, latent, skips, pad)
         except BaseException as error:  # delivered to the frame's future
             self._delivery.put(delivery, error=error)
@@ -218,7 +233,7 @@ class StreamingEstimator:
             elif done.exception() is not None:
                 self._delivery.put(delivery, error=done.exception())
             else:
-                frame = StreamedFrame(index, done.result()[0], variance, None, None, noise_var)
+                frame = StreamedFrame(index, done.result()[0], variance, None, None, noise_var, trust)
                 self._delivery.put(delivery, value=frame)
 
         decoded.add_done_callback(deliver)
