@@ -10,12 +10,14 @@ import numpy as np
 import pytest
 import torch
 
-from mipstereo import models
+from mipstereo import models, viz
 from mipstereo.cli import main
 from mipstereo.data import folder, synthetic
 from mipstereo.data.disparity_png import read_disparity_png
 from mipstereo.fusion import DEFAULT_FUSION, SequenceEstimator
+from mipstereo.fusion.trust import image_trust
 from mipstereo.fusion.workers import default_workers
+from mipstereo.infer import read_trust_png
 
 
 @pytest.fixture(scope="module")
@@ -55,8 +57,42 @@ def test_infer_writes_outputs_that_read_back(setup, tmp_path, mode, workers):
     assert video.shape[0] == len(seq) and video.shape[2] >= 2 * seq.size[1]
     record = json.loads((out / "run.json").read_text())
     assert record["frames_done"] == len(seq)
+    assert not (out / "trust").exists() and "trust_maps" not in record  # noise robust: no trust maps
     workers = default_workers("cpu") if workers is None else workers  # left out: 2 with 2+ torch threads
     assert (record["config"]["workers"], record["config"]["batch_size"]) == (workers, 4 // workers)
+
+
+@pytest.mark.parametrize("mode", ["filter", "smoother"])
+def test_infer_writes_the_trust_maps_of_a_per_pixel_noise_model(setup, checkpoint, tmp_path, mode):
+    """trust/ PNGs read back to the estimator's maps at the image's size (image_trust, itself checked
+    against OpenCV in tests/fusion/test_trust.py); the preview and the video carry the trust panel."""
+    _, seq_dir = setup
+    out = tmp_path / "out"
+    assert main(["infer", str(seq_dir), "--model", str(checkpoint), "--prior", "gyro", "--mode", mode,
+                 "--noise", "pixel", "--out", str(out)]) == 0
+    seq = folder.load(seq_dir)
+    height, width = seq.size
+    record = json.loads((out / "run.json").read_text())
+    assert record["trust_maps"] is True
+    config = record["config"]
+    estimator = SequenceEstimator(models.load(checkpoint), prior="gyro", mode=mode, noise="pixel",
+                                  workers=config["workers"], batch_size=config["batch_size"])
+    expected = image_trust(estimator.run(seq).level_trust, estimator.available_levels, seq.size)
+    assert expected.shape == (len(seq), height, width) and expected.min() < 0.9  # some pixel took a jump
+    previews = []
+    for i in range(len(seq)):
+        trust = read_trust_png(out / "trust" / f"{i:06d}.png")
+        np.testing.assert_allclose(trust, expected[i], rtol=0, atol=0.5 / 65535 + 1e-6)
+        preview = iio.imread(out / "preview" / f"{i:06d}.png")
+        bar = preview.shape[1] - 2 * width
+        assert preview.shape[0] == height and bar > 8
+        np.testing.assert_array_equal(preview[:, width:], viz.trust_panel(expected[i]))
+        previews.append(preview)
+    video = iio.imread(out / "video.mp4", index=None)  # left | disparity | trust | colour bar
+    assert video.shape[0] == len(seq) and video.shape[2] in (width + previews[0].shape[1],
+                                                             width + previews[0].shape[1] + 1)
+    for frame, preview in zip(video, previews, strict=True):  # H.264: close, not equal
+        assert cv2.PSNR(frame[:height, 2 * width:3 * width], preview[:, width:2 * width]) > 25
 
 
 def test_infer_refuses_non_empty_out_and_resumes(setup, tmp_path, capsys):

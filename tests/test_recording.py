@@ -21,6 +21,7 @@ from mipstereo.cli import main
 from mipstereo.data import folder, synthetic
 from mipstereo.data.sequence import Calibration
 from mipstereo.fusion import DEFAULT_FUSION, SequenceEstimator
+from mipstereo.fusion.trust import image_trust
 from mipstereo.infer import InferConfig, infer
 from mipstereo.recording import MISSING_RERUN, RerunRecorder, backproject
 
@@ -83,6 +84,19 @@ def _column(batches, name: str) -> list:
     return values
 
 
+def _view_origins(rrd) -> list[str]:
+    """The space origin of every view of the recording's one default layout (blueprint)."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(rrd)
+    (blueprint,) = reader.blueprints()
+    batches: dict[str, list] = {}
+    for chunk in reader.store(store=blueprint).stream():
+        batches.setdefault(chunk.entity_path, []).append(chunk.to_record_batch())
+    return [origin for batch in batches.values() if "ViewBlueprint:space_origin" in batch[0].schema.names
+            for origin in np.ravel(_column(batch, "ViewBlueprint:space_origin"))]
+
+
 @pytest.mark.parametrize("mode", ["filter", "smoother"])
 def test_infer_rerun_recording_reads_back(setup, tmp_path, mode):
     pytest.importorskip("rerun")
@@ -101,6 +115,7 @@ def test_infer_rerun_recording_reads_back(setup, tmp_path, mode):
                                  workers=config["workers"], batch_size=config["batch_size"]).run(seq)
     chunks = _chunks(rrd)
     assert len(RrdReader(rrd).blueprints()) == 1  # the default layout: 3-D, left, disparity, gyro
+    assert sorted(_view_origins(rrd)) == ["gyro", "world", "world/camera/image", "world/camera/image"]
 
     for entity in FRAME_ENTITIES:
         frames = _column(chunks[entity], "frame")
@@ -145,6 +160,7 @@ def test_infer_rerun_recording_reads_back(setup, tmp_path, mode):
     rotations = np.reshape(_column(chunks["/world/camera"], "Transform3D:mat3x3"), (-1, 3, 3))[order]
     np.testing.assert_allclose(rotations.transpose(0, 2, 1), seq.poses.R, atol=1e-6)  # column-major
     assert "static:/world" not in chunks  # view coordinates only when the camera is the world
+    assert "/fusion/trust" not in chunks  # noise robust: no trust maps
 
     (projection,) = _column(chunks["static:/world/camera/image"], "Pinhole:image_from_camera")
     np.testing.assert_allclose(np.reshape(projection, (3, 3)).T, calib.K, rtol=1e-6)  # Rerun: column-major
@@ -154,6 +170,30 @@ def test_infer_rerun_recording_reads_back(setup, tmp_path, mode):
         batches = chunks[f"/gyro/{axis}"]
         np.testing.assert_allclose(np.array(_column(batches, "time")) / 1e9, seq.gyro.t, atol=1e-9)
         np.testing.assert_allclose(np.ravel(_column(batches, "Scalars:scalars")), seq.gyro.omega[:, k])
+
+
+@pytest.mark.parametrize("mode", ["filter", "smoother"])
+def test_infer_records_the_trust_map_of_a_per_pixel_noise_model(setup, tmp_path, mode):
+    pytest.importorskip("rerun")
+    ckpt, seq_dir = setup
+    rrd = tmp_path / "trust.rrd"
+    assert main(["infer", str(seq_dir), "--model", str(ckpt), "--prior", "gyro", "--mode", mode, "--noise", "pixel",
+                 "--no-video", "--no-previews", "--out", str(tmp_path / "out"), "--rerun", str(rrd)]) == 0
+    seq = folder.load(seq_dir)
+    config = json.loads((tmp_path / "out" / "run.json").read_text())["config"]
+    estimator = SequenceEstimator(models.load(ckpt), prior="gyro", mode=mode, noise="pixel",
+                                  workers=config["workers"], batch_size=config["batch_size"])
+    expected = image_trust(estimator.run(seq).level_trust, estimator.available_levels, seq.size)
+    assert expected.min() < 0.9  # some pixel took a jump
+    chunks = _chunks(rrd)
+    frames = _column(chunks["/fusion/trust"], "frame")
+    assert sorted(frames) == list(range(N_FRAMES))
+    np.testing.assert_allclose(np.sort(_column(chunks["/fusion/trust"], "time")) / 1e9, seq.times, atol=1e-9)
+    buffers = _column(chunks["/fusion/trust"], "DepthImage:buffer")
+    for i, k in enumerate(np.argsort(frames)):
+        trust = np.frombuffer(bytes(buffers[k][0]), dtype=np.float32).reshape(seq.size)
+        np.testing.assert_allclose(trust, expected[i], rtol=0, atol=1e-6)
+    assert "fusion/trust" in _view_origins(rrd)  # the layout gains a trust view
 
 
 def test_resumed_run_records_every_frame(setup, tmp_path):

@@ -142,3 +142,32 @@ def test_labelled_row_keeps_each_panel_under_its_caption():
     assert row[:strip, :30].any() and row[:strip, 30:].any()  # some caption text in each strip
     with pytest.raises(ValueError, match="2 panels but 1 labels"):
         viz.labelled_row(panels, ["left"])
+
+
+# viridis's end colours: matplotlib's _viridis_data[0] and [-1] (0.267004, 0.004874, 0.329415) and (0.993248,
+# 0.906157, 0.143936), times 255, truncated as colormaps(..., bytes=True) does
+VIRIDIS_0, VIRIDIS_1 = (68, 1, 84), (253, 231, 36)
+
+
+def test_trust_to_color_runs_from_dark_at_zero_to_yellow_at_one(rng):
+    t = rng.uniform(0, 1, (5, 7))
+    t[0, 0], t[0, 1], t[0, 2], t[0, 3] = 0.0, 1.0, np.nan, 1.7  # above 1: clipped
+    rgb = viz.trust_to_color(t)
+    assert rgb.shape == (5, 7, 3) and rgb.dtype == np.uint8
+    assert tuple(rgb[0, 0]) == VIRIDIS_0 and tuple(rgb[0, 1]) == VIRIDIS_1 == tuple(rgb[0, 3])
+    assert (rgb[0, 2] == 0).all()  # not finite: black
+    np.testing.assert_array_equal(rgb[2, 3], colormaps["viridis"](t[2, 3], bytes=True)[:3])
+
+
+@pytest.mark.parametrize("height", [32, 376])
+def test_trust_panel_is_the_map_and_a_labelled_colour_bar(height):
+    t = np.tile(np.linspace(0.0, 1.0, 50), (height, 1))
+    panel = viz.trust_panel(t)
+    assert panel.dtype == np.uint8 and panel.shape[0] == height and panel.shape[1] > 50 + 8
+    np.testing.assert_array_equal(panel[:, :50], viz.trust_to_color(t))
+    bar = panel[:, 50:]
+    gradient = bar[:, 4]  # a column inside the gradient strip
+    assert tuple(gradient[0]) == VIRIDIS_1 and tuple(gradient[-1]) == VIRIDIS_0  # 1 on top, 0 at the bottom
+    assert len({tuple(c) for c in gradient}) > min(height, 256) // 2  # a gradient, not a block
+    text = bar[:, bar.shape[1] // 2:]
+    assert (text == 255).all(axis=-1).any() and not (text[:, :, :] == 255).all()  # white tick labels on black

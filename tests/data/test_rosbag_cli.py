@@ -10,10 +10,11 @@ from bag_fixtures import T0_NS, BagSpec, relabel_encoding, write_bag
 from rosbags.highlevel import AnyReader
 
 from mipstereo import models
-from mipstereo.bag_writer import DEPTH_TOPIC, DISPARITY_TOPIC, VARIANCE_TOPIC
+from mipstereo.bag_writer import DEPTH_TOPIC, DISPARITY_TOPIC, TRUST_TOPIC, VARIANCE_TOPIC
 from mipstereo.cli import main
 from mipstereo.data import folder, rosbag, synthetic
 from mipstereo.fusion import DEFAULT_FUSION, SequenceEstimator
+from mipstereo.fusion.trust import image_trust
 from mipstereo.infer import read_disparity_png
 
 
@@ -73,6 +74,7 @@ def test_infer_bag_out_reads_back_with_rosbags(tmp_path, seq, checkpoint, suffix
     stamps = T0_NS + np.round(seq.times * 1e9).astype(np.int64)
     got: dict[str, list] = {DISPARITY_TOPIC: [], DEPTH_TOPIC: [], VARIANCE_TOPIC: []}
     with AnyReader([bag_out]) as reader:
+        assert TRUST_TOPIC not in {c.topic for c in reader.connections}  # noise robust: no trust maps
         for connection, time_ns, raw in reader.messages():
             got[connection.topic].append((time_ns, reader.deserialize(raw, connection.msgtype)))
     assert {k: len(v) for k, v in got.items()} == {k: len(seq) for k in got}
@@ -95,6 +97,49 @@ def test_infer_bag_out_reads_back_with_rosbags(tmp_path, seq, checkpoint, suffix
         np.testing.assert_allclose(z[valid], calib.fx * calib.baseline_m / d[valid], rtol=1e-6)
         assert np.all(np.isnan(z[~valid]))
         assert var.data == pytest.approx(float(expected.variance[i]), rel=1e-5)
+
+
+@pytest.mark.parametrize(("suffix", "mode"), [(".mcap", "filter"), (".bag", "smoother")])
+def test_infer_bag_out_carries_the_trust_map_of_a_per_pixel_noise_model(tmp_path, seq, checkpoint, suffix, mode):
+    path = write_bag(tmp_path / "run", seq, BagSpec())
+    out, bag_out = tmp_path / "out", tmp_path / f"fused{suffix}"
+    assert main(["infer", str(path), "--model", str(checkpoint), "--prior", "gyro", "--mode", mode, "--noise", "pixel",
+                 "--out", str(out), "--bag-out", str(bag_out), "--no-video", "--no-previews"]) == 0
+    loaded = rosbag.load(path)
+    estimator = SequenceEstimator(models.load(checkpoint), prior="gyro", mode=mode, noise="pixel")
+    expected = image_trust(estimator.run(loaded).level_trust, estimator.available_levels, loaded.size)
+    assert expected.min() < 0.9  # some pixel took a jump
+    got: dict[str, list] = {DISPARITY_TOPIC: [], TRUST_TOPIC: []}
+    with AnyReader([bag_out]) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        assert types[TRUST_TOPIC] == "sensor_msgs/msg/Image"
+        for connection, time_ns, raw in reader.messages():
+            if connection.topic in got:
+                got[connection.topic].append((time_ns, reader.deserialize(raw, connection.msgtype)))
+    assert [len(v) for v in got.values()] == [len(seq)] * 2
+    for i, ((t_d, disp), (t_t, trust)) in enumerate(zip(*got.values(), strict=True)):
+        assert t_t == t_d
+        assert (trust.header.stamp.sec, trust.header.stamp.nanosec, trust.header.frame_id) == (
+            disp.header.stamp.sec, disp.header.stamp.nanosec, disp.header.frame_id)
+        assert (trust.encoding, trust.is_bigendian, trust.height, trust.width, trust.step) == (
+            "32FC1", 0, *loaded.size, 4 * loaded.size[1])
+        np.testing.assert_allclose(trust.data.view("<f4").reshape(loaded.size), expected[i], rtol=0, atol=1e-6)
+
+
+def test_bag_writer_names_a_missing_or_unexpected_trust_map(tmp_path, seq):
+    from mipstereo.bag_writer import BagWriter
+
+    d = np.ones(seq.size, np.float32)
+    with pytest.raises(ValueError, match="frame 0: a trust map is needed"), BagWriter(
+            tmp_path / "a.mcap", seq.calib, trust=True) as bag:
+        bag.write(0, d, 0.0)
+    with pytest.raises(ValueError, match="given, but the bag was opened without trust=True"), BagWriter(
+            tmp_path / "b.mcap", seq.calib) as bag:
+        bag.write(0, d, 0.0, np.ones_like(d))
+    with pytest.raises(ValueError, match=r"trust is \(3, 3\), expected the disparity's"), BagWriter(
+            tmp_path / "c.mcap", seq.calib, trust=True) as bag:
+        bag.write(0, d, 0.0, np.ones((3, 3)))
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # a failed bag leaves nothing
 
 
 def test_missing_topic_lists_the_candidates(tmp_path, seq, capsys):
