@@ -93,6 +93,11 @@ def test_infer_writes_the_trust_maps_of_a_per_pixel_noise_model(setup, checkpoin
                                                              width + previews[0].shape[1] + 1)
     for frame, preview in zip(video, previews, strict=True):  # H.264: close, not equal
         assert cv2.PSNR(frame[:height, 2 * width:3 * width], preview[:, width:2 * width]) > 25
+    if mode == "filter":  # a resumed run rewrites a frame whose trust map was lost
+        (out / "trust" / "000002.png").unlink()
+        assert main(["infer", str(seq_dir), "--model", str(checkpoint), "--prior", "gyro", "--mode", mode,
+                     "--noise", "pixel", "--out", str(out), "--resume", "--no-video"]) == 0
+        np.testing.assert_allclose(read_trust_png(out / "trust" / "000002.png"), expected[2], atol=0.5 / 65535 + 1e-6)
 
 
 def test_infer_refuses_non_empty_out_and_resumes(setup, tmp_path, capsys):

@@ -155,7 +155,7 @@ class _Writer:
             depth = self.seq.calib.depth_from_disparity(disparity).astype(np.float32)
             _atomic_write(self.out / "depth" / f"{name}.npy", lambda t: np.save(t, depth))
         if self.config.previews:
-            _write_png(self.out / "preview" / f"{name}.png", self._panels(disparity, trust if self.trust else None))
+            _write_png(self.out / "preview" / f"{name}.png", self._panels(disparity, trust))
 
     def _panels(self, disparity: np.ndarray, trust: np.ndarray | None) -> np.ndarray:
         """Colour-mapped disparity [H, W, 3], with the trust panel and its colour bar beside it when given."""

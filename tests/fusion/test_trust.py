@@ -100,3 +100,14 @@ def test_no_trust_maps_without_a_per_pixel_noise_model(mode):
     assert estimator.run(seq).level_trust == {}
     if mode == "filter":
         assert all(frame.trust == {} for frame in estimator.iter_frames(seq))
+
+
+def test_trust_maps_come_back_as_numpy_on_any_device(device):
+    net = tiny_dispnetc()
+    seq = make_sequence(n=4, size=(64, 128), seed=3)
+    on_cpu = SequenceEstimator(net, "gyro", "filter", noise="pixel", device="cpu").run(seq).level_trust
+    estimator = SequenceEstimator(tiny_dispnetc(), "gyro", "filter", noise="pixel", device=device)
+    for frame in estimator.iter_frames(seq):
+        for name, trust in frame.trust.items():
+            assert isinstance(trust, np.ndarray)
+            np.testing.assert_allclose(trust, on_cpu[name][frame.index], rtol=1e-6, atol=1e-9)

@@ -1,4 +1,4 @@
-"""``mipstereo infer``: disparity, depth, previews and a video for a sequence."""
+"""``mipstereo infer``: disparity, depth, previews and a video for a sequence (and trust maps for --noise pixel)."""
 
 from __future__ import annotations
 
@@ -36,12 +36,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-previews", action="store_true", help="skip the colour PNGs")
     parser.add_argument("--no-video", action="store_true", help="skip video.mp4")
     parser.add_argument("--rerun", type=Path, default=None, metavar="FILE.rrd",
-                        help="also write a Rerun recording (images, disparity, depth, 3-D points, gyro); "
+                        help="also write a Rerun recording (images, disparity, depth, 3-D points, gyro; the "
+                             "trust map with --noise pixel); "
                              "needs pip install 'mipstereo[rerun]'; an existing file is replaced only with --force")
     parser.add_argument("--bag-out", type=Path, default=None, metavar="OUT.mcap",
                         help="also write a ROS bag (.mcap, .bag, or a ROS 2 bag folder) of the fused disparity "
-                             "(stereo_msgs/DisparityImage), depth (32FC1) and posterior variance, stamped like "
-                             "the input frames; a name without a suffix is a ROS 2 bag folder. An existing "
+                             "(stereo_msgs/DisparityImage), depth (32FC1) and posterior variance (with --noise "
+                             "pixel also the trust map, 32FC1), stamped like the input frames; a name without a "
+                             "suffix is a ROS 2 bag folder. An existing "
                              "target is replaced only with --force, and a folder only if it is itself a ROS 2 "
                              "bag (metadata.yaml): any other folder is never deleted")
     parser.add_argument("--workers", type=_workers, default=None,
