@@ -1,8 +1,10 @@
 """What is fused and how: the fusion modes, noise models and compensations, and :class:`FusionConfig`.
 
-Each option is an enum whose members are also their command-line spelling (``Mode("filter")``,
-``Noise.PIXEL == "pixel"``) and answer the questions callers ask (``mode.causal``,
-``noise.adaptive``, ``compensation.warps``), so no other module compares option names.
+Each option is an enum (:class:`mipstereo.options.Option`) whose members are also their command-line
+spelling (``Mode("filter")``, ``Noise.PIXEL == "pixel"``) and answer the questions callers ask
+(``mode.causal``, ``noise.adaptive``, ``compensation.warps``), so no other module compares option
+names. ``Mode`` is :class:`mipstereo.gp.methods.Method`: the posterior's methods are defined once,
+in ``gp``, which imports nothing from fusion.
 :data:`DEFAULT_FUSION` is ``FusionConfig()``: the library, the command line, the stress suite and
 training share one default.
 """
@@ -11,48 +13,19 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import Enum
+
+from mipstereo.gp.methods import Method
+from mipstereo.options import Option
 
 __all__ = ["Mode", "Noise", "Compensation", "MODES", "NOISE_MODELS", "COMPENSATIONS", "FusionConfig",
            "DEFAULT_FUSION", "PAPER_FUSION"]
 
 
-class _Option(str, Enum):
-    """An option that is also its spelling: compares equal to it, prints as it, and parses from it."""
-
-    def __str__(self) -> str:
-        return self.value
-
-    def __repr__(self) -> str:  # messages quote the spelling a user types: 'rotation'
-        return repr(self.value)
-
-    def __format__(self, spec: str) -> str:
-        return format(self.value, spec)
-
-    @classmethod
-    def parse(cls, value: str | _Option, what: str):
-        """The member spelled ``value``; ValueError naming ``what`` and the spellings otherwise."""
-        try:
-            return cls(value)
-        except ValueError:
-            raise ValueError(f"unknown {what} {value!r}; expected one of {', '.join(m.value for m in cls)}") from None
+# The posterior's modes are defined once, in gp (which imports nothing from fusion).
+Mode = Method
 
 
-class Mode(_Option):
-    """How much of the sequence each frame's posterior sees."""
-
-    SMOOTHER = "smoother"  # every frame (RTS smoother)
-    FILTER = "filter"  # the frames up to it: causal, streams (Kalman filter)
-    FIXED_LAG = "fixed-lag"  # up to ``lag`` frames after it
-    DENSE = "dense"  # every frame, by the O(N³) dense solve: the reference of "smoother"
-
-    @property
-    def causal(self) -> bool:
-        """Frame t's output depends only on frames <= t."""
-        return self is Mode.FILTER
-
-
-class Noise(_Option):
+class Noise(Option):
     """The trust in each frame's observation (docs/fusion.md, "Noise models")."""
 
     FIXED = "fixed"  # σ² as trained (the paper)
@@ -75,8 +48,15 @@ class Noise(_Option):
         """The dense reference solve can take it (per-pixel jumps are a state-space model only)."""
         return self is not Noise.PIXEL
 
+    @property
+    def per_frame(self) -> bool:
+        """One noise variance σ²_t per frame for the whole level (no per-pixel term): every pixel of an
+        uncompensated level then shares the Kalman gains, and the offline modes take the shared-gain
+        smoother (:func:`mipstereo.gp.posterior` with per-frame noise)."""
+        return self in (Noise.FIXED, Noise.ROBUST, Noise.LEARNED)
 
-class Compensation(_Option):
+
+class Compensation(Option):
     """Whether a level's state follows the camera's motion between frames."""
 
     NONE = "none"  # a pixel's GP runs along a fixed image location
@@ -94,7 +74,7 @@ class Compensation(_Option):
         return self is not Compensation.NONE
 
 
-MODES = tuple(m.value for m in Mode)
+MODES = tuple(m.value for m in Mode)  # gp.METHODS
 NOISE_MODELS = tuple(m.value for m in Noise)
 COMPENSATIONS = tuple(m.value for m in Compensation)
 

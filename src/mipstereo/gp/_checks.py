@@ -101,3 +101,15 @@ def check_noise_var(noise_var: Any, device: torch.device) -> Tensor:
     if not math.isfinite(value) or value <= 0.0:
         raise ValueError(f"noise_var must be a positive finite number, got {value!r}")
     return out
+
+
+def check_noise_vars(noise_var: Any, n: int, device: torch.device) -> Tensor:
+    """σ² > 0 as a float or 0-dim tensor (returned 0-dim), or one variance per frame [n] (returned [n]),
+    float64 on ``device`` with the gradient kept."""
+    if isinstance(noise_var, Tensor) and noise_var.ndim == 1 and noise_var.numel() > 1:
+        if noise_var.shape[0] != n:
+            raise ValueError(f"per-frame noise_var has {noise_var.shape[0]} entries for {n} frames")
+        if not bool(torch.isfinite(noise_var).all()) or bool((noise_var <= 0).any()):
+            raise ValueError("per-frame noise_var must be finite and > 0")
+        return noise_var.to(device=device, dtype=torch.float64)
+    return check_noise_var(noise_var, device)

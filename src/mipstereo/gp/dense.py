@@ -9,7 +9,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ._checks import check_latents, check_noise_var
+from ._checks import check_latents, check_noise_vars
 from .kernels import Kernel, Matern32, Product
 
 __all__ = ["dense_posterior", "pairwise_distance"]
@@ -24,13 +24,7 @@ def pairwise_distance(inputs: Tensor) -> Tensor:
 
 def _noise_diagonal(noise_var: Any, n: int, y: Tensor) -> Tensor:
     """σ² as a float/0-dim tensor, or per frame [N] -> the [N] diagonal of the noise covariance."""
-    if isinstance(noise_var, Tensor) and noise_var.ndim == 1 and noise_var.numel() > 1:
-        if noise_var.shape[0] != n:
-            raise ValueError(f"per-frame noise_var has {noise_var.shape[0]} entries for {n} frames")
-        if not bool(torch.isfinite(noise_var).all()) or bool((noise_var <= 0).any()):
-            raise ValueError("per-frame noise_var must be finite and > 0")
-        return noise_var.to(device=y.device, dtype=y.dtype)
-    return check_noise_var(noise_var, y.device).to(y.dtype).expand(n)
+    return check_noise_vars(noise_var, n, y.device).to(y.dtype).expand(n)
 
 
 def dense_posterior(

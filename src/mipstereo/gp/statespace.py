@@ -31,13 +31,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ._checks import check_inputs, check_latents, check_noise_var, sum_of_squares_is_finite
+from ._checks import check_inputs, check_latents, check_noise_var, check_noise_vars, sum_of_squares_is_finite
 from .dense import dense_posterior, pairwise_distance
 from .kernels import Kernel, Matern32, Product
+from .methods import METHODS, Method
 
-__all__ = ["posterior", "log_marginal_likelihood", "StreamingFilter", "METHODS", "Allocator", "transitions"]
-
-METHODS = ("dense", "smoother", "filter", "fixed-lag")
+__all__ = ["posterior", "log_marginal_likelihood", "StreamingFilter", "METHODS", "Method", "Allocator", "transitions"]
 
 Allocator = Callable[[tuple[int, ...], torch.dtype, torch.device], Tensor]
 
@@ -172,7 +171,8 @@ def _combine_filter(
 
 
 def _filter_covariances(a: Tensor, q: Tensor, sigma2: Tensor) -> _Filtered:
-    """Kalman filter covariances for scalar observations of the first state component (H = e₀ᵀ)."""
+    """Kalman filter covariances for scalar observations of the first state component (H = e₀ᵀ) with
+    noise variance σ² (0-dim) or σ²_k per frame [N]."""
     s = a.shape[-1]
     eye = torch.eye(s, dtype=a.dtype, device=a.device)
     # Element k: the filter step from a known state at k−1 (its own prediction covariance is Q_k).
@@ -426,7 +426,7 @@ def _fixed_lag_pass(
 def _prepare(y: Tensor, inputs: Any, kernel: Kernel, noise_var: Any) -> tuple[Tensor, Tensor, Tensor]:
     y = check_latents(y)
     x = check_inputs(inputs, y.shape[0], input_columns(kernel), y.device)
-    return y, x, check_noise_var(noise_var, y.device)
+    return y, x, check_noise_vars(noise_var, y.shape[0], y.device)
 
 
 def _allocate_checked(allocate: Allocator, shape: tuple[int, ...], like: Tensor) -> Tensor:
@@ -446,7 +446,7 @@ def posterior(
     inputs: Any,
     kernel: Kernel,
     noise_var: Any,
-    method: str = "smoother",
+    method: Method | str = Method.SMOOTHER,
     lag: int | None = None,
     allocate: Allocator | None = None,
 ) -> tuple[Tensor, Tensor]:
@@ -458,10 +458,12 @@ def posterior(
             :class:`Matern32` (time in s, or the cumulative gyro distance of eq. ``gyrokernel``), [N, 2]
             for a :class:`Product` (one column per factor).
         kernel: the covariance function.
-        noise_var: σ² > 0, float or 0-dim tensor (differentiable).
-        method: ``"smoother"`` (exact batch posterior, O(N·D)), ``"filter"`` (causal: frame i sees
-            frames 0..i), ``"fixed-lag"`` (frame i sees frames 0..min(i+lag, N−1)), or ``"dense"``
-            (Cholesky reference, eq. ``gp-regression``, O(N³ + N²D)).
+        noise_var: σ² > 0, float or 0-dim tensor, or one variance per frame [N] (heteroscedastic noise
+            y_k = z_k + ε_k, ε_k ~ N(0, σ²_k): the gains stay shared by the D dims); differentiable.
+        method: a :class:`~mipstereo.gp.methods.Method` or its spelling: ``"smoother"`` (exact batch
+            posterior, O(N·D)), ``"filter"`` (causal: frame i sees frames 0..i), ``"fixed-lag"`` (frame
+            i sees frames 0..min(i+lag, N−1)), or ``"dense"`` (Cholesky reference, eq.
+            ``gp-regression``, O(N³ + N²D)).
         lag: frames of look-ahead for ``"fixed-lag"`` (int >= 0); only that method takes it.
         allocate: ``allocate(shape, dtype, device) -> tensor`` for the O(N·D) buffers (the output, and
             for ``"fixed-lag"`` a [lag, s, D] window), e.g. a memory-mapped ``torch.from_file``; default
@@ -475,25 +477,24 @@ def posterior(
     keeps every frame's intermediates for backward (O(N·s·D) memory), so run inference under
     ``torch.no_grad()``: then the only O(N·D) memory is the output buffer, written in place.
     """
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
-    if method == "fixed-lag":
+    method = Method.parse(method, "method")
+    if method is Method.FIXED_LAG:
         if isinstance(lag, bool) or not isinstance(lag, int | np.integer) or lag < 0:
             raise ValueError(f"method 'fixed-lag' needs lag as an int >= 0, got {lag!r}")
         lag = int(lag)
     elif lag is not None:
         raise ValueError(f"lag is only used by method 'fixed-lag', got lag={lag!r} with method {method!r}")
     y, x, sigma2 = _prepare(y, inputs, kernel, noise_var)
-    if method == "dense":
+    if method is Method.DENSE:
         return dense_posterior(y, pairwise_distance(x), kernel, sigma2)
     n, d = y.shape
-    if method == "fixed-lag" and lag >= n - 1:
-        method = "smoother"  # the window already holds every later frame
+    if method is Method.FIXED_LAG and lag >= n - 1:
+        method = Method.SMOOTHER  # the window already holds every later frame
     f = _filter_covariances(*_state_space(kernel, x), sigma2)
-    gain_g, residual = _smoother_gains(f) if method != "filter" else (None, None)
-    if method == "smoother":
+    gain_g, residual = _smoother_gains(f) if not method.causal else (None, None)
+    if method is Method.SMOOTHER:
         var = _smoothed_covariances(gain_g, residual)[:, 0, 0]
-    elif method == "filter":
+    elif method is Method.FILTER:
         var = f.filtered[:, 0, 0]
     else:
         terms = _lag_terms(f, gain_g, residual, lag)
@@ -509,14 +510,14 @@ def posterior(
     # no_grad on the in-place path: nothing there is differentiable, and it spares autograd's
     # bookkeeping on every per-frame view and operation.
     with torch.no_grad() if inplace else contextlib.nullcontext():
-        if method == "filter":
+        if method is Method.FILTER:
             _forward_pass(y, a, k, inplace, means=out)
         else:
             # The innovations live in the output buffer until the backward pass overwrites them.
             innovations = out if inplace else _Rows(None, n)
             _forward_pass(y, a, k, inplace, innovations=innovations)
             g = gain_g.to(y.dtype)
-            if method == "smoother":
+            if method is Method.SMOOTHER:
                 _smoother_pass(y, k, g, inplace, innovations, out)
             else:
                 lag_terms = _LagTerms(terms.r.to(y.dtype), terms.q.to(y.dtype), terms.var)
@@ -530,9 +531,10 @@ def _needs_grad(y: Tensor, f: _Filtered) -> bool:
 
 
 def log_marginal_likelihood(y: Tensor, inputs: Any, kernel: Kernel, noise_var: Any) -> Tensor:
-    """log p(y) under eq. ``gp``, summed over the D independent dims, in O(N·D) by the filter's
-    prediction-error decomposition: −½ Σ_k [D log(2π S_k) + Σ_d v_kd² / S_k]. Differentiable; returns a
-    0-dim tensor in y's dtype (accumulated in float64)."""
+    """log p(y) under eq. ``gp`` (``noise_var`` as in :func:`posterior`: σ², or σ²_k per frame [N]), summed
+    over the D independent dims, in O(N·D) by the filter's prediction-error decomposition:
+    −½ Σ_k [D log(2π S_k) + Σ_d v_kd² / S_k]. Differentiable; returns a 0-dim tensor in y's dtype
+    (accumulated in float64)."""
     y, x, sigma2 = _prepare(y, inputs, kernel, noise_var)
     f = _filter_covariances(*_state_space(kernel, x), sigma2)
     inplace = not _needs_grad(y, f)
