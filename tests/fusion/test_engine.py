@@ -286,3 +286,81 @@ def test_cuda_general_path_equals_cpu(levels, inputs):
         cuda = fuse_offline({"fine": y.to(gpu)}, inputs.to(gpu), {"fine": make_prior().to(gpu)}, "smoother",
                             noise="robust", warps=gpu_warps)
     torch.testing.assert_close(cuda["fine"].mean.cpu(), cpu["fine"].mean, atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("mode, noise, warped, markovian, path", [
+    ("filter", "fixed", False, True, engine.Path.SHARED),  # gp.StreamingFilter live, gp.posterior offline
+    ("filter", "robust", False, True, engine.Path.GENERAL),  # the weight comes from the frame's innovation
+    ("smoother", "robust", False, True, engine.Path.SHARED),  # weights first, then the shared-gain smoother
+    ("fixed-lag", "learned", False, True, engine.Path.SHARED),
+    ("smoother", "pixel", False, True, engine.Path.GENERAL),  # per-pixel jumps: per-pixel covariances
+    ("smoother", "fixed", True, True, engine.Path.GENERAL),  # warps: per-pixel covariances
+    ("filter", "fixed", False, False, engine.Path.DENSE),  # pose-full
+    ("dense", "robust", False, True, engine.Path.DENSE),
+])
+def test_level_path_is_the_one_rule(mode, noise, warped, markovian, path):
+    assert engine.level_path(mode, noise, warped, markovian) is path
+
+
+def _numpy_robust_noise(y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """σ²_t [N] of noise "robust" by a level-wide Kalman filter written here (docs/fusion.md, Noise models):
+    r_t = mean (y_t − m⁻_t)² / (P⁻_t[0, 0] + σ²), w_t = max(1, r_t / (3 median(r_1..r_{t−1})))."""
+    lam = np.sqrt(3.0) / LENGTHSCALE
+    F = np.array([[0.0, 1.0], [-lam ** 2, -2.0 * lam]])
+    pinf = np.diag([MAGNITUDE, lam ** 2 * MAGNITUDE])
+    m, P, history, out = np.zeros((2, y.shape[1])), pinf, [], []
+    for t in range(len(x)):
+        if t > 0:
+            A = scipy.linalg.expm(F * (x[t] - x[t - 1]))
+            m, P = A @ m, A @ P @ A.T + pinf - A @ pinf @ A.T
+        innovation = y[t] - m[0]
+        ratio = float(np.mean(innovation ** 2) / (P[0, 0] + NOISE))
+        weight = max(1.0, ratio / (3.0 * np.median(history))) if history else 1.0
+        if t > 0:
+            history.append(ratio)
+        sigma2 = NOISE * weight
+        gain = P[:, 0] / (P[0, 0] + sigma2)
+        m, P = m + np.outer(gain, innovation), P - np.outer(gain, P[0])
+        out.append(sigma2)
+    return np.array(out)
+
+
+def test_frame_noise_vars_equal_a_numpy_robust_filter(levels, inputs):
+    y = levels["fine"].clone()
+    y[6] += 30.0
+    noise_var = engine.frame_noise_vars(y, inputs, make_prior(), "robust")
+    expected = _numpy_robust_noise(y.reshape(9, -1).numpy(), inputs.numpy())
+    assert expected[6] > 10 * NOISE  # the reference does see the fault
+    np.testing.assert_allclose(noise_var.detach().numpy(), expected, rtol=1e-9)
+    with pytest.raises(ValueError, match="'pixel' has no single variance per frame"):
+        engine.frame_noise_vars(y, inputs, make_prior(), "pixel")
+
+
+def test_learned_noise_gradients_on_the_shared_path_match_finite_differences(inputs):
+    """Uncompensated learned noise runs the shared-gain smoother with per-frame noise (training's path)."""
+    gen = torch.Generator().manual_seed(6)
+    y = torch.randn(6, 2, 2, 3, generator=gen, dtype=torch.float64)
+    prior, head = make_prior(), NoiseHead(2).double()
+    with torch.no_grad():
+        head.linear.weight.fill_(0.4)
+    target = torch.randn(6, 2, 2, 3, generator=gen, dtype=torch.float64)
+
+    def loss() -> torch.Tensor:
+        out = fuse_offline({"l": y}, inputs[:6], {"l": prior}, "fixed-lag", lag=1, noise="learned",
+                           heads={"l": head})["l"]
+        return ((out.mean - target) ** 2).sum() + out.variance.sum()
+
+    parameters = [*prior.parameters(), *head.parameters()]
+    grads = torch.autograd.grad(loss(), parameters)
+    for parameter, grad in zip(parameters, grads, strict=True):
+        assert grad.abs().sum() > 0
+        flat = parameter.data.view(-1)
+        for k in range(flat.numel()):
+            keep = float(flat[k])
+            with torch.no_grad():
+                flat[k] = keep + 1e-6
+                up = float(loss())
+                flat[k] = keep - 1e-6
+                down = float(loss())
+                flat[k] = keep
+            np.testing.assert_allclose(float(grad.view(-1)[k]), (up - down) / 2e-6, rtol=1e-5, atol=1e-7)

@@ -443,3 +443,50 @@ def test_dense_posterior_checks_distance_shape():
         )
     with pytest.raises(ValueError, match=">= 0"):
         dense_posterior(torch.zeros(2, 2, dtype=F64), -torch.ones(2, 2, dtype=F64), Matern32(), 1)
+
+
+def _scipy_windowed(y: np.ndarray, t: np.ndarray, magnitude: float, lengthscale: float, noise_var: np.ndarray,
+                    last: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Frame i's posterior given frames 0..last[i] under diag(σ²_k) noise, by a SciPy Cholesky (float64)."""
+    C = _matern(t, magnitude, lengthscale)
+    mean, var = np.empty_like(y), np.empty(len(t))
+    for i, j in enumerate(last):
+        seen = slice(0, j + 1)
+        factor = scipy.linalg.cho_factor(C[seen, seen] + np.diag(noise_var[seen]))
+        mean[i] = C[i, seen] @ scipy.linalg.cho_solve(factor, y[seen])
+        var[i] = C[i, i] - C[i, seen] @ scipy.linalg.cho_solve(factor, C[seen, i])
+    return mean, var
+
+
+@pytest.mark.parametrize("method, lag", [("smoother", None), ("filter", None), ("fixed-lag", 2), ("dense", None)])
+@pytest.mark.parametrize("autograd", [False, True], ids=["inference", "autograd"])
+def test_per_frame_noise_equals_scipy_heteroscedastic_solve(method, lag, autograd, rng):
+    n = 15
+    t = irregular_times(rng, n)
+    y = latents(rng, n, 4)
+    noise_var = rng.uniform(0.05, 2.0, n)
+    noise_var[6] = 80.0  # a distrusted frame
+    last = {"filter": list(range(n)), "fixed-lag": [min(i + 2, n - 1) for i in range(n)]}.get(method, [n - 1] * n)
+    ref_mean, ref_var = _scipy_windowed(y.numpy(), t, 1.7, 0.9, noise_var, last)
+    with torch.set_grad_enabled(autograd):
+        mean, var = posterior(y, torch.tensor(t), Matern32(1.7, 0.9), torch.tensor(noise_var), method=method, lag=lag)
+    np.testing.assert_allclose(mean.detach().numpy(), ref_mean, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(var.detach().numpy(), ref_var, atol=1e-9, rtol=0)
+    if method != "dense":
+        ref_lml = sum(scipy.stats.multivariate_normal(np.zeros(n), np.diag(noise_var) + _matern(t, 1.7, 0.9)
+                                                      ).logpdf(y.numpy()[:, d]) for d in range(4))
+        lml = log_marginal_likelihood(y, torch.tensor(t), Matern32(1.7, 0.9), torch.tensor(noise_var))
+        assert abs(float(lml) - ref_lml) < 1e-8 * abs(ref_lml)
+
+
+def _matern(t: np.ndarray, magnitude: float, lengthscale: float) -> np.ndarray:
+    r = np.sqrt(3.0) * np.abs(t[:, None] - t[None, :]) / lengthscale
+    return magnitude * (1.0 + r) * np.exp(-r)
+
+
+def test_per_frame_noise_needs_one_positive_variance_per_frame():
+    y = torch.zeros(4, 2, dtype=F64)
+    with pytest.raises(ValueError, match="3 entries for 4 frames"):
+        posterior(y, [0, 1, 2, 3], Matern32(), torch.tensor([0.5, 0.5, 0.5], dtype=F64))
+    with pytest.raises(ValueError, match="finite and > 0"):
+        posterior(y, [0, 1, 2, 3], Matern32(), torch.tensor([0.5, 0.0, 0.5, 0.5], dtype=F64))

@@ -137,11 +137,6 @@ class FusionConfig:
         return self.noise.adaptive
 
     @property
-    def shared_gains(self) -> bool:
-        """Every value of a level shares the Kalman gains: no compensation and fixed noise."""
-        return not self.compensate.warps and self.noise is Noise.FIXED
-
-    @property
     def is_paper(self) -> bool:
         """The paper's fusion (:data:`PAPER_FUSION`)."""
         return self.levels == "latent" and not self.compensate.warps and self.noise is Noise.FIXED

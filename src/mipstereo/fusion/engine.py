@@ -41,16 +41,22 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from enum import Enum
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
 from mipstereo import gp
-from mipstereo.fusion.compensation import LevelWarps, warp
-from mipstereo.fusion.config import Mode, Noise
+from mipstereo.fusion.compensation import LevelWarps, level_intrinsics, rotation_grid, warp
+from mipstereo.fusion.config import Compensation, Mode, Noise
 
-__all__ = ["LevelPosterior", "LevelWarps", "NoiseHead", "CausalStepper", "fuse_offline", "fuse_dense"]
+if TYPE_CHECKING:
+    from mipstereo.fusion.sequence import SequenceEstimator
+
+__all__ = ["LevelPosterior", "LevelWarps", "NoiseHead", "CausalStepper", "CausalFusion", "Path", "level_path",
+           "fuse_offline", "fuse_dense", "frame_noise_vars"]
 
 # A frame whose standardized innovation exceeds this many times the median of the earlier frames'
 # has its noise inflated by the excess (faulty frames measured 10-38x the median; clean ones < 2x).
@@ -324,17 +330,72 @@ class CausalStepper:
 
 
 # ----------------------------------------------------------------------------------------------------
+# the one choice of implementation
+
+
+class Path(Enum):
+    """The implementation that fuses a level (:func:`level_path` picks it)."""
+
+    SHARED = "shared"  # every value shares the gains: gp.posterior offline, gp.StreamingFilter live
+    GENERAL = "general"  # a covariance per pixel (or per level), frame by frame: CausalStepper, the field RTS
+    DENSE = "dense"  # the O(N³) solve: the reference, and the only path of a non-Markovian prior
+
+
+def level_path(mode: Mode | str, noise: Noise | str, warped: bool, markovian: bool = True) -> Path:
+    """Which implementation fuses a level: the one rule, used offline (:func:`fuse_offline`) and live
+    (:class:`CausalFusion`) alike.
+
+    Args:
+        mode: the fusion mode (``filter`` for the live path). noise: the noise model.
+        warped: the level's state is warped between frames (motion compensation).
+        markovian: the prior kind has a state-space form (False: ``pose-full``).
+
+    Shared gains need the same covariance at every pixel, so no warps and one noise variance per frame
+    (:attr:`Noise.per_frame`); causally also a noise known before the frame (``fixed``), because the
+    adaptive noises are set from each frame's innovations as the filter reaches it.
+    """
+    mode, noise = Mode.parse(mode, "mode"), Noise.parse(noise, "noise model")
+    if not markovian or mode is Mode.DENSE:
+        return Path.DENSE
+    if not warped and (noise is Noise.FIXED or (not mode.causal and noise.per_frame)):
+        return Path.SHARED
+    return Path.GENERAL
+
+
+# ----------------------------------------------------------------------------------------------------
 # offline
 
 
 def _shared_path(y: Tensor, inputs: Tensor, prior: gp.GPPrior, mode: Mode, lag: int | None,
-                 allocate: Callable | None) -> LevelPosterior:
+                 noise: Noise, head: NoiseHead | None, allocate: Callable | None) -> LevelPosterior:
+    """gp.posterior's shared-gain filter / RTS smoother / fixed-lag smoother over the flattened level, with
+    the per-frame noise σ²_t the causal filter assigns (:func:`frame_noise_vars`) unless it is fixed."""
     n = y.shape[0]
     flat = y.reshape(n, -1)
-    mean, var = gp.posterior(flat, inputs, prior.kernel, prior.noise_var, method=mode,
+    noise_var = prior.noise_var if noise is Noise.FIXED else frame_noise_vars(y, inputs, prior, noise, head)
+    mean, var = gp.posterior(flat, inputs, prior.kernel, noise_var, method=mode,
                              lag=lag if mode is Mode.FIXED_LAG else None, allocate=allocate)
-    noise = prior.noise_var.detach().to(var.dtype).expand(n)
-    return LevelPosterior(mean.view(y.shape), var, noise)
+    noise_var = noise_var.to(var.dtype).expand(n)
+    return LevelPosterior(mean.view(y.shape), var, noise_var if torch.is_grad_enabled() else noise_var.detach())
+
+
+def frame_noise_vars(y: Tensor, inputs: Tensor, prior: gp.GPPrior, noise: Noise | str,
+                     head: NoiseHead | None = None) -> Tensor:
+    """σ²_t [N] of every frame of a level y [N, C, h, w] (or [N, D]) under a per-frame noise model: the
+    values the causal filter assigns (one forward pass of :class:`CausalStepper`, no warps), which
+    the smoother, the fixed-lag smoother and the dense reference then use. ``inputs``: the kernel
+    input per frame [N] or [N, 2]. Differentiable in the prior's σ² and, for ``learned``, the head."""
+    noise = Noise.parse(noise, "noise model")
+    if not noise.per_frame:
+        raise ValueError(f"noise {noise!r} has no single variance per frame; expected one of "
+                         f"{', '.join(m.value for m in Noise if m.per_frame)}")
+    n = y.shape[0]
+    A, Q = gp.statespace.transitions(prior.kernel, _as_inputs(inputs, y))
+    A, Q = A.to(y.device), Q.to(y.device)
+    stepper = CausalStepper(prior, noise, head)
+    log_weights = head(y if y.dim() == 4 else y.reshape(n, -1)) if noise.needs_heads else None
+    return torch.stack([stepper.step(y[t], A[t], Q[t], None, None if log_weights is None else log_weights[t])[3]
+                        for t in range(n)])
 
 
 def _general_path(y: Tensor, A: Tensor, Q: Tensor, prior: gp.GPPrior, mode: Mode | str, lag: int | None,
@@ -455,8 +516,8 @@ def fuse_offline(levels: Mapping[str, Tensor], inputs: Tensor, priors: Mapping[s
     out = {}
     for name, y in levels.items():
         level_warps = (warps or {}).get(name)
-        if level_warps is None and noise is Noise.FIXED:
-            out[name] = _shared_path(y, inputs, priors[name], mode, lag, allocate)
+        if level_path(mode, noise, warped=level_warps is not None) is Path.SHARED:
+            out[name] = _shared_path(y, inputs, priors[name], mode, lag, noise, (heads or {}).get(name), allocate)
             continue
         A, Q = gp.statespace.transitions(priors[name].kernel, inputs.to(torch.float64))
         out[name] = _general_path(y, A.to(y.device), Q.to(y.device), priors[name], mode, lag, noise,
@@ -486,9 +547,7 @@ def fuse_dense(y: Tensor, distance: Tensor, prior: gp.GPPrior, *, noise: Noise |
     if noise is Noise.ROBUST:
         if inputs is None:
             raise ValueError("noise 'robust' needs a Markovian prior (its weights come from the filter)")
-        A, Q = gp.statespace.transitions(prior.kernel, inputs.to(torch.float64))
-        noise_var = _general_path(y, A.to(y.device), Q.to(y.device), prior, Mode.FILTER, None, Noise.ROBUST,
-                                  None, None).noise_var
+        noise_var = frame_noise_vars(y, inputs, prior, Noise.ROBUST)
     elif noise is Noise.LEARNED:
         if head is None:
             raise ValueError("noise 'learned' needs a trained noise head for this level")
@@ -509,3 +568,88 @@ def gap_transition(prior: gp.GPPrior, gap: float | np.ndarray | None, device: to
     else:
         A, Q = step(gap if np.ndim(gap) else float(gap))
     return (torch.as_tensor(A, device=device, dtype=dtype), torch.as_tensor(Q, device=device, dtype=dtype))
+
+
+# ----------------------------------------------------------------------------------------------------
+# causal entry point: every fused level, one frame at a time (streaming and iter_frames)
+
+
+class CausalFusion:
+    """Frame-by-frame causal fusion of every fused level: the live counterpart of :func:`fuse_offline`
+    in mode ``filter``, taking the same path per level (:func:`level_path`).
+
+    ``Path.SHARED`` (no compensation, fixed noise) runs :class:`mipstereo.gp.StreamingFilter`;
+    ``Path.GENERAL`` runs :class:`CausalStepper` with the frame's warp; ``Path.DENSE`` (``pose-full``,
+    not Markovian) solves the causal dense system over all frames so far.
+    """
+
+    def __init__(self, estimator: SequenceEstimator, K: np.ndarray):
+        self.kind, self.config, self.levels = estimator.kind, estimator.config, estimator.levels
+        self.strides = estimator.available_levels
+        self.K = K
+        params = estimator.parameters
+        self.priors = {name: params.priors[name] for name in self.levels}
+        self.heads = {name: params.heads[name] for name in self.levels if name in params.heads}
+        self.path = level_path(Mode.FILTER, self.config.noise, self.config.compensate.warps, self.kind.markovian)
+        self.variance = 0.0
+        self.noise_var = 0.0
+        self.reset()
+
+    def reset(self) -> None:
+        if self.path is Path.DENSE:
+            self._history: dict[str, list[torch.Tensor]] = {name: [] for name in self.levels}
+        elif self.path is Path.SHARED:
+            self._filters = {name: gp.StreamingFilter(self.priors[name].kernel, self.priors[name].noise_var)
+                             for name in self.levels}
+        else:
+            self._steppers = {name: CausalStepper(self.priors[name], self.config.noise, self.heads.get(name))
+                              for name in self.levels}
+        self._last_input = None
+
+    def update(self, frame: dict[str, torch.Tensor], inputs, index: int, rotation: np.ndarray | None,
+               warps: dict[str, tuple] | None = None) -> dict[str, torch.Tensor]:
+        """Fuse one frame: level name -> observation (one frame, no batch dim) -> fused value.
+
+        ``inputs``: the sequence's kernel inputs (indexed by ``index``) or this frame's input alone
+        (``index`` < 0); ``rotation``: R_prevᵀ R_t for compensation (None on the first frame);
+        ``warps``: level name -> this frame's warp from the previous one, made by the caller
+        (``compensate="motion"``; None: none, or the rotation's).
+        """
+        x = inputs if index < 0 else inputs[index]
+        if self.path is Path.DENSE:
+            return self._dense_step(frame, inputs, index)
+        out = {}
+        gap = None if self._last_input is None else np.asarray(x, dtype=np.float64) - self._last_input
+        for k, name in enumerate(self.levels):
+            y = frame[name]
+            if self.path is Path.SHARED:
+                out[name] = self._filters[name].update(y, torch.as_tensor(x, dtype=torch.float64))
+                variance, noise = self._filters[name].variance, float(self.priors[name].noise_var)
+            else:
+                stepper = self._steppers[name]
+                A, Q = gap_transition(self.priors[name], gap, y.device, torch.float64)
+                warp_t = None if warps is None else warps.get(name)
+                if rotation is not None and self.config.compensate is Compensation.ROTATION and not np.array_equal(
+                        rotation, np.eye(3)):
+                    K_s = level_intrinsics(self.K, self.strides[name])
+                    warp_t = rotation_grid(rotation, K_s, *y.shape[-2:], y.device, y.dtype)
+                m, _, _, _ = stepper.step(y, A, Q, warp_t)
+                out[name] = m[0].reshape(y.shape)
+                variance, noise = stepper.variance, stepper.noise_var
+            if k == 0:
+                self.variance, self.noise_var = float(variance), float(noise)
+        self._last_input = np.asarray(x, dtype=np.float64)
+        return out
+
+    def _dense_step(self, frame, distance, index: int) -> dict[str, torch.Tensor]:
+        # Not Markovian: E[z_i | y_1..i] needs all past codes (O(i) memory, O(i³) time), as dense.
+        out = {}
+        for k, name in enumerate(self.levels):
+            self._history[name].append(frame[name])
+            y = torch.stack(self._history[name])
+            d = torch.as_tensor(distance[: index + 1, : index + 1], dtype=y.dtype)
+            post = fuse_dense(y, d, self.priors[name], noise=self.config.noise, head=self.heads.get(name))
+            out[name] = post.mean[-1]
+            if k == 0:
+                self.variance, self.noise_var = float(post.variance[-1]), float(post.noise_var[-1])
+        return out

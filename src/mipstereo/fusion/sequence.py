@@ -27,10 +27,9 @@ from tqdm.auto import tqdm
 
 from mipstereo import gp
 from mipstereo.data.sequence import Sequence
-from mipstereo.fusion.causal import CausalFusion
 from mipstereo.fusion.compensation import LevelWarps, level_depth, level_motion_warps, level_warps
 from mipstereo.fusion.config import Compensation, FusionConfig, Mode, Noise
-from mipstereo.fusion.engine import LevelPosterior, fuse_dense, fuse_offline
+from mipstereo.fusion.engine import CausalFusion, LevelPosterior, fuse_dense, fuse_offline
 from mipstereo.fusion.parameters import FusionParameters
 from mipstereo.fusion.priors import PriorKind, frame_rotations, get_prior
 from mipstereo.fusion.results import FusionResult, StreamedFrame

@@ -8,8 +8,8 @@ import numpy as np
 import torch
 
 from mipstereo import gp
-from mipstereo.fusion.causal import CausalFusion
 from mipstereo.fusion.config import Compensation, Mode, Noise
+from mipstereo.fusion.engine import CausalFusion
 from mipstereo.fusion.ordered import OrderedDelivery, Ticket
 from mipstereo.fusion.priors import PRIORS, GyroBuffer, get_prior
 from mipstereo.fusion.results import StreamedFrame
