@@ -34,11 +34,13 @@ __all__ = ["SequenceSource", "resolve_sources", "source_paths", "missing_motion"
 
 SequenceSource = tuple[str, Callable[[], Sequence]]
 
+NO_IMU = "none"  # the ?imu= value that loads a bag without its IMU (a topic name otherwise)
+
 # query keys of a bag source -> what they set
 BAG_OPTIONS = {
     "left": "left image topic (sensor_msgs/Image or CompressedImage)",
     "right": "right image topic",
-    "imu": "sensor_msgs/Imu topic, or 'none' to load without the IMU",
+    "imu": f"sensor_msgs/Imu topic, or {NO_IMU!r} to load without the IMU",
     "left_info": "left sensor_msgs/CameraInfo topic",
     "right_info": "right sensor_msgs/CameraInfo topic",
     "disparity": "stereo_msgs/DisparityImage ground-truth topic",
@@ -56,7 +58,7 @@ def missing_motion(seq: Sequence, prior: str) -> str | None:
     reason = get_prior(prior).missing(seq)
     if reason is None:
         return None
-    if "poses" in get_prior(prior).needs and seq.poses is None and seq.extras.get("poses_missing"):
+    if get_prior(prior).needs_poses and seq.poses is None and seq.extras.get("poses_missing"):
         reason = f"{reason}: {seq.extras['poses_missing']}"
     return reason
 
@@ -196,7 +198,7 @@ def _bag(path: Path, options: dict[str, str]) -> SequenceSource:
 
         topics = {k: options[k] for k in ("left", "right", "left_info", "right_info", "disparity") if k in options}
         imu = options.get("imu")
-        return rosbag.load(path, **topics, imu="" if imu == "none" else imu, calib=options.get("calib"),
+        return rosbag.load(path, **topics, imu="" if imu == NO_IMU else imu, calib=options.get("calib"),
                            pair_tolerance_s=tolerance_s,
                            report=lambda line: print(line, file=sys.stderr))
 

@@ -55,6 +55,16 @@ class PriorKind:
     figure_rank: int | None = None
 
     @property
+    def needs_gyro(self) -> bool:
+        """The kernel input is made from the gyroscope stream."""
+        return "gyro" in self.needs
+
+    @property
+    def needs_poses(self) -> bool:
+        """The kernel input is made from the camera poses."""
+        return "poses" in self.needs
+
+    @property
     def fuses(self) -> bool:
         """False for ``none``: the network per frame."""
         return self.kernel_input is not None
@@ -66,17 +76,17 @@ class PriorKind:
 
     def missing(self, seq: Sequence) -> str | None:
         """Why ``seq`` cannot drive this prior (one sentence naming a fallback), or None."""
-        if "gyro" in self.needs and seq.gyro is None:
+        if self.needs_gyro and seq.gyro is None:
             return (f"prior {self.name!r} needs a gyroscope stream, and sequence {seq.name!r} has none "
                     "(use prior 'time', or give the folder an imu.csv or poses.csv)")
-        if "gyro" in self.needs and len(seq.times):
+        if self.needs_gyro and len(seq.times):
             t, frames = seq.gyro.t, seq.times
             if len(t) == 0 or t[0] > frames[0] or t[-1] < frames[-1]:
                 covered = f"[{t[0]:.6g}, {t[-1]:.6g}] s" if len(t) else "nothing"
                 source = seq.extras.get("gyro_source", "imu.csv")  # the file or folder the loader read it from
                 return (f"prior {self.name!r}: the gyroscope stream of sequence {seq.name!r} ({source}) covers "
                         f"{covered} but the frames span [{frames[0]:.6g}, {frames[-1]:.6g}] s (use prior 'time')")
-        if "poses" in self.needs and seq.poses is None:
+        if self.needs_poses and seq.poses is None:
             return (f"prior {self.name!r} needs camera poses, and sequence {seq.name!r} has none "
                     "(use prior 'gyro' or 'time')")
         return None

@@ -171,7 +171,7 @@ class StreamingEstimator:
         t = float(timestamp)
         if self._t_prev is not None and t < self._t_prev:
             raise ValueError(f"timestamp {t} s is before the previous frame's {self._t_prev} s")
-        uses_gyro = "gyro" in self.kind.needs or est.config.compensate is Compensation.ROTATION
+        uses_gyro = self.kind.needs_gyro or est.config.compensate is Compensation.ROTATION
         if uses_gyro and gyro_since_last is not None:
             self._gyro.add(*gyro_since_last)
         rotation = None
