@@ -1,13 +1,15 @@
 """Fusion: where the vision side meets the GP (paper Sec. ``gp``, Fig. 1).
 
 :mod:`.config` (``FusionConfig``, its one default, and the modes, noise models and compensations
-as enums), :mod:`.priors` (prior kinds as objects), :mod:`.engine` (the one fusion engine: offline solve and
-causal stepper over named levels, per-frame noise), :mod:`.compensation` (warps for motion
+as enums), :mod:`.priors` (prior kinds as objects), :mod:`.engine` (the one fusion engine: the
+offline solve ``fuse_offline`` and the causal entry point ``CausalFusion`` beside it, which take
+their implementation from one rule, ``level_path``; per-frame noise), :mod:`.kalman` (the general
+path's Kalman and RTS steps on a level's state field), :mod:`.compensation` (warps for motion
 compensation), :mod:`.parameters` (per-level priors and noise heads), :mod:`.stages` (the network
 stage runner's parts: levels, the frame store, skip trees, images to tensors), :mod:`.sequence`
-(``SequenceEstimator``: encode once, fuse, decode), :mod:`.causal` (frame-by-frame causal fusion),
-:mod:`.streaming` (``StreamingEstimator``: one frame in, one out), :mod:`.results` (``FusionResult``,
-``StreamedFrame``), :mod:`.ordered` (futures completed in order). The model is in docs/fusion.md.
+(``SequenceEstimator``: encode once, fuse, decode), :mod:`.streaming` (``StreamingEstimator``: one
+frame in, one out), :mod:`.results` (``FusionResult``, ``StreamedFrame``), :mod:`.ordered` (futures
+completed in order). The model is in docs/fusion.md.
 """
 
 from mipstereo.fusion.config import (

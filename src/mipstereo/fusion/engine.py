@@ -25,15 +25,26 @@ K_s R K_s⁻¹ at the level's stride, :mod:`.compensation`): before each predict
 (mean and derivative, and its covariance) is resampled into the current grid, and pixels whose
 source lies outside the previous view restart from the prior.
 
-Two paths compute the same posterior:
+Which implementation fuses a level is decided in one place, :func:`level_path` (from the mode, the
+noise model, whether the level is warped and whether the prior is Markovian), by the offline solve
+:func:`fuse_offline` and the causal entry point :class:`CausalFusion` (streaming, ``iter_frames``)
+alike:
 
-* the *shared* path — no compensation and fixed noise — runs :func:`mipstereo.gp.posterior`, whose
-  gains are shared by every value of the level (O(N) small matrices, one D-wide pass each way);
-* the *general* path keeps one s×s state covariance per pixel (or one per level when nothing differs
-  between pixels) and runs the Kalman filter and RTS smoother frame by frame with per-frame noise
-  and warps. :class:`CausalStepper` is its forward step, also used live by the streaming estimator.
+* ``Path.SHARED`` — no compensation and one noise variance per frame for the whole level (``fixed``;
+  offline also ``robust`` and ``learned``, whose σ²_t the causal filter assigns first,
+  :func:`frame_noise_vars`): every value of the level shares the gains, and
+  :func:`mipstereo.gp.posterior` runs the one shared-gain filter / RTS smoother / fixed-lag smoother
+  (O(N) small matrices by prefix scans, one D-wide pass each way, memory-mapped spill of long
+  sequences); live, with fixed noise, :class:`mipstereo.gp.StreamingFilter`.
+* ``Path.GENERAL`` — compensation (warps), per-pixel trust (jumps), or an adaptive noise while
+  filtering: one s×s covariance per pixel (or per level), frame by frame. :class:`CausalStepper` is
+  its forward step, offline and live; the backward pass is the field RTS step of :mod:`.kalman`,
+  which carries corrections back along each pixel's track (its fixed-lag smoother re-runs it over
+  the lag window, O(N · lag)). It is a second RTS only because a warp makes the gain an operator on
+  the field, which neither the prefix scans nor the shared gains can express.
+* ``Path.DENSE`` — the O(N³) reference, and the only path of a non-Markovian prior (``pose-full``).
 
-Both equal a dense float64 GP solve with the same (heteroscedastic) noise where the model is a GP
+All equal a dense float64 GP solve with the same (heteroscedastic) noise where the model is a GP
 (tests/fusion/test_engine.py).
 """
 
@@ -49,8 +60,9 @@ import torch
 from torch import Tensor, nn
 
 from mipstereo import gp
-from mipstereo.fusion.compensation import LevelWarps, level_intrinsics, rotation_grid, warp
+from mipstereo.fusion.compensation import LevelWarps, level_intrinsics, rotation_grid
 from mipstereo.fusion.config import Compensation, Mode, Noise
+from mipstereo.fusion.kalman import _as_field, _flat, _predict, _rts_step, _update, _with_jump, _zeros_in_layout
 
 if TYPE_CHECKING:
     from mipstereo.fusion.sequence import SequenceEstimator
@@ -97,88 +109,7 @@ class LevelPosterior:
 
 
 # ----------------------------------------------------------------------------------------------------
-# Kalman steps with one s x s covariance per pixel (or per level), shared by offline and streaming
-
-
-def _as_field(y: Tensor) -> Tensor:
-    """One frame of a level as [C, h, w]: [C, h, w] stays, [C, D, h, w] -> [C·D, h, w], [D] -> [D, 1, 1]."""
-    if y.dim() == 3:
-        return y
-    return y.reshape(-1, *y.shape[-2:]) if y.dim() > 3 else y.reshape(-1, 1, 1)
-
-
-def _memory_order(x: Tensor) -> tuple[int, ...]:
-    """x's dims from the largest stride to the smallest: ``x.permute(order)`` is contiguous for a dense x
-    (identity for a contiguous one; (1, 2, 0) for a channels-last [C, h, w] feature map)."""
-    order = tuple(sorted(range(x.dim()), key=lambda d: -x.stride(d)))
-    return order if x.permute(order).is_contiguous() else tuple(range(x.dim()))
-
-
-def _flat(x: Tensor) -> Tensor:
-    """x [...] as one flat vector in memory order: a view for a dense x, whatever its layout."""
-    return x.permute(_memory_order(x)).reshape(-1)
-
-
-def _in_layout(dense: Tensor, order: tuple[int, ...]) -> Tensor:
-    """States [s, ...] stored densely in ``order`` (see :func:`_memory_order`) seen in logical order."""
-    inverse = sorted(range(len(order)), key=order.__getitem__)
-    return dense.permute(0, *(d + 1 for d in inverse))
-
-
-def _zeros_in_layout(field: Tensor, states: int) -> Tensor:
-    """Zeros [states, *field.shape] with each state laid out in memory as ``field`` is (the convolutions
-    give channels-last maps on CPU): the elementwise updates then run over matching memory."""
-    order = _memory_order(field)
-    return _in_layout(field.new_zeros((states, *(field.shape[d] for d in order))), order)
-
-
-def _transition(A: Tensor, m: Tensor) -> Tensor:
-    """A [s, s] applied to the states m [s, ...]: one GEMM over every pixel and channel, in m's layout."""
-    order = _memory_order(m[0])
-    dense = m.permute(0, *(d + 1 for d in order)).contiguous()  # a no-op when m is in its layout
-    return _in_layout((A @ dense.reshape(A.shape[1], -1)).reshape(dense.shape), order)
-
-
-def _predict(m: Tensor, P: Tensor, A: Tensor, Q: Tensor, pinf: Tensor,
-             warp_t: tuple[Tensor, Tensor] | None, jump: Tensor | None = None) -> tuple[Tensor, Tensor]:
-    """m [s, C, h, w], P [s, s, hp, wp] -> the prediction for the next frame (warped first).
-
-    jump: process noise [h, w] added to the value state only (noise "pixel"), or None.
-    """
-    if warp_t is not None:
-        grid, inside, *disparity_scale = warp_t
-        m = warp(m, grid) * inside
-        if disparity_scale:
-            m = _rescale_disparity_axis(m, disparity_scale[0])
-        P = P.expand(*P.shape[:2], *inside.shape) if P.shape[-2:] != inside.shape else P
-        P = torch.where(inside, warp(P, grid), pinf[:, :, None, None])
-    m = _transition(A, m)
-    if P.shape[-2:] == (1, 1):  # one covariance for every pixel
-        P = (A @ P[:, :, 0, 0] @ A.T + Q)[:, :, None, None]
-    else:
-        P = torch.einsum("ij,jkhw,lk->ilhw", A, P, A) + Q[:, :, None, None]
-    if jump is not None:
-        P = _with_jump(P, jump)
-    return m, P
-
-
-def _rescale_disparity_axis(m: Tensor, scale: Tensor) -> Tensor:
-    """States m [s, D, h, w] of a level whose channel c is disparity hypothesis c (proportional, from 0)
-    after a move that scales each pixel's disparity: the moved state at hypothesis c is the source's at
-    c · scale [h, w] (linear between hypotheses; beyond the last one, the last one)."""
-    D = m.shape[1]
-    position = (torch.arange(D, dtype=m.dtype, device=m.device)[:, None, None] * scale.to(m.dtype)).clamp(0, D - 1)
-    low = position.floor().long()
-    high = (low + 1).clamp(max=D - 1)
-    lead = (m.shape[0], -1, -1, -1)
-    return torch.lerp(m.gather(1, low.expand(lead)), m.gather(1, high.expand(lead)), (position - low)[None])
-
-
-def _with_jump(P: Tensor, jump: Tensor) -> Tensor:
-    """P [s, s, hp, wp] with ``jump`` [h, w] added to the value's variance P[0, 0] (per pixel)."""
-    P = P.expand(*P.shape[:2], *jump.shape).clone()
-    P[0, 0] += jump
-    return P
+# the noise models' rules and the causal step (its Kalman primitives are in .kalman)
 
 
 def _pixel_ratio(innovation: Tensor, P: Tensor, noise_var: Tensor) -> Tensor:
@@ -196,23 +127,6 @@ def _pixel_jump(ratio: Tensor, P: Tensor, reference: float) -> tuple[Tensor, Ten
     return (lam - 1.0) * P[0, 0], 1.0 / lam
 
 
-def _update(m: Tensor, P: Tensor, innovation: Tensor, noise_var: Tensor, in_place: bool = False
-            ) -> tuple[Tensor, Tensor]:
-    """Kalman update of the prediction (m, P) by the innovation y - H m⁻ [C, h, w] of noise variance σ²_t.
-
-    ``in_place`` overwrites m (a fresh prediction, not needed again): no new state-sized tensor; only
-    without autograd.
-    """
-    S = P[0, 0] + noise_var
-    K = P[:, 0] / S
-    if in_place:
-        m = m.addcmul_(K[:, None], innovation[None])
-    else:
-        m = torch.addcmul(m, K[:, None], innovation[None])  # m + K (y - H m⁻), one pass
-    P = P - K[:, None] * K[None, :] * S
-    return m, P
-
-
 def _standardized_innovation(innovation: Tensor, P: Tensor, noise_var: Tensor) -> Tensor:
     """mean over the level of (y - H m⁻)² / S: about 1 when the frame fits the model."""
     S = P[0, 0] + noise_var
@@ -228,16 +142,6 @@ def _robust_weight(ratio: float, history: list[float]) -> float:
         return 1.0
     reference = max(float(np.median(history)), 1e-12)
     return max(1.0, ratio / (ROBUST_THRESHOLD * reference))
-
-
-def _small_inverse(M: Tensor) -> Tensor:
-    """Inverse of [s, s, ...] blocks (s = 2 closed form, else batched)."""
-    if M.shape[0] == 2:
-        a, b, c, d = M[0, 0], M[0, 1], M[1, 0], M[1, 1]
-        det = a * d - b * c
-        return torch.stack([torch.stack([d, -b]), torch.stack([-c, a])]) / det
-    moved = M.permute(*range(2, M.dim()), 0, 1)
-    return torch.linalg.inv(moved).permute(-2, -1, *range(M.dim() - 2))
 
 
 class CausalStepper:
@@ -449,37 +353,6 @@ def _trust_maps(trusts: list[Tensor | None], like: Tensor) -> Tensor:
     """The per-frame trust maps [N, h, w] of noise "pixel" (1 on frames that took no jump)."""
     return torch.stack([torch.ones(like.shape[-2:], dtype=like.dtype, device=like.device) if trust is None
                         else trust.detach() for trust in trusts])
-
-
-def _rts_step(m: Tensor, P: Tensor, ms_next: Tensor, Ps_next: Tensor, A: Tensor, Q: Tensor, pinf: Tensor,
-              fwd: tuple[Tensor, Tensor] | None, bwd: tuple[Tensor, Tensor] | None,
-              jump_next: Tensor | None = None) -> tuple[Tensor, Tensor]:
-    """Smoothed state at t from the filtered (m, P) at t and the smoothed state at t + 1.
-
-    The gain G = P Aᵀ (A P Aᵀ + Q)⁻¹ is taken along the pixel's track in frame t's grid; the next
-    frame's correction (smoothed − predicted) is sampled back along the track (``bwd``), zero where
-    the track leaves the view and zero at pixels of t + 1 that restarted from the prior (their
-    prediction did not come from frame t, so their correction says nothing about it).
-    ``jump_next`` [h, w]: the jumps of frame t + 1 (noise "pixel"), part of its process noise.
-    """
-    m_pred, P_pred = _predict(m, P, A, Q, pinf, fwd, jump_next)
-    PAt = torch.einsum("ijhw,kj->ikhw", P, A)
-    P_ahead = torch.einsum("ij,jkhw->ikhw", A, PAt) + Q[:, :, None, None]
-    if jump_next is not None:  # along the track: the jump of the pixel of t + 1 that p moves to
-        P_ahead = _with_jump(P_ahead, jump_next if bwd is None else warp(jump_next, bwd[0]))
-    G = torch.einsum("ijhw,jkhw->ikhw", PAt, _small_inverse(P_ahead))
-    dm, dP = ms_next - m_pred, Ps_next - P_pred
-    if fwd is not None:  # pixels of t + 1 that restarted from the prior did not come from frame t
-        restarted = ~fwd[1]
-        dm, dP = dm.masked_fill(restarted, 0.0), dP.masked_fill(restarted, 0.0)
-    if bwd is not None:
-        grid, inside, *disparity_scale = bwd
-        dm = warp(dm, grid) * inside
-        if disparity_scale:
-            dm = _rescale_disparity_axis(dm, disparity_scale[0])
-        dP = warp(dP.expand(*dP.shape[:2], *inside.shape), grid) * inside
-    return (m + torch.einsum("ijhw,jchw->ichw", G, dm),
-            P + torch.einsum("ijhw,jkhw,lkhw->ilhw", G, dP, G))
 
 
 def fuse_offline(levels: Mapping[str, Tensor], inputs: Tensor, priors: Mapping[str, gp.GPPrior], mode: Mode | str,
