@@ -14,7 +14,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from mipstereo.gp.methods import Method
+from mipstereo.gp.methods import METHODS, Method
 from mipstereo.options import Option
 
 __all__ = ["Mode", "Noise", "Compensation", "MODES", "NOISE_MODELS", "COMPENSATIONS", "FusionConfig",
@@ -74,7 +74,7 @@ class Compensation(Option):
         return self is not Compensation.NONE
 
 
-MODES = tuple(m.value for m in Mode)  # gp.METHODS
+MODES = METHODS  # the spellings of Mode, defined with it
 NOISE_MODELS = tuple(m.value for m in Noise)
 COMPENSATIONS = tuple(m.value for m in Compensation)
 
