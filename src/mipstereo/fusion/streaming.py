@@ -8,8 +8,8 @@ import numpy as np
 import torch
 
 from mipstereo import gp
-from mipstereo.fusion.causal import CausalFusion
 from mipstereo.fusion.config import Compensation, Mode, Noise
+from mipstereo.fusion.engine import CausalFusion
 from mipstereo.fusion.ordered import OrderedDelivery, Ticket
 from mipstereo.fusion.priors import PRIORS, GyroBuffer, get_prior
 from mipstereo.fusion.results import StreamedFrame
@@ -184,7 +184,7 @@ class StreamingEstimator:
         t = float(timestamp)
         if self._t_prev is not None and t < self._t_prev:
             raise ValueError(f"timestamp {t} s is before the previous frame's {self._t_prev} s")
-        uses_gyro = "gyro" in self.kind.needs or est.config.compensate is Compensation.ROTATION
+        uses_gyro = self.kind.needs_gyro or est.config.compensate is Compensation.ROTATION
         if uses_gyro and gyro_since_last is not None:
             self._gyro.add(*gyro_since_last)
         rotation = None
