@@ -514,6 +514,18 @@ class CausalFusion:
         self._last_input = np.asarray(x, dtype=np.float64)
         return out
 
+    def trust(self, frame: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Per level, the trust map [h, w] of the frame just fused (``frame``: its observations, as given
+        to :meth:`update`) for a per-pixel noise model, 1 where it took no jump; {} for other models."""
+        if not self.config.noise.per_pixel or self.path is not Path.GENERAL:
+            return {}
+        out = {}
+        for name, stepper in self._steppers.items():
+            y = frame[name]
+            out[name] = (stepper.trust.detach() if stepper.trust is not None else
+                         torch.ones(y.shape[-2:] if y.dim() >= 3 else (1, 1), dtype=y.dtype, device=y.device))
+        return out
+
     def _dense_step(self, frame, distance, index: int) -> dict[str, torch.Tensor]:
         # Not Markovian: E[z_i | y_1..i] needs all past codes (O(i) memory, O(i³) time), as dense.
         out = {}
