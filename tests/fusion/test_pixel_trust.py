@@ -1,10 +1,7 @@
 """Per-pixel trust (noise "pixel") against independent references.
 
 Oracle: for each pixel, the joint Gaussian of the linear state-space model the engine claims to
-solve — Matérn-3/2 states x_t (value, derivative), x_t = A_t x_{t-1} + q_t with
-q_t ~ N(0, Q_t + J_t(p) e₀e₀ᵀ) (a jump of variance J_t(p) on the value), observed as
-y_t(p) = x_t[0] + ε_t, ε_t ~ N(0, σ²_t) — written out densely in float64 with SciPy (the transition
-from the kernel's SDE through ``scipy.linalg.expm``, not the package's), and conditioned on the
+solve, written out densely in float64 with SciPy (state_space_reference.py) and conditioned on the
 frames each mode may see. The jumps J_t(p) and noise σ²_t are the ones the causal filter chose.
 """
 
@@ -12,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import scipy.linalg
 import torch
+from state_space_reference import dense_jump_reference
 
 from mipstereo import gp
 from mipstereo.fusion import engine
@@ -27,41 +24,6 @@ N = 10
 def make_prior() -> gp.GPPrior:
     return gp.GPPrior.from_dict({"kernel": "matern32", "magnitude": MAGNITUDE, "lengthscale": LENGTHSCALE,
                                  "noise_var": NOISE}).double()
-
-
-def matern32_state_space(gap: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A(gap), Q(gap) and P∞ of the Matérn-3/2 SDE dx = F x dt + L dβ (Hartikainen & Särkkä)."""
-    lam = np.sqrt(3.0) / LENGTHSCALE
-    F = np.array([[0.0, 1.0], [-lam**2, -2.0 * lam]])
-    pinf = np.diag([MAGNITUDE, lam**2 * MAGNITUDE])
-    A = scipy.linalg.expm(F * gap)
-    return A, pinf - A @ pinf @ A.T, pinf
-
-
-def dense_jump_reference(y: np.ndarray, x: np.ndarray, jumps: np.ndarray, noise_var: np.ndarray, mode: str,
-                         lag: int = 0) -> np.ndarray:
-    """Posterior mean [N, C] of one pixel's values. jumps [N] (0 at frame 0), noise_var [N]."""
-    n = y.shape[0]
-    A = [np.zeros((2, 2))] + [matern32_state_space(x[t] - x[t - 1])[0] for t in range(1, n)]
-    Q = [matern32_state_space(0.0)[2]] + [matern32_state_space(x[t] - x[t - 1])[1] for t in range(1, n)]
-    marginal = []
-    for t in range(n):
-        previous = marginal[-1] if marginal else np.zeros((2, 2))
-        marginal.append(A[t] @ previous @ A[t].T + Q[t] + np.diag([jumps[t], 0.0]))
-    C = np.empty((n, n))
-    for u in range(n):
-        ahead = marginal[u]  # Cov(x_t, x_u) = A_t ... A_{u+1} P_u for t >= u
-        for t in range(u, n):
-            if t > u:
-                ahead = A[t] @ ahead
-            C[t, u] = C[u, t] = ahead[0, 0]
-    mean = np.empty_like(y)
-    for i in range(n):
-        last = {"filter": i, "fixed-lag": min(i + lag, n - 1)}.get(mode, n - 1)
-        seen = slice(0, last + 1)
-        factor = scipy.linalg.cho_factor(C[seen, seen] + np.diag(noise_var[seen]))
-        mean[i] = C[i, seen] @ scipy.linalg.cho_solve(factor, y[seen])
-    return mean
 
 
 @pytest.fixture
@@ -108,7 +70,8 @@ def test_per_pixel_trust_in_every_mode_equals_a_dense_heteroscedastic_solve_with
     fused = out.mean.numpy()
     for i in range(y.shape[-2]):
         for j in range(y.shape[-1]):
-            expected = dense_jump_reference(y[:, :, i, j].numpy(), inputs.numpy(), jumps[:, i, j], noise, mode, lag=2)
+            expected = dense_jump_reference(y[:, :, i, j].numpy(), inputs.numpy(), jumps[:, i, j], noise, mode,
+                                            MAGNITUDE, LENGTHSCALE, lag=2)
             np.testing.assert_allclose(fused[:, :, i, j], expected, atol=1e-6, rtol=0)
     trust = out.trust.numpy()
     assert trust.shape == (N, 6, 8)

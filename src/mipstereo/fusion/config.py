@@ -59,21 +59,28 @@ class Noise(_Option):
     ROBUST = "robust"  # a frame's σ² inflated from its standardized innovation, causally
     PIXEL = "pixel"  # per-pixel trust: "robust" on the median pixel, a jump where the frame disagrees locally
     LEARNED = "learned"  # a head predicts log σ²_t from the frame's code
+    # a small conv head predicts per-pixel log σ²_t(p) and jumps λ_t(p) from the code, innovation and prior variance
+    LEARNED_PIXEL = "learned-pixel"
 
     @property
     def adaptive(self) -> bool:
         """The causal filter sets the noise from the innovations (needs a Markovian prior, frames in order)."""
-        return self in (Noise.ROBUST, Noise.PIXEL)
+        return self in (Noise.ROBUST, Noise.PIXEL, Noise.LEARNED_PIXEL)
 
     @property
     def needs_heads(self) -> bool:
-        """The model must carry trained noise heads."""
-        return self is Noise.LEARNED
+        """The model must carry trained noise heads (of this noise model's kind)."""
+        return self in (Noise.LEARNED, Noise.LEARNED_PIXEL)
+
+    @property
+    def jumps(self) -> bool:
+        """Per-pixel jumps of the value state: a trust map 1 / λ_t(p) per level and frame is returned."""
+        return self in (Noise.PIXEL, Noise.LEARNED_PIXEL)
 
     @property
     def dense(self) -> bool:
         """The dense reference solve can take it (per-pixel jumps are a state-space model only)."""
-        return self is not Noise.PIXEL
+        return not self.jumps
 
 
 class Compensation(_Option):

@@ -11,6 +11,9 @@ docs/fusion.md; in short, per level and pixel p:
 
 where ``w_t`` is 1 (``noise="fixed"``), inflated from the frame's standardized innovation
 (``"robust"``, causal), or predicted from the frame's code by a small head (``"learned"``).
+``"learned-pixel"`` predicts per pixel both the noise multiplier w_t(p) and a jump λ_t(p) (as
+``"pixel"``'s, below) with a small conv head on the code, its innovation and the prior variance
+(:class:`mipstereo.fusion.pixel_head.PixelTrustHead`, causal).
 
 ``noise="pixel"`` (per-pixel trust) tells a fault from a change of the scene by where the frame
 disagrees with the prediction: a frame whose *median* pixel disagrees (glare, dropout) has ``w_t``
@@ -64,6 +67,8 @@ PIXEL_SUPPORT = 3  # px of the level: the box over which a pixel's standardized 
 
 class NoiseHead(nn.Module):
     """log w_t from a frame's code: global average pool, then a linear map (starts at w_t = 1)."""
+
+    noise = Noise.LEARNED  # the noise model that uses it
 
     def __init__(self, channels: int) -> None:
         super().__init__()
@@ -239,17 +244,20 @@ class CausalStepper:
 
     Args:
         prior: the level's GP prior. noise: one of :data:`NOISE_MODELS`; head: the level's
-        :class:`NoiseHead` for "learned".
+        :class:`NoiseHead` for "learned", its :class:`~mipstereo.fusion.pixel_head.PixelTrustHead`
+        for "learned-pixel".
 
     After each step, ``jump`` and ``trust`` are the frame's jump [h, w] and trust map [h, w] for
-    noise "pixel" (None otherwise).
+    noise "pixel" and "learned-pixel" (None otherwise, and on frame 0); ``noise_map`` is the
+    per-pixel σ²_t(p) [h, w] of "learned-pixel" (None otherwise; the returned σ²_t is its mean).
     """
 
-    def __init__(self, prior: gp.GPPrior, noise: Noise | str = Noise.FIXED, head: NoiseHead | None = None) -> None:
+    def __init__(self, prior: gp.GPPrior, noise: Noise | str = Noise.FIXED, head: nn.Module | None = None) -> None:
         noise = Noise.parse(noise, "noise model")
-        if noise.needs_heads and head is None:
-            raise ValueError("noise 'learned' needs a trained noise head for this level (train with "
-                             "noise = 'learned', or use noise 'fixed' or 'robust')")
+        if noise.needs_heads and getattr(head, "noise", None) is not noise:
+            found = "none" if head is None else f"one for noise {head.noise.value!r}"
+            raise ValueError(f"noise {noise.value!r} needs a trained noise head of its kind for this level, got "
+                             f"{found} (train with noise = {noise.value!r}, or use noise 'fixed' or 'robust')")
         self.prior, self.noise, self.head = prior, noise, head
         self.reset()
 
@@ -263,6 +271,8 @@ class CausalStepper:
         self.noise_var: float | None = None
         self.jump: Tensor | None = None
         self.trust: Tensor | None = None
+        self.noise_map: Tensor | None = None
+        self._ratios: list[Tensor] = []  # "learned-pixel": the frames' median ratios (differentiable)
 
     def step(self, y: Tensor, A: Tensor, Q: Tensor, warp_t: tuple[Tensor, Tensor] | None = None,
              log_weight: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -294,12 +304,29 @@ class CausalStepper:
         elif self.noise is Noise.LEARNED:
             weight = log_weight if log_weight is not None else self.head(field[None])[0]
             sigma2 = sigma2 * torch.exp(weight)
+        elif self.noise is Noise.LEARNED_PIXEL:
+            P, sigma2 = self._learned_pixel_trust(field, innovation, P, sigma2, pinf)
         predicted = P
         self._frames += 1
         self._m, self._P = _update(m, P, innovation, sigma2, in_place=inference)
+        sigma2 = sigma2.mean() if sigma2.dim() else sigma2  # a per-pixel map's mean: the frame's σ²_t
         self.variance = float(self._P[0, 0].detach().mean())
         self.noise_var = float(sigma2.detach())
         return self._m, self._P, predicted, sigma2
+
+    def _learned_pixel_trust(self, field: Tensor, innovation: Tensor, P: Tensor, sigma2: Tensor, pinf: Tensor
+                             ) -> tuple[Tensor, Tensor]:
+        """noise "learned-pixel": the head's per-pixel σ² map [h, w] and jump, from the code, the innovation and
+        P⁻[0, 0]. Frame 0 (judged against the prior, not a prediction) takes neither, as noise "pixel"."""
+        self.jump = self.trust = self.noise_map = None
+        if self._frames == 0:
+            return P, sigma2
+        reference = torch.stack(self._ratios).median() if self._ratios else torch.ones_like(sigma2)
+        log_weight, lam = self.head(field, innovation, P[0, 0], sigma2, pinf[0, 0], reference)
+        self._ratios.append(_pixel_ratio(innovation, P, sigma2).flatten().median())
+        self.jump, self.trust = (lam - 1.0) * P[0, 0], 1.0 / lam
+        self.noise_map = sigma2 * torch.exp(log_weight)
+        return _with_jump(P, self.jump), self.noise_map
 
     def _pixel_trust(self, innovation: Tensor, P: Tensor, sigma2: Tensor) -> tuple[Tensor, Tensor]:
         """noise "pixel": the frame's weight from its median pixel ratio, then the local jumps.
@@ -354,7 +381,7 @@ def _general_path(y: Tensor, A: Tensor, Q: Tensor, prior: gp.GPPrior, mode: Mode
         jumps.append(stepper.jump)
         trusts.append(stepper.trust)
     noise_var = torch.stack(noise_vars)
-    trust = _trust_maps(trusts, means[0]) if noise is Noise.PIXEL else None
+    trust = _trust_maps(trusts, means[0]) if noise.jumps else None
     if mode.causal:
         mean = torch.stack([m[0] for m in means])
         variance = torch.stack([P[0, 0].mean() for P in covs])
@@ -385,7 +412,7 @@ def _general_path(y: Tensor, A: Tensor, Q: Tensor, prior: gp.GPPrior, mode: Mode
 
 
 def _trust_maps(trusts: list[Tensor | None], like: Tensor) -> Tensor:
-    """The per-frame trust maps [N, h, w] of noise "pixel" (1 on frames that took no jump)."""
+    """The per-frame trust maps [N, h, w] of noise "pixel" or "learned-pixel" (1 on frames that took no jump)."""
     return torch.stack([torch.ones(like.shape[-2:], dtype=like.dtype, device=like.device) if trust is None
                         else trust.detach() for trust in trusts])
 
@@ -448,8 +475,8 @@ def fuse_offline(levels: Mapping[str, Tensor], inputs: Tensor, priors: Mapping[s
         if warps:
             raise ValueError("the dense reference has no motion compensation; use mode smoother or filter")
         if not noise.dense:
-            raise ValueError("the dense reference has no per-pixel trust (noise 'pixel'); use mode smoother, "
-                             "fixed-lag or filter")
+            raise ValueError(f"the dense reference has no per-pixel trust (noise {noise.value!r}); use mode "
+                             "smoother, fixed-lag or filter")
         return {name: fuse_dense(y, gp.pairwise_distance(_as_inputs(inputs, y)), priors[name], noise=noise,
                                  head=(heads or {}).get(name), inputs=inputs) for name, y in levels.items()}
     out = {}
@@ -478,8 +505,8 @@ def fuse_dense(y: Tensor, distance: Tensor, prior: gp.GPPrior, *, noise: Noise |
     """
     noise = Noise.parse(noise, "noise model")
     if not noise.dense:
-        raise ValueError("the dense posterior has no per-pixel trust (noise 'pixel'): it needs a Markovian prior "
-                         "in mode smoother, fixed-lag or filter")
+        raise ValueError(f"the dense posterior has no per-pixel trust (noise {noise.value!r}): it needs a Markovian "
+                         "prior in mode smoother, fixed-lag or filter")
     n = y.shape[0]
     flat = y.reshape(n, -1)
     sigma2 = prior.noise_var.to(device=y.device, dtype=y.dtype)

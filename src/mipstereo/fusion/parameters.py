@@ -6,6 +6,10 @@ find the latent's prior where it always was::
     {"kernel": "matern32", "magnitude": ..., "lengthscale": ..., "noise_var": ...,   # the latent's
      "levels": {"conv5b": {<GPPrior dict>}, ...},                                    # other levels
      "noise_heads": {"conv6b": {"weight": [...], "bias": 0.0}, ...}}                 # noise "learned"
+
+A noise "learned-pixel" head is saved as ``{"kind": "learned-pixel", "channels": C, "reduced": 2,
+"hidden": 4, "parameters": {"reduce.weight": [...], ...}}`` (:meth:`PixelTrustHead.to_dict`); an
+entry without a "kind" is the per-frame linear head of noise "learned".
 """
 
 from __future__ import annotations
@@ -18,7 +22,9 @@ import torch
 from torch import nn
 
 from mipstereo import gp
+from mipstereo.fusion.config import Noise
 from mipstereo.fusion.engine import NoiseHead
+from mipstereo.fusion.pixel_head import PixelTrustHead
 
 __all__ = ["FusionParameters"]
 
@@ -28,10 +34,10 @@ class FusionParameters(nn.Module):
 
     Args:
         priors: level name -> GPPrior; the first is the latent's.
-        heads: level name -> NoiseHead (may be empty).
+        heads: level name -> NoiseHead or PixelTrustHead (may be empty).
     """
 
-    def __init__(self, priors: Mapping[str, gp.GPPrior], heads: Mapping[str, NoiseHead] | None = None) -> None:
+    def __init__(self, priors: Mapping[str, gp.GPPrior], heads: Mapping[str, nn.Module] | None = None) -> None:
         super().__init__()
         if not priors:
             raise ValueError("FusionParameters needs at least the latent level's prior")
@@ -44,10 +50,11 @@ class FusionParameters(nn.Module):
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], levels: Sequence[str], channels: Mapping[str, int] | None = None,
-                  with_heads: bool = False) -> FusionParameters:
+                  with_heads: bool = False, head_kind: Noise | str = Noise.LEARNED) -> FusionParameters:
         """Priors for ``levels`` (latent first) from a prior dict; a level without its own entry gets
         a copy of the latent's. Heads come from ``noise_heads`` where saved, else (``with_heads``) new
-        ones of ``channels[level]`` inputs."""
+        ones of ``channels[level]`` inputs for the noise model ``head_kind`` ("learned" or
+        "learned-pixel"; a saved head of the other kind is replaced by a new one)."""
         if not isinstance(d, Mapping):
             raise ValueError(f"a prior must be a dict, got {type(d).__name__}")
         base = gp.GPPrior.from_dict(dict(d))
@@ -65,11 +72,15 @@ class FusionParameters(nn.Module):
             if name in priors:
                 heads[name] = _head_from_dict(entry, name)
         if with_heads:
+            kind = Noise.parse(head_kind, "noise model")
+            if not kind.needs_heads:
+                raise ValueError(f"noise {kind.value!r} has no noise heads; expected 'learned' or 'learned-pixel'")
             for name in levels:
-                if name not in heads:
+                if name not in heads or heads[name].noise is not kind:
                     if channels is None or name not in channels:
                         raise ValueError(f"a new noise head for level {name!r} needs its channel count")
-                    heads[name] = NoiseHead(int(channels[name]))
+                    heads[name] = PixelTrustHead(int(channels[name])) if kind is Noise.LEARNED_PIXEL else NoiseHead(
+                        int(channels[name]))
         return cls(priors, heads)
 
     def to_dict(self) -> dict[str, Any]:
@@ -79,13 +90,20 @@ class FusionParameters(nn.Module):
         if len(names) > 1:
             out["levels"] = {name: self.priors[name].to_dict() for name in names[1:]}
         if len(self.heads):
-            out["noise_heads"] = {name: {"weight": [float(v) for v in head.linear.weight.detach().reshape(-1)],
-                                         "bias": float(head.linear.bias.detach().reshape(()))}
-                                  for name, head in self.heads.items()}
+            out["noise_heads"] = {name: _head_to_dict(head) for name, head in self.heads.items()}
         return out
 
 
-def _head_from_dict(entry: Any, name: str) -> NoiseHead:
+def _head_to_dict(head: nn.Module) -> dict[str, Any]:
+    if isinstance(head, PixelTrustHead):
+        return head.to_dict()
+    return {"weight": [float(v) for v in head.linear.weight.detach().reshape(-1)],
+            "bias": float(head.linear.bias.detach().reshape(()))}
+
+
+def _head_from_dict(entry: Any, name: str) -> nn.Module:
+    if isinstance(entry, Mapping) and "kind" in entry:
+        return PixelTrustHead.from_dict(entry, name)
     if not isinstance(entry, Mapping) or "weight" not in entry or "bias" not in entry:
         raise ValueError(f"noise head of level {name!r} needs 'weight' (a list) and 'bias', got {entry!r}")
     weight = torch.as_tensor(entry["weight"], dtype=torch.float32).reshape(1, -1)

@@ -109,8 +109,8 @@ class SequenceEstimator:
             raise ValueError(f"prior {self.kind.name!r} is not Markovian (dense only): it takes compensate 'none' "
                              "and noise 'fixed' or 'learned'")
         if not self.config.noise.dense and mode is Mode.DENSE:
-            raise ValueError("mode 'dense' has no per-pixel trust (noise 'pixel'); use mode smoother, fixed-lag "
-                             "or filter")
+            raise ValueError(f"mode 'dense' has no per-pixel trust (noise {self.config.noise.value!r}); use mode "
+                             "smoother, fixed-lag or filter")
         self.model = model
         self.prior, self.mode, self.lag = self.kind.name, mode, (None if lag is None else int(lag))
         self.available_levels = network_levels(model)
@@ -143,12 +143,14 @@ class SequenceEstimator:
         else:
             as_dict = gp_prior.to_dict() if isinstance(gp_prior, gp.GPPrior) else gp_prior
             params = FusionParameters.from_dict(as_dict, self.levels)
-        if self.config.noise.needs_heads:
-            missing = [name for name in self.levels if name not in params.heads]
+        noise = self.config.noise
+        if noise.needs_heads:
+            missing = [name for name in self.levels if getattr(params.heads[name] if name in params.heads else None,
+                                                               "noise", None) is not noise]
             if missing:
-                raise ValueError(f"noise 'learned' needs trained noise heads, and this model has none for "
-                                 f"level(s) {', '.join(missing)} (train with noise = 'learned', or use noise "
-                                 "'fixed' or 'robust')")
+                raise ValueError(f"noise {noise.value!r} needs trained noise heads of its kind, and this model has "
+                                 f"none for level(s) {', '.join(missing)} (train with noise = {noise.value!r}, or use "
+                                 "noise 'fixed' or 'robust')")
         return params.to(self.device)
 
     @property

@@ -177,8 +177,11 @@ class Stage2Config:
     # fuses with (DEFAULT_FUSION), so a model is trained as it is used; levels ["latent"] is the paper's
     levels: list[str] = field(default_factory=lambda: [DEFAULT_FUSION.as_dict()["levels"]])  # or level names
     compensate: str = DEFAULT_FUSION.compensate.value  # "rotation": warp each level's state by the gyro rotation
-    noise: str = DEFAULT_FUSION.noise.value  # "fixed", "robust", "pixel" or "learned" (a head per level)
+    noise: str = DEFAULT_FUSION.noise.value  # "fixed", "robust", "pixel", "learned" or "learned-pixel" (heads)
     fault_prob: float = 0.0  # probability per frame of an injected glare/dropout: teaches distrust of bad frames
+    # probability that a stage-2 synthetic scene has near objects crossing the view (real geometry, exact
+    # GT): teaches a per-pixel trust (noise "learned-pixel") to follow a local change; 0 keeps the stream
+    occluder_prob: float = 0.0
     # False: the network is frozen (and in eval mode) in stage 2; only the priors and noise heads learn,
     # so the per-frame accuracy of stage 1 is kept
     train_network: bool = True
@@ -512,6 +515,8 @@ def check_config(config: TrainConfig, source: str = "<config>") -> None:
         fail("stage2.compensate", f"{trained.compensate!r} is not trained yet; use 'none' or 'rotation'")
     if not 0.0 <= stage2.fault_prob <= 1.0:
         fail("stage2.fault_prob", f"must be a probability in [0, 1], got {stage2.fault_prob}")
+    if not 0.0 <= stage2.occluder_prob <= 1.0:
+        fail("stage2.occluder_prob", f"must be a probability in [0, 1], got {stage2.occluder_prob}")
     from mipstereo.fusion.priors import fusing
 
     if not stage2.train_network and len(fusing(stage2.priors)) < len(stage2.priors):

@@ -55,6 +55,10 @@ Augmentations (all but the rectification error keep the stereo geometry exact):
 - stage 2 only: transient faults (glare, row or whole-frame dropout, ``stage2.fault_prob`` per
   frame, drawn by the renderer's own :func:`~mipstereo.data.synthetic.corruptions.plan_corruptions`),
   so that fusion learns to distrust a bad frame; the ground truth stays the clean scene's;
+- stage 2 only, synthetic scenes: near objects crossing the view (``stage2.occluder_prob``, the
+  probability that a scene has :data:`OCCLUDER_EVENTS` of them): the renderer's occluder cards,
+  part of the scene, so the ground truth stays exact; they teach a per-pixel trust to follow a
+  local change of the scene (a disocclusion, a moving edge) rather than smooth it away;
 - no horizontal flips: a flipped pair is a valid pair only with the views swapped, which needs the
   right view's disparity (we have the left one's), and it would mirror the gyro and poses too.
 
@@ -66,7 +70,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -81,6 +85,9 @@ from mipstereo.training.config import TRAIN_SEED_START, VALIDATION_SEED_START, T
 __all__ = ["Batch", "Scene", "SampleStream", "scene_seed", "validation_sequences", "load_folder_sequences"]
 
 _STREAM_SCENE, _STREAM_SAMPLE = 0, 1  # independent generator streams for scene choice and sample draws
+# crossings per scene with occluders: each covers 3-6 frames, so in a 16-frame scene about half the frames
+# (and most 5-frame mini-sequences) see one
+OCCLUDER_EVENTS = 2
 
 
 @dataclass
@@ -164,15 +171,29 @@ class _SyntheticScenes:
         weights = np.array([data.presets[n] for n in names], dtype=np.float64)
         self.presets, self.weights = names, weights / weights.sum()
         self.frames, self.size, self.clean = data.scene_frames, tuple(data.render_size), data.clean
+        self.occluder_prob = config.stage2.occluder_prob
 
     def scene(self, stage: int, scene_id: int) -> Scene:
         from mipstereo.data import synthetic
 
         rng = np.random.default_rng([self.seed, stage, scene_id, _STREAM_SCENE])
         preset = self.presets[int(rng.choice(len(self.presets), p=self.weights))]
+        overrides = self._occluders(rng, stage)
         seq = synthetic.render(preset, self.frames, size=self.size, seed=scene_seed(self.seed, stage, scene_id),
-                               clean=self.clean)
+                               clean=self.clean and not overrides, **overrides)
         return _scene(seq, self.priors, materialise=True)
+
+    def _occluders(self, rng: np.random.Generator, stage: int) -> dict:
+        """The render overrides of a scene with near objects crossing the view (stage 2, with probability
+        stage2.occluder_prob; no draw at all when it is 0, so configurations without it keep their scenes).
+        A clean scene stays clean but for the crossings."""
+        from mipstereo.data.synthetic import Corruptions, GyroNoise
+
+        if stage != 2 or self.occluder_prob <= 0.0 or rng.random() >= self.occluder_prob:
+            return {}
+        if self.clean:
+            return {"gyro_noise": GyroNoise.off(), "corruptions": replace(Corruptions.off(), occluders=OCCLUDER_EVENTS)}
+        return {"corruptions": {"occluders": OCCLUDER_EVENTS}}
 
 
 def load_folder_sequences(specs: list[str], what: str) -> list[Sequence]:

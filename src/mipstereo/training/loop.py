@@ -124,7 +124,7 @@ def _initial_priors(config: TrainConfig, network: nn.Module, trained: dict[str, 
                     ) -> dict[str, FusionParameters]:
     """The fusion parameters of every stage-2 kind: ``trained[kind]`` (from model.init) where given, else
     the published values, for every trained level (a level without its own prior starts as the
-    latent's); new noise heads when ``stage2.noise = "learned"``."""
+    latent's); new noise heads of its kind when ``stage2.noise`` is "learned" or "learned-pixel"."""
     from mipstereo.fusion import default_prior
 
     kinds = fusing(config.stage2.priors) if config.stage2.steps > 0 else []
@@ -133,7 +133,8 @@ def _initial_priors(config: TrainConfig, network: nn.Module, trained: dict[str, 
     levels = fusion.level_names(list(network_levels(network)))
     channels = _level_channels(network, config, levels) if fusion.noise.needs_heads else None
     return {kind: FusionParameters.from_dict(trained[kind] if kind in trained else default_prior(kind).to_dict(),
-                                             levels, channels, with_heads=fusion.noise.needs_heads)
+                                             levels, channels, with_heads=fusion.noise.needs_heads,
+                                             head_kind=fusion.noise)
             for kind in kinds}
 
 

@@ -1,0 +1,130 @@
+"""The learned per-pixel trust head of noise "learned-pixel": per-pixel observation noise and jumps.
+
+Per level and frame t the head sees only what the causal filter has at t — the frame's code y_t, its
+innovation y_t − m⁻_t against the prediction from frames < t, and the prior variance P⁻_t[0, 0] —
+and returns two maps [h, w]:
+
+* ``log w_t(p)`` in [-10, 10]: the observation noise of pixel p is σ² w_t(p) (a fault: glare, dropout);
+* ``λ_t(p) = 1 + exp(a_t(p))`` ≥ 1: the value state's predicted variance is multiplied by it, a jump
+  of process noise J_t(p) = (λ_t(p) − 1) P⁻_t[0, 0](p) on the value (a change of the scene: a moving
+  edge, a disocclusion, an object crossing the view).
+
+Its per-pixel features, all scale-free (docs/fusion.md, "Noise models"):
+
+1. log r_t(p) − log r̄, with r_t(p) = mean_c (y_t − m⁻_t)² / (P⁻[0, 0] + σ²) the standardized
+   innovation (≈ 1 where the frame fits the model) and r̄ the median of the earlier frames' median
+   r (1 before there is one): how much this pixel disagrees;
+2. median_p log r_t(p) − log r̄ (the same at every pixel): how much the whole frame disagrees, which
+   tells a fault of the frame from a local change;
+3. log (P⁻[0, 0](p) / P∞[0, 0]): how much the pixel's prior knows (it restarted, it just jumped);
+4. a 1x1 reduction of y_t / sqrt(P∞[0, 0]) to ``reduced`` channels: what the code looks like.
+
+Then two 3x3 convolutions (softplus between): ``3 + reduced -> hidden -> 2``. The last one starts at
+zero weights with biases (0, ``JUMP_INIT``), so a new head is noise "fixed" up to λ − 1 = e^-9 ≈ 1e-4.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from mipstereo.fusion.config import Noise
+
+__all__ = ["PixelTrustHead", "JUMP_INIT", "LOG_WEIGHT_LIMIT"]
+
+JUMP_INIT = -9.0  # initial a: λ − 1 = e^-9 ≈ 1.2e-4, i.e. no jump, while Adam can still move it
+LOG_WEIGHT_LIMIT = 10.0  # log w_t(p) clamped to [-10, 10], as the per-frame head's
+_JUMP_LIMIT = 12.0  # a clamped to <= 12: λ <= 1.6e5, the prior forgotten, still finite
+_RATIO_FLOOR = 1e-12  # r_t(p) floor before the log (an innovation of exactly zero)
+_FORMAT = "learned-pixel"  # the "kind" of a saved head
+
+
+class PixelTrustHead(nn.Module):
+    """Per-pixel log w_t(p) and λ_t(p) of one level from its code, innovation and prior variance.
+
+    Args:
+        channels: C, the level's channels. reduced: channels of the 1x1 reduction of the code.
+        hidden: channels between the two 3x3 convolutions.
+    """
+
+    noise = Noise.LEARNED_PIXEL  # the noise model that uses it
+
+    def __init__(self, channels: int, reduced: int = 2, hidden: int = 4) -> None:
+        super().__init__()
+        for name, value in (("channels", channels), ("reduced", reduced), ("hidden", hidden)):
+            if isinstance(value, bool) or int(value) != value or value < 1:
+                raise ValueError(f"PixelTrustHead {name} must be a positive integer, got {value!r}")
+        self.channels, self.reduced, self.hidden = int(channels), int(reduced), int(hidden)
+        self.reduce = nn.Conv2d(self.channels, self.reduced, 1)
+        self.conv1 = nn.Conv2d(3 + self.reduced, self.hidden, 3, padding=1)
+        self.conv2 = nn.Conv2d(self.hidden, 2, 3, padding=1)
+        nn.init.zeros_(self.conv2.weight)
+        with torch.no_grad():
+            self.conv2.bias.copy_(torch.tensor([0.0, JUMP_INIT]))
+
+    def forward(self, y: Tensor, innovation: Tensor, prior_var: Tensor, noise_var: Tensor, prior_scale: Tensor,
+                reference: Tensor) -> tuple[Tensor, Tensor]:
+        """One frame of one level.
+
+        Args:
+            y: the code y_t [C, h, w]. innovation: y_t − m⁻_t [C, h, w].
+            prior_var: P⁻_t[0, 0] [h, w] (or [1, 1]: one for every pixel). noise_var: σ² (0-dim).
+            prior_scale: P∞[0, 0] (0-dim). reference: r̄ (0-dim), the typical frame's median ratio.
+
+        Returns:
+            log w_t [h, w] in [-10, 10] and λ_t [h, w] ≥ 1, in y's dtype.
+        """
+        if y.dim() != 3 or y.shape[0] != self.channels or innovation.shape != y.shape:
+            raise ValueError(f"PixelTrustHead of {self.channels} channels needs y and innovation [C={self.channels}, "
+                             f"h, w], got {tuple(y.shape)} and {tuple(innovation.shape)}")
+        dtype = self.conv1.weight.dtype
+        h, w = y.shape[-2:]
+        prior_var = prior_var.expand(h, w)
+        log_ratio = (innovation.square() / (prior_var + noise_var)).mean(0).clamp(min=_RATIO_FLOOR).log()
+        log_reference = reference.clamp(min=_RATIO_FLOOR).log()
+        frame = log_ratio.flatten().median()
+        features = torch.cat([torch.stack([log_ratio - log_reference, (frame - log_reference).expand(h, w),
+                                           (prior_var / prior_scale).log()]),
+                              self.reduce((y / prior_scale.sqrt()).to(dtype)[None])[0].to(y.dtype)])
+        features = features.to(dtype)[None]
+        out = self.conv2(nn.functional.softplus(self.conv1(features)))[0].to(y.dtype)
+        log_weight = out[0].clamp(-LOG_WEIGHT_LIMIT, LOG_WEIGHT_LIMIT)
+        return log_weight, 1.0 + out[1].clamp(max=_JUMP_LIMIT).exp()
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain numbers: ``{"kind": "learned-pixel", "channels", "reduced", "hidden", "parameters":
+        {name: [floats, flattened]}}`` (as the prior file's ``noise_heads`` stores it)."""
+        return {"kind": _FORMAT, "channels": self.channels, "reduced": self.reduced, "hidden": self.hidden,
+                "parameters": {name: [float(v) for v in p.detach().reshape(-1)] for name, p in self.named_parameters()}}
+
+    @classmethod
+    def from_dict(cls, entry: Mapping[str, Any], level: str) -> PixelTrustHead:
+        """The head saved by :meth:`to_dict`; ValueError naming the level and what is wrong otherwise."""
+        where = f"noise head of level {level!r}"
+        if not isinstance(entry, Mapping) or entry.get("kind") != _FORMAT:
+            raise ValueError(f"{where} is not a saved learned-pixel head (needs 'kind': {_FORMAT!r}), got {entry!r}")
+        try:
+            head = cls(*(entry[k] for k in ("channels", "reduced", "hidden")))
+        except KeyError as missing:
+            raise ValueError(f"{where} lacks {missing}: it needs 'channels', 'reduced' and 'hidden'") from None
+        saved = entry.get("parameters")
+        if not isinstance(saved, Mapping):
+            raise ValueError(f"{where} needs 'parameters' mapping parameter names to lists of numbers, got {saved!r}")
+        state = {}
+        for name, parameter in head.named_parameters():
+            values = saved.get(name)
+            if not isinstance(values, list) or len(values) != parameter.numel() or not all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values):
+                shown = values if not isinstance(values, list) else f"a list of {len(values)}"
+                raise ValueError(f"{where}: parameter {name!r} must be {parameter.numel()} finite numbers "
+                                 f"(shape {tuple(parameter.shape)}), got {shown!r}")
+            state[name] = torch.tensor(values, dtype=parameter.dtype).reshape(parameter.shape)
+        unknown = sorted(set(saved) - set(state))
+        if unknown:
+            raise ValueError(f"{where} has unknown parameter(s) {', '.join(unknown)}; expected {', '.join(state)}")
+        head.load_state_dict(state)
+        return head
