@@ -12,6 +12,7 @@ the glare/dropout frames; means over the seeds.
     PYTHONPATH=src python benchmarks/fusion_targets.py                       # ~10 min on 2 cores
     PYTHONPATH=src python benchmarks/fusion_targets.py --conditions clean --configs robust,pixel/motion
     PYTHONPATH=src python benchmarks/fusion_targets.py --seeds 201,202,203   # tuning seeds, not the suite's
+    PYTHONPATH=src python benchmarks/fusion_targets.py --configs robust,learned-pixel --head-priors runs/x/model.pt
 """
 
 from __future__ import annotations
@@ -45,12 +46,19 @@ def main() -> None:
     parser.add_argument("--modes", default="filter,smoother")
     parser.add_argument("--configs", default="robust,pixel,robust/rotation,pixel/rotation,robust/motion,pixel/motion",
                         help="NOISE[/COMPENSATION], comma-separated (every level fused)")
+    parser.add_argument("--model", default=models.DEFAULT_MODEL,
+                        help="a model name or checkpoint; its trained priors (and noise heads) are fused")
+    parser.add_argument("--head-priors", default=None,
+                        help="a checkpoint of the same network (a stage 2 with train_network = false) whose trained "
+                             "gyro prior and noise heads the configurations with noise 'learned' or 'learned-pixel' "
+                             "fuse; the others keep --model's")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     if args.threads < 1:
         parser.error(f"--threads must be >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)
-    model = models.load(models.DEFAULT_MODEL)
+    model = models.load(args.model)
+    head_priors = models.trained_priors(models.load(args.head_priors)).get("gyro") if args.head_priors else None
     suite = bench.V1
     conditions = {c.name: c for c in suite.conditions}
     table: dict[tuple[str, ...], list[dict]] = {}
@@ -66,12 +74,15 @@ def main() -> None:
                         for config in args.configs.split(","):
                             noise, _, compensate = config.partition("/")
                             fusion = FusionConfig("all", compensate or "none", noise)
-                            pred = SequenceEstimator(model, "gyro", mode, fusion=fusion).decode_encoded(seq, encoded)
+                            gp_prior = head_priors if fusion.noise.needs_heads else None
+                            pred = SequenceEstimator(model, "gyro", mode, gp_prior=gp_prior,
+                                                     fusion=fusion).decode_encoded(seq, encoded)
                             table.setdefault((condition, preset, config, mode), []).append(scores(pred.disparity, seq))
                 finally:
                     encoded.close()
     print(f"# {platform.machine()} {platform.processor() or ''}, torch {torch.__version__} ({args.threads} thread), "
-          f"commit {git_commit(short=True)}, seeds {args.seeds}, model {models.DEFAULT_MODEL}")
+          f"commit {git_commit(short=True)}, seeds {args.seeds}, model {args.model}"
+          + (f", noise heads and their gyro prior from {args.head_priors}" if args.head_priors else ""))
     print("| condition | preset | noise/compensation | mode | D1-all % | EPE px | TEPE px | EPE occluder frames "
           "| EPE glare/dropout frames |")
     print("|---|---|---|---|---:|---:|---:|---:|---:|")
