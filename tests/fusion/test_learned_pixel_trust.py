@@ -260,3 +260,32 @@ def test_a_stage2_step_with_learned_pixel_trust_trains_the_heads_on_scenes_with_
     optimizer.step()
     changed = [k for k, v in heads.state_dict().items() if not torch.equal(v, before[k])]
     assert any(k.endswith("conv2.weight") for k in changed) and any(k.endswith("conv2.bias") for k in changed)
+
+
+def test_the_estimators_stream_and_fuse_offline_alike_and_return_the_trust_maps():
+    """The live path (StreamingEstimator, one frame at a time) and the offline filter agree, and the
+    smoother returns each level's trust map in (0, 1]."""
+    from test_estimators import gyro_since_last, make_sequence, tiny_dispnetc
+
+    from mipstereo.fusion import SequenceEstimator, StreamingEstimator
+    from mipstereo.fusion.sequence import network_levels
+
+    net = tiny_dispnetc()
+    seq = make_sequence(n=5, size=(64, 128), seed=3)
+    levels = list(network_levels(net))
+    with torch.no_grad():
+        encode = net.encode(torch.zeros(1, 3, 64, 128, dtype=torch.float64), torch.zeros(1, 3, 64, 128,
+                                                                                      dtype=torch.float64))
+    channels = {name: (encode[0] if k == 0 else encode[1][name]).shape[1] for k, name in enumerate(levels)}
+    prior = gp.GPPrior.from_dict({"kernel": "matern32", "magnitude": 1.0, "lengthscale": 0.3, "noise_var": 0.2})
+    heads = {name: trained_head(seed=k, channels=channels[name]) for k, name in enumerate(levels)}
+    params = FusionParameters({name: prior for name in levels}, heads).double()
+    offline = SequenceEstimator(net, "gyro", "filter", gp_prior=params, noise="learned-pixel").run(seq)
+    with StreamingEstimator(net, "gyro", gp_prior=params, K=seq.calib.K, noise="learned-pixel") as stream:
+        pushed = [stream.push(seq.left[i], seq.right[i], seq.times[i], gyro)
+                  for i, gyro in enumerate(gyro_since_last(seq))]
+    np.testing.assert_allclose(np.stack(pushed), offline.disparity, atol=1e-6, rtol=0)
+    smoothed = SequenceEstimator(net, "gyro", "smoother", gp_prior=params, noise="learned-pixel").run(seq)
+    assert set(smoothed.level_trust) == set(levels)
+    for trust in smoothed.level_trust.values():
+        assert trust.shape[0] == 5 and ((trust > 0) & (trust <= 1)).all() and (trust[1:] < 1).any()
