@@ -53,7 +53,8 @@ def add_fusion_arguments(parser: argparse.ArgumentParser) -> None:
                         help="trust in each frame: fixed, robust (distrust frames whose innovation is far above "
                              "the others'), pixel (per-pixel trust: distrust a frame whose median pixel disagrees, "
                              "follow the frame where it disagrees locally: moving objects, disocclusions), learned "
-                             "(the model's trained noise heads) "
+                             "(the model's trained per-frame noise heads), learned-pixel (its trained per-pixel "
+                             "trust heads: per-pixel noise and jumps) "
                              f"(default: {default['noise']}; fixed for the dense-only pose-full)")
 
 
