@@ -220,12 +220,14 @@ def test_learned_pixel_is_adaptive_needs_heads_and_has_no_dense_mode(inputs):
                      heads={"l": PixelTrustHead(C).double()})
 
 
-def test_a_stage2_step_with_learned_pixel_trust_trains_the_heads_on_scenes_with_crossing_objects(checkpoint, tmp_path):
+@pytest.mark.parametrize("train_priors", [True, False])
+def test_a_stage2_step_with_learned_pixel_trust_trains_the_heads_on_scenes_with_crossing_objects(checkpoint, tmp_path,
+                                                                                                train_priors):
     from mipstereo.data import synthetic
     from mipstereo.training import TrainingModule
     from mipstereo.training.config import TrainConfig, config_from_dict
     from mipstereo.training.data import OCCLUDER_EVENTS, SampleStream, scene_seed
-    from mipstereo.training.loop import _build_network, _initial_priors
+    from mipstereo.training.loop import _build_network, _freeze_priors, _initial_priors
 
     config = config_from_dict({
         "out": str(tmp_path / "run"), "model": {"name": "dispnetc", "width": 0.0625, "max_displacement": 8,
@@ -234,11 +236,14 @@ def test_a_stage2_step_with_learned_pixel_trust_trains_the_heads_on_scenes_with_
                  "crop_size": [64, 128], "scene_frames": 6, "prefetch": False},
         "stage1": {"steps": 0},
         "stage2": {"steps": 1, "batch_size": 1, "priors": ["gyro"], "frames": 3, "max_gap": 2, "levels": ["all"],
-                   "noise": "learned-pixel", "occluder_prob": 1.0, "fault_prob": 0.3, "train_network": False}})
+                   "noise": "learned-pixel", "occluder_prob": 1.0, "fault_prob": 0.3, "train_network": False,
+                   "train_priors": train_priors}})
     assert isinstance(config, TrainConfig)
     network, trained = _build_network(config)
     module = TrainingModule(network, _initial_priors(config, network, trained), "l1", config.stage2.fusion())
-    heads = module.priors["gyro"].heads
+    _freeze_priors(module, config)
+    heads, gp_priors = module.priors["gyro"].heads, module.priors["gyro"].priors
+    gp_before = {k: v.detach().clone() for k, v in gp_priors.state_dict().items()}
     assert heads and all(isinstance(head, PixelTrustHead) for head in heads.values())
     stream = SampleStream(config)
     try:
@@ -253,13 +258,16 @@ def test_a_stage2_step_with_learned_pixel_trust_trains_the_heads_on_scenes_with_
     np.testing.assert_array_equal(scene.left, np.asarray(reference.left))
     np.testing.assert_array_equal(scene.disparity, np.asarray(reference.disparity))
     before = {k: v.detach().clone() for k, v in heads.state_dict().items()}
-    optimizer = torch.optim.Adam(heads.parameters(), lr=0.01)
+    network.requires_grad_(False)
+    optimizer = torch.optim.Adam(module.priors.parameters(), lr=0.01)
     loss = module(batch.left, batch.right, batch.disparity, batch.inputs["gyro"], "gyro")
     assert math.isfinite(float(loss))
     loss.backward()
     optimizer.step()
     changed = [k for k, v in heads.state_dict().items() if not torch.equal(v, before[k])]
     assert any(k.endswith("conv2.weight") for k in changed) and any(k.endswith("conv2.bias") for k in changed)
+    gp_changed = [k for k, v in gp_priors.state_dict().items() if not torch.equal(v, gp_before[k])]
+    assert bool(gp_changed) == train_priors, gp_changed
 
 
 def test_the_estimators_stream_and_fuse_offline_alike_and_return_the_trust_maps():

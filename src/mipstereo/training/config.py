@@ -185,6 +185,9 @@ class Stage2Config:
     # False: the network is frozen (and in eval mode) in stage 2; only the priors and noise heads learn,
     # so the per-frame accuracy of stage 1 is kept
     train_network: bool = True
+    # False: the GP hyperparameters are frozen too (as model.init or stage2.init set them); only the noise
+    # heads learn, so a trained trust head is compared with the hand rules on the very same GP prior
+    train_priors: bool = True
 
     def fusion(self):
         """The :class:`mipstereo.fusion.FusionConfig` trained."""
@@ -515,6 +518,9 @@ def check_config(config: TrainConfig, source: str = "<config>") -> None:
         fail("stage2.compensate", f"{trained.compensate!r} is not trained yet; use 'none' or 'rotation'")
     if not 0.0 <= stage2.fault_prob <= 1.0:
         fail("stage2.fault_prob", f"must be a probability in [0, 1], got {stage2.fault_prob}")
+    if not stage2.train_priors and not stage2.train_network and not trained.noise.needs_heads:
+        fail("stage2.train_priors", "= false with stage2.train_network = false leaves nothing to learn unless "
+                                    "stage2.noise has heads ('learned' or 'learned-pixel')")
     if not 0.0 <= stage2.occluder_prob <= 1.0:
         fail("stage2.occluder_prob", f"must be a probability in [0, 1], got {stage2.occluder_prob}")
     from mipstereo.fusion.priors import fusing

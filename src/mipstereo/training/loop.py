@@ -17,6 +17,7 @@ of an ablation uses the very network the priors use, trained as long.
 
 ``stage2.train_network = false`` freezes the network in stage 2 (no gradient, eval mode): only the
 priors and the noise heads learn, so stage 2 cannot cost the per-frame accuracy stage 1 reached.
+``stage2.train_priors = false`` freezes the GP hyperparameters as well: only the noise heads learn.
 
 Besides RUNDIR/model.pt (the model after the last step), RUNDIR/best.pt holds the model at the
 validation with the lowest D1-all (prior none, all validation sequences), with ``best_step`` and
@@ -136,6 +137,14 @@ def _initial_priors(config: TrainConfig, network: nn.Module, trained: dict[str, 
                                              levels, channels, with_heads=fusion.noise.needs_heads,
                                              head_kind=fusion.noise)
             for kind in kinds}
+
+
+def _freeze_priors(module: TrainingModule, config: TrainConfig) -> None:
+    """With ``stage2.train_priors = false`` the GP hyperparameters get no gradient: only the noise heads
+    learn (Adam skips parameters without one)."""
+    if not config.stage2.train_priors:
+        for params in module.priors.values():
+            params.priors.requires_grad_(False)
 
 
 @torch.no_grad()
@@ -337,6 +346,7 @@ def _train(config: TrainConfig, resume: bool, command: str | None, layout: Dist)
     loss_kind = config.stage1.loss if config.stage1.loss != "auto" else models.model_entry(config.model.name).loss
     module = TrainingModule(network, _initial_priors(config, network, trained_priors), loss_kind,
                             config.stage2.fusion()).to(layout.device)
+    _freeze_priors(module, config)
     optimizer = torch.optim.Adam([{"params": list(module.network.parameters())},
                                   {"params": list(module.priors.parameters())}], lr=config.stage1.lr)
     run = _resume(config, out, module, optimizer, layout) if resume else _RunState()
