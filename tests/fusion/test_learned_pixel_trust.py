@@ -261,7 +261,7 @@ def test_a_stage2_step_with_learned_pixel_trust_trains_the_heads_on_scenes_with_
     network.requires_grad_(False)
     optimizer = torch.optim.Adam(module.priors.parameters(), lr=0.01)
     loss = module(batch.left, batch.right, batch.disparity, batch.inputs["gyro"], "gyro")
-    assert math.isfinite(float(loss))
+    assert math.isfinite(float(loss.detach()))
     loss.backward()
     optimizer.step()
     changed = [k for k, v in heads.state_dict().items() if not torch.equal(v, before[k])]
@@ -297,3 +297,14 @@ def test_the_estimators_stream_and_fuse_offline_alike_and_return_the_trust_maps(
     assert set(smoothed.level_trust) == set(levels)
     for trust in smoothed.level_trust.values():
         assert trust.shape[0] == 5 and ((trust > 0) & (trust <= 1)).all() and (trust[1:] < 1).any()
+
+
+@pytest.mark.parametrize(("stage2", "message"), [
+    ({"occluder_prob": 1.5}, r"stage2\.occluder_prob.*must be a probability in \[0, 1\], got 1\.5"),
+    ({"train_network": False, "train_priors": False, "noise": "robust"}, r"stage2\.train_priors.*nothing to learn"),
+])
+def test_stage2_options_of_the_trust_head_are_checked(stage2, message):
+    from mipstereo.training.config import config_from_dict
+
+    with pytest.raises(ValueError, match=message):
+        config_from_dict({"stage2": {"priors": ["gyro"], **stage2}})
