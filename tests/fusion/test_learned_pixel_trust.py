@@ -214,7 +214,7 @@ def test_a_head_of_the_other_kind_is_refused_and_training_replaces_it():
 
 def test_learned_pixel_is_adaptive_needs_heads_and_has_no_dense_mode(inputs):
     noise = Noise("learned-pixel")
-    assert noise.adaptive and noise.needs_heads and noise.jumps and not noise.dense
+    assert noise.adaptive and noise.needs_heads and noise.per_pixel and not noise.dense
     with pytest.raises(ValueError, match="per-pixel trust \\(noise 'learned-pixel'\\)"):
         fuse_offline({"l": crossing_field()}, inputs, {"l": make_prior()}, "dense", noise="learned-pixel",
                      heads={"l": PixelTrustHead(C).double()})

@@ -46,20 +46,15 @@ class Noise(Option):
         return self in (Noise.LEARNED, Noise.LEARNED_PIXEL)
 
     @property
-    def jumps(self) -> bool:
-        """Per-pixel jumps of the value state: a trust map 1 / λ_t(p) per level and frame is returned."""
-        return self in (Noise.PIXEL, Noise.LEARNED_PIXEL)
-
-    @property
     def per_pixel(self) -> bool:
-        """Each fused frame gets a per-pixel trust map 1/λ_t(p) in (0, 1] per level
-        (``FusionResult.level_trust``, ``StreamedFrame.trust``)."""
-        return self is Noise.PIXEL
+        """Per-pixel jumps of the value state: each fused frame gets a trust map 1/λ_t(p) in (0, 1] per
+        level (``FusionResult.level_trust``, ``StreamedFrame.trust``)."""
+        return self in (Noise.PIXEL, Noise.LEARNED_PIXEL)
 
     @property
     def dense(self) -> bool:
         """The dense reference solve can take it (per-pixel jumps are a state-space model only)."""
-        return not self.jumps
+        return not self.per_pixel
 
     @property
     def per_frame(self) -> bool:

@@ -346,7 +346,7 @@ def _general_path(y: Tensor, A: Tensor, Q: Tensor, prior: gp.GPPrior, mode: Mode
         jumps.append(stepper.jump)
         trusts.append(stepper.trust)
     noise_var = torch.stack(noise_vars)
-    trust = _trust_maps(trusts, means[0]) if noise.jumps else None
+    trust = _trust_maps(trusts, means[0]) if noise.per_pixel else None
     if mode.causal:
         mean = torch.stack([m[0] for m in means])
         variance = torch.stack([P[0, 0].mean() for P in covs])
