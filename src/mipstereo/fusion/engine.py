@@ -11,6 +11,9 @@ docs/fusion.md; in short, per level and pixel p:
 
 where ``w_t`` is 1 (``noise="fixed"``), inflated from the frame's standardized innovation
 (``"robust"``, causal), or predicted from the frame's code by a small head (``"learned"``).
+``"learned-pixel"`` predicts per pixel both the noise multiplier w_t(p) and a jump λ_t(p) (as
+``"pixel"``'s, below) with a small conv head on the code, its innovation and the prior variance
+(:class:`mipstereo.fusion.pixel_head.PixelTrustHead`, causal).
 
 ``noise="pixel"`` (per-pixel trust) tells a fault from a change of the scene by where the frame
 disagrees with the prediction: a frame whose *median* pixel disagrees (glare, dropout) has ``w_t``
@@ -25,15 +28,26 @@ K_s R K_s⁻¹ at the level's stride, :mod:`.compensation`): before each predict
 (mean and derivative, and its covariance) is resampled into the current grid, and pixels whose
 source lies outside the previous view restart from the prior.
 
-Two paths compute the same posterior:
+Which implementation fuses a level is decided in one place, :func:`level_path` (from the mode, the
+noise model, whether the level is warped and whether the prior is Markovian), by the offline solve
+:func:`fuse_offline` and the causal entry point :class:`CausalFusion` (streaming, ``iter_frames``)
+alike:
 
-* the *shared* path — no compensation and fixed noise — runs :func:`mipstereo.gp.posterior`, whose
-  gains are shared by every value of the level (O(N) small matrices, one D-wide pass each way);
-* the *general* path keeps one s×s state covariance per pixel (or one per level when nothing differs
-  between pixels) and runs the Kalman filter and RTS smoother frame by frame with per-frame noise
-  and warps. :class:`CausalStepper` is its forward step, also used live by the streaming estimator.
+* ``Path.SHARED`` — no compensation and one noise variance per frame for the whole level (``fixed``;
+  offline also ``robust`` and ``learned``, whose σ²_t the causal filter assigns first,
+  :func:`frame_noise_vars`): every value of the level shares the gains, and
+  :func:`mipstereo.gp.posterior` runs the one shared-gain filter / RTS smoother / fixed-lag smoother
+  (O(N) small matrices by prefix scans, one D-wide pass each way, memory-mapped spill of long
+  sequences); live, with fixed noise, :class:`mipstereo.gp.StreamingFilter`.
+* ``Path.GENERAL`` — compensation (warps), per-pixel trust (jumps), or an adaptive noise while
+  filtering: one s×s covariance per pixel (or per level), frame by frame. :class:`CausalStepper` is
+  its forward step, offline and live; the backward pass is the field RTS step of :mod:`.kalman`,
+  which carries corrections back along each pixel's track (its fixed-lag smoother re-runs it over
+  the lag window, O(N · lag)). It is a second RTS only because a warp makes the gain an operator on
+  the field, which neither the prefix scans nor the shared gains can express.
+* ``Path.DENSE`` — the O(N³) reference, and the only path of a non-Markovian prior (``pose-full``).
 
-Both equal a dense float64 GP solve with the same (heteroscedastic) noise where the model is a GP
+All equal a dense float64 GP solve with the same (heteroscedastic) noise where the model is a GP
 (tests/fusion/test_engine.py).
 """
 
@@ -41,16 +55,23 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from enum import Enum
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
 from mipstereo import gp
-from mipstereo.fusion.compensation import LevelWarps, warp
-from mipstereo.fusion.config import Mode, Noise
+from mipstereo.fusion.compensation import LevelWarps, level_intrinsics, rotation_grid
+from mipstereo.fusion.config import Compensation, Mode, Noise
+from mipstereo.fusion.kalman import _as_field, _flat, _predict, _rts_step, _update, _with_jump, _zeros_in_layout
 
-__all__ = ["LevelPosterior", "LevelWarps", "NoiseHead", "CausalStepper", "fuse_offline", "fuse_dense"]
+if TYPE_CHECKING:
+    from mipstereo.fusion.sequence import SequenceEstimator
+
+__all__ = ["LevelPosterior", "LevelWarps", "NoiseHead", "CausalStepper", "CausalFusion", "Path", "level_path",
+           "fuse_offline", "fuse_dense", "frame_noise_vars"]
 
 # A frame whose standardized innovation exceeds this many times the median of the earlier frames'
 # has its noise inflated by the excess (faulty frames measured 10-38x the median; clean ones < 2x).
@@ -64,6 +85,8 @@ PIXEL_SUPPORT = 3  # px of the level: the box over which a pixel's standardized 
 
 class NoiseHead(nn.Module):
     """log w_t from a frame's code: global average pool, then a linear map (starts at w_t = 1)."""
+
+    noise = Noise.LEARNED  # the noise model that uses it
 
     def __init__(self, channels: int) -> None:
         super().__init__()
@@ -91,88 +114,7 @@ class LevelPosterior:
 
 
 # ----------------------------------------------------------------------------------------------------
-# Kalman steps with one s x s covariance per pixel (or per level), shared by offline and streaming
-
-
-def _as_field(y: Tensor) -> Tensor:
-    """One frame of a level as [C, h, w]: [C, h, w] stays, [C, D, h, w] -> [C·D, h, w], [D] -> [D, 1, 1]."""
-    if y.dim() == 3:
-        return y
-    return y.reshape(-1, *y.shape[-2:]) if y.dim() > 3 else y.reshape(-1, 1, 1)
-
-
-def _memory_order(x: Tensor) -> tuple[int, ...]:
-    """x's dims from the largest stride to the smallest: ``x.permute(order)`` is contiguous for a dense x
-    (identity for a contiguous one; (1, 2, 0) for a channels-last [C, h, w] feature map)."""
-    order = tuple(sorted(range(x.dim()), key=lambda d: -x.stride(d)))
-    return order if x.permute(order).is_contiguous() else tuple(range(x.dim()))
-
-
-def _flat(x: Tensor) -> Tensor:
-    """x [...] as one flat vector in memory order: a view for a dense x, whatever its layout."""
-    return x.permute(_memory_order(x)).reshape(-1)
-
-
-def _in_layout(dense: Tensor, order: tuple[int, ...]) -> Tensor:
-    """States [s, ...] stored densely in ``order`` (see :func:`_memory_order`) seen in logical order."""
-    inverse = sorted(range(len(order)), key=order.__getitem__)
-    return dense.permute(0, *(d + 1 for d in inverse))
-
-
-def _zeros_in_layout(field: Tensor, states: int) -> Tensor:
-    """Zeros [states, *field.shape] with each state laid out in memory as ``field`` is (the convolutions
-    give channels-last maps on CPU): the elementwise updates then run over matching memory."""
-    order = _memory_order(field)
-    return _in_layout(field.new_zeros((states, *(field.shape[d] for d in order))), order)
-
-
-def _transition(A: Tensor, m: Tensor) -> Tensor:
-    """A [s, s] applied to the states m [s, ...]: one GEMM over every pixel and channel, in m's layout."""
-    order = _memory_order(m[0])
-    dense = m.permute(0, *(d + 1 for d in order)).contiguous()  # a no-op when m is in its layout
-    return _in_layout((A @ dense.reshape(A.shape[1], -1)).reshape(dense.shape), order)
-
-
-def _predict(m: Tensor, P: Tensor, A: Tensor, Q: Tensor, pinf: Tensor,
-             warp_t: tuple[Tensor, Tensor] | None, jump: Tensor | None = None) -> tuple[Tensor, Tensor]:
-    """m [s, C, h, w], P [s, s, hp, wp] -> the prediction for the next frame (warped first).
-
-    jump: process noise [h, w] added to the value state only (noise "pixel"), or None.
-    """
-    if warp_t is not None:
-        grid, inside, *disparity_scale = warp_t
-        m = warp(m, grid) * inside
-        if disparity_scale:
-            m = _rescale_disparity_axis(m, disparity_scale[0])
-        P = P.expand(*P.shape[:2], *inside.shape) if P.shape[-2:] != inside.shape else P
-        P = torch.where(inside, warp(P, grid), pinf[:, :, None, None])
-    m = _transition(A, m)
-    if P.shape[-2:] == (1, 1):  # one covariance for every pixel
-        P = (A @ P[:, :, 0, 0] @ A.T + Q)[:, :, None, None]
-    else:
-        P = torch.einsum("ij,jkhw,lk->ilhw", A, P, A) + Q[:, :, None, None]
-    if jump is not None:
-        P = _with_jump(P, jump)
-    return m, P
-
-
-def _rescale_disparity_axis(m: Tensor, scale: Tensor) -> Tensor:
-    """States m [s, D, h, w] of a level whose channel c is disparity hypothesis c (proportional, from 0)
-    after a move that scales each pixel's disparity: the moved state at hypothesis c is the source's at
-    c · scale [h, w] (linear between hypotheses; beyond the last one, the last one)."""
-    D = m.shape[1]
-    position = (torch.arange(D, dtype=m.dtype, device=m.device)[:, None, None] * scale.to(m.dtype)).clamp(0, D - 1)
-    low = position.floor().long()
-    high = (low + 1).clamp(max=D - 1)
-    lead = (m.shape[0], -1, -1, -1)
-    return torch.lerp(m.gather(1, low.expand(lead)), m.gather(1, high.expand(lead)), (position - low)[None])
-
-
-def _with_jump(P: Tensor, jump: Tensor) -> Tensor:
-    """P [s, s, hp, wp] with ``jump`` [h, w] added to the value's variance P[0, 0] (per pixel)."""
-    P = P.expand(*P.shape[:2], *jump.shape).clone()
-    P[0, 0] += jump
-    return P
+# the noise models' rules and the causal step (its Kalman primitives are in .kalman)
 
 
 def _pixel_ratio(innovation: Tensor, P: Tensor, noise_var: Tensor) -> Tensor:
@@ -188,23 +130,6 @@ def _pixel_jump(ratio: Tensor, P: Tensor, reference: float) -> tuple[Tensor, Ten
     local = torch.nn.functional.avg_pool2d(ratio[None, None], k, 1, k // 2, count_include_pad=False)[0, 0]
     lam = (local / (PIXEL_JUMP_THRESHOLD * reference)).clamp(min=1.0)
     return (lam - 1.0) * P[0, 0], 1.0 / lam
-
-
-def _update(m: Tensor, P: Tensor, innovation: Tensor, noise_var: Tensor, in_place: bool = False
-            ) -> tuple[Tensor, Tensor]:
-    """Kalman update of the prediction (m, P) by the innovation y - H m⁻ [C, h, w] of noise variance σ²_t.
-
-    ``in_place`` overwrites m (a fresh prediction, not needed again): no new state-sized tensor; only
-    without autograd.
-    """
-    S = P[0, 0] + noise_var
-    K = P[:, 0] / S
-    if in_place:
-        m = m.addcmul_(K[:, None], innovation[None])
-    else:
-        m = torch.addcmul(m, K[:, None], innovation[None])  # m + K (y - H m⁻), one pass
-    P = P - K[:, None] * K[None, :] * S
-    return m, P
 
 
 def _standardized_innovation(innovation: Tensor, P: Tensor, noise_var: Tensor) -> Tensor:
@@ -224,32 +149,25 @@ def _robust_weight(ratio: float, history: list[float]) -> float:
     return max(1.0, ratio / (ROBUST_THRESHOLD * reference))
 
 
-def _small_inverse(M: Tensor) -> Tensor:
-    """Inverse of [s, s, ...] blocks (s = 2 closed form, else batched)."""
-    if M.shape[0] == 2:
-        a, b, c, d = M[0, 0], M[0, 1], M[1, 0], M[1, 1]
-        det = a * d - b * c
-        return torch.stack([torch.stack([d, -b]), torch.stack([-c, a])]) / det
-    moved = M.permute(*range(2, M.dim()), 0, 1)
-    return torch.linalg.inv(moved).permute(-2, -1, *range(M.dim() - 2))
-
-
 class CausalStepper:
     """One level's causal GP fusion, frame by frame: the forward pass of the general path.
 
     Args:
         prior: the level's GP prior. noise: one of :data:`NOISE_MODELS`; head: the level's
-        :class:`NoiseHead` for "learned".
+        :class:`NoiseHead` for "learned", its :class:`~mipstereo.fusion.pixel_head.PixelTrustHead`
+        for "learned-pixel".
 
     After each step, ``jump`` and ``trust`` are the frame's jump [h, w] and trust map [h, w] for
-    noise "pixel" (None otherwise).
+    noise "pixel" and "learned-pixel" (None otherwise, and on frame 0); ``noise_map`` is the
+    per-pixel σ²_t(p) [h, w] of "learned-pixel" (None otherwise; the returned σ²_t is its mean).
     """
 
-    def __init__(self, prior: gp.GPPrior, noise: Noise | str = Noise.FIXED, head: NoiseHead | None = None) -> None:
+    def __init__(self, prior: gp.GPPrior, noise: Noise | str = Noise.FIXED, head: nn.Module | None = None) -> None:
         noise = Noise.parse(noise, "noise model")
-        if noise.needs_heads and head is None:
-            raise ValueError("noise 'learned' needs a trained noise head for this level (train with "
-                             "noise = 'learned', or use noise 'fixed' or 'robust')")
+        if noise.needs_heads and getattr(head, "noise", None) is not noise:
+            found = "none" if head is None else f"one for noise {head.noise.value!r}"
+            raise ValueError(f"noise {noise.value!r} needs a trained noise head of its kind for this level, got "
+                             f"{found} (train with noise = {noise.value!r}, or use noise 'fixed' or 'robust')")
         self.prior, self.noise, self.head = prior, noise, head
         self.reset()
 
@@ -263,6 +181,8 @@ class CausalStepper:
         self.noise_var: float | None = None
         self.jump: Tensor | None = None
         self.trust: Tensor | None = None
+        self.noise_map: Tensor | None = None
+        self._ratios: list[Tensor] = []  # "learned-pixel": the frames' median ratios (differentiable)
 
     def step(self, y: Tensor, A: Tensor, Q: Tensor, warp_t: tuple[Tensor, Tensor] | None = None,
              log_weight: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -294,12 +214,29 @@ class CausalStepper:
         elif self.noise is Noise.LEARNED:
             weight = log_weight if log_weight is not None else self.head(field[None])[0]
             sigma2 = sigma2 * torch.exp(weight)
+        elif self.noise is Noise.LEARNED_PIXEL:
+            P, sigma2 = self._learned_pixel_trust(field, innovation, P, sigma2, pinf)
         predicted = P
         self._frames += 1
         self._m, self._P = _update(m, P, innovation, sigma2, in_place=inference)
+        sigma2 = sigma2.mean() if sigma2.dim() else sigma2  # a per-pixel map's mean: the frame's σ²_t
         self.variance = float(self._P[0, 0].detach().mean())
         self.noise_var = float(sigma2.detach())
         return self._m, self._P, predicted, sigma2
+
+    def _learned_pixel_trust(self, field: Tensor, innovation: Tensor, P: Tensor, sigma2: Tensor, pinf: Tensor
+                             ) -> tuple[Tensor, Tensor]:
+        """noise "learned-pixel": the head's per-pixel σ² map [h, w] and jump, from the code, the innovation and
+        P⁻[0, 0]. Frame 0 (judged against the prior, not a prediction) takes neither, as noise "pixel"."""
+        self.jump = self.trust = self.noise_map = None
+        if self._frames == 0:
+            return P, sigma2
+        reference = torch.stack(self._ratios).median() if self._ratios else torch.ones_like(sigma2)
+        log_weight, lam = self.head(field, innovation, P[0, 0], sigma2, pinf[0, 0], reference)
+        self._ratios.append(_pixel_ratio(innovation, P, sigma2).flatten().median())
+        self.jump, self.trust = (lam - 1.0) * P[0, 0], 1.0 / lam
+        self.noise_map = sigma2 * torch.exp(log_weight)
+        return _with_jump(P, self.jump), self.noise_map
 
     def _pixel_trust(self, innovation: Tensor, P: Tensor, sigma2: Tensor) -> tuple[Tensor, Tensor]:
         """noise "pixel": the frame's weight from its median pixel ratio, then the local jumps.
@@ -324,17 +261,72 @@ class CausalStepper:
 
 
 # ----------------------------------------------------------------------------------------------------
+# the one choice of implementation
+
+
+class Path(Enum):
+    """The implementation that fuses a level (:func:`level_path` picks it)."""
+
+    SHARED = "shared"  # every value shares the gains: gp.posterior offline, gp.StreamingFilter live
+    GENERAL = "general"  # a covariance per pixel (or per level), frame by frame: CausalStepper, the field RTS
+    DENSE = "dense"  # the O(N³) solve: the reference, and the only path of a non-Markovian prior
+
+
+def level_path(mode: Mode | str, noise: Noise | str, warped: bool, markovian: bool = True) -> Path:
+    """Which implementation fuses a level: the one rule, used offline (:func:`fuse_offline`) and live
+    (:class:`CausalFusion`) alike.
+
+    Args:
+        mode: the fusion mode (``filter`` for the live path). noise: the noise model.
+        warped: the level's state is warped between frames (motion compensation).
+        markovian: the prior kind has a state-space form (False: ``pose-full``).
+
+    Shared gains need the same covariance at every pixel, so no warps and one noise variance per frame
+    (:attr:`Noise.per_frame`); causally also a noise known before the frame (``fixed``), because the
+    adaptive noises are set from each frame's innovations as the filter reaches it.
+    """
+    mode, noise = Mode.parse(mode, "mode"), Noise.parse(noise, "noise model")
+    if not markovian or mode is Mode.DENSE:
+        return Path.DENSE
+    if not warped and (noise is Noise.FIXED or (not mode.causal and noise.per_frame)):
+        return Path.SHARED
+    return Path.GENERAL
+
+
+# ----------------------------------------------------------------------------------------------------
 # offline
 
 
 def _shared_path(y: Tensor, inputs: Tensor, prior: gp.GPPrior, mode: Mode, lag: int | None,
-                 allocate: Callable | None) -> LevelPosterior:
+                 noise: Noise, head: NoiseHead | None, allocate: Callable | None) -> LevelPosterior:
+    """gp.posterior's shared-gain filter / RTS smoother / fixed-lag smoother over the flattened level, with
+    the per-frame noise σ²_t the causal filter assigns (:func:`frame_noise_vars`) unless it is fixed."""
     n = y.shape[0]
     flat = y.reshape(n, -1)
-    mean, var = gp.posterior(flat, inputs, prior.kernel, prior.noise_var, method=mode,
+    noise_var = prior.noise_var if noise is Noise.FIXED else frame_noise_vars(y, inputs, prior, noise, head)
+    mean, var = gp.posterior(flat, inputs, prior.kernel, noise_var, method=mode,
                              lag=lag if mode is Mode.FIXED_LAG else None, allocate=allocate)
-    noise = prior.noise_var.detach().to(var.dtype).expand(n)
-    return LevelPosterior(mean.view(y.shape), var, noise)
+    noise_var = noise_var.to(var.dtype).expand(n)
+    return LevelPosterior(mean.view(y.shape), var, noise_var if torch.is_grad_enabled() else noise_var.detach())
+
+
+def frame_noise_vars(y: Tensor, inputs: Tensor, prior: gp.GPPrior, noise: Noise | str,
+                     head: NoiseHead | None = None) -> Tensor:
+    """σ²_t [N] of every frame of a level y [N, C, h, w] (or [N, D]) under a per-frame noise model: the
+    values the causal filter assigns (one forward pass of :class:`CausalStepper`, no warps), which
+    the smoother, the fixed-lag smoother and the dense reference then use. ``inputs``: the kernel
+    input per frame [N] or [N, 2]. Differentiable in the prior's σ² and, for ``learned``, the head."""
+    noise = Noise.parse(noise, "noise model")
+    if not noise.per_frame:
+        raise ValueError(f"noise {noise!r} has no single variance per frame; expected one of "
+                         f"{', '.join(m.value for m in Noise if m.per_frame)}")
+    n = y.shape[0]
+    A, Q = gp.statespace.transitions(prior.kernel, _as_inputs(inputs, y))
+    A, Q = A.to(y.device), Q.to(y.device)
+    stepper = CausalStepper(prior, noise, head)
+    log_weights = head(y if y.dim() == 4 else y.reshape(n, -1)) if noise.needs_heads else None
+    return torch.stack([stepper.step(y[t], A[t], Q[t], None, None if log_weights is None else log_weights[t])[3]
+                        for t in range(n)])
 
 
 def _general_path(y: Tensor, A: Tensor, Q: Tensor, prior: gp.GPPrior, mode: Mode | str, lag: int | None,
@@ -354,7 +346,7 @@ def _general_path(y: Tensor, A: Tensor, Q: Tensor, prior: gp.GPPrior, mode: Mode
         jumps.append(stepper.jump)
         trusts.append(stepper.trust)
     noise_var = torch.stack(noise_vars)
-    trust = _trust_maps(trusts, means[0]) if noise is Noise.PIXEL else None
+    trust = _trust_maps(trusts, means[0]) if noise.per_pixel else None
     if mode.causal:
         mean = torch.stack([m[0] for m in means])
         variance = torch.stack([P[0, 0].mean() for P in covs])
@@ -385,40 +377,9 @@ def _general_path(y: Tensor, A: Tensor, Q: Tensor, prior: gp.GPPrior, mode: Mode
 
 
 def _trust_maps(trusts: list[Tensor | None], like: Tensor) -> Tensor:
-    """The per-frame trust maps [N, h, w] of noise "pixel" (1 on frames that took no jump)."""
+    """The per-frame trust maps [N, h, w] of noise "pixel" or "learned-pixel" (1 on frames that took no jump)."""
     return torch.stack([torch.ones(like.shape[-2:], dtype=like.dtype, device=like.device) if trust is None
                         else trust.detach() for trust in trusts])
-
-
-def _rts_step(m: Tensor, P: Tensor, ms_next: Tensor, Ps_next: Tensor, A: Tensor, Q: Tensor, pinf: Tensor,
-              fwd: tuple[Tensor, Tensor] | None, bwd: tuple[Tensor, Tensor] | None,
-              jump_next: Tensor | None = None) -> tuple[Tensor, Tensor]:
-    """Smoothed state at t from the filtered (m, P) at t and the smoothed state at t + 1.
-
-    The gain G = P Aᵀ (A P Aᵀ + Q)⁻¹ is taken along the pixel's track in frame t's grid; the next
-    frame's correction (smoothed − predicted) is sampled back along the track (``bwd``), zero where
-    the track leaves the view and zero at pixels of t + 1 that restarted from the prior (their
-    prediction did not come from frame t, so their correction says nothing about it).
-    ``jump_next`` [h, w]: the jumps of frame t + 1 (noise "pixel"), part of its process noise.
-    """
-    m_pred, P_pred = _predict(m, P, A, Q, pinf, fwd, jump_next)
-    PAt = torch.einsum("ijhw,kj->ikhw", P, A)
-    P_ahead = torch.einsum("ij,jkhw->ikhw", A, PAt) + Q[:, :, None, None]
-    if jump_next is not None:  # along the track: the jump of the pixel of t + 1 that p moves to
-        P_ahead = _with_jump(P_ahead, jump_next if bwd is None else warp(jump_next, bwd[0]))
-    G = torch.einsum("ijhw,jkhw->ikhw", PAt, _small_inverse(P_ahead))
-    dm, dP = ms_next - m_pred, Ps_next - P_pred
-    if fwd is not None:  # pixels of t + 1 that restarted from the prior did not come from frame t
-        restarted = ~fwd[1]
-        dm, dP = dm.masked_fill(restarted, 0.0), dP.masked_fill(restarted, 0.0)
-    if bwd is not None:
-        grid, inside, *disparity_scale = bwd
-        dm = warp(dm, grid) * inside
-        if disparity_scale:
-            dm = _rescale_disparity_axis(dm, disparity_scale[0])
-        dP = warp(dP.expand(*dP.shape[:2], *inside.shape), grid) * inside
-    return (m + torch.einsum("ijhw,jchw->ichw", G, dm),
-            P + torch.einsum("ijhw,jkhw,lkhw->ilhw", G, dP, G))
 
 
 def fuse_offline(levels: Mapping[str, Tensor], inputs: Tensor, priors: Mapping[str, gp.GPPrior], mode: Mode | str,
@@ -448,15 +409,15 @@ def fuse_offline(levels: Mapping[str, Tensor], inputs: Tensor, priors: Mapping[s
         if warps:
             raise ValueError("the dense reference has no motion compensation; use mode smoother or filter")
         if not noise.dense:
-            raise ValueError("the dense reference has no per-pixel trust (noise 'pixel'); use mode smoother, "
-                             "fixed-lag or filter")
+            raise ValueError(f"the dense reference has no per-pixel trust (noise {noise.value!r}); use mode "
+                             "smoother, fixed-lag or filter")
         return {name: fuse_dense(y, gp.pairwise_distance(_as_inputs(inputs, y)), priors[name], noise=noise,
                                  head=(heads or {}).get(name), inputs=inputs) for name, y in levels.items()}
     out = {}
     for name, y in levels.items():
         level_warps = (warps or {}).get(name)
-        if level_warps is None and noise is Noise.FIXED:
-            out[name] = _shared_path(y, inputs, priors[name], mode, lag, allocate)
+        if level_path(mode, noise, warped=level_warps is not None) is Path.SHARED:
+            out[name] = _shared_path(y, inputs, priors[name], mode, lag, noise, (heads or {}).get(name), allocate)
             continue
         A, Q = gp.statespace.transitions(priors[name].kernel, inputs.to(torch.float64))
         out[name] = _general_path(y, A.to(y.device), Q.to(y.device), priors[name], mode, lag, noise,
@@ -478,17 +439,15 @@ def fuse_dense(y: Tensor, distance: Tensor, prior: gp.GPPrior, *, noise: Noise |
     """
     noise = Noise.parse(noise, "noise model")
     if not noise.dense:
-        raise ValueError("the dense posterior has no per-pixel trust (noise 'pixel'): it needs a Markovian prior "
-                         "in mode smoother, fixed-lag or filter")
+        raise ValueError(f"the dense posterior has no per-pixel trust (noise {noise.value!r}): it needs a Markovian "
+                         "prior in mode smoother, fixed-lag or filter")
     n = y.shape[0]
     flat = y.reshape(n, -1)
     sigma2 = prior.noise_var.to(device=y.device, dtype=y.dtype)
     if noise is Noise.ROBUST:
         if inputs is None:
             raise ValueError("noise 'robust' needs a Markovian prior (its weights come from the filter)")
-        A, Q = gp.statespace.transitions(prior.kernel, inputs.to(torch.float64))
-        noise_var = _general_path(y, A.to(y.device), Q.to(y.device), prior, Mode.FILTER, None, Noise.ROBUST,
-                                  None, None).noise_var
+        noise_var = frame_noise_vars(y, inputs, prior, Noise.ROBUST)
     elif noise is Noise.LEARNED:
         if head is None:
             raise ValueError("noise 'learned' needs a trained noise head for this level")
@@ -509,3 +468,100 @@ def gap_transition(prior: gp.GPPrior, gap: float | np.ndarray | None, device: to
     else:
         A, Q = step(gap if np.ndim(gap) else float(gap))
     return (torch.as_tensor(A, device=device, dtype=dtype), torch.as_tensor(Q, device=device, dtype=dtype))
+
+
+# ----------------------------------------------------------------------------------------------------
+# causal entry point: every fused level, one frame at a time (streaming and iter_frames)
+
+
+class CausalFusion:
+    """Frame-by-frame causal fusion of every fused level: the live counterpart of :func:`fuse_offline`
+    in mode ``filter``, taking the same path per level (:func:`level_path`).
+
+    ``Path.SHARED`` (no compensation, fixed noise) runs :class:`mipstereo.gp.StreamingFilter`;
+    ``Path.GENERAL`` runs :class:`CausalStepper` with the frame's warp; ``Path.DENSE`` (``pose-full``,
+    not Markovian) solves the causal dense system over all frames so far.
+    """
+
+    def __init__(self, estimator: SequenceEstimator, K: np.ndarray):
+        self.kind, self.config, self.levels = estimator.kind, estimator.config, estimator.levels
+        self.strides = estimator.available_levels
+        self.K = K
+        params = estimator.parameters
+        self.priors = {name: params.priors[name] for name in self.levels}
+        self.heads = {name: params.heads[name] for name in self.levels if name in params.heads}
+        self.path = level_path(Mode.FILTER, self.config.noise, self.config.compensate.warps, self.kind.markovian)
+        self.variance = 0.0
+        self.noise_var = 0.0
+        self.reset()
+
+    def reset(self) -> None:
+        if self.path is Path.DENSE:
+            self._history: dict[str, list[torch.Tensor]] = {name: [] for name in self.levels}
+        elif self.path is Path.SHARED:
+            self._filters = {name: gp.StreamingFilter(self.priors[name].kernel, self.priors[name].noise_var)
+                             for name in self.levels}
+        else:
+            self._steppers = {name: CausalStepper(self.priors[name], self.config.noise, self.heads.get(name))
+                              for name in self.levels}
+        self._last_input = None
+
+    def update(self, frame: dict[str, torch.Tensor], inputs, index: int, rotation: np.ndarray | None,
+               warps: dict[str, tuple] | None = None) -> dict[str, torch.Tensor]:
+        """Fuse one frame: level name -> observation (one frame, no batch dim) -> fused value.
+
+        ``inputs``: the sequence's kernel inputs (indexed by ``index``) or this frame's input alone
+        (``index`` < 0); ``rotation``: R_prevᵀ R_t for compensation (None on the first frame);
+        ``warps``: level name -> this frame's warp from the previous one, made by the caller
+        (``compensate="motion"``; None: none, or the rotation's).
+        """
+        x = inputs if index < 0 else inputs[index]
+        if self.path is Path.DENSE:
+            return self._dense_step(frame, inputs, index)
+        out = {}
+        gap = None if self._last_input is None else np.asarray(x, dtype=np.float64) - self._last_input
+        for k, name in enumerate(self.levels):
+            y = frame[name]
+            if self.path is Path.SHARED:
+                out[name] = self._filters[name].update(y, torch.as_tensor(x, dtype=torch.float64))
+                variance, noise = self._filters[name].variance, float(self.priors[name].noise_var)
+            else:
+                stepper = self._steppers[name]
+                A, Q = gap_transition(self.priors[name], gap, y.device, torch.float64)
+                warp_t = None if warps is None else warps.get(name)
+                if rotation is not None and self.config.compensate is Compensation.ROTATION and not np.array_equal(
+                        rotation, np.eye(3)):
+                    K_s = level_intrinsics(self.K, self.strides[name])
+                    warp_t = rotation_grid(rotation, K_s, *y.shape[-2:], y.device, y.dtype)
+                m, _, _, _ = stepper.step(y, A, Q, warp_t)
+                out[name] = m[0].reshape(y.shape)
+                variance, noise = stepper.variance, stepper.noise_var
+            if k == 0:
+                self.variance, self.noise_var = float(variance), float(noise)
+        self._last_input = np.asarray(x, dtype=np.float64)
+        return out
+
+    def trust(self, frame: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Per level, the trust map [h, w] of the frame just fused (``frame``: its observations, as given
+        to :meth:`update`) for a per-pixel noise model, 1 where it took no jump; {} for other models."""
+        if not self.config.noise.per_pixel or self.path is not Path.GENERAL:
+            return {}
+        out = {}
+        for name, stepper in self._steppers.items():
+            y = frame[name]
+            out[name] = (stepper.trust.detach() if stepper.trust is not None else
+                         torch.ones(y.shape[-2:] if y.dim() >= 3 else (1, 1), dtype=y.dtype, device=y.device))
+        return out
+
+    def _dense_step(self, frame, distance, index: int) -> dict[str, torch.Tensor]:
+        # Not Markovian: E[z_i | y_1..i] needs all past codes (O(i) memory, O(i³) time), as dense.
+        out = {}
+        for k, name in enumerate(self.levels):
+            self._history[name].append(frame[name])
+            y = torch.stack(self._history[name])
+            d = torch.as_tensor(distance[: index + 1, : index + 1], dtype=y.dtype)
+            post = fuse_dense(y, d, self.priors[name], noise=self.config.noise, head=self.heads.get(name))
+            out[name] = post.mean[-1]
+            if k == 0:
+                self.variance, self.noise_var = float(post.variance[-1]), float(post.noise_var[-1])
+        return out

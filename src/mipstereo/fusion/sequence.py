@@ -27,10 +27,9 @@ from tqdm.auto import tqdm
 
 from mipstereo import gp
 from mipstereo.data.sequence import Sequence
-from mipstereo.fusion.causal import CausalFusion
 from mipstereo.fusion.compensation import LevelWarps, level_depth, level_motion_warps, level_warps
 from mipstereo.fusion.config import Compensation, FusionConfig, Mode, Noise, WarmStart
-from mipstereo.fusion.engine import LevelPosterior, fuse_dense, fuse_offline
+from mipstereo.fusion.engine import CausalFusion, LevelPosterior, fuse_dense, fuse_offline
 from mipstereo.fusion.parameters import FusionParameters
 from mipstereo.fusion.priors import PriorKind, frame_rotations, get_prior
 from mipstereo.fusion.results import FusionResult, StreamedFrame
@@ -118,8 +117,8 @@ class SequenceEstimator:
             raise ValueError(f"prior {self.kind.name!r} is not Markovian (dense only): it takes compensate 'none' "
                              "and noise 'fixed' or 'learned'")
         if not self.config.noise.dense and mode is Mode.DENSE:
-            raise ValueError("mode 'dense' has no per-pixel trust (noise 'pixel'); use mode smoother, fixed-lag "
-                             "or filter")
+            raise ValueError(f"mode 'dense' has no per-pixel trust (noise {self.config.noise.value!r}); use mode "
+                             "smoother, fixed-lag or filter")
         self.model = model
         self.prior, self.mode, self.lag = self.kind.name, mode, (None if lag is None else int(lag))
         self.available_levels = network_levels(model)
@@ -158,12 +157,14 @@ class SequenceEstimator:
         else:
             as_dict = gp_prior.to_dict() if isinstance(gp_prior, gp.GPPrior) else gp_prior
             params = FusionParameters.from_dict(as_dict, self.levels)
-        if self.config.noise.needs_heads:
-            missing = [name for name in self.levels if name not in params.heads]
+        noise = self.config.noise
+        if noise.needs_heads:
+            missing = [name for name in self.levels if getattr(params.heads[name] if name in params.heads else None,
+                                                               "noise", None) is not noise]
             if missing:
-                raise ValueError(f"noise 'learned' needs trained noise heads, and this model has none for "
-                                 f"level(s) {', '.join(missing)} (train with noise = 'learned', or use noise "
-                                 "'fixed' or 'robust')")
+                raise ValueError(f"noise {noise.value!r} needs trained noise heads of its kind, and this model has "
+                                 f"none for level(s) {', '.join(missing)} (train with noise = {noise.value!r}, or use "
+                                 "noise 'fixed' or 'robust')")
         return params.to(self.device)
 
     @property
@@ -234,6 +235,12 @@ class SequenceEstimator:
         return not self.kind.fuses or self.mode.causal
 
     @property
+    def gives_trust(self) -> bool:
+        """The results carry per-pixel trust maps (``FusionResult.level_trust``, ``StreamedFrame.trust``):
+        a fused prior under a per-pixel noise model (:attr:`Noise.per_pixel`)."""
+        return self.kind.fuses and self.config.noise.per_pixel
+
+    @property
     def streams(self) -> bool:
         """True when :meth:`iter_frames` can run: the causal modes (``motion`` compensation too: each
         batch's depth comes from decoding its codes without fusion first)."""
@@ -292,6 +299,7 @@ class SequenceEstimator:
                 latent, skips, pad = job.result()
                 fused_latent, fused_skips = latent, (dict(skips) if len(self.levels) > 1 else skips)
                 variance, noise_var = [0.0] * (stop - start), [0.0] * (stop - start)
+                trust: list[dict[str, torch.Tensor]] = [{} for _ in range(stop - start)]
                 if fuse is not None:
                     with clock.stage("fusion"), workers.threads():
                         depths = None if moving is None else moving.depths(latent, skips, pad)
@@ -308,11 +316,12 @@ class SequenceEstimator:
                             for k, name in enumerate(self.levels):
                                 (fused_latent if k == 0 else fused_skips[name])[j] = out[name]
                             variance[j], noise_var[j] = fuse.variance, fuse.noise_var
+                            trust[j] = fuse.trust(frame)
                 decode = ((self.decode_codes, fused_latent, fused_skips, pad) if warm is None else
                           (warm.decode, self, fused_latent, fused_skips, pad,
                            [motion(i) if i > 0 else None for i in range(start, stop)], last_decode))
                 last_decode = workers.submit(self._timed, clock, "decoder", *decode)
-                decoding.append(_Decoding(start, latent, fused_latent, variance, noise_var, last_decode))
+                decoding.append(_Decoding(start, latent, fused_latent, variance, noise_var, trust, last_decode))
                 if len(decoding) >= workers.workers:  # the oldest batch's frames, before more work is queued
                     yield from self._streamed(decoding.popleft())
                 encode_next()
@@ -331,7 +340,8 @@ class SequenceEstimator:
             yield StreamedFrame(batch.start + j, disparity[j], batch.variance[j],
                                 batch.latent[j].reshape(-1).cpu().numpy() if keep else None,
                                 batch.fused_latent[j].reshape(-1).cpu().numpy() if keep else None,
-                                batch.noise_var[j])
+                                batch.noise_var[j],
+                                {name: t.cpu().numpy().astype(self._numpy_dtype) for name, t in batch.trust[j].items()})
 
     def _encode_frames(self, seq: Sequence, start: int, stop: int):
         """Frames start..stop-1 of ``seq``, read and encoded (:meth:`_encode`)."""
@@ -343,15 +353,17 @@ class SequenceEstimator:
         disparity = np.empty((n, *seq.size), dtype=self._numpy_dtype)
         variance = np.zeros(n, dtype=self._numpy_dtype)
         noise_var = np.zeros(n, dtype=self._numpy_dtype)
-        raw, fused = [], []
+        raw, fused, trust = [], [], []
         for frame in tqdm(self.iter_frames(seq, clock), total=n, desc=f"{self.prior}/{self.mode}", unit="frame",
                           disable=not progress, leave=False):
             disparity[frame.index], variance[frame.index] = frame.disparity, frame.variance
             noise_var[frame.index] = frame.noise_var
             raw.append(frame.latent)
             fused.append(frame.fused_latent)
+            trust.append(frame.trust)
         keep = self.keep_latents
         return FusionResult(disparity, variance, clock.seconds, self.prior, self.mode, noise_var, self.config,
+                            level_trust={name: np.stack([t[name] for t in trust]) for name in trust[0]},
                             latents=np.stack(raw) if keep else None,
                             fused_latents=np.stack(fused) if keep else None)
 
@@ -502,6 +514,7 @@ class _Decoding(NamedTuple):
     fused_latent: torch.Tensor  # what the decoder reads [B, ...]
     variance: list[float]  # per frame, the latent level's posterior variance
     noise_var: list[float]  # per frame, its noise variance
+    trust: list[dict[str, torch.Tensor]]  # per frame, level -> its trust map [h, w] (per-pixel noise; else {})
     disparity: Future  # of [B, H, W] px
 
 

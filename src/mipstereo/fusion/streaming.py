@@ -8,8 +8,8 @@ import numpy as np
 import torch
 
 from mipstereo import gp
-from mipstereo.fusion.causal import CausalFusion
 from mipstereo.fusion.config import Compensation, Mode, Noise, WarmStart
+from mipstereo.fusion.engine import CausalFusion
 from mipstereo.fusion.ordered import OrderedDelivery, Ticket
 from mipstereo.fusion.priors import PRIORS, GyroBuffer, get_prior
 from mipstereo.fusion.results import StreamedFrame
@@ -29,7 +29,7 @@ class StreamingEstimator:
     ``time``, ``gyro``, ``time*gyro``); any levels, compensation and noise model.
 
     ``push`` waits for the frame's disparity. ``push_async`` returns at once with a future of the
-    frame's :class:`StreamedFrame` (disparity, posterior and noise variance): with ``workers`` = 2 on a
+    frame's :class:`StreamedFrame` (disparity, posterior and noise variance, trust maps): with ``workers`` = 2 on a
     multi-core CPU, frame t + 1 is encoded while frame t is decoded, so the estimator takes more
     frames per second, each a little later (``benchmarks/network_workers.py`` measures the trade);
     the same outputs to float32 rounding.
@@ -84,10 +84,23 @@ class StreamingEstimator:
         """The latent level's noise variance used for the last frame fused (inflated on a distrusted frame)."""
         return 0.0 if self._fusion is None else self._fusion.noise_var
 
+    @property
+    def trust(self) -> dict[str, np.ndarray]:
+        """Per fused level, the trust map [h, w] in (0, 1] of the last frame fused, for a per-pixel noise
+        model ({} otherwise); :func:`mipstereo.fusion.trust.image_trust` with :attr:`level_strides` turns it
+        into one map at the image's size."""
+        return self._trust
+
+    @property
+    def level_strides(self) -> dict[str, int | None]:
+        """The network's levels -> stride in input px (None: not spatial)."""
+        return dict(self._estimator.available_levels)
+
     def reset(self) -> None:
         """Forget all frames pushed so far (e.g. after a cut in the video); waits for frames in flight."""
         self.wait()
         self._fusion = CausalFusion(self._estimator, self._K) if self.kind.fuses else None
+        self._trust: dict[str, np.ndarray] = {}
         self._frames = 0  # pushed since the last reset
         # warm start (mipstereo.fusion.warm_start): the previous result moved by the gyro's rotation (given K and
         # gyro samples; else in place)
@@ -179,7 +192,7 @@ class StreamingEstimator:
         t = float(timestamp)
         if self._t_prev is not None and t < self._t_prev:
             raise ValueError(f"timestamp {t} s is before the previous frame's {self._t_prev} s")
-        uses_gyro = "gyro" in self.kind.needs or est.config.compensate is Compensation.ROTATION
+        uses_gyro = self.kind.needs_gyro or est.config.compensate is Compensation.ROTATION
         warm_turns = self._warm is not None and self._K is not None  # a warm start moved by the gyro, if given
         if (uses_gyro or warm_turns) and gyro_since_last is not None:
             self._gyro.add(*gyro_since_last)
@@ -203,6 +216,7 @@ class StreamingEstimator:
         est = self._estimator
         frame = {name: (latent if k == 0 else skips[name])[0] for k, name in enumerate(est.levels)}
         out = self._fusion.update(frame, x, -1, rotation)
+        self._trust = {name: t.cpu().numpy() for name, t in self._fusion.trust(frame).items()}
         if len(est.levels) > 1:
             skips = {**skips, **{name: out[name][None] for name in est.levels[1:]}}
         return out[est.levels[0]][None], skips
@@ -225,6 +239,7 @@ class StreamingEstimator:
             latent, skips = self._fuse(latent, skips, x, rotation)
             fusion = self._fusion
             variance, noise_var = (0.0, 0.0) if fusion is None else (fusion.variance, fusion.noise_var)
+            trust = self._trust
             decoded = self._workers.submit(self._decode, latent, skips, pad, rotation, self._last_decode)
             self._last_decode = decoded
         except BaseException as error:  # delivered to the frame's future
@@ -237,7 +252,7 @@ class StreamingEstimator:
             elif done.exception() is not None:
                 self._delivery.put(delivery, error=done.exception())
             else:
-                frame = StreamedFrame(index, done.result()[0], variance, None, None, noise_var)
+                frame = StreamedFrame(index, done.result()[0], variance, None, None, noise_var, trust)
                 self._delivery.put(delivery, value=frame)
 
         decoded.add_done_callback(deliver)

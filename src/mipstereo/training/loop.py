@@ -17,6 +17,7 @@ of an ablation uses the very network the priors use, trained as long.
 
 ``stage2.train_network = false`` freezes the network in stage 2 (no gradient, eval mode): only the
 priors and the noise heads learn, so stage 2 cannot cost the per-frame accuracy stage 1 reached.
+``stage2.train_priors = false`` freezes the GP hyperparameters as well: only the noise heads learn.
 
 Besides RUNDIR/model.pt (the model after the last step), RUNDIR/best.pt holds the model at the
 validation with the lowest D1-all (prior none, all validation sequences), with ``best_step`` and
@@ -124,7 +125,7 @@ def _initial_priors(config: TrainConfig, network: nn.Module, trained: dict[str, 
                     ) -> dict[str, FusionParameters]:
     """The fusion parameters of every stage-2 kind: ``trained[kind]`` (from model.init) where given, else
     the published values, for every trained level (a level without its own prior starts as the
-    latent's); new noise heads when ``stage2.noise = "learned"``."""
+    latent's); new noise heads of its kind when ``stage2.noise`` is "learned" or "learned-pixel"."""
     from mipstereo.fusion import default_prior
 
     kinds = fusing(config.stage2.priors) if config.stage2.steps > 0 else []
@@ -133,8 +134,17 @@ def _initial_priors(config: TrainConfig, network: nn.Module, trained: dict[str, 
     levels = fusion.level_names(list(network_levels(network)))
     channels = _level_channels(network, config, levels) if fusion.noise.needs_heads else None
     return {kind: FusionParameters.from_dict(trained[kind] if kind in trained else default_prior(kind).to_dict(),
-                                             levels, channels, with_heads=fusion.noise.needs_heads)
+                                             levels, channels, with_heads=fusion.noise.needs_heads,
+                                             head_kind=fusion.noise)
             for kind in kinds}
+
+
+def _freeze_priors(module: TrainingModule, config: TrainConfig) -> None:
+    """With ``stage2.train_priors = false`` the GP hyperparameters get no gradient: only the noise heads
+    learn (Adam skips parameters without one)."""
+    if not config.stage2.train_priors:
+        for params in module.priors.values():
+            params.priors.requires_grad_(False)
 
 
 @torch.no_grad()
@@ -336,6 +346,7 @@ def _train(config: TrainConfig, resume: bool, command: str | None, layout: Dist)
     loss_kind = config.stage1.loss if config.stage1.loss != "auto" else models.model_entry(config.model.name).loss
     module = TrainingModule(network, _initial_priors(config, network, trained_priors), loss_kind,
                             config.stage2.fusion()).to(layout.device)
+    _freeze_priors(module, config)
     optimizer = torch.optim.Adam([{"params": list(module.network.parameters())},
                                   {"params": list(module.priors.parameters())}], lr=config.stage1.lr)
     run = _resume(config, out, module, optimizer, layout) if resume else _RunState()
