@@ -32,6 +32,7 @@ import torch
 from mipstereo import models
 from mipstereo.data import folder, synthetic
 from mipstereo.fusion import DEFAULT_FUSION, SequenceEstimator
+from mipstereo.models.protocol import warm_start_stride_of
 from mipstereo.sources import parse_size
 
 
@@ -74,6 +75,24 @@ def throughputs(model, seq, batch_size: int, device: str, repeats: int) -> list[
     return best
 
 
+def warm_start_rates(model, seq, iters: list[int], batch_size: int, device: str, repeats: int) -> list[str]:
+    """Table rows: the default filter at each iteration count, cold and warm-started (``state``), best fps."""
+    rows = []
+    for n in iters:
+        estimators = {warm: SequenceEstimator(model, prior="gyro", mode="filter", batch_size=batch_size, device=device,
+                                              iters=n, warm_start=warm) for warm in ("off", "state")}
+        for est in estimators.values():
+            est.run(seq[:batch_size])
+        best = dict.fromkeys(estimators, 0.0)
+        for _ in range(repeats):
+            for warm, est in estimators.items():
+                start = time.perf_counter()
+                est.run(seq)
+                best[warm] = max(best[warm], len(seq) / (time.perf_counter() - start))
+        rows.append(f"{n} | {best['off']:.2f} | {best['state']:.2f}")
+    return rows
+
+
 def peak_rss_mb(args: argparse.Namespace, seq_dir: str, width: float) -> float:
     """Peak resident memory of a fresh process streaming filter mode over a lazily loaded folder."""
     code = (
@@ -105,6 +124,8 @@ def main() -> None:
     parser.add_argument("--build", default="", help="architectures to add with random weights (speed only), "
                         "comma-separated, e.g. raft-stereo")
     parser.add_argument("--build-frames", type=int, default=12, help="frames of their sequence")
+    parser.add_argument("--warm-iters", default="", help="iteration counts at which networks with an iterative "
+                        "decoder also run the default filter cold and warm-started (--warm-start state), e.g. 8,32")
     parser.add_argument("--no-psmnet", action="store_true")
     parser.add_argument("--psmnet-width", type=float, default=0.25, help="PSMNet width (1.0 = official)")
     parser.add_argument("--psmnet-maxdisp", type=int, default=64, help="PSMNet disparity levels (192 = official)")
@@ -120,6 +141,7 @@ def main() -> None:
     ratios = " | ".join(f"{k} ×" for k in labels[1:])
     print(f"| network | size | frames | none fps | {ratios} | default filter fps |")
     print("|---|---|---|---|" + "---|" * len(labels))
+    warm_rows: list[str] = []
     for size in sizes:
         seq = synthetic.render("handheld", args.frames, size=size, seed=0)
         nets = [(f"dispnetc w={w}", models.build("dispnetc", width=w), seq) for w in widths]
@@ -138,6 +160,14 @@ def main() -> None:
             cells = " | ".join(f"{fps / none:.3f}" for fps, _ in rates[1:])
             default_fps = rates[[label for label, *_ in CONFIGS].index("default filter")][0]
             print(f"| {name} | {size[0]}x{size[1]} | {len(s)} | {none:.2f} | {cells} | {default_fps:.2f} |", flush=True)
+            if args.warm_iters and warm_start_stride_of(model) is not None:
+                iters = [int(n) for n in args.warm_iters.split(",")]
+                rows = warm_start_rates(model, s, iters, args.batch_size, args.device, args.repeats)
+                warm_rows.extend(f"| {name} | {size[0]}x{size[1]} | {row} |" for row in rows)
+    if warm_rows:
+        print("\n| network | size | iters | default filter, cold fps | warm-started (state) fps |")
+        print("|---|---|---|---|---|")
+        print("\n".join(warm_rows), flush=True)
     lengths = [int(n) for n in args.memory_frames.split(",") if n]
     if not lengths or not widths:
         return

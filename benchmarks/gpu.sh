@@ -8,8 +8,8 @@ cd "$(dirname "$0")/.."
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python benchmarks/fusion_overhead.py --device cuda --sizes 384x1280 --widths 1.0 --frames 60 --batch-size 8 \
     --psmnet-width 1.0 --psmnet-maxdisp 192 --psmnet-frames 12 --repeats 3 --memory-frames 20,200
-# the standard RAFT-Stereo (random weights: speed only) at 32 iterations, plain and fused; the warm start
-# from the prior's prediction is not built yet
+# the standard RAFT-Stereo (random weights: speed only) at 32 iterations, plain and fused; then the default
+# filter at 8 and 32 iterations, cold and warm-started from the previous frame's result (--warm-start state)
 python benchmarks/fusion_overhead.py --device cuda --sizes 384x1280 --widths "" --no-psmnet --build raft-stereo \
-    --build-frames 24 --batch-size 4 --repeats 2 --memory-frames ""
+    --build-frames 24 --batch-size 4 --repeats 2 --memory-frames "" --warm-iters 8,32
 python -m pytest -q tests/fusion tests/models -k cuda
