@@ -448,6 +448,18 @@ def test_all_levels_fuse_every_declared_skip():
     assert np.abs(every.disparity - latent_only.disparity).max() > 1e-6
 
 
+def test_a_level_set_without_the_latent_is_refused_and_the_latent_is_read_first():
+    net = tiny_dispnetc()
+    skip = next(name for name in net.fusion_levels if name != "conv6b")
+    with pytest.raises(ValueError, match=f"leave out the latent 'conv6b'.*conv6b, {skip}"):
+        SequenceEstimator(net, "time", levels=(skip,))
+    seq = make_sequence(n=4, size=(64, 128))
+    listed_first = SequenceEstimator(net, "time", "smoother", levels=(skip, "conv6b")).run(seq)
+    latent_first = SequenceEstimator(net, "time", "smoother", levels=("conv6b", skip)).run(seq)
+    assert list(listed_first.level_variance) == ["conv6b", skip]
+    np.testing.assert_array_equal(listed_first.disparity, latent_first.disparity)
+
+
 def test_estimator_restores_the_callers_training_mode():
     net = tiny_dispnetc().train()
     SequenceEstimator(net, "time", "smoother", levels="all").run(make_sequence(n=4, size=(64, 128)))

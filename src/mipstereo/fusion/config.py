@@ -150,7 +150,10 @@ class FusionConfig:
         if unknown:
             raise ValueError(f"unknown level(s) {', '.join(unknown)}; this network declares "
                              f"{', '.join(available)} (or use 'latent' / 'all')")
-        return tuple(dict.fromkeys(chosen))
+        if available[0] not in chosen:  # the estimators read the latent's posterior first
+            raise ValueError(f"levels {', '.join(chosen)} leave out the latent {available[0]!r}: a fused level set "
+                             f"must include it (e.g. {', '.join((available[0], *chosen))})")
+        return tuple(dict.fromkeys((available[0], *chosen)))
 
     @property
     def adaptive_noise(self) -> bool:
