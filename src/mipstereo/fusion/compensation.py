@@ -16,6 +16,7 @@ them is written down in docs/fusion.md.
 
 from __future__ import annotations
 
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,8 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["LevelWarps", "level_intrinsics", "level_warps", "rotation_grid", "motion_grid", "level_motion_warps",
-           "level_depth", "warp", "OCCLUSION_TOLERANCE"]
+__all__ = ["LevelWarps", "FrameMotion", "level_intrinsics", "level_warps", "rotation_grid", "motion_grid",
+           "level_motion_warps", "level_depth", "relative_motion", "warp", "OCCLUSION_TOLERANCE"]
 
 # compensate "motion": a target pixel whose point lies this much (relative) behind the surface the source
 # frame saw at its projection was hidden there (a disocclusion) and restarts from the prior.
@@ -173,6 +174,15 @@ def level_depth(disparity_px: np.ndarray, fx_baseline: float, stride: int, heigh
         return np.where(mean > 0, fx_baseline / np.where(mean > 0, mean, 1.0), 0.0)
 
 
+def relative_motion(R_src: np.ndarray, p_src: np.ndarray, R_tgt: np.ndarray, p_tgt: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(R [3, 3], t [3] m) with X_src = R X_tgt + t, from two camera-to-world poses (rotation [3, 3],
+    position [3] m): R = R_srcᵀ R_tgt, t = R_srcᵀ (p_tgt − p_src)."""
+    R_src = np.asarray(R_src, dtype=np.float64)
+    return R_src.T @ np.asarray(R_tgt, dtype=np.float64), R_src.T @ (np.asarray(p_tgt, dtype=np.float64)
+                                                                    - np.asarray(p_src, dtype=np.float64))
+
+
 def level_motion_warps(depths: np.ndarray, R_world: np.ndarray, p_world: np.ndarray, K: np.ndarray, stride: int,
                        device: torch.device, dtype: torch.dtype, disparity_axis: bool = False) -> LevelWarps:
     """The warps of a level over a sequence whose frame t has depth ``depths[t]`` [h, w] m (at the level's
@@ -185,8 +195,9 @@ def level_motion_warps(depths: np.ndarray, R_world: np.ndarray, p_world: np.ndar
     K_s = level_intrinsics(K, stride)
 
     def grid(tgt: int, src: int) -> tuple[Tensor, Tensor] | None:
-        R = R_world[src].T @ R_world[tgt]
-        t = R_world[src].T @ (p_world[tgt] - p_world[src])
+        if np.array_equal(R_world[src], R_world[tgt]) and np.array_equal(p_world[src], p_world[tgt]):
+            return None  # the same pose (R_srcᵀ R_tgt need not round to the identity exactly)
+        R, t = relative_motion(R_world[src], p_world[src], R_world[tgt], p_world[tgt])
         if np.array_equal(R, np.eye(3)) and not np.any(t):
             return None
         grid, inside, scale = motion_grid(depths[tgt], depths[src], R, t, K_s, device, dtype)
@@ -194,3 +205,44 @@ def level_motion_warps(depths: np.ndarray, R_world: np.ndarray, p_world: np.ndar
 
     n = len(depths)
     return LevelWarps([None, *(grid(i, i - 1) for i in range(1, n))], [*(grid(i, i + 1) for i in range(n - 1)), None])
+
+
+class FrameMotion:
+    """compensate "motion" one frame at a time (``SequenceEstimator.iter_frames``, ``StreamingEstimator``): each
+    level's depth from the frame's own disparity (:func:`level_depth`) and its warp from the previous frame
+    (:func:`level_motion_warps`), the previous frame's depths and pose remembered.
+
+    strides: level name -> stride px; disparity_levels: the levels whose channels are a disparity axis;
+    K: the image's intrinsics [3, 3]; fx_baseline: f b (px m) of the rectified pair.
+    """
+
+    def __init__(self, strides: Mapping[str, int], disparity_levels: Collection[str], K: np.ndarray,
+                 fx_baseline: float):
+        self.strides, self.disparity_levels = dict(strides), tuple(disparity_levels)
+        self.K, self.fx_baseline = np.asarray(K, dtype=np.float64), float(fx_baseline)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the previous frame: the next one has no warp."""
+        self.previous: dict[str, np.ndarray] = {}  # level name -> depth [h, w] m
+        self.pose: tuple[np.ndarray, np.ndarray] | None = None  # (R [3, 3], p [3] m), camera to world
+
+    def warps(self, disparity: np.ndarray, frame: Mapping[str, Tensor], R: np.ndarray, p: np.ndarray
+              ) -> dict[str, tuple]:
+        """The frame's warp from the previous frame per level (none for the first frame, nor where the camera
+        did not move). ``disparity``: the frame's own (unfused) disparity [H, W] px; ``frame``: level name ->
+        its observation [C, h, w]; R [3, 3], p [3] m: its camera-to-world pose."""
+        pose = (np.asarray(R, dtype=np.float64), np.asarray(p, dtype=np.float64))
+        out = {}
+        for name, y in frame.items():
+            stride, (h, w) = self.strides[name], y.shape[-2:]
+            depth = level_depth(disparity, self.fx_baseline, stride, h, w)
+            if self.pose is not None and name in self.previous:
+                grid = level_motion_warps(np.stack([self.previous[name], depth]), np.stack([self.pose[0], pose[0]]),
+                                          np.stack([self.pose[1], pose[1]]), self.K, stride, y.device, y.dtype,
+                                          disparity_axis=name in self.disparity_levels).forward[1]
+                if grid is not None:
+                    out[name] = grid
+            self.previous[name] = depth
+        self.pose = pose
+        return out

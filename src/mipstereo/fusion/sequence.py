@@ -27,7 +27,7 @@ from tqdm.auto import tqdm
 
 from mipstereo import gp
 from mipstereo.data.sequence import Sequence
-from mipstereo.fusion.compensation import LevelWarps, level_depth, level_motion_warps, level_warps
+from mipstereo.fusion.compensation import FrameMotion, LevelWarps, level_depth, level_motion_warps, level_warps
 from mipstereo.fusion.config import Compensation, FusionConfig, Mode, Noise, WarmStart
 from mipstereo.fusion.engine import CausalFusion, LevelPosterior, fuse_dense, fuse_offline
 from mipstereo.fusion.parameters import FusionParameters
@@ -276,7 +276,8 @@ class SequenceEstimator:
             inputs = self.kind.inputs(seq)
             rotations = frame_rotations(seq) if self.config.compensate is Compensation.ROTATION else None
             fuse = CausalFusion(self, seq.calib.K)
-            moving = _FrameMotion(self, seq) if self.config.compensate.needs_depth else None
+            moving = (FrameMotion(self.available_levels, disparity_levels_of(self.model), seq.calib.K,
+                                  seq.calib.fx * seq.calib.baseline_m) if self.config.compensate.needs_depth else None)
         warm = (WarmStarter(self.model, self.warm_start, seq.calib.K, seq.calib.fx * seq.calib.baseline_m)
                 if self.warm_start is not WarmStart.OFF else None)
         motion = sequence_motion(seq, self.config.compensate.needs_depth) if warm is not None else None
@@ -302,7 +303,8 @@ class SequenceEstimator:
                 trust: list[dict[str, torch.Tensor]] = [{} for _ in range(stop - start)]
                 if fuse is not None:
                     with clock.stage("fusion"), workers.threads():
-                        depths = None if moving is None else moving.depths(latent, skips, pad)
+                        # compensate "motion": the batch's own disparity (its codes decoded without fusion)
+                        depths = None if moving is None else self.decode_codes(latent, skips, pad)
                         fused_latent = torch.empty_like(latent)
                         for name in self.levels[1:]:
                             fused_skips[name] = torch.empty_like(skips[name])
@@ -311,8 +313,8 @@ class SequenceEstimator:
                             frame = {name: (latent if k == 0 else skips[name])[j]
                                      for k, name in enumerate(self.levels)}
                             rotation = rotations[i - 1] if rotations is not None and i > 0 else None
-                            out = fuse.update(frame, inputs, i, rotation,
-                                              None if moving is None else moving.warps(i, depths[j], frame))
+                            out = fuse.update(frame, inputs, i, rotation, None if moving is None else
+                                              moving.warps(depths[j], frame, seq.poses.R[i], seq.poses.p[i]))
                             for k, name in enumerate(self.levels):
                                 (fused_latent if k == 0 else fused_skips[name])[j] = out[name]
                             variance[j], noise_var[j] = fuse.variance, fuse.noise_var
@@ -516,34 +518,3 @@ class _Decoding(NamedTuple):
     noise_var: list[float]  # per frame, its noise variance
     trust: list[dict[str, torch.Tensor]]  # per frame, level -> its trust map [h, w] (per-pixel noise; else {})
     disparity: Future  # of [B, H, W] px
-
-
-class _FrameMotion:
-    """compensate "motion" frame by frame (:meth:`SequenceEstimator.iter_frames`): each frame's depth per
-    level from the network's own disparity, and the warp of each level from the previous frame."""
-
-    def __init__(self, estimator: SequenceEstimator, seq: Sequence):
-        self.estimator, self.seq = estimator, seq
-        self.fx_baseline = seq.calib.fx * seq.calib.baseline_m
-        self.disparity_levels = disparity_levels_of(estimator.model)
-        self.previous: dict[str, np.ndarray] = {}
-
-    def depths(self, latent: torch.Tensor, skips, pad) -> np.ndarray:
-        """A batch's own disparity [B, H, W] px (its codes decoded without fusion)."""
-        return self.estimator.decode_codes(latent, skips, pad)
-
-    def warps(self, index: int, disparity: np.ndarray, frame: Mapping[str, torch.Tensor]) -> dict[str, tuple]:
-        """Frame ``index``'s warp from frame ``index - 1`` per level (none for the first frame)."""
-        R, p = self.seq.poses.R, self.seq.poses.p
-        out = {}
-        for name, y in frame.items():
-            stride, (h, w) = self.estimator.available_levels[name], y.shape[-2:]
-            depth = level_depth(disparity, self.fx_baseline, stride, h, w)
-            if index > 0 and name in self.previous:
-                grid = level_motion_warps(np.stack([self.previous[name], depth]), R[index - 1:index + 1],
-                                          p[index - 1:index + 1], self.seq.calib.K, stride, y.device, y.dtype,
-                                          disparity_axis=name in self.disparity_levels).forward[1]
-                if grid is not None:
-                    out[name] = grid
-            self.previous[name] = depth
-        return out

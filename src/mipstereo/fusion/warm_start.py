@@ -43,7 +43,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from mipstereo.fusion.compensation import level_intrinsics, motion_grid, rotation_grid, warp
+from mipstereo.fusion.compensation import level_intrinsics, motion_grid, relative_motion, rotation_grid, warp
 from mipstereo.fusion.config import WarmStart
 from mipstereo.models.protocol import crop_padding, warm_start_stride_of
 
@@ -137,7 +137,7 @@ def sequence_motion(seq: Sequence, full_motion: bool) -> Callable[[int], Motion]
         R_world, p_world = seq.poses.R, seq.poses.p
 
         def pose_step(i: int) -> Motion:
-            return R_world[i - 1].T @ R_world[i], R_world[i - 1].T @ (p_world[i] - p_world[i - 1])
+            return relative_motion(R_world[i - 1], p_world[i - 1], R_world[i], p_world[i])
 
         return pose_step
     rotations = frame_rotations(seq)
