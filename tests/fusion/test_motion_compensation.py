@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from test_estimators import make_sequence, tiny_dispnetc
+from test_estimators import gyro_since_last, make_sequence, tiny_dispnetc
 
 from mipstereo import gp
 from mipstereo.data.sequence import Sequence
@@ -138,8 +138,6 @@ def test_the_estimator_fuses_with_motion_causally_and_names_what_is_missing():
     no_poses = Sequence(seq.left, seq.right, seq.times, seq.calib, gyro=seq.gyro, name=seq.name)
     with pytest.raises(ValueError, match="compensate 'motion' needs camera poses"):
         est.run(no_poses)
-    with pytest.raises(ValueError, match="not available while streaming"):
-        StreamingEstimator(net, "time", compensate="motion", K=seq.calib.K)
 
 
 def test_a_cost_volume_moved_towards_the_camera_shifts_its_disparity_axis():
@@ -189,3 +187,89 @@ def test_motion_compensation_frame_by_frame_equals_the_offline_filter():
     np.testing.assert_allclose(frames, offline, atol=1e-9, rtol=0)
     none = SequenceEstimator(net, "time", "filter", compensate="none", noise="pixel", batch_size=2).run(seq)
     assert not np.allclose(frames[1:], none.disparity[1:])
+
+
+def pose_matrix(seq: Sequence, i: int) -> np.ndarray:
+    """Frame i's camera-to-world pose as a 4 x 4 matrix [[R, p], [0, 0, 0, 1]]."""
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = seq.poses.R[i], seq.poses.p[i]
+    return T
+
+
+STREAM_CONFIGS = [dict(prior="time", levels="all", noise="fixed", workers=1),
+                  dict(prior="gyro", levels="all", noise="pixel", workers=2),
+                  dict(prior="time", levels="latent", noise="robust", workers=2)]
+
+
+@pytest.mark.parametrize("config", STREAM_CONFIGS, ids=lambda c: "-".join(str(v) for v in c.values()))
+def test_streaming_with_poses_equals_iter_frames_and_the_offline_filter(config):
+    """push (4 x 4 poses) and push_async ((R, p) poses) make the warps of iter_frames and of the offline filter
+    (every frame's warps from the whole sequence, level_motion_warps) from the same depths."""
+    config = dict(config)
+    prior, workers = config.pop("prior"), config.pop("workers")
+    net = tiny_dispnetc()
+    seq = make_sequence(n=5, size=(64, 128), seed=3)
+    est = SequenceEstimator(net, prior, "filter", compensate="motion", batch_size=2, workers=workers, **config)
+    frames = np.stack([f.disparity for f in est.iter_frames(seq)])
+    encoded = est.encode(seq)
+    offline = est.decode_encoded(seq, encoded).disparity
+    encoded.close()
+    with StreamingEstimator(net, prior, compensate="motion", K=seq.calib.K, baseline_m=seq.calib.baseline_m,
+                            workers=workers, **config) as stream:
+        gyro = gyro_since_last(seq)
+        if workers == 1:
+            pushed = [stream.push(seq.left[i], seq.right[i], seq.times[i], gyro[i], pose=pose_matrix(seq, i))
+                      for i in range(len(seq))]
+        else:
+            pushed = [stream.push_async(seq.left[i], seq.right[i], seq.times[i], gyro[i],
+                                        pose=(seq.poses.R[i], seq.poses.p[i])) for i in range(len(seq))]
+            pushed = [p.result().disparity for p in pushed]
+        stream.reset()  # after a reset the first frame has no warp again
+        again = stream.push(seq.left[0], seq.right[0], seq.times[0], gyro[0], pose=pose_matrix(seq, 0))
+    np.testing.assert_allclose(np.stack(pushed), frames, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(np.stack(pushed), offline, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(again, frames[0], atol=1e-5, rtol=0)
+    with StreamingEstimator(net, prior, compensate="none", **config) as plain:
+        none = [plain.push(seq.left[i], seq.right[i], seq.times[i], gyro[i]) for i in range(len(seq))]
+    assert not np.allclose(np.stack(pushed)[1:], np.stack(none)[1:], atol=1e-4)  # the camera moved
+
+
+@pytest.mark.parametrize("noise", ["robust", "pixel"])
+def test_streaming_motion_with_a_still_camera_is_no_compensation_exactly(noise):
+    net = tiny_dispnetc()
+    seq = make_sequence(n=4, size=(64, 128), seed=5)
+    still = pose_matrix(seq, 2)
+    with StreamingEstimator(net, "time", compensate="motion", K=seq.calib.K, baseline_m=0.1, levels="all",
+                            noise=noise) as moving, \
+            StreamingEstimator(net, "time", compensate="none", levels="all", noise=noise) as plain:
+        for i in range(len(seq)):
+            np.testing.assert_array_equal(moving.push(seq.left[i], seq.right[i], seq.times[i], pose=still),
+                                          plain.push(seq.left[i], seq.right[i], seq.times[i]))
+
+
+def test_streaming_motion_names_what_is_missing():
+    net = tiny_dispnetc()
+    seq = make_sequence(n=4, size=(64, 128), seed=6)
+    with pytest.raises(ValueError, match=r"needs the camera intrinsics K"):
+        StreamingEstimator(net, "time", compensate="motion", baseline_m=0.1)
+    for baseline in (None, 0.0, float("nan")):
+        with pytest.raises(ValueError, match=r"needs the stereo baseline in metres.*baseline_m=") as error:
+            StreamingEstimator(net, "time", compensate="motion", K=seq.calib.K, baseline_m=baseline)
+        assert repr(baseline) in str(error.value)
+    with StreamingEstimator(net, "time", compensate="motion", K=seq.calib.K, baseline_m=0.1, workers=2) as stream:
+        stream.push(seq.left[0], seq.right[0], seq.times[0], pose=pose_matrix(seq, 0))
+        t = seq.times[1]
+        with pytest.raises(ValueError, match=rf"frame at timestamp {t} s \(frame 1 since the last reset\) has none"):
+            stream.push(seq.left[1], seq.right[1], t)
+        with pytest.raises(ValueError, match=r"pose of the frame at timestamp .* must be a camera-to-world 4 x 4"):
+            stream.push_async(seq.left[1], seq.right[1], t, pose=np.eye(3))
+        with pytest.raises(ValueError, match=r"last row"):
+            stream.push(seq.left[1], seq.right[1], t, pose=np.ones((4, 4)))
+        with pytest.raises(ValueError, match=r"R \[3, 3\] and p \[3\]"):
+            stream.push(seq.left[1], seq.right[1], t, pose=(np.eye(3), np.zeros(4)))
+        with pytest.raises(ValueError, match=r"needs a rotation R"):
+            stream.push(seq.left[1], seq.right[1], t, pose=(2 * np.eye(3), np.zeros(3)))
+        with pytest.raises(ValueError, match=r"not finite"):
+            stream.push(seq.left[1], seq.right[1], t, pose=(np.eye(3), np.array([0.0, np.nan, 0.0])))
+        assert stream.in_flight == 0  # nothing was queued by the refused frames
+        stream.push_async(seq.left[1], seq.right[1], t, pose=pose_matrix(seq, 1)).result()

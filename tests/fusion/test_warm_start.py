@@ -153,6 +153,25 @@ def test_warm_frames_start_from_the_previous_frame_and_streaming_agrees(sequence
     np.testing.assert_allclose(pushed, warm.disparity, atol=1e-4, rtol=0)
 
 
+@pytest.mark.parametrize("prior", ["none", "time"])
+def test_a_streaming_full_motion_warm_start_takes_the_pushed_poses_as_iter_frames_does(sequence, prior):
+    """compensate "motion": the streaming warm start moves the previous frame by the pushed poses' full motion,
+    as iter_frames does by the sequence's (sequence_motion); the rotation alone gives other frames."""
+    model = tiny_raft(seed=3)
+    motion = SequenceEstimator(model, prior, "filter", batch_size=2, iters=1, warm_start="state",
+                               compensate="motion").run(sequence).disparity
+    rotation = SequenceEstimator(model, prior, "filter", batch_size=2, iters=1, warm_start="state",
+                                 compensate="rotation").run(sequence).disparity
+    with StreamingEstimator(model, prior, K=sequence.calib.K, baseline_m=sequence.calib.baseline_m, iters=1,
+                            warm_start="state", compensate="motion", workers=2) as stream:
+        pushed = [stream.push_async(sequence.left[i], sequence.right[i], sequence.times[i], gyro,
+                                    pose=(sequence.poses.R[i], sequence.poses.p[i]))
+                  for i, gyro in enumerate(gyro_since_last(sequence))]
+        pushed = np.stack([p.result().disparity for p in pushed])
+    np.testing.assert_allclose(pushed, motion, atol=1e-4, rtol=0)
+    assert not np.allclose(motion[1:], rotation[1:], atol=1e-3)
+
+
 def test_a_warm_start_outside_the_causal_path_or_for_a_network_without_one_is_refused(sequence):
     with pytest.raises(ValueError, match="causal path"):
         SequenceEstimator(tiny_raft(), "gyro", "smoother", warm_start=True)
