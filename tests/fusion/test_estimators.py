@@ -19,7 +19,7 @@ from torch.nn import functional as F
 
 from mipstereo import gp
 from mipstereo.data import Calibration, GyroStream, Poses, Sequence
-from mipstereo.fusion import PRIORS, SequenceEstimator, StreamingEstimator, prior_inputs
+from mipstereo.fusion import PRIORS, FusionConfig, SequenceEstimator, StreamingEstimator, prior_inputs
 
 
 class ToyStereo(nn.Module):
@@ -201,6 +201,23 @@ def test_streaming_estimator_equals_filter_mode(model64, prior):
     for i, gyro in enumerate(gyro_since_last(seq)):
         out = stream.push(seq.left[i], seq.right[i], seq.times[i], gyro)
         np.testing.assert_allclose(out, batch.disparity[i], rtol=0, atol=1e-8)
+
+
+def test_both_estimators_take_one_fusion_config_and_refuse_it_beside_loose_keywords(model64):
+    seq = make_sequence()
+    config = FusionConfig(levels="latent", compensate="none", noise="pixel")
+    batch = SequenceEstimator(model64, prior="gyro", mode="filter", fusion=config).run(seq)
+    loose = SequenceEstimator(model64, prior="gyro", mode="filter", levels="latent", compensate="none",
+                              noise="pixel").run(seq)
+    np.testing.assert_array_equal(batch.disparity, loose.disparity)
+    stream = StreamingEstimator(model64, prior="gyro", fusion=config)
+    for i, gyro in enumerate(gyro_since_last(seq)):
+        out = stream.push(seq.left[i], seq.right[i], seq.times[i], gyro)
+        np.testing.assert_allclose(out, batch.disparity[i], rtol=0, atol=1e-8)
+    with pytest.raises(ValueError, match="fusion=FusionConfig.*noise=, not both"):
+        SequenceEstimator(model64, prior="gyro", fusion=config, noise="robust")
+    with pytest.raises(ValueError, match="not both"):
+        StreamingEstimator(model64, prior="gyro", fusion=config, levels="all")
 
 
 class SlowDecoder(ToyStereo):

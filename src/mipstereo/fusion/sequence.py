@@ -110,6 +110,9 @@ class SequenceEstimator:
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.workers = checked_workers(workers)
+        loose = {k: v for k, v in (("levels", levels), ("compensate", compensate), ("noise", noise)) if v is not None}
+        if fusion is not None and loose:
+            raise ValueError(f"give the fusion as fusion=FusionConfig(...) or as {', '.join(loose)}=, not both")
         self.config = fusion if fusion is not None else FusionConfig.with_defaults(
             levels, compensate, noise, markovian=self.kind.markovian)
         if self.kind.fuses and not self.kind.markovian and (self.config.compensate.warps

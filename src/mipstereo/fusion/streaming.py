@@ -10,7 +10,7 @@ import torch
 
 from mipstereo import gp
 from mipstereo.fusion.compensation import FrameMotion, relative_motion
-from mipstereo.fusion.config import Compensation, Mode, Noise, WarmStart
+from mipstereo.fusion.config import Compensation, FusionConfig, Mode, Noise, WarmStart
 from mipstereo.fusion.engine import CausalFusion
 from mipstereo.fusion.ordered import OrderedDelivery, Ticket
 from mipstereo.fusion.priors import PRIORS, GyroBuffer, get_prior
@@ -32,7 +32,9 @@ class StreamingEstimator:
 
     Causal (``filter``), so each output depends only on frames pushed so far, and memory does not grow
     with the number of frames. Priors: those whose :attr:`PriorKind.streaming` is true (``none``,
-    ``time``, ``gyro``, ``time*gyro``); any levels, compensation and noise model. ``compensate="motion"``
+    ``time``, ``gyro``, ``time*gyro``); any levels, compensation and noise model, given as
+    ``fusion=FusionConfig(...)`` or as ``levels=``, ``compensate=``, ``noise=`` (not both), as
+    :class:`SequenceEstimator` takes them. ``compensate="motion"``
     takes each frame's camera-to-world pose (``push(..., pose=)``, as :class:`~mipstereo.data.sequence.Poses`)
     and the intrinsics ``K`` and baseline ``baseline_m`` at construction; frame t's depth is the network's
     own disparity of frame t (its codes decoded once more without fusion), as in
@@ -64,6 +66,7 @@ class StreamingEstimator:
     def __init__(self, model: torch.nn.Module, prior: str = "gyro", gp_prior: gp.GPPrior | dict | None = None,
                  device: torch.device | str | None = None, *, levels: str | tuple | None = None,
                  compensate: Compensation | str | None = None, noise: Noise | str | None = None,
+                 fusion: FusionConfig | None = None,
                  K: np.ndarray | None = None, baseline_m: float | None = None, workers: int = 1,
                  iters: int | None = None, warm_start: WarmStart | str | bool | None = None):
         kind = get_prior(prior)
@@ -71,7 +74,8 @@ class StreamingEstimator:
             streaming = ", ".join(name for name in PRIORS if get_prior(name).streaming)
             raise ValueError(f"streaming supports priors {streaming}; got {prior!r}")
         self._estimator = SequenceEstimator(model, kind, Mode.FILTER, gp_prior, batch_size=1, device=device,
-                                            levels=levels, compensate=compensate, noise=noise, workers=workers,
+                                            levels=levels, compensate=compensate, noise=noise, fusion=fusion,
+                                            workers=workers,
                                             iters=iters, warm_start=warm_start)
         compensate = self._estimator.config.compensate
         if compensate.warps and K is None:
