@@ -3,8 +3,8 @@
 Oracle: the model it claims — heteroscedastic observation noise σ²_t(p) and process-noise jumps J_t(p)
 on the value — as the dense float64 joint Gaussian of each pixel (state_space_reference.py, SciPy),
 given the noise maps and jumps the causal filter recorded from the head. Gradients against finite
-differences (torch.autograd.gradcheck); the start against noise "fixed"; the saved head against
-its JSON text and a checkpoint read back.
+differences (torch.autograd.gradcheck); the start against noise "pixel" (the hand rule it corrects);
+the saved head against its JSON text and a checkpoint read back.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from mipstereo import gp
 from mipstereo.fusion import FusionParameters, engine
 from mipstereo.fusion.config import Noise
 from mipstereo.fusion.engine import NoiseHead, fuse_offline
-from mipstereo.fusion.pixel_head import JUMP_INIT, PixelTrustHead
+from mipstereo.fusion.pixel_head import PixelTrustHead
 
 MAGNITUDE, LENGTHSCALE, NOISE = 1.7, 0.8, 0.25
 N, C = 10, 2
@@ -37,8 +37,8 @@ def trained_head(seed: int = 0, channels: int = C) -> PixelTrustHead:
     torch.manual_seed(seed)
     head = PixelTrustHead(channels).double()
     with torch.no_grad():
-        head.conv2.weight.normal_(0.0, 0.3)
-        head.conv2.bias.copy_(torch.tensor([0.2, -0.5]))
+        head.conv2.weight.normal_(0.0, 0.1)
+        head.conv2.bias.copy_(torch.tensor([0.2, 0.5]))
     return head
 
 
@@ -80,7 +80,8 @@ def recorded_choices(y: torch.Tensor, inputs: torch.Tensor, head: PixelTrustHead
 def test_every_mode_equals_a_dense_solve_with_the_heads_noise_maps_and_jumps(inputs, mode):
     y, head = crossing_field(), trained_head()
     jumps, noise = recorded_choices(y, inputs, head)
-    assert (jumps[1:] > 0).all() and np.ptp(jumps[1:]) > 0.1  # the head really jumps, and not alike
+    # the head really jumps, and not alike; somewhere its correction holds λ at 1 (the clamp)
+    assert (jumps[1:] > 0).mean() > 0.9 and (jumps[1:] == 0).any() and np.ptp(jumps[1:]) > 0.1
     assert np.ptp(noise[1:]) > 0.1 * NOISE  # and its noise differs between pixels
     with torch.no_grad():
         out = fuse_offline({"l": y}, inputs, {"l": make_prior()}, mode, lag=2, noise="learned-pixel",
@@ -106,7 +107,7 @@ def recorded_trust(jumps: np.ndarray, y: torch.Tensor, inputs: torch.Tensor, hea
             stepper.step(y[t], A[t], Q[t])
             if stepper.trust is not None:
                 trust[t] = stepper.trust.numpy()
-    assert (trust[1:] < 1).all() and (trust > 0).all()
+    assert (trust[1:] < 1).mean() > 0.9 and (trust > 0).all() and (trust <= 1).all()
     return trust
 
 
@@ -139,20 +140,20 @@ def test_gradients_through_the_head_and_the_observations_match_finite_difference
     assert torch.autograd.gradcheck(fused, (y, *parameters), eps=1e-6, atol=1e-5, rtol=1e-4)
 
 
-def test_a_new_head_is_noise_fixed_up_to_its_initial_jump(inputs):
-    """A new head has log w = 0 and λ − 1 = e^JUMP_INIT everywhere: each frame's gains move by a factor of at
-    most λ, so the posterior moves by at most (λ − 1) times the observations' range, and usually far less."""
+@pytest.mark.parametrize("mode", ["filter", "smoother", "fixed-lag"])
+def test_a_new_head_is_noise_pixel_exactly(inputs, mode):
+    """A new head's correction is exactly 0: its posterior, noise and trust are noise "pixel"'s (the hand rule,
+    engine.CausalStepper._pixel_trust) to float64 rounding, on a sequence where the rule both jumps (the
+    crossing block) and inflates a frame's noise (the fault at frame 8)."""
     y = crossing_field()
-    head = PixelTrustHead(C).double()
-    bound = math.exp(JUMP_INIT) * float(y.abs().max())
-    for mode in ("filter", "smoother"):
-        with torch.no_grad():
-            learned = fuse_offline({"l": y}, inputs, {"l": make_prior()}, mode, noise="learned-pixel",
-                                   heads={"l": head})["l"]
-            fixed = fuse_offline({"l": y}, inputs, {"l": make_prior()}, mode, noise="fixed")["l"]
-        assert float((learned.mean - fixed.mean).abs().max()) < bound, mode
-        np.testing.assert_allclose(learned.noise_var.numpy(), NOISE, rtol=1e-12)
-        np.testing.assert_allclose(learned.trust.numpy(), 1.0, atol=2 * math.exp(JUMP_INIT))
+    with torch.no_grad():
+        learned = fuse_offline({"l": y}, inputs, {"l": make_prior()}, mode, lag=2, noise="learned-pixel",
+                               heads={"l": PixelTrustHead(C).double()})["l"]
+        rule = fuse_offline({"l": y}, inputs, {"l": make_prior()}, mode, lag=2, noise="pixel")["l"]
+    assert float(rule.trust[5].min()) < 0.1 and float(rule.noise_var[8]) > 10 * NOISE  # the rule acts here
+    for field in ("mean", "variance", "noise_var", "trust"):
+        torch.testing.assert_close(getattr(learned, field), getattr(rule, field), atol=1e-12, rtol=1e-12,
+                                   msg=lambda m, field=field: f"{field}: {m}")
 
 
 def test_the_head_round_trips_through_json_and_a_checkpoint_and_old_linear_heads_still_load(tmp_path, checkpoint):
@@ -189,7 +190,8 @@ def _saved_head() -> dict:
     (lambda e: e.pop("channels"), r"level 'latent' lacks 'channels'"),
     (lambda e: e.update(kind="conv"), r"level 'latent' is not a saved learned-pixel head"),
     (lambda e: e["parameters"].update({"conv1.weight": [1.0, 2.0]}),
-     r"parameter 'conv1.weight' must be 180 finite numbers \(shape \(4, 5, 3, 3\)\), got 'a list of 2'"),
+     r"parameter 'conv1.weight' must be 252 finite numbers \(shape \(4, 7, 3, 3\)\), got 'a list of 2'"),
+    (lambda e: e.pop("version"), r"level 'latent' has version None, expected 2: heads saved before .*train the head"),
     (lambda e: e["parameters"].update({"conv2.bias": [0.0, float("nan")]}), r"'conv2.bias' must be 2 finite"),
     (lambda e: e["parameters"].pop("reduce.bias"), r"'reduce.bias' must be 2 finite numbers .*got None"),
     (lambda e: e["parameters"].update({"extra": [1.0]}), r"unknown parameter\(s\) extra"),

@@ -11,9 +11,10 @@ docs/fusion.md; in short, per level and pixel p:
 
 where ``w_t`` is 1 (``noise="fixed"``), inflated from the frame's standardized innovation
 (``"robust"``, causal), or predicted from the frame's code by a small head (``"learned"``).
-``"learned-pixel"`` predicts per pixel both the noise multiplier w_t(p) and a jump λ_t(p) (as
-``"pixel"``'s, below) with a small conv head on the code, its innovation and the prior variance
-(:class:`mipstereo.fusion.pixel_head.PixelTrustHead`, causal).
+``"learned-pixel"`` corrects ``"pixel"``'s rule (below) per pixel: its noise multiplier and jump are
+the rule's times a factor a small conv head predicts from the code, its innovation, the prior
+variance and the rule's own choice (:class:`mipstereo.fusion.pixel_head.PixelTrustHead`, causal; a
+new head is exactly ``"pixel"``).
 
 ``noise="pixel"`` (per-pixel trust) tells a fault from a change of the scene by where the frame
 disagrees with the prediction: a frame whose *median* pixel disagrees (glare, dropout) has ``w_t``
@@ -126,10 +127,22 @@ def _pixel_ratio(innovation: Tensor, P: Tensor, noise_var: Tensor) -> Tensor:
 def _pixel_jump(ratio: Tensor, P: Tensor, reference: float) -> tuple[Tensor, Tensor]:
     """noise "pixel": the jump J [h, w] and the trust 1/λ [h, w] of a frame judged by its pixels' ratios
     [h, w] against the typical frame's ``reference`` (see the module docstring)."""
+    lam = _pixel_jump_factor(ratio, reference)
+    return (lam - 1.0) * P[0, 0], 1.0 / lam
+
+
+def _pixel_jump_factor(ratio: Tensor, reference: float | Tensor) -> Tensor:
+    """noise "pixel"'s λ_t [h, w] ≥ 1 from the pixels' ratios [h, w] and the typical frame's ``reference``."""
     k = PIXEL_SUPPORT
     local = torch.nn.functional.avg_pool2d(ratio[None, None], k, 1, k // 2, count_include_pad=False)[0, 0]
-    lam = (local / (PIXEL_JUMP_THRESHOLD * reference)).clamp(min=1.0)
-    return (lam - 1.0) * P[0, 0], 1.0 / lam
+    return (local / (PIXEL_JUMP_THRESHOLD * reference)).clamp(min=1.0)
+
+
+def _median_of(values: list[Tensor]) -> Tensor:
+    """np.median of 0-dim tensors, differentiably (the mean of the two middle values of an even count)."""
+    ordered = torch.stack(values).sort().values
+    middle = (len(values) - 1) // 2
+    return ordered[middle] if len(values) % 2 else (ordered[middle] + ordered[middle + 1]) / 2
 
 
 def _standardized_innovation(innovation: Tensor, P: Tensor, noise_var: Tensor) -> Tensor:
@@ -226,16 +239,26 @@ class CausalStepper:
 
     def _learned_pixel_trust(self, field: Tensor, innovation: Tensor, P: Tensor, sigma2: Tensor, pinf: Tensor
                              ) -> tuple[Tensor, Tensor]:
-        """noise "learned-pixel": the head's per-pixel σ² map [h, w] and jump, from the code, the innovation and
-        P⁻[0, 0]. Frame 0 (judged against the prior, not a prediction) takes neither, as noise "pixel"."""
+        """noise "learned-pixel": noise "pixel"'s rule (its frame weight and jumps, computed as
+        :meth:`_pixel_trust` does but differentiably) corrected per pixel by the head, which also sees the
+        code, the innovation and P⁻[0, 0]; returns P with the jump and the per-pixel σ² map [h, w]. Frame 0
+        (judged against the prior, not a prediction) takes neither, as noise "pixel"."""
         self.jump = self.trust = self.noise_map = None
         if self._frames == 0:
             return P, sigma2
-        reference = torch.stack(self._ratios).median() if self._ratios else torch.ones_like(sigma2)
-        log_weight, lam = self.head(field, innovation, P[0, 0], sigma2, pinf[0, 0], reference)
-        self._ratios.append(_pixel_ratio(innovation, P, sigma2).flatten().median())
+        ratio = _pixel_ratio(innovation, P, sigma2)
+        median, earlier = ratio.median(), list(self._ratios)
+        self._ratios.append(median)
+        if earlier:
+            reference = _median_of(earlier).clamp(min=1e-12)
+            weight = (median / (ROBUST_THRESHOLD * reference)).clamp(min=1.0)  # _robust_weight
+            rule_jump = _pixel_jump_factor(ratio / weight, reference)
+        else:  # no typical frame yet: the rule takes neither
+            reference = weight = torch.ones_like(median)
+            rule_jump = torch.ones_like(ratio)
+        weight, lam = self.head(field, innovation, P[0, 0], sigma2, pinf[0, 0], reference, weight, rule_jump)
         self.jump, self.trust = (lam - 1.0) * P[0, 0], 1.0 / lam
-        self.noise_map = sigma2 * torch.exp(log_weight)
+        self.noise_map = sigma2 * weight
         return _with_jump(P, self.jump), self.noise_map
 
     def _pixel_trust(self, innovation: Tensor, P: Tensor, sigma2: Tensor) -> tuple[Tensor, Tensor]:
