@@ -54,7 +54,7 @@ def add_fusion_arguments(parser: argparse.ArgumentParser) -> None:
                              "the others'), pixel (per-pixel trust: distrust a frame whose median pixel disagrees, "
                              "follow the frame where it disagrees locally: moving objects, disocclusions), learned "
                              "(the model's trained per-frame noise heads), learned-pixel (its trained per-pixel "
-                             "trust heads: per-pixel noise and jumps) "
+                             "trust heads: pixel's noise and jumps times a learned per-pixel factor) "
                              f"(default: {default['noise']}; fixed for the dense-only pose-full)")
 
 
