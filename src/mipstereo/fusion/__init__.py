@@ -5,7 +5,9 @@ as enums), :mod:`.priors` (prior kinds as objects), :mod:`.engine` (the one fusi
 offline solve ``fuse_offline`` and the causal entry point ``CausalFusion`` beside it, which take
 their implementation from one rule, ``level_path``; per-frame noise), :mod:`.kalman` (the general
 path's Kalman and RTS steps on a level's state field), :mod:`.compensation` (warps for motion
-compensation), :mod:`.parameters` (per-level priors and noise heads), :mod:`.stages` (the network
+compensation), :mod:`.parameters` (per-level priors and noise heads), :mod:`.pixel_head` (the learned per-pixel
+trust head), :mod:`.trust` (trust maps at image size), :mod:`.warm_start` (iterative decoders started
+from the previous frame), :mod:`.workers` (network threads), :mod:`.stages` (the network
 stage runner's parts: levels, the frame store, skip trees, images to tensors), :mod:`.sequence`
 (``SequenceEstimator``: encode once, fuse, decode), :mod:`.streaming` (``StreamingEstimator``: one
 frame in, one out), :mod:`.results` (``FusionResult``, ``StreamedFrame``), :mod:`.ordered` (futures
