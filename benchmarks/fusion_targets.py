@@ -30,6 +30,7 @@ from mipstereo.provenance import git_commit
 
 
 def scores(pred: np.ndarray, seq) -> dict[str, float]:
+    """D1-all %, EPE, TEPE px of a sequence, and the EPE of its crossing-object and glare/dropout frames."""
     gt = np.asarray(seq.disparity)
     kinds = seq.extras["bad_kind"]
     out = {"d1": metrics.d1_all(pred, gt), "epe": metrics.epe(pred, gt), "tepe": metrics.tepe(pred, gt)}

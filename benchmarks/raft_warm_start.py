@@ -22,7 +22,7 @@ D1-all %, EPE px, TEPE px and frames/s of the whole causal run (encode, fuse, de
 `--threads` torch threads.
 
     OMP_NUM_THREADS=1 PYTHONPATH=src python benchmarks/raft_warm_start.py --model runs/raft/best.pt
-    OMP_NUM_THREADS=1 PYTHONPATH=src python benchmarks/raft_warm_start.py --tables iters --presets handheld
+    PYTHONPATH=src python benchmarks/raft_warm_start.py --model runs/raft/best.pt --tables iters --presets handheld
 """
 
 from __future__ import annotations
@@ -36,12 +36,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from mipstereo import bench, metrics, models
+from fusion_targets import scores  # the benchmarks folder is on the path of a script run from it
+from mipstereo import bench, models
 from mipstereo.fit_prior import FitPriorConfig, fit_priors
 from mipstereo.fusion import FusionConfig, SequenceEstimator
 from mipstereo.provenance import git_commit
 
-DEFAULT_MODEL = "/root/mipstereo-runs/raft-warm/raft-small-best.pt"
 CALIBRATION_SEED = 900
 # label -> FusionConfig levels; "hidden0" alone runs through LatentSwap (the engine takes a fused set's first
 # level for the network's latent, so a set without the latent cannot be named directly)
@@ -74,16 +74,6 @@ class LatentSwap(nn.Module):
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         return self.decode(*self.encode(left, right))
-
-
-def scores(pred: np.ndarray, seq) -> dict[str, float]:
-    """D1-all %, EPE, TEPE px of a sequence, and the EPE of its crossing-object and glare/dropout frames."""
-    gt = np.asarray(seq.disparity)
-    kinds = seq.extras["bad_kind"]
-    out = {"d1": metrics.d1_all(pred, gt), "epe": metrics.epe(pred, gt), "tepe": metrics.tepe(pred, gt)}
-    for name, frames in (("occluder", kinds == "occluder"), ("faulty", (kinds == "glare") | (kinds == "dropout"))):
-        out[name] = metrics.epe(pred[frames], gt[frames]) if frames.any() else np.nan
-    return out
 
 
 def calibrated_priors(model, preset: str, frames: int, size: tuple[int, int], own: bool) -> dict | None:
@@ -159,7 +149,8 @@ def mean(rows: list[dict]) -> dict[str, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--model", default=DEFAULT_MODEL, help="a RAFT-style checkpoint (models.load)")
+    parser.add_argument("--model", required=True,
+                        help="a RAFT-style checkpoint (models.load), e.g. a training run's best.pt")
     parser.add_argument("--tables", default="iters,levels")
     parser.add_argument("--conditions", default="clean,faults", help="of the levels table")
     parser.add_argument("--presets", default="handheld,driving")

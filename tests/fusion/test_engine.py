@@ -62,6 +62,23 @@ def inputs() -> torch.Tensor:
     return torch.as_tensor(x)
 
 
+def assert_gradients_match_central_differences(loss, parameters: list[torch.Tensor], step: float = 1e-6) -> None:
+    """Autograd's gradient of ``loss()`` w.r.t. every element of ``parameters`` (float64) == central differences."""
+    grads = torch.autograd.grad(loss(), parameters)
+    for parameter, grad in zip(parameters, grads, strict=True):
+        assert grad.abs().sum() > 0
+        flat = parameter.data.view(-1)
+        for k in range(flat.numel()):
+            keep = float(flat[k])
+            with torch.no_grad():
+                flat[k] = keep + step
+                up = float(loss())
+                flat[k] = keep - step
+                down = float(loss())
+                flat[k] = keep
+            np.testing.assert_allclose(float(grad.view(-1)[k]), (up - down) / (2 * step), rtol=1e-5, atol=1e-7)
+
+
 @pytest.mark.parametrize("mode", ["smoother", "filter", "fixed-lag", "dense"])
 @pytest.mark.parametrize("noise", ["fixed", "robust", "learned"])
 @pytest.mark.parametrize("autograd", [False, True], ids=["inference", "autograd"])
@@ -238,20 +255,7 @@ def test_gradients_reach_every_hyperparameter_and_the_noise_head(inputs):
                            heads={"l": head}, warps=warps)["l"]
         return ((out.mean - target) ** 2).sum() + out.variance.sum()
 
-    parameters = [*prior.parameters(), *head.parameters()]
-    grads = torch.autograd.grad(loss(), parameters)
-    for parameter, grad in zip(parameters, grads, strict=True):
-        assert grad.abs().sum() > 0
-        flat = parameter.data.view(-1)
-        for k in range(flat.numel()):
-            keep = float(flat[k])
-            with torch.no_grad():
-                flat[k] = keep + 1e-6
-                up = float(loss())
-                flat[k] = keep - 1e-6
-                down = float(loss())
-                flat[k] = keep
-            np.testing.assert_allclose(float(grad.view(-1)[k]), (up - down) / 2e-6, rtol=1e-5, atol=1e-7)
+    assert_gradients_match_central_differences(loss, [*prior.parameters(), *head.parameters()])
 
 
 def test_product_kernel_general_path_equals_shared_path():
@@ -350,17 +354,4 @@ def test_learned_noise_gradients_on_the_shared_path_match_finite_differences(inp
                            heads={"l": head})["l"]
         return ((out.mean - target) ** 2).sum() + out.variance.sum()
 
-    parameters = [*prior.parameters(), *head.parameters()]
-    grads = torch.autograd.grad(loss(), parameters)
-    for parameter, grad in zip(parameters, grads, strict=True):
-        assert grad.abs().sum() > 0
-        flat = parameter.data.view(-1)
-        for k in range(flat.numel()):
-            keep = float(flat[k])
-            with torch.no_grad():
-                flat[k] = keep + 1e-6
-                up = float(loss())
-                flat[k] = keep - 1e-6
-                down = float(loss())
-                flat[k] = keep
-            np.testing.assert_allclose(float(grad.view(-1)[k]), (up - down) / 2e-6, rtol=1e-5, atol=1e-7)
+    assert_gradients_match_central_differences(loss, [*prior.parameters(), *head.parameters()])

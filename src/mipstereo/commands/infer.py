@@ -16,6 +16,7 @@ from mipstereo.commands.common import (
     check_outputs_apart,
     fusion_config,
     load_model_and_priors,
+    positive_int,
 )
 
 
@@ -63,7 +64,7 @@ def _add_decoder_arguments(parser: argparse.ArgumentParser) -> None:
     from mipstereo.fusion.warm_start import WARM_START_DEFAULT, WARM_START_ON
 
     kinds = [kind.value for kind in WarmStart if kind is not WarmStart.OFF]
-    parser.add_argument("--iters", type=_iterations, default=None, metavar="N",
+    parser.add_argument("--iters", type=positive_int, default=None, metavar="N",
                         help="iterations of an iterative decoder (RAFT-Stereo) (default: the model's own)")
     parser.add_argument("--warm-start", nargs="?", const=WARM_START_ON.value, default=None, choices=kinds,
                         metavar="{" + ",".join(kinds) + "}",
@@ -74,16 +75,6 @@ def _add_decoder_arguments(parser: argparse.ArgumentParser) -> None:
                              f"{WARM_START_DEFAULT} for networks that support it)")
     parser.add_argument("--no-warm-start", dest="warm_start", action="store_const", const=WarmStart.OFF.value,
                         help="start every frame's iterations cold, as the network was trained")
-
-
-def _iterations(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return value
 
 
 def _workers(text: str) -> int:
