@@ -310,3 +310,20 @@ def test_stage2_options_of_the_trust_head_are_checked(stage2, message):
 
     with pytest.raises(ValueError, match=message):
         config_from_dict({"stage2": {"priors": ["gyro"], **stage2}})
+
+
+@pytest.mark.parametrize("noise", ["learned", "learned-pixel"])
+def test_a_cost_volume_level_is_read_by_its_head_as_c_times_d_channels(inputs, noise):
+    """A level [N, C, D, h, w] (PSMNet's) is fused as C·D channels; its head must read the same, and the
+    result equals fusing the same values given as [N, C·D, h, w]."""
+    volume = crossing_field().reshape(N, 1, C, 6, 8)  # C = 1, D = 2
+    head = trained_head(channels=C) if noise == "learned-pixel" else NoiseHead(C).double()
+    if noise == "learned":
+        with torch.no_grad():
+            head.linear.weight.normal_(0.0, 0.3)
+    prior = make_prior()
+    as_volume = fuse_offline({"l": volume}, inputs, {"l": prior}, "smoother", noise=noise, heads={"l": head})["l"]
+    as_field = fuse_offline({"l": volume.reshape(N, C, 6, 8)}, inputs, {"l": prior}, "smoother", noise=noise,
+                            heads={"l": head})["l"]
+    torch.testing.assert_close(as_volume.mean.reshape(N, C, 6, 8), as_field.mean, rtol=0, atol=1e-12)
+    torch.testing.assert_close(as_volume.noise_var, as_field.noise_var, rtol=0, atol=1e-12)

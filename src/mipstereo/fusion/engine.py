@@ -344,12 +344,23 @@ def frame_noise_vars(y: Tensor, inputs: Tensor, prior: gp.GPPrior, noise: Noise 
         raise ValueError(f"noise {noise!r} has no single variance per frame; expected one of "
                          f"{', '.join(m.value for m in Noise if m.per_frame)}")
     n = y.shape[0]
+    if noise is Noise.LEARNED:  # the head's prediction from each frame alone: no filter pass needed
+        if head is None or getattr(head, "noise", None) is not Noise.LEARNED:
+            raise ValueError("noise 'learned' needs this level's trained noise head (a NoiseHead)")
+        sigma2 = prior.noise_var.to(device=y.device, dtype=y.dtype)
+        return sigma2 * torch.exp(head(head_frames(y)))
+    if noise is Noise.FIXED:
+        return prior.noise_var.to(device=y.device, dtype=y.dtype).expand(n)
     A, Q = gp.statespace.transitions(prior.kernel, _as_inputs(inputs, y))
     A, Q = A.to(y.device), Q.to(y.device)
     stepper = CausalStepper(prior, noise, head)
-    log_weights = head(y if y.dim() == 4 else y.reshape(n, -1)) if noise.needs_heads else None
-    return torch.stack([stepper.step(y[t], A[t], Q[t], None, None if log_weights is None else log_weights[t])[3]
-                        for t in range(n)])
+    return torch.stack([stepper.step(y[t], A[t], Q[t])[3] for t in range(n)])
+
+
+def head_frames(y: Tensor) -> Tensor:
+    """A level's frames as a noise head reads them: [N, C, h, w] stays, [N, C, D, h, w] -> [N, C·D, h, w]
+    (as :func:`~mipstereo.fusion.kalman._as_field` fuses them), a code [N, D] stays."""
+    return y.reshape(y.shape[0], -1, *y.shape[-2:]) if y.dim() >= 4 else y.reshape(y.shape[0], -1)
 
 
 def _general_path(y: Tensor, A: Tensor, Q: Tensor, prior: gp.GPPrior, mode: Mode | str, lag: int | None,
@@ -357,7 +368,7 @@ def _general_path(y: Tensor, A: Tensor, Q: Tensor, prior: gp.GPPrior, mode: Mode
     n = y.shape[0]
     mode, noise = Mode.parse(mode, "mode"), Noise.parse(noise, "noise model")
     stepper = CausalStepper(prior, noise, head)
-    log_weights = head(y if y.dim() == 4 else y.reshape(n, -1)) if noise is Noise.LEARNED else None
+    log_weights = head(head_frames(y)) if noise is Noise.LEARNED else None
     means, covs, noise_vars, jumps, trusts = [], [], [], [], []
     for t in range(n):
         warp_t = warps.forward[t] if warps is not None and t > 0 else None
@@ -466,17 +477,9 @@ def fuse_dense(y: Tensor, distance: Tensor, prior: gp.GPPrior, *, noise: Noise |
                          "prior in mode smoother, fixed-lag or filter")
     n = y.shape[0]
     flat = y.reshape(n, -1)
-    sigma2 = prior.noise_var.to(device=y.device, dtype=y.dtype)
-    if noise is Noise.ROBUST:
-        if inputs is None:
-            raise ValueError("noise 'robust' needs a Markovian prior (its weights come from the filter)")
-        noise_var = frame_noise_vars(y, inputs, prior, Noise.ROBUST)
-    elif noise is Noise.LEARNED:
-        if head is None:
-            raise ValueError("noise 'learned' needs a trained noise head for this level")
-        noise_var = sigma2 * torch.exp(head(y if y.dim() == 4 else flat))
-    else:
-        noise_var = sigma2.expand(n)
+    if noise is Noise.ROBUST and inputs is None:
+        raise ValueError("noise 'robust' needs a Markovian prior (its weights come from the filter)")
+    noise_var = frame_noise_vars(y, inputs, prior, noise, head)
     mean, var = gp.dense_posterior(flat, distance, prior.kernel,
                                    noise_var if noise is not Noise.FIXED else prior.noise_var, causal=causal)
     return LevelPosterior(mean.view(y.shape), var, noise_var.detach() if not torch.is_grad_enabled() else noise_var)

@@ -68,6 +68,7 @@ from tqdm.auto import tqdm
 from mipstereo import models
 from mipstereo.atomic import atomic_write_text
 from mipstereo.fusion import FusionConfig, FusionParameters, get_prior, network_levels
+from mipstereo.fusion.engine import head_frames
 from mipstereo.fusion.priors import fusing
 from mipstereo.models.checkpoint import read_checkpoint
 from mipstereo.provenance import git_commit
@@ -149,11 +150,12 @@ def _freeze_priors(module: TrainingModule, config: TrainConfig) -> None:
 
 @torch.no_grad()
 def _level_channels(network: nn.Module, config: TrainConfig, levels: tuple[str, ...]) -> dict[str, int]:
-    """Channels of each level, from one encoder pass on a blank pair of the crop size."""
+    """Channels of each level as its noise head reads it (a cost volume's C·D), from one encoder pass on a
+    blank pair of the crop size."""
     h, w = config.data.crop_size
     blank = torch.zeros(1, 3, h, w)
     latent, skips = network.encode(blank, blank)
-    return {name: int((latent if k == 0 else skips[name]).shape[1]) for k, name in enumerate(levels)}
+    return {name: int(head_frames(latent if k == 0 else skips[name]).shape[1]) for k, name in enumerate(levels)}
 
 
 def _build_network(config: TrainConfig) -> tuple[nn.Module, dict[str, dict]]:
