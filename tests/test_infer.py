@@ -122,3 +122,10 @@ def test_infer_refuses_non_empty_out_and_resumes(setup, tmp_path, capsys):
     assert main([*args, "--resume"]) == 0
     for i in range(5):
         np.testing.assert_array_equal(read_disparity_png(fresh / "disparity" / f"{i:06d}.png"), full[i])
+    # a run made with other decoder iterations or warm start is not resumed with these
+    for key, other in (("iters", 3), ("warm_start", "state")):
+        changed = {**json.loads((fresh / "run.json").read_text()), key: other, "frames_done": 3}
+        (fresh / "run.json").write_text(json.dumps(changed))
+        capsys.readouterr()
+        assert main([*args, "--resume"]) == 2
+        assert f"'{key}': {other!r}" in capsys.readouterr().err

@@ -224,7 +224,7 @@ def infer(model: torch.nn.Module, seq: Sequence, out: Path, config: InferConfig,
     out = Path(out)
     run_info = {"sequence": seq.name, "n_frames": len(seq), "model": model_name, "prior": config.prior,
                 "mode": config.mode, "lag": config.lag, "levels": config.levels, "compensate": config.compensate,
-                "noise": config.noise}
+                "noise": config.noise, "iters": config.iters, "warm_start": config.warm_start}
     done = _check_out(out, config, run_info)
     # Made first, so a bad prior, mode or lag fails before OUT is touched.
     estimator = SequenceEstimator(model, prior=config.prior, mode=config.mode, gp_prior=gp_prior,

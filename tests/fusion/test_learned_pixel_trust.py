@@ -187,7 +187,8 @@ def _saved_head() -> dict:
 
 
 @pytest.mark.parametrize(("edit", "message"), [
-    (lambda e: e.pop("channels"), r"level 'latent' lacks 'channels'"),
+    (lambda e: e.pop("channels"), r"level 'latent' needs 'channels', 'reduced' and 'hidden' as integers .*None"),
+    (lambda e: e.update(channels=None), r"integers >= 1, got \{'channels': None"),
     (lambda e: e.update(kind="conv"), r"level 'latent' is not a saved learned-pixel head"),
     (lambda e: e["parameters"].update({"conv1.weight": [1.0, 2.0]}),
      r"parameter 'conv1.weight' must be 252 finite numbers \(shape \(4, 7, 3, 3\)\), got 'a list of 2'"),
@@ -195,7 +196,7 @@ def _saved_head() -> dict:
     (lambda e: e["parameters"].update({"conv2.bias": [0.0, float("nan")]}), r"'conv2.bias' must be 2 finite"),
     (lambda e: e["parameters"].pop("reduce.bias"), r"'reduce.bias' must be 2 finite numbers .*got None"),
     (lambda e: e["parameters"].update({"extra": [1.0]}), r"unknown parameter\(s\) extra"),
-    (lambda e: e.update(hidden=0), r"hidden must be a positive integer, got 0"),
+    (lambda e: e.update(hidden=0), r"integers >= 1, got .*'hidden': 0"),
 ])
 def test_a_malformed_saved_head_is_a_clear_error(edit, message):
     entry = _saved_head()

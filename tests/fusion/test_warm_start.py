@@ -208,3 +208,48 @@ def test_infer_warm_start_and_iters_flags(cli_setup, checkpoint, tmp_path, capsy
         main(["infer", str(seq_dir), "--model", str(raft), "--iters", "0", "--out", str(tmp_path / "d")])
     with pytest.raises(SystemExit):
         main(["infer", str(seq_dir), "--model", str(raft), "--warm-start", "hot", "--out", str(tmp_path / "e")])
+
+
+class FailingOnce(torch.nn.Module):
+    """A tiny RAFT whose decode fails on its third call only (a transient fault: an out-of-memory, say)."""
+
+    def __init__(self, model: torch.nn.Module):
+        super().__init__()
+        self.model, self.calls = model, 0
+        self.name, self.warm_start_stride = model.name, model.warm_start_stride
+        self.fusion_levels, self.size_multiple = model.fusion_levels, model.size_multiple
+
+    def encode(self, left, right):
+        return self.model.encode(left, right)
+
+    def decode(self, *args, **kwargs):
+        self.calls += 1
+        if self.calls == 3:
+            raise RuntimeError("transient decoder fault")
+        return self.model.decode(*args, **kwargs)
+
+
+def test_a_failed_warm_decode_fails_its_frame_only_and_the_next_starts_cold(sequence):
+    model = tiny_raft(seed=4)
+    with StreamingEstimator(FailingOnce(model), "none", iters=1, warm_start="state", workers=2) as stream:
+        pushed = [stream.push_async(sequence.left[i], sequence.right[i], sequence.times[i]) for i in range(5)]
+        with pytest.raises(RuntimeError, match="transient"):
+            pushed[2].result()
+        after = [pushed[i].result().disparity for i in (3, 4)]
+    # frame 3 starts cold (nothing carried across the failure), then frame 4 warm from frame 3, as a
+    # fresh warm-started stream pushed frames 3 and 4 alone
+    with StreamingEstimator(model, "none", iters=1, warm_start="state") as fresh:
+        expected = [fresh.push(sequence.left[i], sequence.right[i], sequence.times[i]) for i in (3, 4)]
+    np.testing.assert_allclose(np.stack(after), np.stack(expected), atol=1e-5, rtol=0)
+
+
+def test_a_warm_start_turns_with_the_gyro_only_where_its_samples_cover_the_frames(sequence):
+    """prior "time" reads no gyro: samples that start after the first frame make the warm start stay in place
+    for that frame instead of failing."""
+    model = tiny_raft(seed=5)
+    gyro = gyro_since_last(sequence)
+    late = [(np.empty(0), np.empty((0, 3)))] + gyro[2:3] + gyro[3:]  # nothing up to frame 1, then from frame 2
+    with StreamingEstimator(model, "time", K=sequence.calib.K, iters=1, warm_start="state") as stream:
+        outputs = [stream.push(sequence.left[i], sequence.right[i], sequence.times[i], late[i] if i else None)
+                   for i in range(4)]
+    assert all(np.isfinite(out).all() for out in outputs)

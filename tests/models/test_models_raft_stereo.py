@@ -183,6 +183,8 @@ def test_auto_takes_the_volume_until_its_budget_then_the_memory_light_lookup(mon
     assert isinstance(correlation_pyramid(features, features, implementation="volume"), CorrelationPyramid1D)
     with pytest.raises(ValueError, match="on-the-fly"):
         correlation_pyramid(features, features, implementation="alt")
+    with pytest.raises(ValueError, match="unknown correlation implementation 'alt'"):
+        RAFTStereo(iters=1).corr_implementation = "alt"  # refused when set, not at the first decode
 
 
 @pytest.mark.parametrize("name", [name for _, name in VARIANTS])

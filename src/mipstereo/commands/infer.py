@@ -1,4 +1,4 @@
-"""``mipstereo infer``: disparity, depth, previews and a video for a sequence (and trust maps for --noise pixel)."""
+"""``mipstereo infer``: disparity, depth, previews and a video for a sequence (trust maps for per-pixel noise)."""
 
 from __future__ import annotations
 
@@ -39,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-video", action="store_true", help="skip video.mp4")
     parser.add_argument("--rerun", type=Path, default=None, metavar="FILE.rrd",
                         help="also write a Rerun recording (images, disparity, depth, 3-D points, gyro; the "
-                             "trust map with --noise pixel); "
+                             "trust map with --noise pixel or learned-pixel); "
                              "needs pip install 'mipstereo[rerun]'; an existing file is replaced only with --force")
     parser.add_argument("--bag-out", type=Path, default=None, metavar="OUT.mcap",
                         help="also write a ROS bag (.mcap, .bag, or a ROS 2 bag folder) of the fused disparity "

@@ -46,7 +46,7 @@ JUMP_LIMIT = 12.0  # the correction a of log λ_t(p) clamped to [-12, 12]: e^12 
 _FEATURES = 5  # per-pixel features besides the code's reduction (the module docstring's 1-4)
 _VERSION = 2  # 2: a correction of the rule (1, unversioned: λ and w predicted alone, no longer read)
 _RATIO_FLOOR = 1e-12  # r_t(p) floor before the log (an innovation of exactly zero)
-_FORMAT = "learned-pixel"  # the "kind" of a saved head
+_FORMAT = Noise.LEARNED_PIXEL.value  # the "kind" of a saved head
 
 
 class PixelTrustHead(nn.Module):
@@ -131,10 +131,11 @@ class PixelTrustHead(nn.Module):
             raise ValueError(f"{where} has version {entry.get('version')!r}, expected {_VERSION}: heads saved before "
                              "learned-pixel became a correction of the 'pixel' rule predict another quantity; "
                              "train the head again (stage 2, noise 'learned-pixel')")
-        try:
-            head = cls(*(entry[k] for k in ("channels", "reduced", "hidden")))
-        except KeyError as missing:
-            raise ValueError(f"{where} lacks {missing}: it needs 'channels', 'reduced' and 'hidden'") from None
+        sizes = [entry.get(k) for k in ("channels", "reduced", "hidden")]
+        if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in sizes):
+            raise ValueError(f"{where} needs 'channels', 'reduced' and 'hidden' as integers >= 1, got "
+                             f"{dict(zip(('channels', 'reduced', 'hidden'), sizes, strict=True))}")
+        head = cls(*sizes)
         saved = entry.get("parameters")
         if not isinstance(saved, Mapping):
             raise ValueError(f"{where} needs 'parameters' mapping parameter names to lists of numbers, got {saved!r}")

@@ -216,10 +216,14 @@ class GyroBuffer:
         self._t = np.concatenate([self._t, t_s])
         self._omega = np.concatenate([self._omega, omega])
 
+    def covers(self, t_prev: float) -> bool:
+        """A sample is buffered at or before ``t_prev`` s, so :meth:`step` from it can integrate."""
+        return self._t.size > 0 and self._t[0] <= t_prev
+
     def step(self, t_prev: float, t: float) -> tuple[float, np.ndarray]:
         """(rotation distance d_gyro(t_prev, t), relative rotation R_prevᵀ R_t [3, 3])."""
         bt, bw = self._t, self._omega
-        if bt.size == 0 or bt[0] > t_prev:
+        if not self.covers(t_prev):
             raise ValueError(f"the gyro stream needs samples at or before the previous frame ({t_prev} s) "
                              "and since; pass gyro_since_last=(t [M] s, omega [M, 3] rad/s)")
         upto = int(np.searchsorted(bt, t, side="right"))

@@ -403,6 +403,9 @@ class SequenceEstimator:
     def decode_encoded(self, seq: Sequence, encoded: EncodedSequence, progress: bool = False) -> FusionResult:
         """Fuse the stored levels under this estimator's prior, mode and configuration; decode every frame."""
         self._check(seq)
+        if self.warm_start is not WarmStart.OFF:
+            raise ValueError(f"warm start {self.warm_start!r} decodes frame by frame in order: use run() or "
+                             "iter_frames(), not encode() + decode_encoded() (which would decode every frame cold)")
         n = len(seq)
         clock = _timer(self.device)
         clock.seconds["encoder"] = encoded.encoder_seconds

@@ -242,7 +242,7 @@ class StreamingEstimator:
                 raise ValueError(f"prior {self.prior!r} needs gyro samples at or before the first frame; pass "
                                  "gyro_since_last=(t [M] s, omega [M, 3] rad/s)")
             self._t0 = t
-        elif uses_gyro or (warm_turns and not self._gyro.empty):
+        elif uses_gyro or (warm_turns and self._gyro.covers(self._t_prev)):  # the warm turn is optional
             step, rotation = self._gyro.step(self._t_prev, t)
             self._s += step
         self._t_prev = t

@@ -35,7 +35,7 @@ exactly the cold start.
 from __future__ import annotations
 
 from collections.abc import Callable
-from concurrent.futures import Future
+from concurrent.futures import Future, wait
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -222,7 +222,9 @@ class WarmStarter:
         from mipstereo.fusion.stages import split_skips
 
         if after is not None:
-            after.result()
+            wait([after])
+            if after.cancelled() or after.exception() is not None:  # the previous decode failed: start cold
+                self.reset()
         out = []
         for j, frame_skips in enumerate(split_skips(skips, latent.shape[0])):
             init, frame_skips = self.start(motions[j], frame_skips)

@@ -57,7 +57,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mipstereo.models.blocks import check_stereo_pair, scale_channels
-from mipstereo.models.raft_corr import Correlation1D, convex_upsample, correlation_pyramid
+from mipstereo.models.raft_corr import CORRELATION_IMPLEMENTATIONS, Correlation1D, convex_upsample, correlation_pyramid
 from mipstereo.models.registry import ArchitectureOptions, register_model
 
 __all__ = [
@@ -401,6 +401,18 @@ class RAFTStereo(nn.Module):
             )
         else:
             self.fnet = FeatureEncoder(int(n_downsample), width=float(encoder_width))
+
+    @property
+    def corr_implementation(self) -> str:
+        """The correlation lookup: ``"auto"``, ``"volume"`` or ``"on-the-fly"`` (:mod:`mipstereo.models.raft_corr`)."""
+        return self._corr_implementation
+
+    @corr_implementation.setter
+    def corr_implementation(self, value: str) -> None:
+        if value not in CORRELATION_IMPLEMENTATIONS:
+            raise ValueError(f"{self.name}: unknown correlation implementation {value!r}; expected one of "
+                             f"{', '.join(CORRELATION_IMPLEMENTATIONS)}")
+        self._corr_implementation = value
 
     @property
     def default_iters(self) -> int:
