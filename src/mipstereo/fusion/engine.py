@@ -439,7 +439,7 @@ def fuse_offline(levels: Mapping[str, Tensor], inputs: Tensor, priors: Mapping[s
     mode, noise = Mode.parse(mode, "mode"), Noise.parse(noise, "noise model")
     if mode is Mode.FIXED_LAG and (lag is None or int(lag) < 0):
         raise ValueError(f"mode 'fixed-lag' needs lag >= 0 frames, got {lag!r}")
-    if mode is Mode.DENSE:
+    if level_path(mode, noise, warped=bool(warps)) is Path.DENSE:
         if warps:
             raise ValueError("the dense reference has no motion compensation; use mode smoother or filter")
         if not noise.dense:

@@ -29,7 +29,7 @@ from mipstereo import gp
 from mipstereo.data.sequence import Sequence
 from mipstereo.fusion.compensation import FrameMotion, LevelWarps, level_depth, level_motion_warps, level_warps
 from mipstereo.fusion.config import Compensation, FusionConfig, Mode, Noise, WarmStart
-from mipstereo.fusion.engine import CausalFusion, LevelPosterior, fuse_dense, fuse_offline
+from mipstereo.fusion.engine import CausalFusion, LevelPosterior, Path, fuse_dense, fuse_offline, level_path
 from mipstereo.fusion.parameters import FusionParameters
 from mipstereo.fusion.priors import PriorKind, frame_rotations, get_prior
 from mipstereo.fusion.results import FusionResult, StreamedFrame
@@ -466,7 +466,7 @@ class SequenceEstimator:
         priors = {name: params.priors[name] for name in self.levels}
         heads = {name: params.heads[name] for name in self.levels if name in params.heads}
         inputs = torch.as_tensor(self.kind.inputs(seq), dtype=torch.float64)
-        if not self.kind.markovian or self.mode is Mode.DENSE:
+        if level_path(self.mode, self.config.noise, self.config.compensate.warps, self.kind.markovian) is Path.DENSE:
             distance = inputs if not self.kind.markovian else gp.pairwise_distance(inputs)
             markov_inputs = inputs if self.kind.markovian else None
             return {name: fuse_dense(y, distance, priors[name], noise=self.config.noise, head=heads.get(name),
